@@ -1,0 +1,54 @@
+# Two commands on a fresh machine: `make demo` and `make test`. Both set up what they need.
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+HRSG    := $(BIN)/hrsg
+DEMO    := recordings/demo/demo-leak-ramp6.csv
+
+.PHONY: all setup demo test lint typecheck unit soak bench clean system-deps
+
+all: test
+
+$(BIN)/python:
+	@command -v $(PY) >/dev/null 2>&1 || { echo "error: $(PY) not found (Python 3.11 is required)"; exit 2; }
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade "pip>=24"
+
+# Re-install when the project metadata changes.
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+# Headless Chromium renders HTML reports in the tests (Debian packages).
+system-deps:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  echo "installing chromium (Debian) for report rendering tests"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null) \
+	  || echo "warning: chromium could not be installed; report screenshot tests will fail"; }
+
+demo: setup
+	@mkdir -p runs
+	$(BIN)/python -m hrsg.demo
+
+lint: setup
+	$(BIN)/ruff check pipeline services schemas hrsg tests benchmarks
+
+typecheck: setup
+	$(BIN)/mypy
+
+unit: setup system-deps
+	$(BIN)/python -m pytest -q -m "not slow" -p no:cacheprovider
+
+test: lint typecheck unit
+
+soak: setup system-deps
+	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider
+
+bench: setup
+	$(BIN)/python benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) runs .mypy_cache .ruff_cache .pytest_cache .hypothesis

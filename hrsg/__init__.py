@@ -1,0 +1,1 @@
+"""The ``hrsg`` command line: one module per command in :mod:`hrsg.commands`."""

@@ -1,0 +1,122 @@
+"""Types of the historian reader: tag map, raw-row batches, tick batches, accounting.
+
+These are the contract between the reader (this package) and its users: ``hrsg inspect``,
+the replay service, ``hrsg fit``. Arrays, not Python objects per row, so a 120 h export reads
+at hundreds of thousands of rows per second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+# Quality codes in TickBatch.quality, indexing pipeline.signals.QUALITIES.
+Q_GOOD, Q_BAD, Q_QUESTIONABLE, Q_SUBSTITUTED, Q_STALE = 0, 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """``[source]`` table of a tag map (DESIGN section 6)."""
+
+    format: str | None = None  # long | wide | parquet | mcap; None = detect from content
+    timezone: str = "UTC"  # IANA zone for timestamps without an offset
+    timestamp_format: str | None = None  # strptime format; None = ISO-8601
+    period_s: float = 1.0  # resampling tick [s]
+    max_gap_s: float = 30.0  # no interpolation across longer gaps [s]; then null + "stale"
+    delimiter: str | None = None  # CSV delimiter; None = detect among , ; tab
+    timestamp_column: str | None = None  # wide/long: timestamp column name; None = detect
+    stuck_after_s: float = 600.0  # a value unchanged this long is flagged questionable [s]
+
+
+@dataclass(frozen=True)
+class SignalMap:
+    """``[signals.NAME]`` table: one plant tag mapped to one canonical signal."""
+
+    signal: str  # canonical name (pipeline.signals.SIGNALS)
+    tag: str  # plant tag (long: Tag column value; wide: column name)
+    unit: str  # unit as exported: degC, degF, K, kg/s, t/h, klb/h, %, MW, bar, MPa
+    scale: float = 1.0  # applied after unit conversion: value * scale + offset
+    offset: float = 0.0
+    full_scale_kg_s: float | None = None  # for unit "%": kg/s at 100 %
+    status_column: str | None = None  # wide CSV: column holding this tag's status
+    deadband: float | None = None  # exception deadband, for information (canonical units)
+
+
+@dataclass(frozen=True)
+class TagMap:
+    """A parsed tag map. Built by :func:`pipeline.historian.tagmap.parse_tagmap`."""
+
+    source: SourceOptions
+    signals: dict[str, SignalMap]  # canonical signal -> mapping
+    path: str | None = None  # where it was read from, for messages
+    text: str | None = None  # the TOML text, for the audit record
+
+    def by_tag(self) -> dict[str, SignalMap]:
+        return {m.tag: m for m in self.signals.values()}
+
+
+@dataclass
+class RawBatch:
+    """Raw historian rows, time-ordered, canonical units. Row i is one input row."""
+
+    t_ns: NDArray[np.int64]  # UTC ns
+    signal: NDArray[np.int16]  # index into TickBatch.signals / Reader.signals
+    value: NDArray[np.float64]  # canonical units; NaN where the row had no number
+    raw_value: NDArray[np.float64]  # as exported, before unit conversion; NaN if none
+    status: list[str]  # status text as exported ("Good", "I/O Timeout", ...)
+    line: NDArray[np.int64]  # 1-based input line (CSV) or row (Parquet)
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass
+class TickBatch:
+    """A run of consecutive resampled ticks and the raw rows that arrived with them.
+
+    ``raw`` holds every used input row with ``t_prev < t_ns <= t_ns[-1]`` where ``t_prev`` is
+    the previous batch's last tick, so publishing ``raw`` rows of a tick before its sample
+    gives a stream in time order that contains every used row exactly once.
+    """
+
+    signals: tuple[str, ...]  # canonical names, column order of values/quality
+    t_ns: NDArray[np.int64]  # (n,) tick times, UTC ns, strictly increasing
+    values: NDArray[np.float64]  # (n, k) canonical units; NaN = null
+    quality: NDArray[np.int8]  # (n, k) Q_* codes
+    raw: RawBatch
+    first_seq: int = 0  # seq of the first tick of this batch
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass
+class SignalCounts:
+    tag: str
+    unit: str
+    rows: int = 0  # input rows of this tag
+    by_quality: dict[str, int] = field(default_factory=dict)  # ticks per quality
+
+
+@dataclass
+class Accounting:
+    """Every input row is either used or rejected with a reason."""
+
+    file: str
+    rows_read: int = 0
+    rows_used: int = 0
+    rows_rejected: dict[str, int] = field(default_factory=dict)  # reason -> count
+    signals: dict[str, SignalCounts] = field(default_factory=dict)
+    start_ns: int | None = None
+    end_ns: int | None = None
+    ticks: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    def reject(self, reason: str, n: int = 1) -> None:
+        self.rows_rejected[reason] = self.rows_rejected.get(reason, 0) + n
+
+    @property
+    def balanced(self) -> bool:
+        return self.rows_read == self.rows_used + sum(self.rows_rejected.values())

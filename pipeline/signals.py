@@ -1,0 +1,63 @@
+"""Canonical signal names, their units and how they are resampled (DESIGN section 3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+
+class Resample(StrEnum):
+    """How a signal is brought onto the tick grid."""
+
+    LINEAR = "linear"  # analog measurement: linear between recorded values
+    HOLD = "hold"  # command or setpoint: last value held (zero-order hold)
+
+
+@dataclass(frozen=True)
+class SignalInfo:
+    name: str  # canonical signal name, as in message ``values``
+    unit: str  # canonical unit after conversion
+    resample: Resample  # interpolation rule on the tick grid
+    description: str
+
+
+SIGNALS: dict[str, SignalInfo] = {
+    s.name: s
+    for s in (
+        SignalInfo("T_sh_out", "degC", Resample.LINEAR, "final SH outlet steam temperature (x1)"),
+        SignalInfo("T_dsh_out", "degC", Resample.LINEAR, "DSH outlet steam temperature (x2)"),
+        SignalInfo("T_dsh_in", "degC", Resample.LINEAR, "DSH inlet steam temperature (d4)"),
+        SignalInfo("T_spray", "degC", Resample.LINEAR, "spray water temperature (d5)"),
+        SignalInfo("m_steam", "kg/s", Resample.LINEAR, "steam flow into the DSH (d2)"),
+        SignalInfo("u_cmd", "kg/s", Resample.HOLD, "DCS spray demand"),
+        SignalInfo("m_spray", "kg/s", Resample.LINEAR, "measured spray water flow"),
+        SignalInfo("T_gt", "degC", Resample.LINEAR, "GT exhaust temperature"),
+        SignalInfo("P_gt", "MW", Resample.LINEAR, "GT load"),
+        SignalInfo("T_sp", "degC", Resample.HOLD, "SH outlet temperature setpoint"),
+        SignalInfo("m_fuel", "kg/s", Resample.LINEAR, "fuel flow (optional)"),
+        SignalInfo("p_steam", "bar", Resample.LINEAR, "steam pressure (optional)"),
+    )
+}
+
+REQUIRED_SIGNALS: tuple[str, ...] = (
+    "T_sh_out",
+    "T_dsh_out",
+    "T_dsh_in",
+    "T_spray",
+    "m_steam",
+    "u_cmd",
+    "m_spray",
+    "T_gt",
+    "P_gt",
+    "T_sp",
+)
+OPTIONAL_SIGNALS: tuple[str, ...] = ("m_fuel", "p_steam")
+
+# Sample quality codes (PlantSample.quality values).
+QUALITIES: tuple[str, ...] = ("good", "bad", "questionable", "substituted", "stale")
+GOOD_QUALITIES: frozenset[str] = frozenset({"good", "substituted"})
+
+
+def is_usable(quality: str | None) -> bool:
+    """True when a value of this quality may feed a measurement update or a control law."""
+    return quality in GOOD_QUALITIES
