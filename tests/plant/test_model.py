@@ -62,3 +62,17 @@ def test_leak_acts_like_spray() -> None:
 def test_nominal_point_is_the_papers() -> None:
     x1, _ = steady_state(PaperParams(), 2.5, 0.0, NOMINAL)
     assert 512.0 < x1 < 522.0  # setpoint 517 degC reachable with spray mid-range
+
+
+def test_valve_curve_monotone_and_extrapolates() -> None:
+    from pipeline.plant.valve import ValveCurve
+
+    v = ValveCurve((1.0, 5.0, 10.0), (0.5, 4.0, 9.0))
+    u = np.linspace(-2.0, 12.0, 57)
+    q = v.flow_at(u)
+    assert np.all(np.diff(q) >= 0) and np.all(q >= 0)
+    assert v.flow_of(3.0) == pytest.approx(0.5 + 3.5 * 2.0 / 4.0)
+    assert v.flow_of(0.0) == pytest.approx(0.5 - 3.5 / 4.0 if 0.5 - 3.5 / 4.0 > 0 else 0.0)
+    assert v.flow_of(11.0) == pytest.approx(10.0)
+    with pytest.raises(ValueError):
+        ValveCurve((0.0, 0.0), (0.0, 1.0))
