@@ -66,6 +66,9 @@ class StateEstimate(_Msg):
     innovation: dict[str, float] = msgspec.field(default_factory=dict)  # measured - predicted
     rejected: list[str] = msgspec.field(default_factory=list)  # measurements gated out
     skipped: list[str] = msgspec.field(default_factory=list)  # measurements bad/stale/missing
+    inflated: list[str] = msgspec.field(default_factory=list)  # accepted after persistent
+    # rejection, their state variance inflated (a step change, e.g. a leak starting)
+    reinitialised: bool = False  # the filter (re)started from the measurements on this tick
 
 
 class LeakStatus(_Msg):
@@ -83,6 +86,11 @@ class LeakStatus(_Msg):
     acknowledged: bool = False
     shelved: bool = False
     meter_offset_kg_s: float | None = None  # flow-meter offset estimate when cause says so
+    onset_t_ns: int | None = None  # estimated start of the present deviation (CUSUM), UTC ns
+    thermal_leak_kg_s: float | None = None  # extra water implied by the DSH mixing balance
+    cause_resolved: bool = False  # temperatures told leak from meter offset
+    fault: str | None = None  # meter fault reason: bad_quality, missing, frozen
+    raw_active: bool = False  # alarm condition before on/off delays and latching
 
 
 class Gains(_Msg):
