@@ -1,0 +1,640 @@
+"""Spray-valve leak detector: valve residual, CUSUM, cause, ISA-18.2 alarm (one tick per step).
+
+Per tick ``k`` (flows kg/s, temperatures degC)::
+
+    v_k   = lag(u_cmd)                         demand after the identified valve lag
+    r_k   = m_spray_k - valve(v_k)             flow residual: leak + meter offset + noise
+    z_k   = clip(r_k, -c, c)                   spikes bounded, c = max(clip_sigmas sigma, 2 delta)
+    S+_k  = min(cap h, max(0, S+_{k-1} + z_k - nu))     leak side (more water than the valve)
+    S-_k  = min(cap h, max(0, S-_{k-1} - z_k - nu))     meter reading low (never a leak)
+
+``nu = delta / 2`` and ``h`` from the target false-alarm rate (:mod:`pipeline.leakage.cusum`,
+with the residual's long-run std identified by :func:`fit_valve_curve`). The raw condition is
+``S+ >= h``, held until ``S+ < (1 - deadband) h`` (deadband); its start (onset) is the last
+tick at which ``S+`` left zero.
+
+**Cause.** Water that really enters the DSH cools the steam as the mixing balance says; a
+meter offset does not. From the DSH balance at equilibrium (DESIGN 5,
+``0 = (d2 + w)(d4 - x2) - w (d4 - d5 + h_evap_c)``) the water the temperatures imply is::
+
+    w_T = d2 (d4 - x2) / (x2 - d5 + h_evap_c),      r_T = w_T - valve(v)
+
+Over the episode, with means over a base window before the onset and a post window after it
+(``thermal_settle_s`` skipped for the DSH and sensor lags)::
+
+    D_r = mean_post(r) - mean_base(r),   D_T = mean_post(r_T) - mean_base(r_T)
+    Z   = (D_T - D_r / 2) / se,          se^2 = var_post/n_eff_post + var_base/n_eff_base
+
+``Z >= thermal_z``: leak (the temperatures saw the extra water); ``Z <= -thermal_z``: meter
+offset. ``n_eff = n (1 - rho) / (1 + rho)`` with the windows' lag-1 autocorrelation. A scale
+error of the balance (e.g. ``h_evap_c`` off by 40 %) moves ``D_T`` by that factor, not across
+the ``D_r / 2`` line. Without ``T_dsh_out`` (the real Xin'an data) the cause cannot be told:
+the deviation stays *suspected* (cause ``leak``, ``cause_resolved`` false) unless
+``confirm_unresolved``. A negative deviation (``S-``) is a meter offset, never a leak.
+
+**Meter fault.** A bad-quality, stale or missing ``m_spray``, or one frozen (unchanged within
+``frozen_tol_kg_s`` for ``frozen_window_s`` and ``frozen_min_ticks``; a reading at the low-
+flow cutoff with the valve shut is not frozen), is cause ``meter_fault``: the CUSUMs are
+reset and held, no leak alarm can activate, and the fault clears after ``fault_clear_s`` of
+healthy readings. ``on_delay_s >= frozen_window_s`` lets a frozen meter be caught before a
+residual it causes could confirm.
+
+**Magnitude.** From the onset, a Huber running mean ``m`` of ``r`` (window
+``magnitude_window_s``, started at the median of the episode's residuals), variance
+``sigma_lr^2 / n``; when the estimator's ``f`` comes with the tick, the two combine by
+inverse variance, the estimator's variance widened by ``estimator_bias_kg_s^2``.
+
+**Alarm.** :mod:`pipeline.leakage.alarm` (on/off-delay, latching until acknowledged,
+shelving). State ``confirmed`` while the leak alarm is annunciated; ``suspected`` while a
+deviation is open but not confirmed (on-delay, cause pending or unresolved, meter offset);
+else ``normal``.
+
+The state object is updated in place and returned (it holds ring buffers); one state per
+detector. The Zenoh service wraps this as ``state = init(cfg)`` then
+``state, out = step(cfg, state, s.t_ns, s.values, s.quality, est.leak_kg_s,
+est.var["leak_kg_s"])``, publishing ``out.message(seq)`` and ``out.events``; the leak/ack
+queryable calls :func:`acknowledge`, :func:`shelve`, :func:`unshelve`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.errors import ConfigError, InputError
+from pipeline.estimator.model import lag_step, valve_flow
+from pipeline.leakage import alarm as isa
+from pipeline.leakage import cusum
+from pipeline.leakage.valvefit import ValveFit
+from pipeline.messages import Event, LeakCause, LeakState, LeakStatus, Severity
+from pipeline.plant.model import PaperParams
+from pipeline.plant.valve import ValveCurve
+
+NS = 1_000_000_000
+SOURCE = "leakage"
+
+
+@dataclass(frozen=True)
+class LeakConfig:
+    """Detector settings. Valve and residual scales come from :func:`fit_valve_curve`
+    (:meth:`from_fit`); ``params`` from :mod:`pipeline.identify`."""
+
+    valve: ValveCurve = field(default_factory=ValveCurve)  # demand -> valve flow [kg/s]
+    valve_lag_s: float = 0.0  # first-order valve lag [s]
+    sigma_kg_s: float = 0.05  # residual std per tick in normal operation [kg/s]
+    sigma_lr_kg_s: float = 0.0  # long-run residual std per tick [kg/s]; 0 = sigma_kg_s
+    period_s: float = 1.0  # nominal tick period, for rates per day [s]
+    min_leak_kg_s: float = 0.3  # design leak delta: drift nu = delta / 2 [kg/s]
+    false_alarms_per_day: float = 0.01  # target raw CUSUM crossings per day, normal op [1/d]
+    clip_sigmas: float = 4.0  # CUSUM increments clipped at max(this sigma, 2 delta) [-]
+    cap_factor: float = 1.5  # statistic capped at cap_factor h so alarms clear promptly [-]
+    deadband_frac: float = 0.3  # condition clears below (1 - deadband) h [-]
+    alarm: isa.AlarmConfig = field(default_factory=isa.AlarmConfig)  # ISA-18.2 timing
+    frozen_window_s: float = 10.0  # meter unchanged this long is frozen [s]
+    frozen_min_ticks: int = 3  # ... and for at least this many ticks [-]
+    frozen_tol_kg_s: float = 1e-9  # "unchanged": |change| <= this [kg/s]
+    meter_cutoff_kg_s: float = 0.0  # meter low-flow cutoff: a reading at/below it is 0 [kg/s]
+    fault_clear_s: float = 10.0  # healthy readings this long before a meter fault clears [s]
+    params: PaperParams = field(default_factory=PaperParams)  # mixing balance (h_evap_c, d4)
+    T_spray_default_c: float = 150.0  # d5 when T_spray is not measured [degC]
+    thermal_use_d4_model: bool = True  # without T_dsh_in, use d4 = d4_0 + g4 (T_gt - T_gt0)
+    thermal_base_s: float = 120.0  # base window before the onset [s]
+    thermal_settle_s: float = 10.0  # skipped after the onset (DSH and sensor lags) [s]
+    thermal_min_ticks: int = 10  # samples needed in each window [-]
+    thermal_z: float = 3.0  # decision level of Z (about 0.13 % one-sided error) [-]
+    thermal_min_denominator_c: float = 20.0  # x2 - d5 + h_evap_c below this: unusable [degC]
+    confirm_unresolved: bool = False  # confirm a leak when temperatures cannot tell [-]
+    magnitude_window_s: float = 300.0  # Huber running-mean window [s]
+    estimator_bias_kg_s: float = 0.05  # model-error allowance on the estimator's f [kg/s]
+    buffer_s: float = 900.0  # residual history kept for onset windows [s]
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_kg_s", "period_s", "min_leak_kg_s", "false_alarms_per_day",
+                     "clip_sigmas", "buffer_s", "magnitude_window_s", "thermal_z"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"leakage: {name} must be > 0")
+        if not 0.0 <= self.deadband_frac < 1.0:
+            raise ConfigError("leakage: deadband_frac must lie in [0, 1)")
+        if self.cap_factor < 1.0 + self.deadband_frac:
+            raise ConfigError("leakage: cap_factor must be >= 1 + deadband_frac")
+        if self.sigma_lr_kg_s < 0 or self.valve_lag_s < 0:
+            raise ConfigError("leakage: sigma_lr_kg_s and valve_lag_s must be >= 0")
+        if self.buffer_s < self.thermal_base_s + 2 * self.thermal_settle_s:
+            raise ConfigError("leakage: buffer_s must cover the thermal windows")
+
+    @classmethod
+    def from_fit(cls, fit: ValveFit, *, standing_flow_is_fault: bool = True,
+                 period_s: float = 1.0, **overrides: object) -> LeakConfig:
+        """Config from an identified valve. ``standing_flow_is_fault``: the flow extrapolated
+        to a shut valve counts as a leak/offset (use ``fit.curve``); False when the fitting
+        window is declared leak-free (use ``fit.observed_curve()``)."""
+        valve = fit.curve if standing_flow_is_fault else fit.observed_curve()
+        kw: dict[str, object] = {
+            "valve": valve,
+            "valve_lag_s": fit.lag_s,
+            "sigma_kg_s": max(fit.residual_std_kg_s, 1e-6),
+            "sigma_lr_kg_s": max(fit.residual_lr_std_kg_s, fit.residual_std_kg_s, 1e-6),
+            "period_s": period_s,
+        }
+        kw.update(overrides)
+        return cls(**kw)  # type: ignore[arg-type]
+
+    @property
+    def nu(self) -> float:
+        """CUSUM drift [kg/s]."""
+        return 0.5 * self.min_leak_kg_s
+
+    @property
+    def sigma_lr(self) -> float:
+        return self.sigma_lr_kg_s if self.sigma_lr_kg_s > 0 else self.sigma_kg_s
+
+    def threshold(self) -> float:
+        """CUSUM threshold h [kg/s] for the target false-alarm rate."""
+        arl0 = cusum.arl0_ticks(self.false_alarms_per_day, self.period_s)
+        return cusum.threshold(arl0, self.nu, self.sigma_kg_s, self.sigma_lr)
+
+
+@dataclass(slots=True)
+class _Acc:
+    """Running sums of a windowed series, for mean, variance and lag-1 autocorrelation."""
+
+    n: int = 0
+    s: float = 0.0
+    s2: float = 0.0
+    sp: float = 0.0  # sum of x_k x_{k-1} over consecutive valid pairs
+    npairs: int = 0
+    prev: float | None = None
+
+    def add(self, x: float | None) -> None:
+        if x is None:
+            self.prev = None
+            return
+        self.n += 1
+        self.s += x
+        self.s2 += x * x
+        if self.prev is not None:
+            self.sp += x * self.prev
+            self.npairs += 1
+        self.prev = x
+
+    def mean(self) -> float:
+        return self.s / self.n
+
+    def var(self) -> float:
+        if self.n < 2:
+            return 0.0
+        mu = self.s / self.n
+        return max(self.s2 / self.n - mu * mu, 0.0) * self.n / (self.n - 1)
+
+    def n_eff(self) -> float:
+        v = self.var()
+        if self.npairs < 2 or v <= 0.0:
+            return float(self.n)
+        mu = self.s / self.n
+        rho = (self.sp / self.npairs - mu * mu) / v
+        rho = min(max(rho, 0.0), 0.95)
+        return self.n * (1.0 - rho) / (1.0 + rho)
+
+
+def _acc_of(x: NDArray[np.float64]) -> _Acc:
+    a = _Acc()
+    for v in x.tolist():
+        a.add(v if math.isfinite(v) else None)
+    return a
+
+
+Cause = Literal["pending", "leak", "meter_offset", "unresolved"]
+
+
+@dataclass(slots=True)
+class _Episode:
+    """An open deviation of the residual, from its CUSUM onset until it clears."""
+
+    side: int  # +1: S+ (more water than the valve), -1: S- (meter reads low)
+    onset_k: int  # tick index of the onset
+    onset_t_ns: int
+    base_r: _Acc  # flow residual over the base window (pairs with r_T)
+    base_T: _Acc  # thermal residual over the base window
+    post_r: _Acc
+    post_T: _Acc
+    last_k: int  # last tick folded into the windows and the magnitude
+    cause: Cause = "pending"
+    mag: float = 0.0  # Huber running mean of r since onset [kg/s]
+    n_mag: int = 0
+
+
+@dataclass(slots=True)
+class DetectorState:
+    """All memory of the detector (mutable, updated in place by :func:`step`)."""
+
+    h: float  # CUSUM threshold [kg/s]
+    nu: float  # drift [kg/s]
+    clip: float  # increment clip [kg/s]
+    n_buf: int  # ring-buffer length [ticks]
+    r_buf: NDArray[np.float64]  # flow residual history (NaN = none)
+    rT_buf: NDArray[np.float64]  # thermal residual history (NaN = none)
+    started: bool = False
+    t_ns: int = 0
+    k: int = -1  # tick index of the last tick
+    u: float | None = None  # last usable demand
+    v_lag: float = 0.0  # lagged demand
+    s_hi: float = 0.0
+    s_lo: float = 0.0
+    onset_hi: tuple[int, int] = (0, 0)  # (tick, t_ns) where S+ last left zero
+    onset_lo: tuple[int, int] = (0, 0)
+    raw_hi: bool = False
+    raw_lo: bool = False
+    episode: _Episode | None = None
+    last_cause: LeakCause = "none"  # cause of the last leak alarm (kept while latched)
+    last_leak_kg_s: float = 0.0  # magnitude of the last leak alarm
+    last_m: float | None = None  # last meter reading
+    changed_t_ns: int = 0  # last time the meter reading changed
+    unchanged_ticks: int = 0
+    fault: str | None = None  # present meter fault reason
+    healthy_since_ns: int | None = None
+    alarm: isa.AlarmState = field(default_factory=isa.AlarmState)
+    prev_state: LeakState = "normal"
+    prev_cause: LeakCause = "none"
+
+
+@dataclass(frozen=True, slots=True)
+class LeakOut:
+    """Per-tick detector output: LeakStatus fields plus transition events."""
+
+    status: LeakStatus
+    events: tuple[Event, ...]
+
+    def message(self, seq: int = 0) -> LeakStatus:
+        """The ``hrsg/<unit>/leak`` message (``seq`` set)."""
+        s = self.status
+        s.seq = seq
+        return s
+
+
+def init(cfg: LeakConfig) -> DetectorState:
+    """A detector waiting for its first tick; the threshold is derived here."""
+    n_buf = math.ceil(cfg.buffer_s / cfg.period_s) + 1
+    return DetectorState(
+        h=cfg.threshold(),
+        nu=cfg.nu,
+        clip=max(cfg.clip_sigmas * cfg.sigma_kg_s, 2.0 * cfg.min_leak_kg_s),
+        n_buf=n_buf,
+        r_buf=np.full(n_buf, np.nan),
+        rT_buf=np.full(n_buf, np.nan),
+    )
+
+
+def _usable(values: Mapping[str, float | None], quality: Mapping[str, str], name: str
+            ) -> float | None:
+    v = values.get(name)
+    if v is None:
+        return None
+    q = quality.get(name, "good")
+    if q != "good" and q != "substituted":
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def thermal_water(cfg: LeakConfig, values: Mapping[str, float | None],
+                  quality: Mapping[str, str]) -> float | None:
+    """Water flow implied by the DSH mixing balance, ``d2 (d4 - x2) / (x2 - d5 + h_evap_c)``
+    [kg/s], or None when T_dsh_out, m_steam or the DSH inlet temperature is unusable."""
+    x2 = _usable(values, quality, "T_dsh_out")
+    d2 = _usable(values, quality, "m_steam")
+    if x2 is None or d2 is None:
+        return None
+    d4 = _usable(values, quality, "T_dsh_in")
+    if d4 is None:
+        T_gt = _usable(values, quality, "T_gt")
+        if T_gt is None or not cfg.thermal_use_d4_model:
+            return None
+        p = cfg.params
+        d4 = p.d4_0 + p.g4 * (T_gt - p.T_gt0)
+    d5 = _usable(values, quality, "T_spray")
+    if d5 is None:
+        d5 = cfg.T_spray_default_c
+    den = x2 - d5 + cfg.params.h_evap_c
+    if den < cfg.thermal_min_denominator_c:
+        return None
+    return d2 * (d4 - x2) / den
+
+
+def _window(buf: NDArray[np.float64], st: DetectorState, a: int, b: int) -> NDArray[np.float64]:
+    """History ticks [a, b) still in the ring buffer."""
+    a = max(a, st.k - st.n_buf + 1, 0)
+    if b <= a:
+        return np.empty(0)
+    return buf[np.arange(a, b) % st.n_buf]
+
+
+def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
+    onset_k, onset_t = st.onset_hi if side > 0 else st.onset_lo
+    base_n = round(cfg.thermal_base_s / cfg.period_s)
+    settle = round(cfg.thermal_settle_s / cfg.period_s)
+    rb = _window(st.r_buf, st, onset_k - base_n, onset_k)
+    tb = _window(st.rT_buf, st, onset_k - base_n, onset_k)
+    both = np.isfinite(rb) & np.isfinite(tb)
+    ep = _Episode(side, onset_k, onset_t, _acc_of(np.where(both, rb, np.nan)),
+                  _acc_of(np.where(both, tb, np.nan)), _Acc(), _Acc(), st.k)
+    rp = _window(st.r_buf, st, onset_k + settle, st.k + 1)
+    tp = _window(st.rT_buf, st, onset_k + settle, st.k + 1)
+    for r, t in zip(rp.tolist(), tp.tolist(), strict=True):
+        ok = math.isfinite(r) and math.isfinite(t)
+        ep.post_r.add(r if ok else None)
+        ep.post_T.add(t if ok else None)
+    since = _window(st.r_buf, st, onset_k, st.k + 1)
+    since = since[np.isfinite(since)]
+    if len(since):
+        ep.mag = float(np.median(since))
+        ep.n_mag = len(since)
+    return ep
+
+
+def _resolve(cfg: LeakConfig, ep: _Episode) -> tuple[Cause, float | None]:
+    """Decide leak vs meter offset from the thermal windows: (cause, thermal leak D_T)."""
+    if ep.side < 0:
+        return "meter_offset", None
+    n_min = cfg.thermal_min_ticks
+    if ep.post_T.n < n_min:
+        return ep.cause, None
+    have_base = ep.base_T.n >= n_min
+    d_T = ep.post_T.mean() - (ep.base_T.mean() if have_base else 0.0)
+    d_r = ep.post_r.mean() - (ep.base_r.mean() if have_base else 0.0)
+    se2 = ep.post_T.var() / max(ep.post_T.n_eff(), 1.0)
+    if have_base:
+        se2 += ep.base_T.var() / max(ep.base_T.n_eff(), 1.0)
+    se = max(math.sqrt(se2), 1e-9)
+    z = (d_T - 0.5 * d_r) / se
+    if ep.cause in ("leak", "meter_offset"):
+        return ep.cause, d_T
+    if d_r > 0 and z >= cfg.thermal_z:
+        return "leak", d_T
+    if z <= -cfg.thermal_z:
+        return "meter_offset", d_T
+    return "pending", d_T
+
+
+def _event(t_ns: int, kind: str, severity: Severity, text: str, shelved: bool,
+           **data: object) -> Event:
+    if shelved and severity in ("warning", "alarm", "critical"):
+        severity = "info"  # shelved: recorded, not annunciated
+        data["shelved"] = True
+    return Event(t_ns=t_ns, source=SOURCE, kind=kind, severity=severity, text=text,
+                 data=dict(data))
+
+
+def step(
+    cfg: LeakConfig,
+    st: DetectorState,
+    t_ns: int,
+    values: Mapping[str, float | None],
+    quality: Mapping[str, str],
+    est_leak_kg_s: float | None = None,
+    est_leak_var: float | None = None,
+) -> tuple[DetectorState, LeakOut]:
+    """Process one tick (module docstring). ``est_leak_kg_s``/``est_leak_var``: the
+    estimator's ``f`` and its variance for the same tick, when joined.
+
+    Raises :class:`InputError` when ``t_ns`` is not after the previous tick.
+    """
+    if st.started and t_ns <= st.t_ns:
+        raise InputError(f"leakage: tick t_ns {t_ns} is not after the previous {st.t_ns}")
+    dt_s = (t_ns - st.t_ns) * 1e-9 if st.started else 0.0
+    st.k += 1
+    k = st.k
+    events: list[Event] = []
+    shelved = st.alarm.shelved(t_ns)
+
+    # Demand and valve flow.
+    u = _usable(values, quality, "u_cmd")
+    if u is not None:
+        st.v_lag = u if st.u is None else lag_step(st.v_lag, u, dt_s, cfg.valve_lag_s)
+        st.u = u
+    elif st.u is not None:
+        st.v_lag = lag_step(st.v_lag, st.u, dt_s, cfg.valve_lag_s)
+    q_v = valve_flow(cfg.valve, st.v_lag) if st.u is not None else None
+
+    # Meter health: bad/stale/missing quality, frozen reading.
+    raw_m = values.get("m_spray")
+    m = _usable(values, quality, "m_spray")
+    fault_now: str | None = None
+    if m is None:
+        fault_now = "missing" if raw_m is None else "bad_quality"
+    else:
+        if st.last_m is None or abs(m - st.last_m) > cfg.frozen_tol_kg_s:
+            st.changed_t_ns = t_ns
+            st.unchanged_ticks = 0
+            st.last_m = m
+        else:
+            st.unchanged_ticks += 1
+        at_cutoff = m <= cfg.meter_cutoff_kg_s and (q_v is None or q_v <= cfg.meter_cutoff_kg_s)
+        if (st.unchanged_ticks >= cfg.frozen_min_ticks and not at_cutoff
+                and t_ns - st.changed_t_ns >= cfg.frozen_window_s * NS):
+            fault_now = "frozen"
+    if fault_now is not None:
+        st.healthy_since_ns = None
+        if st.fault is None:
+            st.fault = fault_now
+            st.s_hi = st.s_lo = 0.0
+            st.raw_hi = st.raw_lo = False
+            st.episode = None
+            events.append(_event(t_ns, "leak.meter_fault", "warning",
+                                 f"spray flow meter fault ({fault_now}): leak detection held",
+                                 shelved, reason=fault_now))
+        else:
+            st.fault = fault_now
+    elif st.fault is not None:
+        if st.healthy_since_ns is None:
+            st.healthy_since_ns = t_ns
+        if t_ns - st.healthy_since_ns >= cfg.fault_clear_s * NS:
+            events.append(_event(t_ns, "leak.meter_ok", "info",
+                                 "spray flow meter healthy again: leak detection resumed",
+                                 shelved, reason=st.fault))
+            st.fault = None
+            st.healthy_since_ns = None
+
+    # Residuals.
+    r = m - q_v if (m is not None and q_v is not None) else None
+    w_T = thermal_water(cfg, values, quality)
+    r_T = w_T - q_v if (w_T is not None and q_v is not None) else None
+    i = k % st.n_buf
+    st.r_buf[i] = math.nan if (r is None or st.fault is not None) else r
+    st.rT_buf[i] = math.nan if r_T is None else r_T
+
+    # CUSUMs with hysteresis (held while the meter is faulted or the demand unknown).
+    h = st.h
+    if r is not None and st.fault is None:
+        z = min(max(r, -st.clip), st.clip)
+        cap = cfg.cap_factor * h
+        if st.s_hi == 0.0:
+            st.onset_hi = (k, t_ns)
+        if st.s_lo == 0.0:
+            st.onset_lo = (k, t_ns)
+        st.s_hi = min(max(0.0, st.s_hi + z - st.nu), cap)
+        st.s_lo = min(max(0.0, st.s_lo - z - st.nu), cap)
+        off = (1.0 - cfg.deadband_frac) * h
+        st.raw_hi = st.s_hi >= h or (st.raw_hi and st.s_hi >= off)
+        st.raw_lo = st.s_lo >= h or (st.raw_lo and st.s_lo >= off)
+
+    # Episode: open on a raw deviation, follow the cause and the magnitude.
+    ep = st.episode
+    if ep is None and st.fault is None and (st.raw_hi or st.raw_lo):
+        ep = st.episode = _open_episode(cfg, st, 1 if st.raw_hi else -1)
+    thermal_leak: float | None = None
+    if ep is not None:
+        settle = round(cfg.thermal_settle_s / cfg.period_s)
+        if k > ep.last_k:  # this tick is not yet in the windows (opened on an earlier tick)
+            ep.last_k = k
+            if k >= ep.onset_k + settle:
+                ok = r is not None and r_T is not None
+                ep.post_r.add(r if ok else None)
+                ep.post_T.add(r_T if ok else None)
+            if r is not None:
+                n_win = min(ep.n_mag + 1, max(1, round(cfg.magnitude_window_s / cfg.period_s)))
+                c = 2.0 * cfg.sigma_kg_s  # Huber clip
+                ep.mag += min(max(r - ep.mag, -c), c) / n_win
+                ep.n_mag += 1
+        cause, thermal_leak = _resolve(cfg, ep)
+        if cause == "pending" and ep.post_T.n == 0 and k - ep.onset_k >= settle:
+            cause = "unresolved"  # no usable temperatures after the onset: cannot tell
+        if ep.cause in ("pending", "unresolved") and cause != "pending":
+            ep.cause = cause
+
+    # Alarm: the leak condition is S+ raw; activation needs the cause to be a leak.
+    ep_cause = ep.cause if ep is not None else None
+    is_leak = ep is not None and ep.side > 0 and (
+        ep_cause == "leak" or (ep_cause == "unresolved" and cfg.confirm_unresolved))
+    condition = st.raw_hi and st.fault is None and ep is not None and ep.side > 0
+    if st.fault is not None:
+        trans = isa.update(cfg.alarm, st.alarm, t_ns, st.alarm.active, permit=False)
+    else:
+        trans = isa.update(cfg.alarm, st.alarm, t_ns, condition and ep_cause != "meter_offset",
+                           permit=is_leak)
+
+    # Magnitude.
+    leak = 0.0
+    offset: float | None = None
+    if ep is not None:
+        mag = ep.mag
+        if ep.cause == "meter_offset" or ep.side < 0:
+            offset = mag
+        elif est_leak_kg_s is not None and est_leak_var is not None and math.isfinite(
+                est_leak_kg_s) and ep.n_mag > 0:
+            var_r = cfg.sigma_lr**2 / min(ep.n_mag, round(cfg.magnitude_window_s / cfg.period_s))
+            var_e = max(est_leak_var, 0.0) + cfg.estimator_bias_kg_s**2
+            leak = max((mag / var_r + est_leak_kg_s / var_e) / (1.0 / var_r + 1.0 / var_e), 0.0)
+        else:
+            leak = max(mag, 0.0)
+    if st.alarm.annunciated and is_leak:
+        st.last_cause = "leak"
+        st.last_leak_kg_s = leak
+
+    # Close the episode once the deviation has cleared and no alarm is active.
+    if ep is not None and not st.raw_hi and not st.raw_lo and not st.alarm.active:
+        st.episode = None
+
+    # State and cause.
+    cause_out: LeakCause
+    if st.fault is not None:
+        cause_out = "meter_fault"
+    elif ep is not None:
+        cause_out = "meter_offset" if (ep.side < 0 or ep.cause == "meter_offset") else "leak"
+    elif st.alarm.annunciated:
+        cause_out = st.last_cause
+    else:
+        cause_out = "none"
+    state_out: LeakState
+    if st.alarm.annunciated:
+        state_out = "confirmed"
+    elif ep is not None and st.fault is None:
+        state_out = "suspected"
+    else:
+        state_out = "normal"
+
+    # Transition events.
+    mag_txt = offset if offset is not None else leak
+    for tr in trans:
+        if tr == "activated":
+            events.append(_event(t_ns, "leak.confirmed", "alarm",
+                                 f"spray valve leak confirmed: {leak:.2f} kg/s", shelved,
+                                 leak_kg_s=leak, onset_t_ns=ep.onset_t_ns if ep else None))
+        elif tr == "returned":
+            events.append(_event(t_ns, "leak.returned", "info",
+                                 "leak condition cleared; alarm latched until acknowledged",
+                                 shelved))
+        elif tr == "cleared":
+            events.append(_event(t_ns, "leak.cleared", "info", "leak alarm back to normal",
+                                 shelved))
+        elif tr == "unshelved":
+            events.append(_event(t_ns, "leak.unshelved", "info", "leak alarm shelving expired",
+                                 False))
+    if state_out != st.prev_state or cause_out != st.prev_cause:
+        if state_out == "suspected" and cause_out == "meter_offset" and (
+                st.prev_cause != "meter_offset"):
+            events.append(_event(t_ns, "leak.meter_offset", "warning",
+                                 f"spray flow meter offset suspected: {mag_txt:+.2f} kg/s",
+                                 shelved, offset_kg_s=mag_txt))
+        elif state_out == "suspected" and st.prev_state == "normal":
+            events.append(_event(t_ns, "leak.suspected", "warning",
+                                 f"spray valve leak suspected: {mag_txt:.2f} kg/s", shelved,
+                                 leak_kg_s=mag_txt))
+        elif state_out == "normal" and st.prev_state == "suspected" and st.fault is None:
+            events.append(_event(t_ns, "leak.normal", "info", "spray flow residual normal",
+                                 shelved))
+    st.prev_state = state_out
+    st.prev_cause = cause_out
+    st.started = True
+    st.t_ns = t_ns
+
+    stat = max(st.s_hi, st.s_lo)
+    status = LeakStatus(
+        t_ns=t_ns,
+        residual_kg_s=r,
+        leak_kg_s=float(leak),
+        statistic=stat,
+        state=state_out,
+        cause=cause_out,
+        threshold=h,
+        latched=st.alarm.latched,
+        acknowledged=st.alarm.acked and st.alarm.active,
+        shelved=st.alarm.shelved(t_ns),
+        meter_offset_kg_s=offset,
+        onset_t_ns=ep.onset_t_ns if ep is not None else None,
+        thermal_leak_kg_s=thermal_leak,
+        cause_resolved=ep is not None and ep.cause in ("leak", "meter_offset"),
+        fault=st.fault,
+        raw_active=st.raw_hi or st.raw_lo,
+    )
+    return st, LeakOut(status, tuple(events))
+
+
+def acknowledge(cfg: LeakConfig, st: DetectorState, t_ns: int
+                ) -> tuple[DetectorState, list[Event]]:
+    """Operator acknowledgement of the leak alarm (the leak/ack queryable)."""
+    ev = [_event(t_ns, f"leak.{kind}", "info",
+                 "leak alarm acknowledged" if kind == "acknowledged" else
+                 "leak alarm back to normal", False) for kind in isa.acknowledge(st.alarm)]
+    return st, ev
+
+
+def shelve(cfg: LeakConfig, st: DetectorState, t_ns: int, until_t_ns: int
+           ) -> tuple[DetectorState, list[Event]]:
+    """Shelve the leak alarm until ``until_t_ns`` (at most ``alarm.max_shelve_s``)."""
+    kinds = isa.shelve(cfg.alarm, st.alarm, t_ns, until_t_ns)
+    ev = [_event(t_ns, "leak.shelved", "info", "leak alarm shelved", False,
+                 until_t_ns=st.alarm.shelved_until_ns) for _ in kinds]
+    return st, ev
+
+
+def unshelve(cfg: LeakConfig, st: DetectorState, t_ns: int
+             ) -> tuple[DetectorState, list[Event]]:
+    """End shelving now."""
+    ev = [_event(t_ns, "leak.unshelved", "info", "leak alarm unshelved", False)
+          for _ in isa.unshelve(st.alarm)]
+    return st, ev

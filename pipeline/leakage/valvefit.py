@@ -1,0 +1,242 @@
+"""Identify the spray valve's installed characteristic from data: ``fit_valve_curve``.
+
+Model, for usable samples ``k`` (flow meter and demand both good)::
+
+    m_k = q0 + sum_i s_i b_i(v_k) + e_k,     s_i >= 0   (monotone: flow never falls with demand)
+
+    v_k     demand after a first-order lag tau:
+            ``v_k = v_{k-1} + (1 - exp(-dt/tau)) (u_k - v_{k-1})``
+    b_0(v)  = min(v, k_1)                      first segment, extended linearly down to v = 0
+    b_i(v)  = clip(v - k_i, 0, k_{i+1} - k_i)  inner segments
+    b_K(v)  = max(v - k_{K-1}, 0)              last segment, extended linearly upward
+
+so ``flow(v)`` is continuous piecewise linear with knots ``k_0..k_K`` at quantiles of the
+usable demand, slope ``s_i`` on segment ``i`` (extended linearly beyond both ends), and
+``q0 = flow(0)``: the flow the meter shows at zero demand, i.e. the leak or meter offset
+extrapolated to a shut valve (the real Xin'an valve never goes below 3 % open, so this is an
+extrapolation there, flagged ``extrapolated``). A negative ``q0`` means a valve that passes
+nothing below ``u0 = -q0 / s_0`` (dead band); then the standing flow is 0.
+
+Fit: bounded linear least squares (``scipy.optimize.lsq_linear``, ``s_i >= 0``) inside
+iteratively reweighted Huber loops (c = 1.345 sigma, sigma = 1.4826 MAD of the residuals), so
+spikes and transients do not bend the curve. The lag ``tau`` is chosen among candidates by
+the smallest robust residual scale.
+
+Residual scales for the detector: ``sigma`` (per sample, robust) and the long-run ``sigma_lr``
+by batch means, ``sigma_lr^2 = b var(block means of b samples)``, the variance per sample of
+a long sum of correlated residuals, which is what a CUSUM accumulates.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import lsq_linear
+
+from pipeline.errors import InputError
+from pipeline.plant.valve import ValveCurve
+
+Vec = NDArray[np.float64]
+MIN_SAMPLES = 20  # fewer usable samples than this cannot identify a curve
+DEFAULT_LAGS_S: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 30.0, 60.0)
+
+
+@dataclass(frozen=True)
+class ValveFit:
+    """Result of :func:`fit_valve_curve`. Flows in kg/s, demand in the unit it was given."""
+
+    curve: ValveCurve  # the valve alone: flow through the valve, 0 at zero demand (leak excl.)
+    zero_flow_kg_s: float  # flow extrapolated to zero demand: the leak or meter offset, >= 0
+    zero_flow_se_kg_s: float  # standard error of zero_flow_kg_s (long-run residual scale)
+    lag_s: float  # first-order valve lag that fitted best [s]
+    residual_std_kg_s: float  # robust per-sample std of m - observed_curve(v) [kg/s]
+    residual_lr_std_kg_s: float  # long-run (batch-means) std per sample [kg/s]
+    n_used: int  # usable samples in the fit
+    demand_min: float  # smallest usable demand
+    demand_max: float  # largest usable demand
+    extrapolated: bool  # zero demand lies below the data (q0 is an extrapolation)
+    knots: tuple[float, ...]  # segment knots of the fit (demand)
+
+    def observed_curve(self) -> ValveCurve:
+        """What the meter reads in normal operation: ``curve(v) + zero_flow_kg_s``.
+
+        Use it as the detector's valve when the fitting window is known to be leak-free
+        (then a standing meter offset is not a leak); use :attr:`curve` to report the
+        standing flow at a shut valve as a leak or offset (the real-data case).
+        """
+        d = self.curve.demand
+        q = tuple(v + self.zero_flow_kg_s for v in self.curve.flow)
+        return ValveCurve(d, q)
+
+
+def lagged_demand(u: ArrayLike, period_s: float, tau_s: float) -> Vec:
+    """First-order lag of the demand ``u`` (n,), NaN held: ``v_k = v_{k-1} + a (u_k - v_{k-1})``,
+    ``a = 1 - exp(-period/tau)`` (``tau = 0``: ``v = u``)."""
+    x = np.asarray(u, dtype=float)
+    if tau_s <= 0.0:
+        return x.copy()
+    a = 1.0 - math.exp(-period_s / tau_s)
+    out = np.empty_like(x)
+    v = math.nan
+    for k, uk in enumerate(x.tolist()):
+        if math.isfinite(uk):
+            v = uk if not math.isfinite(v) else v + a * (uk - v)
+        out[k] = v
+    return out
+
+
+def _basis(v: Vec, knots: Vec) -> Vec:
+    """Design matrix (n, K+1): column 0 intercept (flow at v = 0), then segment slopes."""
+    K = len(knots) - 1
+    A = np.empty((len(v), K + 1))
+    A[:, 0] = 1.0
+    if K == 1:
+        A[:, 1] = v
+        return A
+    A[:, 1] = np.minimum(v, knots[1])  # first segment, linear down to (and below) v = 0
+    for i in range(1, K - 1):
+        A[:, i + 1] = np.clip(v - knots[i], 0.0, knots[i + 1] - knots[i])
+    A[:, K] = np.maximum(v - knots[K - 1], 0.0)
+    return A
+
+
+def _robust_scale(r: Vec) -> float:
+    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+
+
+def _irls(A: Vec, m: Vec, iters: int = 6) -> tuple[Vec, Vec]:
+    """Huber IRLS with bounds (intercept free, slopes >= 0): (coefficients, weights)."""
+    lb = np.zeros(A.shape[1])
+    lb[0] = -np.inf
+    w = np.ones(len(m))
+    coef = np.zeros(A.shape[1])
+    for _ in range(iters):
+        sw = np.sqrt(w)
+        coef = lsq_linear(A * sw[:, None], m * sw, bounds=(lb, np.full(A.shape[1], np.inf)),
+                          method="bvls").x
+        r = m - A @ coef
+        s = max(_robust_scale(r), 1e-9)
+        c = 1.345 * s
+        a = np.abs(r)
+        w = np.where(a <= c, 1.0, c / np.maximum(a, 1e-300))
+    return coef, w
+
+
+def long_run_std(r: ArrayLike, ok: ArrayLike | None = None, block: int | None = None) -> float:
+    """Batch-means long-run std per sample of residuals ``r`` (n,): ``sqrt(b var(means))``.
+
+    Blocks of ``block`` consecutive samples (default ``clip(n // 30, 5, 120)``) that are all
+    ``ok``; never below the plain std. NaN when fewer than 5 blocks.
+    """
+    x = np.asarray(r, dtype=float)
+    good = np.isfinite(x) if ok is None else (np.asarray(ok, dtype=bool) & np.isfinite(x))
+    n = len(x)
+    b = int(np.clip(n // 30, 5, 120)) if block is None else int(block)
+    nb = n // b
+    if nb < 5:
+        return math.nan
+    xs = x[: nb * b].reshape(nb, b)
+    gs = good[: nb * b].reshape(nb, b).all(axis=1)
+    if gs.sum() < 5:
+        return math.nan
+    means = xs[gs].mean(axis=1)
+    plain = float(np.std(x[good]))
+    return max(math.sqrt(b * float(np.var(means, ddof=1))), plain)
+
+
+def fit_valve_curve(
+    demand: ArrayLike,
+    flow: ArrayLike,
+    usable: ArrayLike,
+    *,
+    period_s: float = 1.0,
+    segments: int = 6,
+    lags_s: tuple[float, ...] = DEFAULT_LAGS_S,
+) -> ValveFit:
+    """Fit the monotone valve characteristic ``flow(demand)`` robustly (module docstring).
+
+    demand: (n,) DCS demand, kg/s or % (consecutive ticks ``period_s`` apart).
+    flow: (n,) measured spray flow, kg/s. usable: (n,) bool, both values good.
+    Raises :class:`InputError` when fewer than 20 usable samples or the demand never varies.
+    """
+    u = np.asarray(demand, dtype=float)
+    m = np.asarray(flow, dtype=float)
+    ok = np.asarray(usable, dtype=bool)
+    if not (u.shape == m.shape == ok.shape and u.ndim == 1):
+        raise InputError("valve fit: demand, flow and usable must be 1-D arrays of one length")
+    ok = ok & np.isfinite(u) & np.isfinite(m)
+    if ok.sum() < MIN_SAMPLES:
+        raise InputError(f"valve fit: {int(ok.sum())} usable samples, need {MIN_SAMPLES}")
+    lags = [t for t in lags_s if t == 0.0 or t >= 0.5 * period_s] or [0.0]
+
+    best: tuple[float, float, Vec, Vec, Vec, Vec] | None = None
+    for tau in lags:
+        v = lagged_demand(np.where(np.isfinite(u), u, np.nan), period_s, tau)
+        sel = ok & np.isfinite(v)
+        vs = v[sel]
+        q = np.quantile(vs, np.linspace(0.0, 1.0, max(1, segments) + 1))
+        span = float(q[-1] - q[0])
+        if span <= 1e-9 * max(1.0, abs(float(q[-1]))):
+            raise InputError("valve fit: the demand does not vary in the usable data")
+        knots = [float(q[0])]
+        for k in q[1:]:
+            if k - knots[-1] > 0.02 * span:
+                knots.append(float(k))
+        if len(knots) < 2:
+            knots.append(float(q[-1]))
+        kn = np.array(knots)
+        A = _basis(vs, kn)
+        coef, _ = _irls(A, m[sel])
+        r_all = np.full(len(u), np.nan)
+        r_all[sel] = m[sel] - A @ coef
+        scale = _robust_scale(r_all[sel])
+        if best is None or scale < best[0] * (1.0 - 1e-6):
+            best = (scale, tau, kn, coef, r_all, A)
+    assert best is not None
+    scale, tau, kn, coef, r_all, A = best
+    sel = np.isfinite(r_all)
+    sigma_lr = long_run_std(r_all, sel)
+    if not math.isfinite(sigma_lr):
+        sigma_lr = scale
+    sigma_lr = max(sigma_lr, scale)
+
+    # Flow at zero demand and its standard error: q0 = coef[0] (column 0 is flow(0)).
+    q0 = float(coef[0])
+    try:
+        cov = np.linalg.inv(A.T @ A) * sigma_lr**2
+        se = math.sqrt(max(float(cov[0, 0]), 0.0))
+    except np.linalg.LinAlgError:
+        se = math.inf
+    slopes = coef[1:]
+    flows_at_knots = _basis(kn, kn) @ coef  # fitted flow at each knot
+    if q0 >= 0.0 or slopes[0] <= 0.0:
+        zero = max(q0, 0.0)
+        d = [0.0] + [float(k) for k in kn[1:] if k > 0.0]
+        f = [0.0] + [float(flows_at_knots[i] - zero) for i in range(1, len(kn)) if kn[i] > 0.0]
+    else:  # dead band: no flow below u0
+        u0 = -q0 / float(slopes[0])
+        zero = 0.0
+        d = [0.0, u0] + [float(k) for k in kn[1:] if k > u0]
+        f = [0.0, 0.0] + [float(flows_at_knots[i]) for i in range(1, len(kn)) if kn[i] > u0]
+    if len(d) < 2:  # every knot at or below zero: a single linear segment from 0
+        d = [0.0, 1.0]
+        f = [0.0, float(slopes[-1])]
+    f = list(np.maximum.accumulate(np.maximum(np.array(f), 0.0)))
+    curve = ValveCurve(tuple(d), tuple(float(x) for x in f))
+    vmin = float(kn[0])
+    return ValveFit(
+        curve=curve,
+        zero_flow_kg_s=zero,
+        zero_flow_se_kg_s=se,
+        lag_s=float(tau),
+        residual_std_kg_s=float(scale),
+        residual_lr_std_kg_s=float(sigma_lr),
+        n_used=int(sel.sum()),
+        demand_min=vmin,
+        demand_max=float(kn[-1]),
+        extrapolated=vmin > 0.02 * max(abs(float(kn[-1])), 1e-12),
+        knots=tuple(float(k) for k in kn),
+    )
