@@ -14,11 +14,12 @@ Anti-windup, as DCS cascades do it:
 
 * slave: the integrator stops when the output is at a limit and the error pushes further
   into it, and is kept inside ``[u_min, u_max]``;
-* master: while the slave is saturated (valve shut, or fully open) and the master asks for
-  the impossible (a hotter DSH outlet with the valve shut, a colder one fully open), the
-  master tracks the slave's measurement (``sp2 = T_dsh_out``, I1 back-calculated), so the
-  loop comes off the limit without a bump once the SH outlet crosses the setpoint; at the
-  setpoint limits ``I1`` is back-calculated to the limit.
+* master: while the slave is saturated (valve shut, or fully open) and the SH outlet error
+  asks for more of the same (colder than the setpoint with the valve shut, hotter with it
+  fully open), the master tracks the slave's measurement (``sp2 = T_dsh_out``, I1
+  back-calculated) and the slave integrator sits on its limit, so the demand stays exactly
+  at the limit (no chatter from measurement noise) and the loop comes off it without a bump
+  once the SH outlet crosses the setpoint; at the setpoint limits ``I1`` is back-calculated.
 
 A bad (NaN) measurement holds the last demand, as a DCS does on bad quality.
 
@@ -126,9 +127,10 @@ def step(
     e1 = x.T_sh_out - sp
     i1 = s.i_master_c - cfg.kp_master / cfg.ti_master_s * e1 * dt
     sp2 = i1 - cfg.kp_master * e1
-    tracking = (s.saturated_low and sp2 > x.T_dsh_out) or (
-        s.saturated_high and sp2 < x.T_dsh_out
-    )
+    # Slave saturated and the master asking for more of the impossible: track.
+    track_low = s.saturated_low and e1 < 0.0
+    track_high = s.saturated_high and e1 > 0.0
+    tracking = track_low or track_high
     if tracking:
         sp2 = x.T_dsh_out
     sp2 = min(max(sp2, cfg.sp2_min_c), cfg.sp2_max_c)
@@ -138,8 +140,14 @@ def step(
     e2 = x.T_dsh_out - sp2
     p = cfg.kp_slave * e2
     i2 = s.i_slave_kg_s
+    if track_low:
+        i2 = cfg.u_min_kg_s  # held at the limit it sits on
+    elif track_high:
+        i2 = cfg.u_max_kg_s
     raw = p + i2
-    if not ((raw >= cfg.u_max_kg_s and e2 > 0.0) or (raw <= cfg.u_min_kg_s and e2 < 0.0)):
+    if tracking:
+        pass
+    elif not ((raw >= cfg.u_max_kg_s and e2 > 0.0) or (raw <= cfg.u_min_kg_s and e2 < 0.0)):
         i2 = i2 + cfg.kp_slave / cfg.ti_slave_s * e2 * dt
         i2 = min(max(i2, cfg.u_min_kg_s), cfg.u_max_kg_s)
     u = min(max(p + i2, cfg.u_min_kg_s), cfg.u_max_kg_s)

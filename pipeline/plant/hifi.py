@@ -150,6 +150,11 @@ class HifiPlant:
     """The high-fidelity plant (module docstring). ``HifiPlant()`` uses the defaults.
 
     reset(first) -> measured; step(u_kg_s, disturbances, dt_s) -> measured; truth.
+
+    Plain attributes, read-only for callers (what :attr:`truth` packs, without building
+    it; the scenario runner reads them every tick): ``x1``, ``x2`` true SH and DSH outlet
+    temperatures [degC]; ``leak``, ``q_valve``, ``w`` leak, valve flow and total water
+    [kg/s]; ``valve_pos``, ``u_cmd`` actuator position and last demand [kg/s].
     """
 
     def __init__(self, params: HifiParams | None = None, seed: int | None = None) -> None:

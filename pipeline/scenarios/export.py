@@ -1,0 +1,314 @@
+"""Historian-export writer: a simulated run as a PI/AVEVA export, its tag map and its truth.
+
+``write_export(result, FILE, fmt)`` writes three files:
+
+* ``FILE``: the export. Per tag (``tags.TAGS``: KKS names, export units), exception
+  reporting and swinging-door compression (``compress``: compression max time 60 s),
+  digital-state text for bad values, plant-local timestamps (Europe/Berlin, with its DST
+  changes: the autumn hour appears twice) in ``%d-%b-%Y %H:%M:%S``. Rows in time order.
+  Formats:
+
+  - ``long`` (default): CSV ``Tag,Timestamp,Value,Status``; Value a number or a digital
+    state (``I/O Timeout``...), Status ``Good`` or ``Bad``;
+  - ``wide``: CSV ``Timestamp,<tag>,<tag> Status,...``, one row per timestamp at which any
+    tag has an archived event, empty cells where a tag has none;
+  - ``parquet``: the long layout as Parquet, typed: ``Tag`` string, ``Timestamp``
+    timestamp[ns] with the plant zone (no DST ambiguity), ``Value`` double (null when bad),
+    ``Status`` string, ``DigitalState`` string (null unless bad).
+
+* ``FILE.tags.toml``: the tag map (DESIGN section 6; ``max_gap_s = 90`` > compression max
+  time, so the reader tells a real gap from compression).
+* ``FILE.truth.csv``: ``t_ns`` and ``spec.TRUTH_COLUMNS`` every tick (or every
+  ``truth_every`` ticks), plus ``sensor_fault``: the historian faults active at that tick.
+
+Same result, same arguments: byte-identical files.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from pipeline.errors import InputError
+from pipeline.scenarios.catalog import PLANT_ZONE
+from pipeline.scenarios.compress import compress
+from pipeline.scenarios.spec import TRUTH_COLUMNS, SimResult
+from pipeline.scenarios.tags import DIGITAL_STATES, TAGS, TagSpec
+
+FORMATS = ("long", "wide", "parquet")
+TIMESTAMP_FORMAT = "%d-%b-%Y %H:%M:%S"
+MAX_GAP_S = 90.0  # tag map: longest hole the reader interpolates across [s]
+_MONTHS = ("Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec")
+
+
+@dataclass(frozen=True)
+class ExportSummary:
+    """What was written."""
+
+    path: Path  # the export
+    tags_path: Path  # its tag map
+    truth_path: Path  # its truth file
+    format: str  # long | wide | parquet
+    rows: int  # archived events (long/parquet rows; wide: non-empty cells)
+    rows_by_tag: dict[str, int]  # tag -> archived events
+    bad_rows: int  # events with a digital state
+    ticks: int  # simulated ticks
+
+
+@dataclass
+class HistorianView:
+    """The measurements as the historian received them, faults applied.
+
+    values: canonical signal -> (n,) canonical units, NaN where bad;
+    state: signal -> (n,) int8, 0 good, k >= 1: DIGITAL_STATES[k - 1];
+    present: (n,) bool, False inside a collector gap (no rows for any tag);
+    labels: (n,) fault label per tick ("" when none).
+    """
+
+    values: dict[str, NDArray[np.float64]]
+    state: dict[str, NDArray[np.int8]]
+    present: NDArray[np.bool_]
+    labels: list[str]
+
+
+def historian_view(result: SimResult) -> HistorianView:
+    """Apply the scenario's sensor faults (``spec.faults``) to the measured signals."""
+    n = result.n
+    dt = result.spec.period_s
+    values = {s.signal: result.measured[s.signal].copy() for s in TAGS}
+    state = {s.signal: np.zeros(n, dtype=np.int8) for s in TAGS}
+    present = np.ones(n, dtype=bool)
+    labels: list[list[str]] = [[] for _ in range(n)]
+    for f in result.spec.faults:
+        i0 = min(max(round(f.start_s / dt), 0), n)
+        i1 = min(max(i0 + round(f.duration_s / dt), i0 + 1), n)
+        if i0 >= n:
+            continue
+        sigs = f.signals
+        if f.kind == "gap":
+            present[i0:i1] = False
+            label = "gap"
+        elif f.kind == "bad":
+            code = DIGITAL_STATES.index(f.text) + 1 if f.text in DIGITAL_STATES else 1
+            for s in sigs:
+                values[s][i0:i1] = np.nan
+                state[s][i0:i1] = code
+            label = f"bad:{'+'.join(sigs)}"
+        elif f.kind == "frozen":
+            for s in sigs:
+                values[s][i0:i1] = values[s][i0]
+            label = f"frozen:{'+'.join(sigs)}"
+        else:  # spike
+            i1 = i0 + 1
+            for s in sigs:
+                values[s][i0] += f.magnitude
+            label = f"spike:{'+'.join(sigs)}"
+        for k in range(i0, i1):
+            labels[k].append(label)
+    return HistorianView(values, state, present, [";".join(x) for x in labels])
+
+
+@dataclass
+class _Events:
+    tick: NDArray[np.int64]  # tick index of each archived event
+    text: list[str]  # Value column text (number or digital state)
+    value: NDArray[np.float64]  # export-unit value, NaN when bad
+    bad: NDArray[np.bool_]
+
+
+def _tag_events(view: HistorianView, spec: TagSpec, period_s: float) -> _Events:
+    """Archived events of one tag: export units, rounded, exception + compression."""
+    ticks = np.flatnonzero(view.present)
+    x = view.values[spec.signal][ticks] * spec.factor
+    x = np.round(x, spec.decimals) + 0.0  # + 0.0: no "-0.00"
+    keep = compress(ticks * period_s, x, spec.deadband)
+    tk = ticks[keep]
+    xv = x[keep]
+    codes = view.state[spec.signal][tk]
+    bad = np.isnan(xv)
+    d = spec.decimals
+    text = [
+        DIGITAL_STATES[max(int(c), 1) - 1] if b else f"{v:.{d}f}"
+        for v, b, c in zip(xv.tolist(), bad.tolist(), codes.tolist(), strict=True)
+    ]
+    return _Events(tk.astype(np.int64), text, xv, bad)
+
+
+def local_timestamps(t_ns: NDArray[np.int64], zone: str = PLANT_ZONE) -> list[str]:
+    """Plant-local wall-clock strings (TIMESTAMP_FORMAT, English month names whatever the
+    locale) for UTC ``t_ns`` (whole seconds)."""
+    tz = ZoneInfo(zone)
+    t_s = (np.asarray(t_ns, dtype=np.int64) // 1_000_000_000).tolist()
+    out: list[str] = []
+    off_cache: dict[int, int] = {}
+    day_cache: dict[int, str] = {}
+    for s in t_s:
+        hour = s // 3600
+        off = off_cache.get(hour)
+        if off is None:
+            d = _dt.datetime.fromtimestamp(hour * 3600, tz)
+            delta = d.utcoffset()
+            off = int(delta.total_seconds()) if delta is not None else 0
+            off_cache[hour] = off
+        loc = s + off
+        day, sec = divmod(loc, 86400)
+        ds = day_cache.get(day)
+        if ds is None:
+            date = _dt.date(1970, 1, 1) + _dt.timedelta(days=day)
+            ds = f"{date.day:02d}-{_MONTHS[date.month - 1]}-{date.year:04d}"
+            day_cache[day] = ds
+        hh, rem = divmod(sec, 3600)
+        mm, ss = divmod(rem, 60)
+        out.append(f"{ds} {hh:02d}:{mm:02d}:{ss:02d}")
+    return out
+
+
+def _toml_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def tagmap_text(result: SimResult, fmt: str, command: str | None = None) -> str:
+    """The tag map (TOML, DESIGN section 6) of an export of ``result`` in ``fmt``."""
+    spec = result.spec
+    lines = [
+        f"# Tag map of a simulated historian export: scenario {spec.name}, seed {spec.seed}, "
+        f"{spec.hours:g} h.",
+        f"# {spec.description}",
+    ]
+    if command:
+        lines.append(f"# Made by: {command}")
+    lines += [
+        "# Exception reporting + swinging-door compression (max 60 s between archived points);",
+        "# deadband = worst-case archive reconstruction error, canonical units.",
+        "",
+        "[source]",
+        f"format = {_toml_str(fmt)}",
+        f"timezone = {_toml_str(PLANT_ZONE)}",
+    ]
+    if fmt != "parquet":
+        lines.append(f"timestamp_format = {_toml_str(TIMESTAMP_FORMAT)}")
+        lines.append('delimiter = ","')
+    lines += [
+        f"period_s = {spec.period_s:.1f}",
+        f"max_gap_s = {MAX_GAP_S:.1f}",
+    ]
+    if fmt != "parquet":
+        lines.append('timestamp_column = "Timestamp"')
+    for t in TAGS:
+        lines += ["", f"[signals.{t.signal}]  # {t.description}", f"tag = {_toml_str(t.tag)}",
+                  f"unit = {_toml_str(t.unit)}"]
+        if t.full_scale_kg_s is not None:
+            lines.append(f"full_scale_kg_s = {t.full_scale_kg_s:.1f}")
+        if fmt == "wide":
+            lines.append(f"status_column = {_toml_str(t.tag + ' Status')}")
+        lines.append(f"deadband = {t.deadband_canonical():.4g}")
+    return "\n".join(lines) + "\n"
+
+
+def truth_frame(result: SimResult, view: HistorianView, every: int = 1) -> pd.DataFrame:
+    """FILE.truth.csv as a DataFrame: t_ns, TRUTH_COLUMNS, sensor_fault."""
+    sel = slice(None, None, every)
+    data: dict[str, object] = {"t_ns": result.t_ns[sel]}
+    for c in TRUTH_COLUMNS:
+        data[c] = result.truth[c][sel]
+    data["sensor_fault"] = view.labels[sel]
+    return pd.DataFrame(data)
+
+
+def write_export(
+    result: SimResult,
+    out: Path,
+    fmt: str = "long",
+    *,
+    command: str | None = None,
+    truth_every: int = 1,
+) -> ExportSummary:
+    """Write FILE (``out``), FILE.tags.toml and FILE.truth.csv (module docstring)."""
+    if fmt not in FORMATS:
+        raise InputError(f"unknown format {fmt!r}; valid: {', '.join(FORMATS)}")
+    if truth_every < 1:
+        raise InputError(f"truth_every must be >= 1, got {truth_every}")
+    out = Path(out)
+    view = historian_view(result)
+    per_tag = [_tag_events(view, t, result.spec.period_s) for t in TAGS]
+    counts = {t.tag: len(e.tick) for t, e in zip(TAGS, per_tag, strict=True)}
+    bad_rows = int(sum(int(e.bad.sum()) for e in per_tag))
+    # All events in time order, tags in table order within a tick.
+    tick = np.concatenate([e.tick for e in per_tag])
+    tag_i = np.concatenate([np.full(len(e.tick), i, dtype=np.int64) for i, e in enumerate(per_tag)])
+    order = np.lexsort((tag_i, tick))
+    texts = [s for e in per_tag for s in e.text]
+    bads = np.concatenate([e.bad for e in per_tag])
+    vals = np.concatenate([e.value for e in per_tag])
+    uniq, inverse = np.unique(tick, return_inverse=True)
+    stamps = local_timestamps(result.t_ns[uniq])
+    if fmt == "long":
+        buf = io.StringIO()
+        buf.write("Tag,Timestamp,Value,Status\n")
+        for j in order.tolist():
+            buf.write(
+                f"{TAGS[tag_i[j]].tag},{stamps[inverse[j]]},{texts[j]},"
+                f"{'Bad' if bads[j] else 'Good'}\n"
+            )
+        out.write_text(buf.getvalue(), encoding="utf-8", newline="")
+    elif fmt == "wide":
+        k = len(TAGS)
+        cells = [["" for _ in range(2 * k)] for _ in range(len(uniq))]
+        for j in range(len(tick)):
+            row = cells[inverse[j]]
+            row[2 * tag_i[j]] = texts[j]
+            row[2 * tag_i[j] + 1] = "Bad" if bads[j] else "Good"
+        header = ["Timestamp"] + [c for t in TAGS for c in (t.tag, f"{t.tag} Status")]
+        buf = io.StringIO()
+        buf.write(",".join(header) + "\n")
+        for stamp, row in zip(stamps, cells, strict=True):
+            buf.write(stamp + "," + ",".join(row) + "\n")
+        out.write_text(buf.getvalue(), encoding="utf-8", newline="")
+    else:
+        _write_parquet(out, result, order, tag_i, tick, vals, bads, texts)
+    tags_path = Path(str(out) + ".tags.toml")
+    tags_path.write_text(tagmap_text(result, fmt, command), encoding="utf-8", newline="")
+    truth_path = Path(str(out) + ".truth.csv")
+    truth_frame(result, view, truth_every).to_csv(
+        truth_path, index=False, float_format="%.4f", lineterminator="\n"
+    )
+    return ExportSummary(
+        path=out, tags_path=tags_path, truth_path=truth_path, format=fmt,
+        rows=len(tick), rows_by_tag=counts, bad_rows=bad_rows, ticks=result.n,
+    )
+
+
+def _write_parquet(
+    out: Path,
+    result: SimResult,
+    order: NDArray[np.int64],
+    tag_i: NDArray[np.int64],
+    tick: NDArray[np.int64],
+    vals: NDArray[np.float64],
+    bads: NDArray[np.bool_],
+    texts: list[str],
+) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    o = order
+    names = [t.tag for t in TAGS]
+    table = pa.table(
+        {
+            "Tag": pa.array([names[i] for i in tag_i[o].tolist()], type=pa.string()),
+            "Timestamp": pa.array(result.t_ns[tick[o]], type=pa.timestamp("ns", tz=PLANT_ZONE)),
+            "Value": pa.array(vals[o], type=pa.float64(), from_pandas=True),
+            "Status": pa.array(["Bad" if b else "Good" for b in bads[o].tolist()]),
+            "DigitalState": pa.array(
+                [texts[j] if bads[j] else None for j in o.tolist()], type=pa.string()
+            ),
+        }
+    )
+    pq.write_table(table, out, compression="zstd")
