@@ -149,6 +149,8 @@ def _reason(exc: BaseException, f: IO[bytes] | None = None) -> str:
     text = str(exc).strip()
     if name == "EndOfFile" or isinstance(exc, EOFError | struct.error):
         return f"truncated{where} (the recording ends inside a record; no footer)"
+    if name == "RecordLengthLimitExceeded":
+        return f"truncated{where} (a record runs past the end of the file)"
     if name == "InvalidMagic":
         return "not an MCAP file (bad magic bytes)"
     return f"damaged{where}: {name}{': ' + text if text else ''}"

@@ -10,16 +10,15 @@ import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from rich.console import Console
-from rich.table import Table
-
-from pipeline import kpi
 from pipeline.errors import ConfigError, InputError
-from pipeline.report.analysis import Analysis, AnalysisConfig, analyze, config_from_mapping
-from pipeline.report.html import GROUPS, fmt, render_report
-from services import runlog
+
+if TYPE_CHECKING:  # the heavy modules (pandas, plotly, mcap) load only when the command runs
+    from rich.console import Console
+    from rich.table import Table
+
+    from pipeline.report.analysis import Analysis, AnalysisConfig
 
 NAME = "analyze"
 HELP = "post-event analysis of a recorded run: KPI table, JSON, HTML report"
@@ -66,6 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> AnalysisConfig:
     """Defaults, then ``--config FILE.toml`` ``[analysis]``, then the flags."""
+    from pipeline.report.analysis import AnalysisConfig, config_from_mapping
+
     cfg = AnalysisConfig()
     if args.config:
         path = Path(args.config)
@@ -96,6 +97,8 @@ def config_from_args(args: argparse.Namespace) -> AnalysisConfig:
 @contextmanager
 def progress(args: argparse.Namespace, what: str) -> Iterator[None]:
     """A spinner on stderr while reading (only on a terminal, and not with -q)."""
+    from rich.console import Console
+
     err = Console(stderr=True)
     if getattr(args, "quiet", False) or not err.is_terminal:
         yield
@@ -109,6 +112,9 @@ def load_analysis(
     label: str | None,
 ) -> Analysis:
     """Read ``path`` and analyse it; the truth from ``truth_path`` or found beside the input."""
+    from pipeline.report.analysis import analyze
+    from services import runlog
+
     with progress(args, f"reading {path}"):
         run = runlog.read_run(path, unit=args.unit, salvage=args.salvage)
     truth = None
@@ -137,6 +143,11 @@ def write_json(dest: str, data: dict[str, Any]) -> None:
 
 
 def kpi_table(a: Analysis) -> Table:
+    from rich.table import Table
+
+    from pipeline import kpi
+    from pipeline.report.html import GROUPS, fmt
+
     t = Table(title=f"KPIs of {a.label}", title_justify="left", show_lines=False)
     t.add_column("KPI")
     t.add_column("value", justify="right")
@@ -161,6 +172,10 @@ def print_context(console: Console, a: Analysis) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from pipeline.report.html import render_report
+
     cfg = config_from_args(args)
     a = load_analysis(args.run, cfg, args, args.truth, args.label)
     if args.json:

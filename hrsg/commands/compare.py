@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-
-from rich.console import Console
-from rich.table import Table
+from typing import TYPE_CHECKING
 
 from hrsg.commands.analyze import (
     add_analysis_arguments,
@@ -15,9 +13,11 @@ from hrsg.commands.analyze import (
     print_context,
     write_json,
 )
-from pipeline import kpi
-from pipeline.report.analysis import Analysis, compare, compare_json
-from pipeline.report.html import GROUPS, fmt, render_report
+
+if TYPE_CHECKING:  # heavy modules load only when the command runs
+    from rich.table import Table
+
+    from pipeline.report.analysis import Analysis
 
 NAME = "compare"
 HELP = "two recorded runs side by side (e.g. baseline vs proposed), with differences"
@@ -40,6 +40,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def compare_table(a: Analysis, b: Analysis) -> Table:
+    from rich.table import Table
+
+    from pipeline import kpi
+    from pipeline.report.analysis import compare
+    from pipeline.report.html import GROUPS, fmt
+
     t = Table(title=f"{a.label} vs {b.label}", title_justify="left")
     for col, just in (("KPI", "left"), ("unit", "left"), (a.label, "right"),
                       (b.label, "right"), ("B - A", "right"), ("change", "right")):
@@ -61,6 +67,11 @@ def compare_table(a: Analysis, b: Analysis) -> Table:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from pipeline.report.analysis import compare_json
+    from pipeline.report.html import render_report
+
     cfg = config_from_args(args)
     la, lb = args.labels or (Path(args.a).stem, Path(args.b).stem)
     if la == lb:

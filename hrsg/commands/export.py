@@ -6,12 +6,12 @@ import argparse
 import json
 import logging
 from pathlib import Path
-from typing import Any
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import UsageError
-from services import runlog
+
+if TYPE_CHECKING:  # pandas and mcap load only when the command runs
+    import pandas as pd
 
 NAME = "export"
 HELP = "export one recorded topic to CSV or Parquet (nested fields flattened to columns)"
@@ -37,6 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _cell(v: Any) -> Any:
+    """Lists and dicts as compact JSON text; other values unchanged."""
     if isinstance(v, list | tuple | dict):
         return json.dumps(v, separators=(",", ":"))
     return v
@@ -45,6 +46,8 @@ def _cell(v: Any) -> Any:
 def tabulate(df: pd.DataFrame) -> pd.DataFrame:
     """The export table: ``log_time_ns``, ``time_utc``, then the fields; every column of one
     type (lists and mixed-type columns as text) so CSV and Parquet writers accept it."""
+    import pandas as pd
+
     if len(df) == 0:
         return pd.DataFrame({"log_time_ns": pd.Series([], dtype="int64")})
     out = df.copy()
@@ -66,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
     fmt = FORMATS.get(dest.suffix.lower())
     if fmt is None:
         raise UsageError(f"--out {dest}: use a .csv or .parquet file name")
+    from services import runlog
+
     topic, df = runlog.read_topic(args.run, args.topic, unit=args.unit, salvage=args.salvage)
     table = tabulate(df)
     if fmt == "csv":
