@@ -3,7 +3,8 @@
 Layout read (the recorder's): one channel per key expression (topic = key, e.g.
 ``hrsg/u1/sample``), schema name = message type (``schemas.STREAM_SCHEMAS``), JSON
 messages (msgspec encoding of ``pipeline.messages``), ``log_time = t_ns``, a metadata
-record ``run`` and an optional audit manifest beside the file.
+record ``hrsg.run`` (``services.recorder.run_metadata``) and the audit manifest
+``RUN.mcap.manifest.json`` beside the file.
 
 The file is read front to back, record by record, so a run whose recorder died (no
 summary, no footer, a torn last chunk) still yields what was written before the damage.
@@ -366,12 +367,12 @@ def read_truth(path: str | Path) -> pd.DataFrame:
 def find_truth(run: RunData) -> Path | None:
     """The truth file of the run's input, if one lies beside it (``hrsg simulate`` output).
 
-    The input path comes from the ``run`` metadata (keys ``input``, ``input_path``,
-    ``input_file`` or ``file``), tried as recorded and beside the MCAP; the truth is
+    The input path comes from the run metadata (``input_file``, as the recorder writes it;
+    also ``input``, ``input_path``, ``file``), tried as recorded and beside the MCAP; the truth is
     ``INPUT.truth.csv`` or ``INPUT-without-suffix.truth.csv``.
     """
     info = run.run_info
-    raw = next((info[k] for k in ("input", "input_path", "input_file", "file") if info.get(k)),
+    raw = next((info[k] for k in ("input_file", "input", "input_path", "file") if info.get(k)),
                None)
     if raw is None:
         return None

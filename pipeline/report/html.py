@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import html
 import json
+import shlex
 from collections.abc import Sequence
 from typing import Any
 
@@ -435,7 +436,15 @@ def _metadata(a: Analysis) -> str:
         ("high-high limit", f"{c.get('hh_c')} degC"),
         ("load changes (UTC)", ", ".join(c.get("disturbances_utc") or []) or "none"),
     ]
-    run = c.get("run") or {}
+    run = dict(c.get("run") or {})
+    cmd = run.get("command_line")
+    if cmd:
+        try:
+            argv = json.loads(cmd)
+            if isinstance(argv, list):
+                run["command_line"] = shlex.join(str(x) for x in argv)
+        except ValueError:
+            pass
     long_items = {k: v for k, v in run.items() if len(str(v)) > 120 or "\n" in str(v)}
     kv += [(f"run: {k}", v) for k, v in run.items() if k not in long_items]
     rows = "".join(f"<tr><td>{_e(k)}</td><td>{_e('—' if v is None else v)}</td></tr>"

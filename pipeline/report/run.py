@@ -50,5 +50,6 @@ class RunData:
 
     @property
     def run_info(self) -> dict[str, str]:
-        """The ``run`` metadata record (run id, command line, config, input sha256)."""
-        return self.metadata.get("run", {})
+        """The recorder's run metadata record: ``hrsg.run`` (or ``run``) with run id, command
+        line, config, input file and its sha256; empty when the file has none."""
+        return self.metadata.get("hrsg.run") or self.metadata.get("run") or {}

@@ -55,7 +55,7 @@ def write_mcap(
         w.add_message(channel_ids[topic], log_time=t, data=m.encode(msg), publish_time=t,
                       sequence=int(getattr(msg, "seq", 0)))
     if run_meta is not None:
-        w.add_metadata("run", run_meta)
+        w.add_metadata("hrsg.run", run_meta)
     if finish:
         w.finish()
     f.close()
@@ -122,8 +122,9 @@ def analytic_run(
                                         kind="leak.confirmed", severity="alarm",
                                         text="spray valve leak confirmed")))
     truth = pd.DataFrame({"t_ns": T0_NS + (t * 1e9).astype(np.int64), "leak_kg_s": leak})
-    meta = {"run_id": "analytic-1", "command": "hrsg replay analytic.csv --record run.mcap",
-            "input": "analytic.csv", "input_sha256": "0" * 64,
+    meta = {"run_id": "analytic-1", "command_line": json.dumps(
+                ["hrsg", "replay", "analytic.csv", "--record", "run.mcap"]),
+            "input_file": "analytic.csv", "input_sha256": "0" * 64,
             "config": json.dumps({"controller": "proposed", "mode": "shadow"})}
     return Run(msgs, t, {"temp": temp, "u_adv": u_adv, "leak": leak, "confirmed": confirmed},
                truth, meta)
@@ -202,8 +203,11 @@ def closed_loop_run(
         d = Disturbances(T_gt=float(t_gt[k]), m_steam=65.0, T_spray=150.0)
         x1, x2 = rk4_step(p, x1, x2, u, float(leak[k]), d, 1.0)
     truth = pd.DataFrame({"t_ns": T0_NS + (t * 1e9).astype(np.int64), "leak_kg_s": leak})
-    meta = {"run_id": f"loop-{controller}", "command": f"hrsg replay twin.csv --controller "
-            f"{controller} --mode twin --record run.mcap", "input": "twin.csv",
-            "input_sha256": "1" * 64}
+    meta = {"run_id": f"loop-{controller}", "command_line": json.dumps(
+                ["hrsg", "replay", "twin.csv", "--controller", controller, "--mode", "twin",
+                 "--record", "run.mcap"]),
+            "input_file": "twin.csv", "input_sha256": "1" * 64,
+            "config": json.dumps({"controller": controller, "mode": "twin", "unit": "u1"}),
+            "tag_map": "[source]\nformat = \"long\"\n[signals.T_sh_out]\ntag = \"TT1\"\n"}
     return Run(msgs, t, {"temp": temp, "u": u_arr, "leak": leak, "p_gt": p_gt, "sp": sp},
                truth, meta)
