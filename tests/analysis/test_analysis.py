@@ -168,7 +168,8 @@ def test_real_plant_data_replay_only(xinan_csv: Path, tmp_path: Path) -> None:
                 "u_cmd": float(valve[k])},
         quality={"T_sh_out": "good", "m_spray": "good", "u_cmd": "good"}))
         for k in range(len(df))]
-    path = write_mcap(tmp_path / "xinan.mcap", msgs, {"run_id": "xinan", "input_file": str(xinan_csv)})
+    meta = {"run_id": "xinan", "input_file": str(xinan_csv)}
+    path = write_mcap(tmp_path / "xinan.mcap", msgs, meta)
     a = analyze(runlog.read_run(path), AnalysisConfig(hh_c=545.0))
     k = a.kpis
     t_s = (t_ns - t_ns[0]) / 1e9
