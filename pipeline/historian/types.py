@@ -28,6 +28,7 @@ class SourceOptions:
     delimiter: str | None = None  # CSV delimiter; None = detect among , ; tab
     timestamp_column: str | None = None  # wide/long: timestamp column name; None = detect
     stuck_after_s: float = 600.0  # a value unchanged this long is flagged questionable [s]
+    decimal: str | None = None  # decimal mark "." or ","; None = detect (comma only with ; or tab)
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,7 @@ class SignalMap:
     full_scale_kg_s: float | None = None  # for unit "%": kg/s at 100 %
     status_column: str | None = None  # wide CSV: column holding this tag's status
     deadband: float | None = None  # exception deadband, for information (canonical units)
+    optional: bool = False  # True: a tag absent from the data drops the signal (a warning)
 
 
 @dataclass(frozen=True)
@@ -59,7 +61,10 @@ class TagMap:
 
 @dataclass
 class RawBatch:
-    """Raw historian rows, time-ordered, canonical units. Row i is one input row."""
+    """Raw historian rows, time-ordered, canonical units. Row i is one input row.
+
+    For a wide file, row i is one value (one cell) of an input line; ``line`` says which.
+    """
 
     t_ns: NDArray[np.int64]  # UTC ns
     signal: NDArray[np.int16]  # index into TickBatch.signals / Reader.signals
@@ -67,6 +72,9 @@ class RawBatch:
     raw_value: NDArray[np.float64]  # as exported, before unit conversion; NaN if none
     status: list[str]  # status text as exported ("Good", "I/O Timeout", ...)
     line: NDArray[np.int64]  # 1-based input line (CSV) or row (Parquet)
+    # Extensions (defaults keep older constructors working):
+    quality: NDArray[np.int8] | None = None  # (n,) Q_* of the row after status mapping/flags
+    text: list[str | None] | None = None  # digital-state text when the value was not a number
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -96,8 +104,24 @@ class TickBatch:
 class SignalCounts:
     tag: str
     unit: str
-    rows: int = 0  # input rows of this tag
+    rows: int = 0  # input rows of this tag (wide: data lines, i.e. cells of its column)
     by_quality: dict[str, int] = field(default_factory=dict)  # ticks per quality
+    # Extensions:
+    used: int = 0  # rows (cells) of this tag used
+    rejected: dict[str, int] = field(default_factory=dict)  # reason -> rows (cells)
+    records_by_quality: dict[str, int] = field(default_factory=dict)  # used rows per quality
+    stuck: int = 0  # used rows flagged questionable because the value did not change
+    digital_states: int = 0  # used rows whose value was digital-state text (value null)
+    value_min: float | None = None  # over ticks with a value, canonical units
+    value_max: float | None = None
+    value_sum: float = 0.0  # sum over ticks with a value (mean = value_sum / value_ticks)
+    value_ticks: int = 0
+    first_ns: int | None = None  # first and last used row, UTC ns
+    last_ns: int | None = None
+
+    @property
+    def value_mean(self) -> float | None:
+        return self.value_sum / self.value_ticks if self.value_ticks else None
 
 
 @dataclass
@@ -113,10 +137,44 @@ class Accounting:
     end_ns: int | None = None
     ticks: int = 0
     warnings: list[str] = field(default_factory=list)
+    # Extensions. A "row" is one data line of the file after the header (CSV) or one row
+    # (Parquet); blank lines are rows too (rejected "blank_line"). In a long file a row holds
+    # one value; in a wide file a row holds one value (cell) per mapped column, and the
+    # values_* counters count those cells (values_read = rows_read * mapped columns).
+    format: str | None = None  # long | wide (+ "-parquet" for Parquet input)
+    delimiter: str | None = None  # CSV delimiter used
+    decimal: str | None = None  # decimal mark used
+    encoding: str | None = None  # text encoding read (utf-8, utf-16, ...)
+    values_read: int = 0
+    values_used: int = 0
+    values_rejected: dict[str, int] = field(default_factory=dict)  # reason -> count
+    notes: dict[str, int] = field(default_factory=dict)  # used rows altered/flagged, by kind
+    examples: dict[str, list[int]] = field(default_factory=dict)  # reason -> first lines
+    first_tick_ns: int | None = None
+    last_tick_ns: int | None = None
+    period_s: float | None = None
+    columns_ignored: list[str] = field(default_factory=list)  # wide: unmapped columns
+    unmapped_tags: dict[str, int] = field(default_factory=dict)  # long: tag -> rows (capped)
 
     def reject(self, reason: str, n: int = 1) -> None:
-        self.rows_rejected[reason] = self.rows_rejected.get(reason, 0) + n
+        if n:
+            self.rows_rejected[reason] = self.rows_rejected.get(reason, 0) + n
+
+    def reject_values(self, reason: str, n: int = 1) -> None:
+        if n:
+            self.values_rejected[reason] = self.values_rejected.get(reason, 0) + n
+
+    def note(self, kind: str, n: int = 1) -> None:
+        if n:
+            self.notes[kind] = self.notes.get(kind, 0) + n
+
+    def example(self, reason: str, lines: list[int], keep: int = 5) -> None:
+        have = self.examples.setdefault(reason, [])
+        if len(have) < keep:
+            have.extend(lines[: keep - len(have)])
 
     @property
     def balanced(self) -> bool:
-        return self.rows_read == self.rows_used + sum(self.rows_rejected.values())
+        rows_ok = self.rows_read == self.rows_used + sum(self.rows_rejected.values())
+        values_ok = self.values_read == self.values_used + sum(self.values_rejected.values())
+        return rows_ok and values_ok

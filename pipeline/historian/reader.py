@@ -1,0 +1,529 @@
+"""The historian reader: a file and its tag map -> TickBatches, with complete accounting.
+
+```python
+reader = open_historian(path, tagmap, required=("T_sh_out",))  # header checked here
+for batch in reader.iter_batches(max_ticks=4096):               # TickBatch
+    ...
+reader.accounting                                               # complete after iteration
+```
+
+Two passes, memory bounded whatever the file's length (see :mod:`~pipeline.historian.spill`):
+
+1. *scan*: the file is read in chunks; rows are parsed, converted to canonical units and
+   either rejected with a reason or appended to their signal's spill stream.
+2. *merge and resample*: time windows of ``max_ticks`` ticks are taken from every stream in
+   order, duplicates resolved (last in file order wins), stuck values flagged, and ticks
+   resampled (:mod:`~pipeline.historian.resample`). A tick is emitted once every signal's
+   value at it is determined (its next record is known, or cannot matter); the window's
+   records then go out in the batch's ``raw``.
+
+The tick grid is every whole multiple of ``period_s`` (UTC) from the first used row to the
+last. ``raw`` of the first batch also holds rows before its first tick, and ``raw`` of the
+last batch rows after its last tick, so the batches carry every used row exactly once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+from collections.abc import Callable, Iterator, Sequence
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.errors import InputError
+from pipeline.historian.resample import StuckState, flag_stuck, resample
+from pipeline.historian.scan import Scanner
+from pipeline.historian.sources import CsvSource, Layout, ParquetSource, resolve_layout, sniff
+from pipeline.historian.spill import RECORD, RunMerger
+from pipeline.historian.tagmap import zone_for
+from pipeline.historian.timestamps import Localizer
+from pipeline.historian.types import Q_BAD, Accounting, RawBatch, TagMap, TickBatch
+from pipeline.signals import QUALITIES, SIGNALS, Resample
+
+Progress = Callable[[str, int, int], None]  # (phase "scan" | "resample", done, total)
+MAX_TICKS_TOTAL = 20_000_000  # refuse a tick grid longer than this (a stray timestamp?)
+SPILL_BUFFER_BYTES = 32 << 20  # read buffers of all runs together, second pass
+
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def iso_utc(t_ns: int | None) -> str | None:
+    """ISO-8601 UTC text of integer ns, e.g. ``2022-03-27T06:28:30Z`` (fraction if any)."""
+    if t_ns is None:
+        return None
+    s, ns = divmod(int(t_ns), 1_000_000_000)
+    dt = datetime(1970, 1, 1, tzinfo=UTC) + timedelta(seconds=s)
+    text = dt.strftime("%Y-%m-%dT%H:%M:%S")
+    if ns:
+        text += f".{ns:09d}".rstrip("0")
+    return text + "Z"
+
+
+class HistorianReader:
+    """A historian export opened with its tag map. Use :func:`open_historian`."""
+
+    def __init__(self, path: str | Path, tagmap: TagMap, *, required: Sequence[str] = (),
+                 block_bytes: int = 8 << 20, progress: Progress | None = None) -> None:
+        self.path = str(path)
+        self.tagmap = tagmap
+        self.required = tuple(required)
+        self._progress = progress
+        for r in self.required:
+            if r not in SIGNALS:
+                raise InputError(f"required signal {r!r} is not a canonical signal")
+            if r not in tagmap.signals:
+                raise InputError(f"required signal {r} is not in the tag map",
+                                 file=tagmap.path or self.path)
+        if tagmap.source.format == "mcap":
+            raise InputError("an MCAP recording: replay it with `hrsg replay` (the historian "
+                             "reader reads CSV and Parquet exports)", file=self.path)
+        sn = sniff(self.path)
+        self._source: CsvSource | ParquetSource
+        if sn.container == "parquet":
+            self._source = ParquetSource(self.path)
+            columns = self._source.columns
+            delimiter = None
+        else:
+            self._source = CsvSource(self.path, sn, tagmap.source.delimiter, block_bytes)
+            columns = self._source.header.columns
+            delimiter = self._source.header.delimiter
+        try:
+            self.layout: Layout = resolve_layout(columns, tagmap, sn.container, self.path)
+        except InputError:
+            self._source.close()
+            raise
+        self.acc = Accounting(file=self.path)
+        self.acc.format = self.layout.kind + ("-parquet" if sn.container == "parquet" else "")
+        self.acc.delimiter = delimiter
+        self.acc.encoding = sn.encoding + ("+gzip" if sn.compression else "")
+        self.acc.period_s = tagmap.source.period_s
+        self.acc.columns_ignored = list(self.layout.ignored)
+        for s in self.layout.missing_optional:
+            self.acc.warnings.append(f"optional signal {s}: tag {tagmap.signals[s].tag!r} is not "
+                                     f"in the file; signal dropped")
+            if s in self.required:
+                self._source.close()
+                raise InputError(f"required signal {s}: its tag {tagmap.signals[s].tag!r} is "
+                                 f"not in the data", file=self.path, tag=tagmap.signals[s].tag)
+        if self.layout.kind == "wide":
+            self._mapped = tuple(s for s in SIGNALS if s in self.layout.signal_cols)
+        else:
+            self._mapped = tuple(s for s in SIGNALS if s in tagmap.signals)
+        self._signals: tuple[str, ...] | None = self._mapped if self.layout.kind == "wide" \
+            else None
+        self._scanner: Scanner | None = None
+        self._scanned = False
+        self._closed = False
+
+    # -------------------------------------------------------------- pass 1
+
+    def scan(self) -> None:
+        """Run the first pass (idempotent). Raises InputError for fatal content problems."""
+        if self._scanned:
+            return
+        src = self._source
+        if self._closed:
+            raise InputError("reader is closed", file=self.path)
+        loc = Localizer(zone_for(self.tagmap.source.timezone))
+        sc = Scanner(self.tagmap, self.layout, self._mapped, self.acc, loc,
+                     self.tagmap.source.decimal)
+        self._scanner = sc
+        total = src.size
+        try:
+            for chunk in src.chunks(self.layout.needed):
+                sc.feed(chunk)
+                if self._progress is not None:
+                    self._progress("scan", chunk.bytes_done, total)
+        finally:
+            src.close()
+        sc.finish()
+        self._scanned = True
+        self._check_after_scan(sc)
+        self._scan_acc = copy.deepcopy(self.acc)
+
+    def _check_after_scan(self, sc: Scanner) -> None:
+        acc = self.acc
+        header_line = self._source.header.header_line if isinstance(self._source, CsvSource) \
+            else None
+        if acc.rows_read == 0:
+            self.close()
+            raise InputError("no data rows after the header", file=self.path, line=header_line)
+        if sc.timestamps_seen == 0 and sc.first_bad_timestamp is not None:
+            line, text = sc.first_bad_timestamp
+            fmt = self.tagmap.source.timestamp_format
+            how = f"format {fmt!r}" if fmt else "ISO-8601 (set [source] timestamp_format)"
+            self.close()
+            raise InputError(f"no timestamp could be read as {how}, e.g. {text[:40]!r}",
+                             file=self.path, line=line)
+        if self.layout.kind == "long":
+            present = []
+            for s in self._mapped:
+                m = self.tagmap.signals[s]
+                if acc.signals[s].rows > 0:
+                    present.append(s)
+                elif m.optional and s not in self.required:
+                    acc.warnings.append(f"optional signal {s}: tag {m.tag!r} is not in the data; "
+                                        f"signal dropped")
+                    del acc.signals[s]
+                else:
+                    hint = ""
+                    if acc.unmapped_tags:
+                        import difflib
+
+                        close = difflib.get_close_matches(m.tag, list(acc.unmapped_tags), n=1)
+                        hint = f" (the file has {close[0]!r})" if close else ""
+                    self.close()
+                    what = "required signal" if s in self.required else "signal"
+                    raise InputError(f"{what} {s}: its tag {m.tag!r} is not in the data{hint}",
+                                     file=self.path, tag=m.tag)
+            self._signals = tuple(present)
+        if not self._signals:
+            self.close()
+            raise InputError("none of the tag map's signals is in the data", file=self.path)
+
+    @property
+    def signals(self) -> tuple[str, ...]:
+        """Canonical signals mapped and present, in :data:`pipeline.signals.SIGNALS` order
+        (a long file is scanned first to know which tags it holds)."""
+        if self._signals is None:
+            self.scan()
+        assert self._signals is not None
+        return self._signals
+
+    @property
+    def accounting(self) -> Accounting:
+        """Row accounting: complete (``balanced``) once :meth:`iter_batches` has finished."""
+        return self.acc
+
+    def tag_of(self, signal: str) -> str:
+        return self.tagmap.signals[signal].tag
+
+    def status_text(self, sid: int) -> tuple[str, str | None]:
+        assert self._scanner is not None
+        return self._scanner.status.pairs[sid]
+
+    # -------------------------------------------------------------- pass 2
+
+    def iter_batches(self, max_ticks: int = 4096) -> Iterator[TickBatch]:
+        """Resampled ticks in batches of at most ``max_ticks``, in time order."""
+        if max_ticks < 1:
+            raise ValueError("max_ticks must be >= 1")
+        self.scan()
+        sc = self._scanner
+        assert sc is not None
+        acc = self.acc = copy.deepcopy(self._scan_acc)  # pass-1 counts; pass 2 adds to a copy
+        signals = self.signals
+        k = len(signals)
+        stream_of = [self._mapped.index(s) for s in signals]
+        streams = [sc.streams[i] for i in stream_of]
+        runs = sum(len(st.runs) for st in streams) + (len(sc.rows.runs) if sc.rows else 0)
+        block = max(256, SPILL_BUFFER_BYTES // max(runs, 1) // RECORD.itemsize)
+        mergers = [st.merger(block) for st in streams]
+        row_merger = sc.rows.merger(block) if sc.rows is not None else None
+        P = round(self.tagmap.source.period_s * 1e9)
+        G = round(self.tagmap.source.max_gap_s * 1e9)
+        stuck_ns = round(self.tagmap.source.stuck_after_s * 1e9)
+        holds = [SIGNALS[s].resample == Resample.HOLD for s in signals]
+        t_mins = [st.t_min for st in streams if st.t_min is not None]
+        t_maxs = [st.t_max for st in streams if st.t_max is not None]
+        for name in signals:
+            acc.signals[name].by_quality = {q: 0 for q in QUALITIES}
+            acc.signals[name].records_by_quality = {q: 0 for q in QUALITIES}
+        if not t_mins:
+            self._finish(acc)
+            return
+        t_min, t_max = min(t_mins), max(t_maxs)
+        start = _ceil_div(t_min, P) * P
+        end = (t_max // P) * P
+        n_total = (end - start) // P + 1 if end >= start else 0
+        if n_total > MAX_TICKS_TOTAL:
+            raise InputError(f"the tick grid would have {n_total:,} ticks ({iso_utc(t_min)} to "
+                             f"{iso_utc(t_max)} at {self.tagmap.source.period_s} s): check for "
+                             f"stray timestamps, or raise [source] period_s", file=self.path)
+        if n_total:
+            acc.first_tick_ns, acc.last_tick_ns = start, end
+        buf: list[NDArray[np.void]] = [np.zeros(0, dtype=RECORD) for _ in range(k)]
+        pub = [0] * k  # first unpublished record in buf[s]
+        stuck = [StuckState() for _ in range(k)]
+        next_tick, seq = start, 0
+        bound = start + max_ticks * P
+        while True:
+            final = bound > t_max
+            b_eff = t_max + 1 if final else bound
+            superseded = self._take_rows(row_merger, b_eff, acc)
+            for s in range(k):
+                recs = self._take(mergers[s], b_eff, superseded, signals[s], acc)
+                if len(recs) and not holds[s]:
+                    q, nflag, stuck[s] = flag_stuck(recs["t"], recs["raw"], recs["qual"],
+                                                    stuck[s], stuck_ns)
+                    recs["qual"] = q
+                    acc.signals[signals[s]].stuck += nflag
+                    acc.note("stuck", nflag)
+                if len(recs):
+                    self._count_used(recs, signals[s], acc)
+                    buf[s] = recs if len(buf[s]) == 0 else np.concatenate([buf[s], recs])
+            if final:
+                horizon = end
+            else:
+                horizon = min(self._horizon(buf[s], mergers[s].exhausted, bound, G)
+                              for s in range(k))
+                horizon = min(horizon, end - P)  # the last tick waits for the final window
+            while next_tick <= horizon:
+                last = min(horizon, next_tick + (max_ticks - 1) * P)
+                ticks = np.arange(next_tick, last + 1, P, dtype=np.int64)
+                is_last = final and last == end
+                yield self._batch(ticks, buf, pub, holds, signals, G, seq, acc, is_last)
+                seq += len(ticks)
+                next_tick = last + P
+                if self._progress is not None:
+                    self._progress("resample", seq, n_total)
+            if final:
+                break
+            bound += max_ticks * P
+        if n_total == 0 and any(len(b) for b in buf):
+            yield self._batch(np.zeros(0, dtype=np.int64), buf, pub, holds, signals, G, 0, acc,
+                              True)
+        self._finish(acc)
+
+    @staticmethod
+    def _horizon(recs: NDArray[np.void], exhausted: bool, bound: int, G: int) -> int:
+        """Last instant up to which this signal's ticks are determined (records < bound)."""
+        if exhausted:
+            return np.iinfo(np.int64).max
+        if len(recs) == 0:
+            return bound - 1
+        t_last = int(recs["t"][-1])
+        bad = int(recs["qual"][-1]) == Q_BAD or bool(np.isnan(recs["value"][-1]))
+        if bad or bound - t_last > G:
+            return bound - 1
+        return t_last
+
+    def _take_rows(self, merger: RunMerger | None, b: int, acc: Accounting
+                   ) -> NDArray[np.int64] | None:
+        """Wide: resolve duplicate lines (same timestamp: the later line wins)."""
+        if merger is None:
+            return None
+        rows = merger.take_before(b)
+        if len(rows) == 0:
+            return np.zeros(0, dtype=np.int64)
+        t = rows["t"]
+        dup = np.zeros(len(rows), dtype=bool)
+        dup[:-1] = t[:-1] == t[1:]  # sorted by (t, line): all but the last of a group lose
+        n_dup = int(np.count_nonzero(dup))
+        acc.rows_used += len(rows) - n_dup
+        if n_dup:
+            lines = rows["line"][dup]
+            acc.reject("duplicate", n_dup)
+            acc.example("duplicate", lines[:5].tolist())
+            return np.sort(lines)
+        return np.zeros(0, dtype=np.int64)
+
+    @staticmethod
+    def _take(merger: RunMerger, b: int, superseded: NDArray[np.int64] | None, signal: str,
+              acc: Accounting) -> NDArray[np.void]:
+        recs = merger.take_before(b)
+        if len(recs) == 0:
+            return recs
+        sc = acc.signals[signal]
+        if superseded is not None:  # wide: drop the cells of superseded lines
+            if len(superseded):
+                gone = np.isin(recs["line"], superseded)
+                n = int(np.count_nonzero(gone))
+                if n:
+                    acc.reject_values("duplicate", n)
+                    sc.rejected["duplicate"] = sc.rejected.get("duplicate", 0) + n
+                    recs = recs[~gone]
+            return recs
+        t = recs["t"]
+        dup = np.zeros(len(recs), dtype=bool)
+        dup[:-1] = t[:-1] == t[1:]
+        n = int(np.count_nonzero(dup))
+        if n:
+            acc.reject("duplicate", n)
+            acc.reject_values("duplicate", n)
+            acc.example("duplicate", recs["line"][dup][:5].tolist())
+            sc.rejected["duplicate"] = sc.rejected.get("duplicate", 0) + n
+            recs = recs[~dup]
+        acc.rows_used += len(recs)
+        return recs
+
+    @staticmethod
+    def _count_used(recs: NDArray[np.void], signal: str, acc: Accounting) -> None:
+        sc = acc.signals[signal]
+        n = len(recs)
+        acc.values_used += n
+        sc.used += n
+        qc = np.bincount(recs["qual"].astype(np.int64), minlength=len(QUALITIES))
+        for i, q in enumerate(QUALITIES):
+            sc.records_by_quality[q] += int(qc[i])
+        t0, t1 = int(recs["t"][0]), int(recs["t"][-1])
+        sc.first_ns = t0 if sc.first_ns is None else min(sc.first_ns, t0)
+        sc.last_ns = t1 if sc.last_ns is None else max(sc.last_ns, t1)
+        acc.start_ns = t0 if acc.start_ns is None else min(acc.start_ns, t0)
+        acc.end_ns = t1 if acc.end_ns is None else max(acc.end_ns, t1)
+
+    def _batch(self, ticks: NDArray[np.int64], buf: list[NDArray[np.void]], pub: list[int],
+               holds: list[bool], signals: tuple[str, ...], G: int, seq: int, acc: Accounting,
+               is_last: bool) -> TickBatch:
+        n, k = len(ticks), len(signals)
+        values = np.full((n, k), np.nan)
+        quality = np.zeros((n, k), dtype=np.int8)
+        parts: list[NDArray[np.void]] = []
+        part_sig: list[NDArray[np.int16]] = []
+        t_last = int(ticks[-1]) if n else np.iinfo(np.int64).max
+        for s in range(k):
+            r = buf[s]
+            if n:
+                v, q = resample(r["t"], r["value"], r["qual"], ticks, hold=holds[s],
+                                max_gap_ns=G)
+                values[:, s] = v
+                quality[:, s] = q
+                self._count_ticks(v, q, signals[s], acc)
+            upto = len(r) if is_last else int(np.searchsorted(r["t"], t_last, side="right"))
+            if upto > pub[s]:
+                parts.append(r[pub[s]:upto])
+                part_sig.append(np.full(upto - pub[s], s, dtype=np.int16))
+            # keep the last published record as the anchor of later ticks
+            keep_from = max(upto - 1, 0)
+            buf[s] = r[keep_from:]
+            pub[s] = upto - keep_from
+        acc.ticks += n
+        raw = self._raw(parts, part_sig)
+        return TickBatch(signals=signals, t_ns=ticks, values=values, quality=quality, raw=raw,
+                         first_seq=seq)
+
+    @staticmethod
+    def _count_ticks(v: NDArray[np.float64], q: NDArray[np.int8], signal: str,
+                     acc: Accounting) -> None:
+        sc = acc.signals[signal]
+        qc = np.bincount(q.astype(np.int64), minlength=len(QUALITIES))
+        for i, name in enumerate(QUALITIES):
+            sc.by_quality[name] += int(qc[i])
+        fin = v[np.isfinite(v)]
+        if len(fin):
+            lo, hi = float(fin.min()), float(fin.max())
+            sc.value_min = lo if sc.value_min is None else min(sc.value_min, lo)
+            sc.value_max = hi if sc.value_max is None else max(sc.value_max, hi)
+            sc.value_sum += float(fin.sum())
+            sc.value_ticks += len(fin)
+
+    def _raw(self, parts: list[NDArray[np.void]], part_sig: list[NDArray[np.int16]]) -> RawBatch:
+        assert self._scanner is not None
+        if parts:
+            recs = np.concatenate(parts)
+            sig = np.concatenate(part_sig)
+            order = np.lexsort((recs["line"], recs["t"]))
+            recs, sig = recs[order], sig[order]
+        else:
+            recs, sig = np.zeros(0, dtype=RECORD), np.zeros(0, dtype=np.int16)
+        pairs = self._scanner.status.pairs
+        sids = recs["sid"].tolist()
+        return RawBatch(
+            t_ns=np.ascontiguousarray(recs["t"]), signal=sig,
+            value=np.ascontiguousarray(recs["value"]),
+            raw_value=np.ascontiguousarray(recs["raw"]), status=[pairs[i][0] for i in sids],
+            line=np.ascontiguousarray(recs["line"]), quality=np.ascontiguousarray(recs["qual"]),
+            text=[pairs[i][1] for i in sids],
+        )
+
+    def _finish(self, acc: Accounting) -> None:
+        if not acc.balanced:  # a bug if it ever happens: say so rather than hide it
+            acc.warnings.append("internal: row accounting does not balance")
+
+    # -------------------------------------------------------------- lifetime
+
+    def close(self) -> None:
+        """Close the file and remove the spill files."""
+        if self._closed:
+            return
+        self._closed = True
+        self._source.close()
+        if self._scanner is not None:
+            self._scanner.close()
+
+    def __enter__(self) -> HistorianReader:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):  # never raise from a finaliser
+            self.close()
+
+
+def open_historian(path: str | Path, tagmap: TagMap, *, required: Sequence[str] = (),
+                   block_bytes: int = 8 << 20, progress: Progress | None = None
+                   ) -> HistorianReader:
+    """Open a historian export (long/wide CSV, Parquet) with its tag map.
+
+    Checks the header now (format, delimiter, columns, mapped tags, ``required`` signals);
+    raises :class:`~pipeline.errors.InputError` naming file, line and tag. ``progress`` is
+    called as ``progress(phase, done, total)`` (phase ``scan``: bytes; ``resample``: ticks).
+    """
+    return HistorianReader(path, tagmap, required=required, block_bytes=block_bytes,
+                           progress=progress)
+
+
+def inspect_file(path: str | Path, tagmap: TagMap, *, required: Sequence[str] = (),
+                 progress: Progress | None = None, max_ticks: int = 4096) -> Accounting:
+    """Read and account for a whole file without replaying it."""
+    with open_historian(path, tagmap, required=required, progress=progress) as reader:
+        for _ in reader.iter_batches(max_ticks=max_ticks):
+            pass
+        return reader.accounting
+
+
+def accounting_to_json(acc: Accounting) -> dict[str, Any]:
+    """A JSON-ready dict: rows_read, rows_used, rows_rejected, signals, start, end, ticks..."""
+    signals: dict[str, Any] = {}
+    for name, sc in acc.signals.items():
+        signals[name] = {
+            "tag": sc.tag,
+            "unit": sc.unit,
+            "canonical_unit": SIGNALS[name].unit,
+            "rows": sc.rows,
+            "used": sc.used,
+            "rejected": dict(sorted(sc.rejected.items())),
+            "by_quality": dict(sc.by_quality),
+            "records_by_quality": dict(sc.records_by_quality),
+            "stuck": sc.stuck,
+            "digital_states": sc.digital_states,
+            "min": sc.value_min,
+            "max": sc.value_max,
+            "mean": sc.value_mean,
+            "first": iso_utc(sc.first_ns),
+            "last": iso_utc(sc.last_ns),
+        }
+    return {
+        "file": acc.file,
+        "format": acc.format,
+        "delimiter": acc.delimiter,
+        "decimal": acc.decimal,
+        "encoding": acc.encoding,
+        "rows_read": acc.rows_read,
+        "rows_used": acc.rows_used,
+        "rows_rejected": dict(sorted(acc.rows_rejected.items())),
+        "values_read": acc.values_read,
+        "values_used": acc.values_used,
+        "values_rejected": dict(sorted(acc.values_rejected.items())),
+        "balanced": acc.balanced,
+        "signals": signals,
+        "start": iso_utc(acc.start_ns),
+        "end": iso_utc(acc.end_ns),
+        "first_tick": iso_utc(acc.first_tick_ns),
+        "last_tick": iso_utc(acc.last_tick_ns),
+        "ticks": acc.ticks,
+        "period_s": acc.period_s,
+        "notes": dict(sorted(acc.notes.items())),
+        "examples": {k: v for k, v in sorted(acc.examples.items())},
+        "columns_ignored": list(acc.columns_ignored),
+        "unmapped_tags": dict(sorted(acc.unmapped_tags.items(), key=lambda kv: -kv[1])[:50]),
+        "warnings": list(acc.warnings),
+    }
