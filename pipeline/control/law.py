@@ -1,0 +1,152 @@
+"""The paper's PI + feedforward spray law, one tick at a time (DESIGN section 5).
+
+With the control error ``e = T_sh_out - setpoint`` (degC; positive = too hot, so more spray)
+and ``dT_gt = T_gt - T_gt0`` (degC)::
+
+    p  = Kp e                                   proportional term, kg/s
+    ff = Kff dT_gt                              feedforward term, kg/s
+    v  = p + i + ff - f_hat                     unsaturated demand, kg/s (f_hat: leak compensation)
+    u* = 0                       if e <= -cutoff     (the paper's rule, cutoff = 0: no spray when
+                                                      the steam is not too hot)
+         clip(v, 0, u_max)       otherwise           (spray only cools; valve range)
+    u  = clip(u*, u_prev - r dt, u_prev + r dt)      rate limit r (kg/s per s)
+    i <- i + Ki e dt + a (u_ref - v),  a = min(dt / Tt, 1)
+                                                     back-calculation anti-windup: the integral
+                                                     term is pulled toward the value that makes
+                                                     v equal the applied output u_ref
+
+The integral is stored as a term in kg/s (``i = Ki int(e)``), not as ``int(e)``, so a change of
+Ki by the PINN moves only the future slope of the term, never its present value (no bump).
+``u_ref`` is the output actually applied: our own ``u`` when we drive the valve, the DCS's
+output when we only shadow it (see :mod:`pipeline.control.controller`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class LawLimits:
+    """Limits and anti-windup of the law. Units in the comments."""
+
+    u_max_kg_s: float = 10.0  # upper spray limit [kg/s]; the lower limit is 0 (spray only cools)
+    rate_kg_s2: float = 0.5  # output rate limit |du/dt| [kg/s per s]; math.inf = none
+    tt_s: float = 10.0  # back-calculation tracking time constant Tt [s]; > 0; <= dt resets fully
+    cutoff_c: float = 0.0  # u = 0 when e <= -cutoff_c [degC]; 0 = the paper; math.inf = never
+
+    def __post_init__(self) -> None:
+        if not self.u_max_kg_s > 0:
+            raise ValueError("u_max_kg_s must be > 0")
+        if not self.rate_kg_s2 > 0:
+            raise ValueError("rate_kg_s2 must be > 0 (math.inf for no rate limit)")
+        if not self.tt_s > 0:
+            raise ValueError("tt_s must be > 0")
+        if not self.cutoff_c >= 0:
+            raise ValueError("cutoff_c must be >= 0 (math.inf to disable the cut-off)")
+
+
+@dataclass(frozen=True)
+class PiffGains:
+    """Gains of the PI + feedforward law."""
+
+    kp: float  # proportional gain [(kg/s)/degC]
+    ki: float  # integral gain [(kg/s)/(degC s)]
+    kff: float  # feedforward gain on T_gt - T_gt0 [(kg/s)/degC]
+
+    def is_finite(self) -> bool:
+        return math.isfinite(self.kp) and math.isfinite(self.ki) and math.isfinite(self.kff)
+
+
+@dataclass(frozen=True)
+class LawState:
+    """Memory of the law between ticks."""
+
+    i_kg_s: float = 0.0  # integral term Ki int(e) [kg/s]
+    u_kg_s: float = 0.0  # last output [kg/s] (rate-limit memory)
+
+
+@dataclass(frozen=True)
+class LawOut:
+    """Terms and flags of one tick."""
+
+    u_kg_s: float  # output after cut-off, saturation and rate limit [kg/s]
+    p_kg_s: float  # proportional term [kg/s]
+    i_kg_s: float  # integral term used on this tick (before its update) [kg/s]
+    ff_kg_s: float  # feedforward term [kg/s]
+    leak_comp_kg_s: float  # leak subtracted from the demand [kg/s]
+    v_kg_s: float  # unsaturated demand p + i + ff - leak [kg/s]
+    saturated: bool  # v was outside [0, u_max] and clipped (cut-off excluded)
+    gated: bool  # the paper's cut-off forced u* = 0 (e <= -cutoff)
+    rate_limited: bool  # the rate limit changed the output
+
+
+def clip(x: float, lo: float, hi: float) -> float:
+    """min(max(x, lo), hi)."""
+    return lo if x < lo else hi if x > hi else x
+
+
+def demand(gains: PiffGains, e_c: float, dgt_c: float, i_kg_s: float, leak_kg_s: float) -> float:
+    """Unsaturated demand v = Kp e + i + Kff dT_gt - f_hat [kg/s]."""
+    return gains.kp * e_c + i_kg_s + gains.kff * dgt_c - leak_kg_s
+
+
+def bumpless_integral(
+    gains: PiffGains, e_c: float, dgt_c: float, leak_kg_s: float, u_kg_s: float
+) -> float:
+    """The integral term that makes the demand equal ``u_kg_s`` now:
+    i = u + f_hat - Kp e - Kff dT_gt [kg/s]. Used to start or switch without a bump."""
+    return u_kg_s + leak_kg_s - gains.kp * e_c - gains.kff * dgt_c
+
+
+def law_step(
+    lim: LawLimits,
+    gains: PiffGains,
+    state: LawState,
+    e_c: float,
+    dgt_c: float,
+    leak_kg_s: float,
+    dt_s: float,
+    u_ref_kg_s: float | None = None,
+    track_tau_s: float | None = None,
+) -> tuple[LawState, LawOut]:
+    """One tick of the law (module docstring).
+
+    e_c: control error T_sh_out - setpoint [degC]. dgt_c: T_gt - T_gt0 [degC].
+    leak_kg_s: leak compensation f_hat subtracted from the demand [kg/s] (0 for none).
+    dt_s: time since the previous tick [s], > 0.
+    u_ref_kg_s: the output actually applied to the valve, toward which the integral is
+    back-calculated; None = our own output ``u`` (we drive the valve).
+    track_tau_s: tracking time constant used with ``u_ref_kg_s`` [s]; None = ``lim.tt_s``;
+    0 = exact tracking (at the same error, the next demand is ``u_ref`` plus one integral
+    increment Ki e dt).
+    """
+    p = gains.kp * e_c
+    ff = gains.kff * dgt_c
+    i = state.i_kg_s
+    v = p + i + ff - leak_kg_s
+    gated = e_c <= -lim.cutoff_c
+    saturated = not gated and (v < 0.0 or v > lim.u_max_kg_s)
+    target = 0.0 if gated else clip(v, 0.0, lim.u_max_kg_s)
+    step_max = lim.rate_kg_s2 * dt_s
+    u = clip(target, state.u_kg_s - step_max, state.u_kg_s + step_max)
+    rate_limited = u != target
+    if u_ref_kg_s is None:
+        ref, tau = u, lim.tt_s
+    else:
+        ref, tau = u_ref_kg_s, lim.tt_s if track_tau_s is None else track_tau_s
+    a = 1.0 if tau <= dt_s else dt_s / tau
+    i_next = i + gains.ki * e_c * dt_s + a * (ref - v)
+    out = LawOut(
+        u_kg_s=u,
+        p_kg_s=p,
+        i_kg_s=i,
+        ff_kg_s=ff,
+        leak_comp_kg_s=leak_kg_s,
+        v_kg_s=v,
+        saturated=saturated,
+        gated=gated,
+        rate_limited=rate_limited,
+    )
+    return LawState(i_kg_s=i_next, u_kg_s=u), out
