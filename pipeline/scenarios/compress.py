@@ -100,8 +100,10 @@ def _good_run(t: list[float], v: list[float], db: Deadband) -> list[int]:
             s_hi = min(s_hi, (v[k] + dev - v[a]) / dt)
             s_lo = max(s_lo, (v[k] - dev - v[a]) / dt)
         h = k
+    if h > a:
+        keep.append(h)  # the held snapshot is archived when the run ends...
     if keep[-1] != n - 1:
-        keep.append(n - 1)  # the snapshot is archived when the run ends
+        keep.append(n - 1)  # ...and so is the run's last sample (within exc_dev of it)
     return keep
 
 
