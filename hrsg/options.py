@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import re
+from typing import TYPE_CHECKING
 
 from pipeline.errors import UsageError
+
+if TYPE_CHECKING:  # imported lazily: zenoh is not needed to parse arguments
+    from services.config import RecordOptions
+    from services.zenoh_bus import ZenohOptions
 
 ZENOH_MODES = ("peer", "client", "router")
 
@@ -54,3 +60,68 @@ def split_modes(args: argparse.Namespace) -> None:
         raise UsageError("--mode given twice for the same kind (one Zenoh mode, one pipeline mode)")
     args.zenoh_mode = z[0] if z else None
     args.pipeline_mode = p[0] if p else (pipeline_modes[0] if pipeline_modes else None)
+
+
+def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
+    """The session options given on the command line (call :func:`split_modes` first)."""
+    from services.zenoh_bus import ZenohOptions
+
+    if not hasattr(args, "zenoh_mode"):
+        split_modes(args)
+    return ZenohOptions(
+        config_file=getattr(args, "zenoh_config", None),
+        connect=tuple(getattr(args, "connect", None) or ()),
+        listen=None if not getattr(args, "listen", None) else tuple(args.listen),
+        mode=args.zenoh_mode,
+    )
+
+
+def duration_s(text: str) -> float:
+    """``90``, ``90s``, ``10m``, ``2h``, ``1d``, ``1h30m`` -> seconds (argparse type)."""
+    s = text.strip().lstrip("+")
+    m = re.fullmatch(r"((?:\d+(?:\.\d*)?[dhms]?)+)", s)
+    if not m:
+        raise argparse.ArgumentTypeError(f"not a duration: {text!r} (e.g. 90, 10m, 2h, 1d)")
+    units = {"d": 86400.0, "h": 3600.0, "m": 60.0, "s": 1.0, "": 1.0}
+    total = sum(float(v) * units[u] for v, u in re.findall(r"(\d+(?:\.\d*)?)([dhms]?)", s))
+    if total <= 0:
+        raise argparse.ArgumentTypeError(f"duration must be > 0: {text!r}")
+    return total
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number: {text!r}")
+    return v
+
+
+def add_record_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--record OUT.mcap`` and its splitting / flushing options."""
+    g = parser.add_argument_group("recording (MCAP)")
+    g.add_argument("--record", metavar="OUT.mcap",
+                   help="record every stream (hrsg/**) to this MCAP file, with an audit "
+                   "manifest OUT.mcap.manifest.json beside it")
+    g.add_argument("--split-size", metavar="MB", type=positive_float, default=None,
+                   help="start a new file (OUT-0000.mcap, OUT-0001.mcap, ...) past this size")
+    g.add_argument("--split-duration", metavar="DURATION", type=duration_s, default=None,
+                   help="start a new file past this much recorded plant time (e.g. 1h)")
+    g.add_argument("--flush-period", metavar="S", type=positive_float, default=1.0,
+                   help="close the open MCAP chunk at least this often, wall clock "
+                   "(what a crash can lose; default 1 s)")
+
+
+def record_options(args: argparse.Namespace) -> RecordOptions | None:
+    """RecordOptions from :func:`add_record_arguments`' flags; None without ``--record``."""
+    from services.config import RecordOptions
+
+    if not getattr(args, "record", None):
+        if getattr(args, "split_size", None) or getattr(args, "split_duration", None):
+            raise UsageError("--split-size/--split-duration need --record OUT.mcap")
+        return None
+    return RecordOptions(out=args.record, split_size_mb=args.split_size,
+                         split_duration_s=args.split_duration,
+                         flush_period_s=args.flush_period)

@@ -1,0 +1,76 @@
+"""``hrsg replay FILE``: the whole pipeline on a historian file or an earlier run's MCAP."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hrsg.options import (
+    add_record_arguments,
+    add_zenoh_arguments,
+    positive_float,
+    record_options,
+    split_modes,
+    zenoh_options,
+)
+
+NAME = "replay"
+HELP = "replay a historian export (or an MCAP of an earlier run) through the pipeline"
+DESCRIPTION = (
+    "Replay FILE (long/wide CSV, Parquet, or an MCAP recorded by hrsg) over Zenoh: raw rows on "
+    "hrsg/<unit>/raw, resampled ticks on hrsg/<unit>/sample, through every registered service "
+    "(estimator, leak detector, gains, controller, plant as they are installed), recorded to "
+    "MCAP with --record. One process by default; --processes runs one OS process per "
+    "service. Ctrl-C or SIGTERM finishes the recording cleanly."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE", help="historian export or an hrsg MCAP recording")
+    p.add_argument("--tags", metavar="MAP.toml",
+                   help="tag map (default: FILE.tags.toml beside FILE)")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", metavar="X", type=positive_float, default=1.0,
+                      help="plant seconds per wall second (1 = real time, default)")
+    pace.add_argument("--afap", action="store_true",
+                      help="as fast as possible (as fast as the subscribers take it)")
+    p.add_argument("--start", metavar="T",
+                   help="first tick: ISO time (plant zone unless it has an offset) or an "
+                   "offset from the file start, e.g. +10m")
+    p.add_argument("--end", metavar="T", help="last tick: ISO time or offset, e.g. +2h")
+    p.add_argument("--loop", action="store_true",
+                   help="start over at the end (t_ns keeps increasing; stop with Ctrl-C)")
+    p.add_argument("--no-raw", action="store_true", help="do not publish the raw stream")
+    add_record_arguments(p)
+    p.add_argument("--controller", choices=("proposed", "baseline", "ff"), default="proposed",
+                   help="control law of the controller service (default proposed)")
+    p.add_argument("--plant", metavar="module:Class",
+                   help="external plant model for --mode twin (DESIGN section 4)")
+    p.add_argument("--processes", action="store_true",
+                   help="one OS process per service (hrsg serve NAME), on loopback Zenoh")
+    add_zenoh_arguments(p, pipeline_modes=("shadow", "twin"))
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.config import ReplayOptions, RunConfig
+    from services.pipeline_run import run_replay
+
+    split_modes(args)
+    quiet = bool(getattr(args, "quiet", False))
+    cfg = RunConfig(
+        unit=args.unit,
+        replay=ReplayOptions(
+            file=args.file, tags=args.tags, speed=args.speed, afap=args.afap,
+            start=args.start, end=args.end, loop=args.loop, raw=not args.no_raw,
+            progress=not quiet and sys.stderr.isatty()),
+        record=record_options(args),
+        controller=args.controller,
+        mode=args.pipeline_mode or "shadow",
+        plant=args.plant,
+        processes=args.processes,
+        zenoh=zenoh_options(args),
+        command_line=tuple(sys.argv),
+    )
+    summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)))
+    print(summary.format())
+    return 130 if summary.interrupted else 0

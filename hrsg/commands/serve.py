@@ -1,0 +1,121 @@
+"""``hrsg serve SERVICE``: run one service; ``hrsg serve router``: a Zenoh router."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from hrsg.options import add_zenoh_arguments, split_modes, zenoh_options
+from pipeline.errors import HrsgError, InputError, UsageError
+
+log = logging.getLogger(__name__)
+
+NAME = "serve"
+HELP = "run one service (replay, recorder, estimator, ...) or a Zenoh router"
+DESCRIPTION = (
+    "Run one service of the pipeline on its own Zenoh session, configured by a site TOML "
+    "(tables unit, [zenoh], [replay], [record], [services.NAME]; see docs/replay.md). It "
+    "waits until every service the site configuration implies is up (liveliness tokens "
+    "hrsg/<unit>/health/*) before it starts, and stops cleanly on Ctrl-C or SIGTERM. "
+    "'hrsg serve router' runs a Zenoh router (a Python session in router mode) for "
+    "multi-host deployments where no zenohd runs."
+)
+
+ROUTER_DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("service", metavar="SERVICE",
+                   help="service name (replay, recorder, and those registered later) or "
+                   "'router'")
+    p.add_argument("--config", metavar="site.toml", help="site configuration")
+    p.add_argument("--spec", metavar="RUN.json", help=argparse.SUPPRESS)  # process runner
+    p.add_argument("--result", metavar="OUT.json", help=argparse.SUPPRESS)  # process runner
+    add_zenoh_arguments(p)
+
+
+def _router(args: argparse.Namespace) -> int:
+    from services.runtime import StopControl, stop_on_signals
+    from services.zenoh_bus import ZenohBus
+
+    opts = zenoh_options(args)
+    opts = replace(opts, mode="router", listen=opts.listen or ROUTER_DEFAULT_LISTEN)
+    bus = ZenohBus.open(opts)
+    stop = StopControl()
+    where = ", ".join(opts.listen or ())
+    print(f"hrsg router {bus.session.zid()} listening on {where}; Ctrl-C to stop",
+          file=sys.stderr, flush=True)
+    with stop_on_signals(stop.signal):
+        while not stop.soft.wait(0.2):
+            pass
+    bus.close()
+    return 0
+
+
+def _write_result(path: str | None, result: dict[str, object], error: BaseException | None
+                  ) -> None:
+    if path is None:
+        return
+    data = {"result": result, "error": None if error is None else str(error),
+            "error_type": None if error is None else type(error).__name__}
+    Path(path).write_text(json.dumps(data))
+
+
+def run(args: argparse.Namespace) -> int:
+    split_modes(args)
+    if args.service == "router":
+        return _router(args)
+    from services import registry
+    from services.clock import WallClock
+    from services.config import RunConfig, from_json, load_site_config
+    from services.pipeline_run import prepare
+    from services.runtime import StopControl, run_in_threads, stop_on_signals
+    from services.zenoh_bus import ZenohBus
+
+    name = args.service
+    as_child = args.spec is not None
+    try:
+        if as_child:
+            cfg = from_json(Path(args.spec).read_bytes())
+        else:
+            cfg = load_site_config(args.config) if args.config else RunConfig(unit=args.unit)
+            given = zenoh_options(args)
+            if given.connect or given.listen or given.mode or given.config_file:
+                cfg = replace(cfg, zenoh=given)
+            cfg, _ = prepare(replace(cfg, command_line=tuple(sys.argv)))
+            if name not in cfg.services:
+                raise UsageError(f"service {name!r} is not part of this configuration "
+                                 f"(it runs: {', '.join(cfg.services) or 'nothing'})")
+        if name not in cfg.services:
+            cfg = replace(cfg, services=(*cfg.services, name))
+        bus = ZenohBus.open(cfg.zenoh)
+        try:
+            svc = registry.build(name, cfg, bus, WallClock())
+            stop = StopControl()
+            with stop_on_signals(stop.signal):
+                outcome = run_in_threads(
+                    bus, [svc], barrier=cfg.services, stop=stop,
+                    startup_timeout_s=cfg.startup_timeout_s,
+                    watch_parent=os.getppid() if as_child else None)
+        finally:
+            bus.close()
+    except HrsgError as exc:
+        if not as_child:
+            raise
+        _write_result(args.result, {"name": name, "status": "error"}, exc)
+        return 2
+    exc2 = next(iter(outcome.exceptions.values()), None)
+    _write_result(args.result, outcome.results[0], exc2)
+    if exc2 is not None:
+        if as_child:
+            return 2 if isinstance(exc2, InputError) else 1
+        if isinstance(exc2, HrsgError):
+            raise exc2
+        raise RuntimeError(str(exc2))
+    return 130 if stop.soft.is_set() and not as_child else 0
+

@@ -1,0 +1,227 @@
+"""Run configuration: frozen, typed, every field commented with its unit.
+
+A :class:`RunConfig` is resolved once (from the command line by ``hrsg replay``, or from a
+site TOML by ``hrsg serve``), recorded in the MCAP metadata, and handed to every service;
+``--processes`` passes it to each child as JSON (:func:`to_json` / :func:`from_json`).
+Later services read their own options from ``RunConfig.services_cfg[NAME]`` (a TOML table
+``[services.NAME]`` of the site file) or from the shared fields (controller, mode, plant).
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+import uuid
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import msgspec
+
+from pipeline.errors import ConfigError, UsageError
+from services.zenoh_bus import ZenohOptions
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What the replay service plays and how (``hrsg replay`` options)."""
+
+    file: str  # historian export (long/wide CSV, Parquet) or an MCAP recorded by hrsg
+    tags: str | None = None  # tag map TOML; None = FILE.tags.toml beside FILE, or the default
+    speed: float = 1.0  # simulated seconds per wall second (1 = real time); ignored with afap
+    afap: bool = False  # as fast as the subscribers take it (no pacing)
+    start: str | None = None  # first tick: ISO time or offset from the file start ("+10m")
+    end: str | None = None  # last tick (inclusive): ISO time or offset ("+2h"); None = end
+    loop: bool = False  # start over at the end; seq keeps counting, t_ns shifted by the span
+    raw: bool = True  # publish the raw stream (every used input row)
+    batch_ticks: int = 4096  # ticks per TickBatch read from the historian reader
+    progress: bool = True  # progress bar on stderr (off with -q)
+    max_events_per_pass: int = 200  # gap/stale events per pass before one summary event
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    """Where and how the recorder writes MCAP (``--record`` and friends)."""
+
+    out: str  # OUT.mcap; with splitting, OUT-0000.mcap, OUT-0001.mcap, ...
+    split_size_mb: float | None = None  # start a new file past this size [MB = 1e6 bytes]
+    split_duration_s: float | None = None  # ... or past this much recorded (plant) time [s]
+    flush_period_s: float = 1.0  # close the open chunk at least this often (wall clock) [s]
+    chunk_size_bytes: int = 4 * 1024 * 1024  # close a chunk when it grows past this [bytes]
+    compression: str = "zstd"  # zstd | lz4 | none
+    manifest: bool = True  # write OUT.mcap.manifest.json on finish
+    drain_timeout_s: float = 10.0  # after a stop request, wait this long for service.end [s]
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs, shared by every service of the run."""
+
+    unit: str = "u1"  # <unit> chunk of every key
+    replay: ReplayOptions | None = None  # None: no replay service in this run
+    record: RecordOptions | None = None  # None: no recorder
+    controller: str = "proposed"  # proposed | baseline | ff (controller service)
+    mode: str = "shadow"  # pipeline mode: shadow | twin
+    plant: str | None = None  # module:Class of an external plant (twin mode)
+    processes: bool = False  # one OS process per service instead of one thread each
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)  # session options
+    services: tuple[str, ...] = ()  # names of the services of this run (from the registry)
+    heartbeat_period_s: float = 1.0  # Heartbeat period of every service (wall clock) [s]
+    startup_timeout_s: float = 30.0  # startup barrier: wait this long for every token [s]
+    run_id: str = ""  # unique id of the run (MCAP metadata)
+    command_line: tuple[str, ...] = ()  # argv of the command, for the audit record
+    input_sha256: str | None = None  # SHA-256 of the replayed file
+    tagmap_text: str | None = None  # tag map TOML text as used (audit record)
+    tagmap_path: str | None = None
+    services_cfg: dict[str, dict[str, Any]] = field(default_factory=dict)  # [services.NAME]
+
+
+def new_run_id() -> str:
+    return uuid.uuid4().hex
+
+
+def to_json(cfg: RunConfig) -> bytes:
+    return msgspec.json.encode(cfg)
+
+
+def from_json(data: bytes) -> RunConfig:
+    try:
+        return msgspec.json.decode(data, type=RunConfig)
+    except msgspec.DecodeError as exc:
+        raise ConfigError(f"invalid run configuration: {exc}") from None
+
+
+def to_dict(cfg: RunConfig) -> dict[str, Any]:
+    result: dict[str, Any] = msgspec.to_builtins(cfg)
+    return result
+
+
+def with_services(cfg: RunConfig, names: tuple[str, ...]) -> RunConfig:
+    return replace(cfg, services=names)
+
+
+# ---------------------------------------------------------------------------------------
+# Site configuration (hrsg serve SERVICE --config site.toml)
+
+_SITE_EXAMPLE = """
+unit = "u1"
+[zenoh]            # connect = ["tcp/10.0.0.5:7447"], listen = [...], mode = "peer"
+[replay]           # file = "...", tags = "...", speed = 1.0, afap, start, end, loop
+[record]           # out = "runs/site.mcap", split_size_mb, split_duration_s, flush_period_s
+[services.NAME]    # options of a later service
+"""
+
+
+def _table(data: dict[str, Any], name: str, path: str) -> dict[str, Any] | None:
+    t = data.get(name)
+    if t is None:
+        return None
+    if not isinstance(t, dict):
+        raise ConfigError(f"[{name}] must be a table", file=path)
+    return t
+
+
+def _build(cls: type[Any], table: dict[str, Any], name: str, path: str) -> Any:
+    try:
+        return msgspec.convert(table, type=cls, strict=False)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"[{name}]: {exc}", file=path) from None
+
+
+def load_site_config(path: str) -> RunConfig:
+    """A RunConfig from a site TOML file (tables: zenoh, replay, record, services.NAME)."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"invalid TOML: {exc}", file=path) from None
+    known = {"unit", "zenoh", "replay", "record", "services", "controller", "mode", "plant",
+             "heartbeat_period_s", "startup_timeout_s"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"unknown keys {unknown}; expected a layout like:{_SITE_EXAMPLE}",
+                          file=path)
+    z = _table(data, "zenoh", path) or {}
+    z = {k: (tuple(v) if isinstance(v, list) else v) for k, v in z.items()}
+    zenoh_opts = _build(ZenohOptions, z, "zenoh", path)
+    rp = _table(data, "replay", path)
+    rc = _table(data, "record", path)
+    sv = _table(data, "services", path) or {}
+    base = Path(path).parent
+    if rp is not None and "file" in rp:
+        rp = dict(rp, file=str(base / rp["file"]))
+        if rp.get("tags"):
+            rp["tags"] = str(base / rp["tags"])
+    if rc is not None and "out" in rc:
+        rc = dict(rc, out=str(base / rc["out"]))
+    return RunConfig(
+        unit=str(data.get("unit", "u1")),
+        replay=None if rp is None else _build(ReplayOptions, rp, "replay", path),
+        record=None if rc is None else _build(RecordOptions, rc, "record", path),
+        controller=str(data.get("controller", "proposed")),
+        mode=str(data.get("mode", "shadow")),
+        plant=data.get("plant"),
+        zenoh=zenoh_opts,
+        heartbeat_period_s=float(data.get("heartbeat_period_s", 1.0)),
+        startup_timeout_s=float(data.get("startup_timeout_s", 30.0)),
+        services_cfg={k: dict(v) for k, v in sv.items() if isinstance(v, dict)},
+        run_id=new_run_id(),
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Time specifications (--start / --end)
+
+_OFFSET = re.compile(r"^\+((?:\d+(?:\.\d*)?[dhms]?)+)$")
+_OFFSET_PART = re.compile(r"(\d+(?:\.\d*)?)([dhms]?)")
+_UNIT_S = {"d": 86400.0, "h": 3600.0, "m": 60.0, "s": 1.0, "": 1.0}
+
+
+@dataclass(frozen=True)
+class TimeSpec:
+    """A point in plant time: absolute UTC ns, or an offset from the first tick."""
+
+    text: str  # as given
+    offset_ns: int | None = None  # "+10m" -> 600e9
+    absolute_ns: int | None = None  # ISO time -> UTC ns
+
+    def resolve(self, first_t_ns: int) -> int:
+        if self.offset_ns is not None:
+            return first_t_ns + self.offset_ns
+        assert self.absolute_ns is not None
+        return self.absolute_ns
+
+
+def parse_time_spec(text: str, timezone: str = "UTC") -> TimeSpec:
+    """``+90s``, ``+10m``, ``+1h30m``, ``+2d``, ``+3600`` (seconds), or an ISO-8601 time.
+
+    An ISO time without a UTC offset is read in ``timezone`` (the tag map's plant zone).
+    """
+    s = text.strip()
+    m = _OFFSET.match(s)
+    if m:
+        total = sum(float(v) * _UNIT_S[u] for v, u in _OFFSET_PART.findall(m.group(1)))
+        return TimeSpec(text, offset_ns=round(total * 1e9))
+    try:
+        dt = datetime.fromisoformat(s.replace("Z", "+00:00"))
+    except ValueError:
+        raise UsageError(
+            f"time {text!r}: expected an ISO time (2024-05-01T12:00:00Z) or an offset "
+            "from the file start (+90s, +10m, +2h, +1d)"
+        ) from None
+    if dt.tzinfo is None:
+        try:
+            dt = dt.replace(tzinfo=ZoneInfo(timezone))
+        except ZoneInfoNotFoundError:
+            raise UsageError(f"unknown time zone {timezone!r}") from None
+    delta = dt - datetime(1970, 1, 1, tzinfo=ZoneInfo("UTC"))
+    ns = (delta.days * 86400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1000
+    return TimeSpec(text, absolute_ns=ns)
+
+
+def format_t_ns(t_ns: int) -> str:
+    """UTC ISO time of ``t_ns`` (seconds resolution), for messages and the progress bar."""
+    dt = datetime(1970, 1, 1) + timedelta(microseconds=t_ns // 1000)
+    return dt.strftime("%Y-%m-%dT%H:%M:%SZ")

@@ -1,0 +1,178 @@
+"""``hrsg replay`` as a function: :func:`run_replay(cfg) -> RunSummary`.
+
+Resolves which services take part (:mod:`services.registry`), opens the input once to
+fail early and to fingerprint it (SHA-256, tag map) for the audit record, then runs the
+services in threads on one Zenoh session (default) or one process each (``--processes``).
+SIGINT/SIGTERM end the run cleanly (the MCAP is finished, with its manifest); a second one
+stops at once. The demo and the benchmarks call this directly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from pipeline.errors import HrsgError, InputError
+from services import registry
+from services.bus import Bus
+from services.clock import Clock, WallClock
+from services.config import RunConfig, new_run_id
+from services.mcap_store import manifest_path
+from services.replay import ReplayService
+from services.runtime import (
+    Service,
+    StopControl,
+    run_in_processes,
+    run_in_threads,
+    stop_on_signals,
+)
+from services.sources import OpenedSource, open_source
+from services.zenoh_bus import ZenohBus
+
+
+class ServiceFailedError(HrsgError):
+    """A service of the run failed (its message says which and why)."""
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What a run did, for the summary line, the demo and the benchmarks."""
+
+    ticks: int  # samples published
+    raw_rows: int  # raw rows published
+    topics: dict[str, int]  # messages per topic: recorded (or published, without --record)
+    wall_s: float  # the whole run, services started to all finished [s]
+    stream_wall_s: float  # first tick published to the recording finished [s]
+    sim_s: float  # plant time covered [s]
+    realtime_factor: float  # sim_s / stream_wall_s
+    files: tuple[str, ...]  # MCAP files written
+    interrupted: bool  # ended by a stop request
+    processes: bool  # one process per service
+    jitter_p50_ms: float | None = None  # paced ticks: published - due, median [ms]
+    jitter_p99_ms: float | None = None
+    jitter_max_ms: float | None = None
+    paced_ticks: int = 0
+    results: list[dict[str, Any]] = field(default_factory=list)  # per service
+
+    def format(self) -> str:
+        lines = [
+            f"replay: {self.ticks:,} ticks, {self.raw_rows:,} raw rows, "
+            f"{self.sim_s / 3600:.2f} h of plant time in {self.stream_wall_s:.2f} s "
+            f"({self.realtime_factor:,.0f}x real time; run {self.wall_s:.2f} s, "
+            f"{'one process per service' if self.processes else 'threads'})"
+            + (" - interrupted" if self.interrupted else "")
+        ]
+        if self.files:
+            lines.append("recorded " + ", ".join(
+                f"{f}" + (" (+ manifest)" if manifest_path(f).exists() else "")
+                for f in self.files))
+        width = max((len(t) for t in self.topics), default=0)
+        for topic, n in sorted(self.topics.items()):
+            lines.append(f"  {topic:<{width}}  {n:>10,}")
+        if self.paced_ticks and self.jitter_p99_ms is not None:
+            lines.append(f"tick jitter over {self.paced_ticks:,} paced ticks: "
+                         f"p50 {self.jitter_p50_ms:.2f} ms, p99 {self.jitter_p99_ms:.2f} ms, "
+                         f"max {self.jitter_max_ms:.2f} ms")
+        return "\n".join(lines)
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def prepare(cfg: RunConfig, source: OpenedSource | None = None
+            ) -> tuple[RunConfig, OpenedSource | None]:
+    """Resolve services, open the input (fail early), fill the audit fields."""
+    names = registry.selected(cfg)
+    if not names:
+        raise InputError("nothing to run: no replay file and no recording")
+    cfg = replace(cfg, services=names, run_id=cfg.run_id or new_run_id(),
+                  command_line=cfg.command_line or tuple(sys.argv))
+    if cfg.replay is not None:
+        if source is None:
+            source = open_source(cfg.replay.file, cfg.replay.tags, cfg.unit)
+        tm = source.tagmap
+        cfg = replace(cfg, input_sha256=_sha256(cfg.replay.file) if source.kind != "test"
+                      else cfg.input_sha256,
+                      tagmap_text=None if tm is None else tm.text,
+                      tagmap_path=None if tm is None else tm.path)
+    return cfg, source
+
+
+def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus | None = None,
+               clock: Clock | None = None, stop: StopControl | None = None,
+               quiet: bool = False, verbose: int = 0) -> RunSummary:
+    """Run the pipeline on ``cfg``; returns when the replay has ended and all is recorded.
+
+    ``source``, ``bus`` and ``clock`` are injected by tests (threads layout only).
+    """
+    cfg, source = prepare(cfg, source)
+    stop = stop or StopControl()
+    if cfg.processes:
+        if source is not None and source.kind == "test":
+            raise InputError("an injected test source cannot cross processes")
+        with stop_on_signals(stop.signal):
+            out = run_in_processes(cfg, stop=stop, quiet=quiet, verbose=verbose)
+        results, errors, wall_s = out.results, out.errors, out.wall_s
+        exc: BaseException | None = None
+        for name, kind in out.error_types.items():
+            if kind in ("InputError", "ConfigError", "UsageError"):
+                exc = InputError(errors[name])
+                break
+    else:
+        clock = clock or WallClock()
+        own_bus = bus is None
+        the_bus: Bus = ZenohBus.open(cfg.zenoh) if bus is None else bus
+        try:
+            services: list[Service] = []
+            for name in cfg.services:
+                svc: Service
+                if name == "replay" and source is not None:
+                    svc = ReplayService(cfg, the_bus, clock, source=source)
+                else:
+                    svc = registry.build(name, cfg, the_bus, clock)
+                services.append(svc)
+            with stop_on_signals(stop.signal):
+                outcome = run_in_threads(the_bus, services, stop=stop,
+                                         startup_timeout_s=cfg.startup_timeout_s)
+        finally:
+            if own_bus:
+                the_bus.close()
+        results, errors, wall_s = outcome.results, outcome.errors, outcome.wall_s
+        exc = next(iter(outcome.exceptions.values()), None)
+    if errors:
+        name, text = next(iter(errors.items()))
+        if isinstance(exc, HrsgError):
+            raise exc
+        raise ServiceFailedError(f"service {name} failed: {text}")
+    return summarize(results, wall_s, cfg.processes, stop.soft.is_set())
+
+
+def summarize(results: list[dict[str, Any]], wall_s: float, processes: bool,
+              stopped: bool) -> RunSummary:
+    by = {r.get("name"): r for r in results}
+    rp = by.get("replay", {})
+    rec = by.get("recorder")
+    topics: dict[str, int] = dict(rec.get("topics", {})) if rec else {}
+    if rec is None:
+        topics = {k: v for k, v in rp.get("published", {}).items()}
+    sim_s = float(rp.get("sim_s") or 0.0)
+    start = rp.get("publish_start_mono_ns")
+    end = (rec or {}).get("finished_mono_ns") or rp.get("publish_end_mono_ns")
+    stream = (end - start) / 1e9 if start is not None and end is not None else wall_s
+    stream = max(stream, 1e-9)
+    return RunSummary(
+        ticks=int(rp.get("ticks", 0)), raw_rows=int(rp.get("raw_rows", 0)), topics=topics,
+        wall_s=wall_s, stream_wall_s=stream, sim_s=sim_s,
+        realtime_factor=sim_s / stream if sim_s else 0.0,
+        files=tuple((rec or {}).get("files", [])), interrupted=stopped,
+        processes=processes, jitter_p50_ms=rp.get("jitter_p50_ms"),
+        jitter_p99_ms=rp.get("jitter_p99_ms"), jitter_max_ms=rp.get("jitter_max_ms"),
+        paced_ticks=int(rp.get("paced_ticks", 0)), results=results,
+    )

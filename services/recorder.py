@@ -1,0 +1,223 @@
+"""Recorder service: every stream under ``hrsg/**``, as it crossed the bus, into MCAP.
+
+- One channel per key expression (topic = the key), its JSON Schema registered
+  (``jsonschema``; messages ``json``); a key with no known schema is recorded schemaless.
+- Payload bytes are written as received, never re-encoded.
+- ``log_time = publish_time = t_ns`` of the message (event time). A Heartbeat whose
+  ``t_ns`` is 0 (sent before its service saw any tick) gets the wall clock instead; a
+  payload without a readable ``t_ns`` gets the last log time written (or the wall clock if
+  none yet), so the file stays in arrival order.
+- At the start of every file: a metadata record ``hrsg.run`` (run id, command line,
+  resolved config, software version, input SHA-256, tag map) and the config and tag map as
+  attachments. Chunks are closed at least every ``flush_period_s`` of wall time, so a
+  SIGKILL loses at most about that much. Split by size or recorded duration on request.
+- Finishes when every other service of the run has published ``service.end`` (or lost its
+  liveliness token), or after a stop request once that is done or ``drain_timeout_s``
+  passed; then writes the summary and the audit manifest beside each file.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import msgspec
+
+from pipeline import __version__
+from pipeline.errors import UsageError
+from services import keys
+from services.bus import Bus, Received, Subscription
+from services.clock import Clock
+from services.config import RunConfig, to_dict
+from services.mcap_store import Recording, RecordingHeader
+from services.runtime import END_KIND, Service
+
+DRAIN_PER_POLL = 8192  # messages handled per poll() at most
+LOST_QUIET_S = 0.5  # after a service vanished without service.end: wait for stragglers [s]
+
+
+class _Stamp(msgspec.Struct, forbid_unknown_fields=False):
+    t_ns: int = 0
+
+
+_stamp = msgspec.json.Decoder(_Stamp)
+
+
+def run_metadata(cfg: RunConfig) -> dict[str, str]:
+    """The ``hrsg.run`` metadata record (all values strings, as MCAP requires)."""
+    return {
+        "run_id": cfg.run_id,
+        "command_line": json.dumps(list(cfg.command_line)),
+        "config": json.dumps(to_dict(cfg), sort_keys=True),
+        "software": f"hrsg {__version__}",
+        "input_file": "" if cfg.replay is None else cfg.replay.file,
+        "input_sha256": cfg.input_sha256 or "",
+        "tag_map": cfg.tagmap_text or "",
+        "tag_map_path": cfg.tagmap_path or "",
+        "unit": cfg.unit,
+        "services": ",".join(cfg.services),
+    }
+
+
+class RecorderService(Service):
+    name = "recorder"
+    consumes_own_output = True  # it subscribes to its own heartbeats
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
+        super().__init__(cfg, bus, clock)
+        if cfg.record is None:
+            raise UsageError("the recorder needs [record] options (an output file)")
+        self.opts = cfg.record
+        self.expected = set(cfg.services) - {self.name}
+        self.ended_services: set[str] = set()
+        self.lost_services: set[str] = set()
+        self._alive: set[str] = set()
+        self._recording: Recording | None = None
+        self._sub: Subscription | None = None
+        self._live: Subscription | None = None
+        self._kinds: dict[str, int] = {}  # key -> 0 plain, 1 event, 2 health
+        self._last_log_ns = 0
+        self._flush_period_ns = round(self.opts.flush_period_s * 1e9)
+        self._next_flush_ns = 0
+        self._drain_deadline_ns: int | None = None
+        self._quiet_until_ns: int | None = None
+        self.unparsed = 0  # payloads without a readable t_ns (recorded anyway)
+        self._finished_mono_ns: int | None = None
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        attachments: list[tuple[str, str, bytes]] = [
+            ("config.json", "application/json",
+             json.dumps(to_dict(cfg), indent=2, sort_keys=True).encode())]
+        if cfg.tagmap_text:
+            attachments.append(("tags.toml", "application/toml", cfg.tagmap_text.encode()))
+        header = RecordingHeader(run_metadata(cfg), tuple(attachments), self.clock.wall_ns())
+        o = self.opts
+        self._recording = Recording(
+            o.out, header, split_size_mb=o.split_size_mb, split_duration_s=o.split_duration_s,
+            chunk_size_bytes=o.chunk_size_bytes, compression=o.compression,
+            manifest=o.manifest, run_id=cfg.run_id)
+        self._next_flush_ns = self.clock.monotonic_ns() + self._flush_period_ns
+        self._live = self.bus.subscribe_liveliness(keys.health_all(self.unit))
+        self._sub = self.bus.subscribe(keys.ALL, capacity=8192)
+
+    # --- the loop -------------------------------------------------------------------
+    def poll(self, timeout_s: float) -> bool:
+        sub = self._sub
+        assert sub is not None
+        self._watch_liveliness()
+        r = sub.recv(min(timeout_s, 0.05))
+        n = 0
+        while r is not None:
+            self._write(r)
+            n += 1
+            if n >= DRAIN_PER_POLL:
+                break
+            if n % 1024 == 0:
+                self._maybe_flush()
+            r = sub.try_recv()
+        self._maybe_flush()
+        return not self._should_finish()
+
+    def _write(self, r: Received) -> None:
+        key = r.key
+        kind = self._kinds.get(key)
+        if kind is None:
+            stream = keys.stream_name(key)
+            kind = self._kinds[key] = 1 if stream == "event" else 2 if stream == "health" else 0
+        payload = r.payload
+        try:
+            t = _stamp.decode(payload).t_ns
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            t = -1
+            self.unparsed += 1
+        if t <= 0:
+            if (kind == 2 and t == 0) or self._last_log_ns == 0:
+                t = self.clock.wall_ns()
+            else:
+                t = self._last_log_ns
+        assert self._recording is not None
+        self._recording.write(key, payload, t)
+        self._last_log_ns = t
+        self.processed += 1
+        if kind == 1:
+            head = self.note_event(payload)
+            if head is not None and head.kind == END_KIND:
+                self.ended_services.add(head.source)
+        elif kind == 0 and t > self.last_t_ns:
+            self.last_t_ns = t
+
+    def _watch_liveliness(self) -> None:
+        live = self._live
+        if live is None:
+            return
+        r = live.try_recv()
+        while r is not None:
+            name = keys.service_of_health(r.key)
+            if name is not None:
+                if r.kind == "put":
+                    self._alive.add(name)
+                elif name in self._alive:
+                    self._alive.discard(name)
+                    if name in self.expected and name not in self.ended_services:
+                        self.lost_services.add(name)
+            r = live.try_recv()
+
+    def _maybe_flush(self) -> None:
+        now = self.clock.monotonic_ns()
+        if now >= self._next_flush_ns:
+            self._next_flush_ns = now + self._flush_period_ns
+            assert self._recording is not None
+            self._recording.flush()
+
+    def _should_finish(self) -> bool:
+        now = self.clock.monotonic_ns()
+        if self.force_requested:
+            return True
+        if self.stop_requested and self._drain_deadline_ns is None:
+            self._drain_deadline_ns = now + round(self.opts.drain_timeout_s * 1e9)
+        if self._drain_deadline_ns is not None and now >= self._drain_deadline_ns:
+            return True
+        if not self.expected:
+            return False  # recording a live system: until stopped
+        self.lost_services -= self.ended_services
+        if not self.expected <= (self.ended_services | self.lost_services):
+            return False
+        if self.lost_services:
+            if self._quiet_until_ns is None:
+                self._quiet_until_ns = now + round(LOST_QUIET_S * 1e9)
+            return now >= self._quiet_until_ns
+        return True
+
+    def teardown(self) -> None:
+        # Undeclare first, so our own last heartbeat cannot block on our own full queue.
+        if self._sub is not None:
+            sub = self._sub
+            self._sub = None
+            r = sub.try_recv()
+            n = 0
+            while r is not None and n < 4 * DRAIN_PER_POLL:  # what already arrived is kept
+                self._write(r)
+                n += 1
+                r = sub.try_recv()
+            sub.close()
+        if self._live is not None:
+            self._live.close()
+        if self._recording is not None:
+            self._recording.close()
+        self._finished_mono_ns = self.clock.monotonic_ns()
+
+    def result(self) -> dict[str, Any]:
+        r = super().result()
+        rec = self._recording
+        topics = {} if rec is None else {t: s.count for t, s in rec.totals.items()}
+        r.update(files=[] if rec is None else list(rec.files), topics=topics,
+                 ended=sorted(self.ended_services), lost=sorted(self.lost_services),
+                 unparsed=self.unparsed, finished_mono_ns=self._finished_mono_ns)
+        return r
+
+
+def build(cfg: RunConfig, bus: Bus, clock: Clock) -> RecorderService:
+    """Registry factory (services.registry)."""
+    return RecorderService(cfg, bus, clock)
+

@@ -1,0 +1,101 @@
+"""The services ``hrsg replay`` and ``hrsg serve`` know, and when each takes part in a run.
+
+To plug a new service into both layouts (threads and ``--processes``) add ONE entry to
+:data:`REGISTRY`::
+
+    ServiceEntry("estimator", "services.estimator:build", always, order=20),
+
+``factory`` names a function ``build(cfg: RunConfig, bus: Bus, clock: Clock) -> Service``
+imported only when the service runs; ``wanted(cfg)`` says whether it takes part in a run
+(e.g. ``lambda cfg: cfg.mode == "twin"`` for the plant); ``order`` is the start order
+(lower first: consumers before producers; the replay starts last). The recorder waits for
+``service.end`` from every other service of the run, so a service must call
+``Service.finish()`` once it has processed the last tick (docs/internals.md).
+
+A run may add services of its own without editing this file:
+``RunConfig.services_cfg["extra"] = {"NAME": "module:function"}`` (site TOML
+``[services.extra]``), used by tests and site-specific tools.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from pipeline.errors import ConfigError
+
+if TYPE_CHECKING:
+    from services.bus import Bus
+    from services.clock import Clock
+    from services.config import RunConfig
+    from services.runtime import Service
+
+
+def always(cfg: RunConfig) -> bool:
+    return True
+
+
+def has_replay(cfg: RunConfig) -> bool:
+    return cfg.replay is not None
+
+
+def has_record(cfg: RunConfig) -> bool:
+    return cfg.record is not None
+
+
+@dataclass(frozen=True)
+class ServiceEntry:
+    name: str  # service name: key chunk of hrsg/<unit>/health/<name>, `hrsg serve NAME`
+    factory: str  # "module:function"; function(cfg, bus, clock) -> Service
+    wanted: Callable[[RunConfig], bool]  # takes part in this run?
+    order: int  # start order, lower first
+
+
+REGISTRY: list[ServiceEntry] = [
+    ServiceEntry("recorder", "services.recorder:build", has_record, order=0),
+    ServiceEntry("replay", "services.replay:build", has_replay, order=100),
+]
+
+
+def _extra(cfg: RunConfig) -> dict[str, str]:
+    extra = cfg.services_cfg.get("extra", {})
+    return {str(k): str(v) for k, v in extra.items()}
+
+
+def names() -> list[str]:
+    """Every registered service name."""
+    return [e.name for e in REGISTRY]
+
+
+def selected(cfg: RunConfig) -> tuple[str, ...]:
+    """Names of the services that take part in ``cfg``'s run, in start order."""
+    chosen = [(e.order, e.name) for e in REGISTRY if e.wanted(cfg)]
+    chosen += [(50, name) for name in _extra(cfg)]
+    return tuple(name for _, name in sorted(chosen))
+
+
+def factory_of(name: str, cfg: RunConfig) -> Callable[[RunConfig, Bus, Clock], Service]:
+    spec = _extra(cfg).get(name)
+    if spec is None:
+        for e in REGISTRY:
+            if e.name == name:
+                spec = e.factory
+                break
+    if spec is None:
+        raise ConfigError(f"unknown service {name!r}; known: {', '.join(names())}")
+    module, _, func = spec.partition(":")
+    try:
+        fn: Callable[[RunConfig, Bus, Clock], Service] = getattr(
+            importlib.import_module(module), func)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"service {name!r}: cannot load {spec}: {exc}") from None
+    return fn
+
+
+def build(name: str, cfg: RunConfig, bus: Bus, clock: Clock) -> Service:
+    """Build the named service for ``cfg``'s run."""
+    svc = factory_of(name, cfg)(cfg, bus, clock)
+    svc.name = name
+    return svc

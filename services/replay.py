@@ -1,0 +1,578 @@
+"""Replay service: a historian file (or an MCAP recorded by hrsg) becomes live streams.
+
+Per tick, in time order: the tick's raw rows on ``hrsg/<unit>/raw`` (RawPoint, each used
+input row once, ``seq`` contiguous over the run), then its sample on ``hrsg/<unit>/sample``
+(PlantSample, ``seq`` contiguous from 0, ``t_ns`` strictly increasing), then any event the
+tick closes (a gap, a stale run). Pacing with an injected clock (:class:`PlayerClock`):
+
+    due_steady(t) = anchor_steady + (t - anchor_t) / speed      (--speed; 1 = real time)
+
+``--afap`` publishes as fast as the subscribers take it (BLOCK congestion control).
+``--start``/``--end`` cut a window (ISO time or offset from the file start); ``--loop``
+starts over at the end with every ``t_ns`` shifted by the played span, so ``t_ns`` keeps
+increasing and ``seq`` keeps counting. The queryable ``hrsg/<unit>/replay/control`` takes
+JSON ``{"op": "pause" | "resume" | "step" (n) | "seek" (t) | "rate" (speed | afap) |
+"status"}`` (or the same as selector parameters) and answers JSON.
+
+Events (``hrsg/<unit>/event``, source ``replay``): ``replay.start``, ``replay.pass`` (a new
+loop pass or a backwards seek), ``replay.gap`` (tick spacing above 1.5 periods),
+``replay.stale`` (a signal stale for a run of ticks, one event per run), ``replay.rejected``
+(the reader's rejected-row counts, one summary), ``replay.end``; at most
+``max_events_per_pass`` gap/stale events per pass, then one ``replay.events_capped``.
+Their contents depend only on the input and the configuration, never on the speed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import InputError, UsageError
+from pipeline.historian.types import Q_STALE, RawBatch, TickBatch
+from pipeline.messages import PlantSample, RawPoint, encode
+from pipeline.signals import QUALITIES
+from services import keys
+from services.bus import Bus, PendingQuery, Publisher, QueryInbox
+from services.clock import Clock, PlayerClock
+from services.config import ReplayOptions, RunConfig, TimeSpec, format_t_ns, parse_time_spec
+from services.progress import ReplayProgress
+from services.runtime import REPLAY_END_KIND, Service
+from services.sources import OpenedSource, TickSource, open_source
+
+TICKS_PER_POLL = 2048  # ticks published per poll() at most (then heartbeat, control)
+POLL_SLICE_S = 0.05  # longest sleep inside one poll() [s]
+CONTROL_EVERY_AFAP = 64  # check the control queryable every N ticks when not pacing
+
+
+@dataclass(slots=True)
+class _Tick:
+    t_ns: int  # published time (file time + pass shift) [UTC ns]
+    file_t_ns: int  # time in the file [UTC ns]
+    values: list[float]  # canonical units, NaN = null; column order of ``signals``
+    quality: list[int]  # Q_* codes
+    signals: tuple[str, ...]
+    raw_lo: int  # this tick's raw rows are rows raw_lo..raw_hi-1 of the pass's batch lists
+    raw_hi: int
+
+
+class _Pass:
+    """One pass over the source: ticks in order within [lo, hi], each with its raw rows."""
+
+    def __init__(self, source: TickSource, shift_ns: int, batch_ticks: int,
+                 lo_ns: int | None, hi_ns: int | None) -> None:
+        self.source = source
+        self.shift_ns = shift_ns
+        self.lo_ns = lo_ns  # file time of the first tick to play, None = from the start
+        self.hi_ns = hi_ns  # file time of the last tick to play, None = to the end
+        self._it = source.iter_batches(batch_ticks)
+        self._i = 0
+        self._n = 0
+        self._ts: list[int] = []
+        self._vals: list[list[float]] = []
+        self._quals: list[list[int]] = []
+        self._raw_end: list[int] = []
+        self._raw_pos = 0
+        self.signals: tuple[str, ...] = ()
+        # raw rows of the current batch, as Python lists
+        self.raw_t: list[int] = []
+        self.raw_sig: list[int] = []
+        self.raw_val: list[float] = []
+        self.raw_rv: list[float] = []
+        self.raw_status: list[str] = []
+        self.raw_line: list[int] = []
+        self.first_file_t_ns: int | None = None  # first tick of the file
+        self.published = 0  # ticks published in this pass
+        self.done = False
+
+    def _load(self, b: TickBatch) -> None:
+        self.signals = tuple(b.signals)
+        self._ts = b.t_ns.tolist()
+        self._vals = b.values.tolist()
+        self._quals = b.quality.tolist()
+        raw: RawBatch = b.raw
+        self._raw_end = np.searchsorted(raw.t_ns, b.t_ns, side="right").tolist()
+        self.raw_t = raw.t_ns.tolist()
+        self.raw_sig = raw.signal.tolist()
+        self.raw_val = raw.value.tolist()
+        self.raw_rv = raw.raw_value.tolist()
+        self.raw_status = list(raw.status)
+        self.raw_line = raw.line.tolist()
+        self._raw_pos = 0
+        self._i = 0
+        self._n = len(self._ts)
+        if self.first_file_t_ns is None and self._n:
+            self.first_file_t_ns = self._ts[0]
+
+    def peek_first(self) -> int | None:
+        """File time of the first tick (loads the first batch if needed)."""
+        if self.first_file_t_ns is None and not self.done:
+            b = next(self._it, None)
+            if b is None:
+                self.done = True
+            else:
+                self._load(b)
+        return self.first_file_t_ns
+
+    def next(self) -> _Tick | None:
+        while not self.done:
+            if self._i >= self._n:
+                b = next(self._it, None)
+                if b is None:
+                    self.done = True
+                    return None
+                self._load(b)
+                continue
+            i = self._i
+            self._i = i + 1
+            t = self._ts[i]
+            lo, hi = self._raw_pos, self._raw_end[i]
+            self._raw_pos = hi
+            if self.lo_ns is not None and t < self.lo_ns:
+                continue  # before the window (or a forward seek): skipped, raw rows too
+            if self.hi_ns is not None and t > self.hi_ns:
+                self.done = True
+                return None
+            return _Tick(t + self.shift_ns, t, self._vals[i], self._quals[i], self.signals,
+                         lo, hi)
+        return None
+
+
+def _percentile(values: array[float], q: float) -> float | None:
+    if not len(values):
+        return None
+    return float(np.percentile(np.frombuffer(values, dtype=np.float64), q))
+
+
+class ReplayService(Service):
+    """Publishes ``raw`` and ``sample`` from a tick source, paced by the injected clock."""
+
+    name = "replay"
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock,
+                 source: OpenedSource | None = None,
+                 progress: ReplayProgress | None = None) -> None:
+        super().__init__(cfg, bus, clock)
+        if cfg.replay is None:
+            raise UsageError("the replay service needs [replay] options (a file to play)")
+        self.opts: ReplayOptions = cfg.replay
+        if not self.opts.afap and not self.opts.speed > 0:
+            raise UsageError(f"--speed must be > 0, not {self.opts.speed}")
+        self.source = source or open_source(self.opts.file, self.opts.tags, cfg.unit)
+        tz = self.source.timezone
+        self._start_spec: TimeSpec | None = (
+            None if self.opts.start is None else parse_time_spec(self.opts.start, tz))
+        self._end_spec: TimeSpec | None = (
+            None if self.opts.end is None else parse_time_spec(self.opts.end, tz))
+        tagmap = self.source.tagmap
+        self._tag_of: dict[str, str] = (
+            {} if tagmap is None else {s: m.tag for s, m in tagmap.signals.items()})
+        self._period_ns: int | None = (
+            None if tagmap is None else round(tagmap.source.period_s * 1e9))
+        self.progress = progress or ReplayProgress(self.opts.progress)
+        self._afap = self.opts.afap
+        self._pc = PlayerClock(clock, 1.0 if self.opts.afap else self.opts.speed)
+        self._paused = False
+        self._steps = 0  # ticks to publish while paused (step)
+        self._pending: _Tick | None = None
+        self._pass: _Pass | None = None
+        self._pass_no = 0
+        self._anchored = False
+        self._finished = False
+        self._window: tuple[int | None, int | None] = (None, None)  # file-time window
+        self._window_first_file_t: int | None = None  # first played tick (file time)
+        self._seq = 0  # next sample seq
+        self._raw_seq = 0  # next raw seq
+        self._last_t_ns: int | None = None  # last published sample t_ns
+        self._first_t_ns: int | None = None
+        self._prev_file_t: int | None = None
+        self._events_this_pass = 0
+        self._capped = False
+        self._stale_since: dict[str, tuple[int, int]] = {}  # signal -> (first t, ticks)
+        self._stale_last: dict[str, int] = {}
+        self._rejected_reported = False
+        self.lateness_s: array[float] = array("d")  # paced ticks: published - due [s]
+        self._wall0_ns: int | None = None
+        self._wall1_ns: int | None = None
+        self.published: dict[str, int] = {}
+        self._raw_pub: Publisher | None = None
+        self._sample_pub: Publisher | None = None
+        self._control: QueryInbox | None = None
+
+    # --- lifecycle ------------------------------------------------------------------
+    def setup(self) -> None:
+        self._raw_pub = self.bus.publisher(keys.raw(self.unit))
+        self._sample_pub = self.bus.publisher(keys.sample(self.unit))
+        self._control = self.bus.queryable(keys.replay_control(self.unit))
+
+    def teardown(self) -> None:
+        self.progress.close(self._last_t_ns)
+        for p in (self._raw_pub, self._sample_pub):
+            if p is not None:
+                p.close()
+        if self._control is not None:
+            self._control.close()
+
+    def result(self) -> dict[str, Any]:
+        r = super().result()
+        wall_s = 0.0
+        if self._wall0_ns is not None:
+            end = self._wall1_ns if self._wall1_ns is not None else self.clock.monotonic_ns()
+            wall_s = (end - self._wall0_ns) / 1e9
+        sim_s = 0.0
+        if self._first_t_ns is not None and self._last_t_ns is not None:
+            sim_s = (self._last_t_ns - self._first_t_ns) / 1e9 + (self._period_ns or 0) / 1e9
+        late_ms = array("d", (x * 1e3 for x in self.lateness_s))
+        r.update(ticks=self._seq, raw_rows=self._raw_seq, passes=self._pass_no + 1,
+                 first_t_ns=self._first_t_ns, last_t_ns=self._last_t_ns,
+                 publish_wall_s=wall_s, sim_s=sim_s, published=dict(self.published),
+                 jitter_p50_ms=_percentile(late_ms, 50), jitter_p99_ms=_percentile(late_ms, 99),
+                 jitter_max_ms=max(late_ms) if late_ms else None,
+                 paced_ticks=len(late_ms), publish_start_mono_ns=self._wall0_ns,
+                 publish_end_mono_ns=self._wall1_ns)
+        return r
+
+    # --- the loop -------------------------------------------------------------------
+    def poll(self, timeout_s: float) -> bool:
+        if self._finished:
+            return False
+        clock = self.clock
+        budget_end = clock.monotonic_ns() + round(min(timeout_s, POLL_SLICE_S) * 1e9)
+        for n in range(TICKS_PER_POLL):
+            if not self._afap or n % CONTROL_EVERY_AFAP == 0:
+                self._serve_control()
+            if self.stop_requested:
+                self._end(interrupted=True)
+                return False
+            if self._paused and self._steps == 0:
+                left = (budget_end - clock.monotonic_ns()) / 1e9
+                if left <= 0:
+                    return True
+                clock.sleep(min(left, 0.01))
+                continue
+            tick = self._pending
+            if tick is None:
+                tick = self._next_tick()
+                if tick is None:
+                    self._end(interrupted=False)
+                    return False
+            stepping = self._steps > 0
+            if not self._afap and not stepping and self._anchored:
+                wait = self._pc.wait_s(tick.t_ns)
+                if wait > 0:
+                    left = (budget_end - clock.monotonic_ns()) / 1e9
+                    if wait > left:
+                        self._pending = tick
+                        clock.sleep(max(0.0, left))
+                        return True
+                    clock.sleep(wait)
+                self.lateness_s.append(
+                    (clock.monotonic_ns() - self._pc.steady_ns(tick.t_ns)) / 1e9)
+            self._pending = None
+            self._publish(tick)
+            if stepping:
+                self._steps -= 1
+                self._pc.jump(tick.t_ns)
+        return True
+
+    def _next_tick(self) -> _Tick | None:
+        while True:
+            p = self._pass
+            if p is None:
+                p = self._pass = self._new_pass(shift_ns=0)
+                if p is None:
+                    return None
+            tick = p.next()
+            if tick is not None:
+                return tick
+            # End of a pass.
+            self._report_rejected(p)
+            if not (self.opts.loop and p.published and self._last_t_ns is not None
+                    and self._window_first_file_t is not None):
+                return None
+            shift = self._last_t_ns + self._period() - self._window_first_file_t
+            self._pass = self._new_pass(shift_ns=shift)
+            self._pass_no += 1
+            self._events_this_pass = 0
+            self._capped = False
+            self._prev_file_t = None
+            self.publish_event("replay.pass", f"replay pass {self._pass_no + 1} "
+                               f"(t_ns shifted by {shift / 1e9:.0f} s)", self._last_t_ns
+                               + self._period(), "info",
+                               {"pass": self._pass_no, "shift_ns": shift})
+
+    def _new_pass(self, shift_ns: int, lo_ns: int | None = None) -> _Pass | None:
+        src = self.source.open()
+        p = _Pass(src, shift_ns, self.opts.batch_ticks, None, None)
+        first = p.peek_first()
+        if first is None:
+            return p
+        lo, hi = self._window
+        if self._window_first_file_t is None:  # first pass: resolve --start/--end
+            lo = None if self._start_spec is None else self._start_spec.resolve(first)
+            hi = None if self._end_spec is None else self._end_spec.resolve(first)
+            if lo is not None and hi is not None and hi < lo:
+                raise UsageError(f"--end ({self.opts.end}) is before --start ({self.opts.start})")
+            self._window = (lo, hi)
+        p.lo_ns = lo if lo_ns is None else lo_ns
+        p.hi_ns = hi
+        return p
+
+    def _period(self) -> int:
+        return self._period_ns or 1_000_000_000
+
+    # --- publishing -----------------------------------------------------------------
+    def _publish(self, tick: _Tick) -> None:
+        assert self._pass is not None and self._sample_pub is not None
+        p = self._pass
+        t = tick.t_ns
+        if self._first_t_ns is None:
+            self._begin(tick)
+        if self._period_ns is None and self._prev_file_t is not None:
+            self._period_ns = tick.file_t_ns - self._prev_file_t
+        if self.opts.raw and tick.raw_hi > tick.raw_lo and self._raw_pub is not None:
+            put = self._raw_pub.put
+            shift = p.shift_ns
+            sigs = tick.signals
+            tag_of = self._tag_of
+            for j in range(tick.raw_lo, tick.raw_hi):
+                sig = sigs[p.raw_sig[j]]
+                v = p.raw_val[j]
+                rv = p.raw_rv[j]
+                put(encode(RawPoint(
+                    t_ns=p.raw_t[j] + shift, tag=tag_of.get(sig, sig), signal=sig,
+                    value=v if v == v else None, status=p.raw_status[j], seq=self._raw_seq,
+                    line=p.raw_line[j], raw_value=rv if rv == rv else None)))
+                self._raw_seq += 1
+            self.published["raw"] = self._raw_seq
+        values = {s: (v if v == v else None) for s, v in zip(tick.signals, tick.values,
+                                                               strict=True)}
+        quality = {s: QUALITIES[q] for s, q in zip(tick.signals, tick.quality, strict=True)}
+        self._sample_pub.put(encode(PlantSample(t_ns=t, seq=self._seq, values=values,
+                                                quality=quality)))  # type: ignore[arg-type]
+        self._seq += 1
+        self.published["sample"] = self._seq
+        self.processed = self._seq
+        self.last_t_ns = t
+        self._last_t_ns = t
+        p.published += 1
+        self._track_gaps(tick)
+        self._prev_file_t = tick.file_t_ns
+        self.progress.update(t)
+
+    def _begin(self, tick: _Tick) -> None:
+        """First tick of the run: anchor the clock, announce the start."""
+        self._first_t_ns = tick.t_ns
+        self._window_first_file_t = tick.file_t_ns
+        self._wall0_ns = self.clock.monotonic_ns()
+        if not self._anchored:
+            self._pc.start(tick.t_ns)
+            self._anchored = True
+        end_ns = self.source.end_ns
+        if self._window[1] is not None:
+            end_ns = self._window[1]
+        self.progress.start(tick.t_ns, None if self.opts.loop else end_ns)
+        lo, hi = self._window
+        self.publish_event(
+            "replay.start", f"replay of {Path(self.opts.file).name} from "
+            f"{format_t_ns(tick.t_ns)}", tick.t_ns, "info",
+            {"file": Path(self.opts.file).name, "kind": self.source.kind,
+             "signals": list(tick.signals), "first_t_ns": tick.t_ns,
+             "window": [lo, hi], "loop": self.opts.loop})
+
+    def _track_gaps(self, tick: _Tick) -> None:
+        """Gap and stale-run events, one per run, emitted when the run ends."""
+        t = tick.t_ns
+        prev = self._prev_file_t
+        if prev is not None and tick.file_t_ns - prev > 1.5 * self._period():
+            missing = round((tick.file_t_ns - prev) / self._period()) - 1
+            self._limited_event(
+                "replay.gap", f"no ticks for {(tick.file_t_ns - prev) / 1e9:.0f} s "
+                f"before {format_t_ns(t)}", t, "warning",
+                {"from_t_ns": t - (tick.file_t_ns - prev), "to_t_ns": t,
+                 "missing_ticks": missing})
+        quals = tick.quality
+        if Q_STALE in quals or self._stale_since:
+            for j, q in enumerate(quals):
+                sig = tick.signals[j]
+                if q == Q_STALE:
+                    if sig in self._stale_since:
+                        first, n = self._stale_since[sig]
+                        self._stale_since[sig] = (first, n + 1)
+                    else:
+                        self._stale_since[sig] = (t, 1)
+                    self._stale_last[sig] = t
+                elif sig in self._stale_since:
+                    self._stale_event(sig, t)
+
+    def _stale_event(self, sig: str, t_now: int) -> None:
+        first, n = self._stale_since.pop(sig)
+        last = self._stale_last.pop(sig, first)
+        self._limited_event(
+            "replay.stale", f"{sig} stale for {n} ticks from {format_t_ns(first)}",
+            t_now, "warning", {"signal": sig, "from_t_ns": first, "to_t_ns": last, "ticks": n})
+
+    def _limited_event(self, kind: str, text: str, t_ns: int, severity: Any,
+                       data: dict[str, Any]) -> None:
+        if self._events_this_pass < self.opts.max_events_per_pass:
+            self._events_this_pass += 1
+            self.publish_event(kind, text, t_ns, severity, data)
+        elif not self._capped:
+            self._capped = True
+            self.publish_event("replay.events_capped",
+                               f"more than {self.opts.max_events_per_pass} gap/stale events "
+                               "in this pass; the rest are not reported", t_ns, "info",
+                               {"limit": self.opts.max_events_per_pass})
+
+    def _report_rejected(self, p: _Pass) -> None:
+        if self._rejected_reported:
+            return
+        self._rejected_reported = True
+        acc = getattr(p.source, "accounting", None)
+        rejected = dict(getattr(acc, "rows_rejected", {}) or {})
+        if not rejected or acc is None:
+            return
+        total = sum(rejected.values())
+        t = self._last_t_ns if self._last_t_ns is not None else 0
+        self.publish_event(
+            "replay.rejected", f"{total} input rows rejected: " + ", ".join(
+                f"{k} {v}" for k, v in sorted(rejected.items())), t, "warning",
+            {"rows_read": acc.rows_read, "rows_used": acc.rows_used,
+             "rejected": dict(sorted(rejected.items()))})
+
+    def _end(self, interrupted: bool) -> None:
+        if self._finished:
+            return
+        self._finished = True
+        self._wall1_ns = self.clock.monotonic_ns()
+        if self._pass is not None and not interrupted:
+            self._report_rejected(self._pass)
+        t = self._last_t_ns if self._last_t_ns is not None else 0
+        for sig in sorted(self._stale_since):
+            self._stale_event(sig, t)
+        data = {"last_seq": self._seq - 1, "last_t_ns": t, "ticks": self._seq,
+                "raw_rows": self._raw_seq, "passes": self._pass_no + 1,
+                "interrupted": interrupted}
+        self.publish_event(REPLAY_END_KIND, f"replay ended after {self._seq} ticks"
+                           + (" (interrupted)" if interrupted else ""), t, "info", data)
+        self.progress.close(self._last_t_ns)
+        self.finish(t, {"ticks": self._seq, "raw_rows": self._raw_seq})
+
+    # --- control --------------------------------------------------------------------
+    def _serve_control(self) -> None:
+        inbox = self._control
+        if inbox is None:
+            return
+        q = inbox.try_recv()
+        while q is not None:
+            self._answer(q)
+            q = inbox.try_recv()
+
+    def _answer(self, q: PendingQuery) -> None:
+        req: dict[str, Any] = dict(q.parameters)
+        if q.payload:
+            try:
+                body = json.loads(q.payload)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                q.reply_err(json.dumps({"ok": False, "error": "payload is not JSON"}).encode())
+                return
+            if not isinstance(body, dict):
+                q.reply_err(json.dumps({"ok": False, "error": "payload must be an object"})
+                            .encode())
+                return
+            req.update(body)
+        try:
+            self._apply(req)
+        except (ValueError, TypeError, KeyError, InputError) as exc:
+            q.reply_err(json.dumps({"ok": False, "error": str(exc)}).encode())
+            return
+        q.reply(json.dumps(self.control_status()).encode())
+
+    def control_status(self) -> dict[str, Any]:
+        return {"ok": True, "paused": self._paused, "afap": self._afap,
+                "speed": None if self._afap else self._pc.rate, "next_seq": self._seq,
+                "t_ns": self._last_t_ns, "pass": self._pass_no, "finished": self._finished}
+
+    def _apply(self, req: dict[str, Any]) -> None:
+        op = str(req.get("op", "status"))
+        if op == "status":
+            return
+        if op == "pause":
+            self._paused = True
+            self._pc.pause()
+        elif op == "resume":
+            self._paused = False
+            self._steps = 0
+            if self._last_t_ns is not None:
+                self._pc.jump(self._last_t_ns)
+            self._pc.resume()
+        elif op == "step":
+            n = int(req.get("n", 1))
+            if n < 1:
+                raise ValueError("step n must be >= 1")
+            if not self._paused:
+                self._paused = True
+                self._pc.pause()
+            self._steps += n
+        elif op == "rate":
+            if str(req.get("afap", "")).lower() in ("1", "true"):
+                self._afap = True
+            else:
+                speed = float(req["speed"])
+                if not (speed > 0 and math.isfinite(speed)):
+                    raise ValueError("speed must be a positive number")
+                self._pc.set_rate(speed)
+                if self._afap and self._last_t_ns is not None:
+                    self._pc.jump(self._last_t_ns)
+                self._afap = False
+        elif op == "seek":
+            self._seek(str(req["t"]))
+        else:
+            raise ValueError(f"unknown op {op!r}: pause, resume, step, seek, rate, status")
+
+    def _seek(self, text: str) -> None:
+        p = self._pass
+        first = None if p is None else p.first_file_t_ns
+        if p is None or first is None:
+            raise ValueError("nothing to seek in yet")
+        target = parse_time_spec(text, self.source.timezone).resolve(first)
+        lo, hi = self._window
+        if lo is not None and target < lo:
+            target = lo
+        if hi is not None and target > hi:
+            raise ValueError(f"seek target {format_t_ns(target)} is after the end")
+        current = self._pending.file_t_ns if self._pending else self._prev_file_t
+        if current is None or target >= current:
+            p.lo_ns = target if p.lo_ns is None else max(p.lo_ns, target)
+            if self._pending is not None and self._pending.file_t_ns < target:
+                self._pending = None
+            self._pc.jump(target + p.shift_ns)
+            return
+        # Backwards: a new pass from the target, shifted so t_ns keeps increasing.
+        assert self._last_t_ns is not None
+        shift = self._last_t_ns + self._period() - target
+        self._report_rejected(p)
+        self._pass = self._new_pass(shift_ns=shift, lo_ns=target)
+        self._pass_no += 1
+        self._events_this_pass = 0
+        self._capped = False
+        self._pending = None
+        self._prev_file_t = None
+        self._pc.jump(target + shift)
+        self.publish_event("replay.pass", f"seek back to {format_t_ns(target)}: pass "
+                           f"{self._pass_no + 1}", target + shift, "info",
+                           {"pass": self._pass_no, "shift_ns": shift, "seek_to": target})
+
+
+def build(cfg: RunConfig, bus: Bus, clock: Clock) -> ReplayService:
+    """Registry factory (services.registry)."""
+    return ReplayService(cfg, bus, clock)
+
+
+SourceFactory = Callable[[], TickSource]

@@ -1,0 +1,549 @@
+"""Service base class, startup barrier, and the two runners (threads, processes).
+
+A service (docs/internals.md, "Bus and services") is built as ``build(cfg, bus, clock)``,
+then driven by a runner:
+
+    svc.start()                 # declare subscribers and publishers, then the liveliness token
+    startup_barrier(...)        # wait until every service of the run has its token up
+    while svc.poll(timeout_s):  # handle what has arrived; False when finished
+        svc.maybe_heartbeat()
+    svc.stop()                  # flush, undeclare
+
+End of a finite replay: the replay publishes ``Event(kind="replay.end", data={"last_seq",
+"last_t_ns"})``; each service, once it has processed that tick, calls :meth:`Service.finish`
+(``Event(kind="service.end")``); the recorder finishes when every other service of the run
+has ended (or its token has gone: it crashed). A stop request (Ctrl-C, SIGTERM) makes the
+replay end early with ``interrupted=true``; the same protocol then closes the run, so the
+MCAP is complete. A second request forces every service to stop at once.
+
+Runners: :func:`run_in_threads` (one thread per service, one shared session: the default of
+``hrsg replay``, and what ``hrsg serve NAME`` runs with a single service) and
+:func:`run_in_processes` (``--processes``: one ``hrsg serve NAME`` child per service, each
+with its own Zenoh peer session connected to a router session held by the parent).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import queue
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import msgspec
+
+from pipeline.errors import HrsgError
+from pipeline.messages import Event, Heartbeat, Severity, encode
+from services import keys
+from services.bus import Bus, Publisher, Subscription, Token
+from services.clock import Clock
+from services.config import RunConfig, to_json
+from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+
+log = logging.getLogger(__name__)
+
+END_KIND = "service.end"  # Event.kind a service publishes once it has processed the last tick
+REPLAY_END_KIND = "replay.end"  # Event.kind the replay publishes after its last tick
+REJECTED_KIND = "message.rejected"
+REJECT_EVENTS_IN_FULL = 10  # first rejections reported one by one, then every 1000th
+
+
+class StartupError(HrsgError):
+    """Services of a run did not come up (startup barrier timed out)."""
+
+
+class _EventHead(msgspec.Struct, forbid_unknown_fields=False):
+    kind: str = ""
+    source: str = ""
+    t_ns: int = 0
+    data: dict[str, Any] = msgspec.field(default_factory=dict)
+
+
+_event_head = msgspec.json.Decoder(_EventHead)
+
+
+def decode_event_head(payload: bytes) -> _EventHead | None:
+    """Kind, source, t_ns and data of an Event payload; None if it is not one."""
+    try:
+        return _event_head.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+
+
+class _Outbox:
+    """Publishes from a helper thread, for a service that also consumes what it publishes.
+
+    The recorder subscribes to ``hrsg/**``, so its own heartbeats come back to its own queue:
+    publishing them from its own thread while that queue is full would block it forever.
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.Queue[tuple[Publisher, bytes] | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="outbox", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            pub, payload = item
+            try:
+                pub.put(payload)
+            except Exception:  # the session may be closing; health data only
+                log.debug("outbox put failed", exc_info=True)
+
+    def put(self, pub: Publisher, payload: bytes) -> None:
+        self._q.put((pub, payload))
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout_s)
+
+
+class Service:
+    """Base of every service: lifecycle, counters, heartbeat, events, end of stream.
+
+    Subclasses set ``name``, implement :meth:`setup` (declare subscribers and publishers)
+    and :meth:`poll`, and may implement :meth:`teardown` and :meth:`result`.
+    """
+
+    name: str = "service"
+    consumes_own_output = False  # True: publish health/events from a helper thread
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.clock = clock
+        self.unit = cfg.unit
+        self.processed = 0  # messages (or ticks) processed since start
+        self.dropped = 0  # messages lost or rejected
+        self.status = "starting"  # starting | running | stalled | stopping | error
+        self.last_t_ns = 0  # event time of the last processed tick [UTC ns]
+        self.replay_end: tuple[int, int] | None = None  # (last_seq, last_t_ns) once announced
+        self.ended = False  # service.end published
+        self._stop = threading.Event()
+        self._force = threading.Event()
+        self._event_seq = 0
+        self._hb_seq = 0
+        self._next_hb_ns = 0
+        self._hb_period_ns = max(1, round(cfg.heartbeat_period_s * 1e9))
+        self._event_pub: Publisher | None = None
+        self._health_pub: Publisher | None = None
+        self._token: Token | None = None
+        self._outbox: _Outbox | None = None
+        self._stopped = False
+
+    # --- lifecycle ------------------------------------------------------------------
+    def start(self) -> None:
+        """Declare publishers and subscribers (:meth:`setup`), then the liveliness token."""
+        self._event_pub = self.bus.publisher(keys.event(self.unit))
+        self._health_pub = self.bus.publisher(keys.health(self.unit, self.name))
+        if self.consumes_own_output:
+            self._outbox = _Outbox()
+        self.setup()
+        self._token = self.bus.declare_token(keys.health(self.unit, self.name))
+        self.status = "running"
+        self.heartbeat()
+
+    def setup(self) -> None:
+        """Declare subscribers, publishers, queryables (subclasses)."""
+
+    def poll(self, timeout_s: float) -> bool:
+        """Handle what has arrived, waiting at most ``timeout_s``; False when finished."""
+        raise NotImplementedError
+
+    def teardown(self) -> None:
+        """Flush and close what :meth:`setup` opened (subclasses)."""
+
+    def stop(self) -> None:
+        """Tear down, send a last heartbeat, undeclare. Idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        if self.status != "error":
+            self.status = "stopping"
+        try:
+            self.teardown()
+        finally:
+            with contextlib.suppress(Exception):
+                self.heartbeat()
+            if self._outbox is not None:
+                self._outbox.close()
+            if self._token is not None:
+                self._token.close()
+            for pub in (self._event_pub, self._health_pub):
+                if pub is not None:
+                    pub.close()
+
+    def request_stop(self, force: bool = False) -> None:
+        """Ask the service to finish (thread-safe). ``force``: stop now, no draining."""
+        self._stop.set()
+        if force:
+            self._force.set()
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop.is_set()
+
+    @property
+    def force_requested(self) -> bool:
+        return self._force.is_set()
+
+    def result(self) -> dict[str, Any]:
+        """What the service reports to the runner at the end (JSON-able)."""
+        return {"name": self.name, "status": self.status, "processed": self.processed,
+                "dropped": self.dropped, "last_t_ns": self.last_t_ns}
+
+    # --- publishing helpers -----------------------------------------------------------
+    def _put(self, pub: Publisher | None, payload: bytes) -> None:
+        if pub is None:
+            return
+        if self._outbox is not None:
+            self._outbox.put(pub, payload)
+        else:
+            pub.put(payload)
+
+    def publish_event(
+        self, kind: str, text: str, t_ns: int, severity: Severity = "info",
+        data: dict[str, Any] | None = None,
+    ) -> None:
+        """Publish an Event from this service (``seq`` counts this service's events)."""
+        ev = Event(t_ns=t_ns, source=self.name, kind=kind, severity=severity, text=text,
+                   seq=self._event_seq, data=data or {})
+        self._event_seq += 1
+        self._put(self._event_pub, encode(ev))
+
+    def reject(self, key: str, reason: str, t_ns: int = 0) -> None:
+        """A bad message: count it in ``dropped``, report it as an Event, skip it.
+
+        The first few are reported one by one, then one summary event per 1000, so a
+        stream of garbage cannot flood the event stream.
+        """
+        self.dropped += 1
+        n = self.dropped
+        if n <= REJECT_EVENTS_IN_FULL or n % 1000 == 0:
+            self.publish_event(
+                REJECTED_KIND, f"{self.name}: rejected message on {key}: {reason}"
+                + ("" if n <= REJECT_EVENTS_IN_FULL else f" ({n} rejected so far)"),
+                t_ns, "warning", {"key": key, "reason": reason, "rejected": n},
+            )
+
+    def heartbeat(self) -> None:
+        hb = Heartbeat(service=self.name, status=self.status, processed=self.processed,
+                       dropped=self.dropped, t_ns=self.last_t_ns, seq=self._hb_seq,
+                       wall_ns=self.clock.wall_ns(), pid=os.getpid())
+        self._hb_seq += 1
+        self._next_hb_ns = self.clock.monotonic_ns() + self._hb_period_ns
+        self._put(self._health_pub, encode(hb))
+
+    def maybe_heartbeat(self) -> None:
+        if self.clock.monotonic_ns() >= self._next_hb_ns:
+            self.heartbeat()
+
+    # --- end of stream ------------------------------------------------------------------
+    def note_event(self, payload: bytes) -> _EventHead | None:
+        """Look at an Event payload; remembers ``replay.end``. Returns the decoded head."""
+        head = decode_event_head(payload)
+        if head is not None and head.kind == REPLAY_END_KIND:
+            self.replay_end = (int(head.data.get("last_seq", -1)),
+                               int(head.data.get("last_t_ns", head.t_ns)))
+        return head
+
+    def done_with(self, seq: int) -> bool:
+        """True when tick ``seq`` is the last one the replay announced."""
+        return self.replay_end is not None and seq >= self.replay_end[0]
+
+    def finish(self, t_ns: int | None = None, data: dict[str, Any] | None = None) -> None:
+        """Publish ``service.end`` once."""
+        if self.ended:
+            return
+        self.ended = True
+        t = self.last_t_ns if t_ns is None else t_ns
+        self.publish_event(END_KIND, f"{self.name} finished", t, "info",
+                           {"processed": self.processed, "dropped": self.dropped,
+                            **(data or {})})
+
+
+# ---------------------------------------------------------------------------------------
+# Startup barrier
+
+
+def startup_barrier(bus: Bus, unit: str, names: Sequence[str], timeout_s: float) -> None:
+    """Wait until the liveliness token of every named service is visible on ``bus``.
+
+    Tokens are declared after a service's subscribers, so once this session sees a token,
+    that service's subscribers are reachable from here: nothing published afterwards is
+    lost. Raises :class:`StartupError` on timeout.
+    """
+    want = set(names)
+    if not want:
+        return
+    sub: Subscription = bus.subscribe_liveliness(keys.health_all(unit))
+    seen: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not want <= seen:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = ", ".join(sorted(want - seen))
+                raise StartupError(f"services did not come up within {timeout_s:g} s: {missing}")
+            r = sub.recv(min(left, 0.1))
+            if r is None:
+                continue
+            name = keys.service_of_health(r.key)
+            if name is None:
+                continue
+            if r.kind == "put":
+                seen.add(name)
+            else:
+                seen.discard(name)
+    finally:
+        sub.close()
+
+
+# ---------------------------------------------------------------------------------------
+# Signals
+
+
+@contextlib.contextmanager
+def stop_on_signals(on_signal: Callable[[int], None]) -> Iterator[None]:
+    """Route SIGINT and SIGTERM to ``on_signal(count)`` while inside (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    count = [0]
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        count[0] += 1
+        on_signal(count[0])
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+class StopControl:
+    """Stop requests shared by a runner and its services: first soft, then forced."""
+
+    def __init__(self) -> None:
+        self.soft = threading.Event()
+        self.force = threading.Event()
+
+    def signal(self, count: int) -> None:
+        if count >= 2:
+            self.force.set()
+        self.soft.set()
+
+
+# ---------------------------------------------------------------------------------------
+# Threads runner
+
+
+@dataclass
+class ThreadsOutcome:
+    results: list[dict[str, Any]]
+    errors: dict[str, str] = field(default_factory=dict)  # service name -> error text
+    wall_s: float = 0.0
+    exceptions: dict[str, BaseException] = field(default_factory=dict)
+
+
+def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
+                  exceptions: dict[str, BaseException], poll_s: float,
+                  watch_parent: int | None) -> None:
+    try:
+        while True:
+            if stop.soft.is_set():
+                svc.request_stop(force=stop.force.is_set())
+            if watch_parent is not None and os.getppid() != watch_parent:
+                stop.soft.set()  # our parent runner died: finish cleanly
+            if not svc.poll(poll_s):
+                break
+            svc.maybe_heartbeat()
+    except HrsgError as exc:
+        svc.status = "error"
+        errors[svc.name] = str(exc)
+        exceptions[svc.name] = exc
+        stop.soft.set()
+    except Exception as exc:
+        log.exception("service %s failed", svc.name)
+        svc.status = "error"
+        errors[svc.name] = f"{type(exc).__name__}: {exc}"
+        exceptions[svc.name] = exc
+        stop.soft.set()
+    finally:
+        try:
+            svc.stop()
+        except Exception as exc:
+            log.exception("service %s failed to stop", svc.name)
+            errors.setdefault(svc.name, f"stop: {type(exc).__name__}: {exc}")
+
+
+def run_in_threads(
+    bus: Bus, services: Sequence[Service], *, barrier: Sequence[str] | None = None,
+    stop: StopControl | None = None, startup_timeout_s: float = 30.0, poll_s: float = 0.05,
+    watch_parent: int | None = None,
+) -> ThreadsOutcome:
+    """Run services, one thread each, on one bus; return when all have finished.
+
+    ``barrier``: service names to wait for before any service is polled (default: the
+    services given). ``stop``: set ``stop.soft`` (e.g. from a signal handler) to end the
+    run cleanly, ``stop.force`` to end it now. ``watch_parent``: a pid; if our parent
+    changes (it died) the run is stopped cleanly.
+    """
+    stop = stop or StopControl()
+    t0 = time.monotonic()
+    started: list[Service] = []
+    errors: dict[str, str] = {}
+    exceptions: dict[str, BaseException] = {}
+    try:
+        for svc in services:
+            svc.start()
+            started.append(svc)
+        names = [s.name for s in services] if barrier is None else list(barrier)
+        log.info("started %s; waiting for %s", ", ".join(s.name for s in services),
+                 ", ".join(names))
+        startup_barrier(bus, services[0].unit if services else "u1", names,
+                        startup_timeout_s)
+        log.info("all up after %.2f s", time.monotonic() - t0)
+    except BaseException:
+        for svc in started:
+            with contextlib.suppress(Exception):
+                svc.stop()
+        raise
+    threads = [threading.Thread(target=_service_loop, name=f"svc-{s.name}",
+                                args=(s, stop, errors, exceptions, poll_s, watch_parent),
+                                daemon=True)
+               for s in services]
+    for t in threads:
+        t.start()
+    while any(t.is_alive() for t in threads):
+        for t in threads:
+            t.join(0.05)
+        if stop.soft.is_set():
+            for s in services:
+                s.request_stop(force=stop.force.is_set())
+    log.info("%s finished after %.2f s", ", ".join(s.name for s in services),
+             time.monotonic() - t0)
+    return ThreadsOutcome([s.result() for s in services], errors, time.monotonic() - t0,
+                          exceptions)
+
+
+# ---------------------------------------------------------------------------------------
+# Process runner
+
+
+@dataclass
+class ProcessesOutcome:
+    results: list[dict[str, Any]]
+    errors: dict[str, str]
+    returncodes: dict[str, int]
+    wall_s: float
+    error_types: dict[str, str] = field(default_factory=dict)  # name -> exception class
+
+
+def child_command(name: str, spec: Path, result: Path, quiet: bool, verbose: int) -> list[str]:
+    cmd = [sys.executable, "-m", "hrsg.cli"]
+    if quiet:
+        cmd.append("-q")
+    cmd += ["-v"] * verbose
+    return [*cmd, "serve", name, "--spec", str(spec), "--result", str(result)]
+
+
+def run_in_processes(
+    cfg: RunConfig, *, stop: StopControl | None = None, quiet: bool = False, verbose: int = 0,
+    timeout_s: float | None = None,
+) -> ProcessesOutcome:
+    """Run each service of ``cfg.services`` as its own ``hrsg serve NAME`` process.
+
+    The parent holds a Zenoh *router* session on a free loopback port (plus the user's
+    ``--listen`` endpoints, so an outside client sees every stream); each child opens a peer
+    session connected to it. Children wait for each other's tokens (startup barrier)
+    before the replay starts. A stop request is forwarded as SIGTERM (the children are in
+    their own process group, so a terminal Ctrl-C reaches them once, through us); a child
+    that fails stops the others cleanly.
+    """
+    stop = stop or StopControl()
+    t0 = time.monotonic()
+    hub_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    z = cfg.zenoh
+    hub_opts = ZenohOptions(config_file=z.config_file, connect=z.connect, mode="router",
+                            listen=(hub_ep, *(z.listen or ())))
+    hub = ZenohBus.open(hub_opts)
+    child_cfg = replace(cfg, processes=True,
+                        zenoh=ZenohOptions(mode="peer", connect=(hub_ep,),
+                                           listen=("tcp/127.0.0.1:0",)))
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    results: list[dict[str, Any]] = []
+    errors: dict[str, str] = {}
+    codes: dict[str, int] = {}
+    types: dict[str, str] = {}
+    with tempfile.TemporaryDirectory(prefix="hrsg-run-") as tmp:
+        spec = Path(tmp) / "run.json"
+        spec.write_bytes(to_json(child_cfg))
+        try:
+            for name in cfg.services:
+                procs[name] = subprocess.Popen(
+                    child_command(name, spec, Path(tmp) / f"{name}.result.json", quiet,
+                                  verbose),
+                    start_new_session=True,
+                )
+            log.info("spawned %s", ", ".join(procs))
+            codes = _supervise(procs, stop, timeout_s)
+            log.info("children exited after %.2f s: %s", time.monotonic() - t0, codes)
+        finally:
+            for p in procs.values():
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+            hub.close()
+        for name in cfg.services:
+            path = Path(tmp) / f"{name}.result.json"
+            if path.exists():
+                data = json.loads(path.read_bytes())
+                results.append(data.get("result", {"name": name}))
+                if data.get("error"):
+                    errors[name] = data["error"]
+                    types[name] = data.get("error_type") or ""
+            else:
+                results.append({"name": name, "status": "error"})
+                errors.setdefault(name, f"exited with status {codes.get(name)}")
+    return ProcessesOutcome(results, errors, codes, time.monotonic() - t0, types)
+
+
+def _supervise(procs: dict[str, subprocess.Popen[bytes]], stop: StopControl,
+               timeout_s: float | None) -> dict[str, int]:
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    forwarded = 0  # SIGTERMs sent to the children
+    codes: dict[str, int] = {}
+    while len(codes) < len(procs):
+        for name, p in procs.items():
+            if name not in codes and p.poll() is not None:
+                codes[name] = p.returncode
+                if p.returncode != 0:
+                    stop.soft.set()  # one failed: the others finish cleanly
+        want = 2 if stop.force.is_set() else (1 if stop.soft.is_set() else 0)
+        if deadline is not None and time.monotonic() > deadline:
+            want = 2
+        while forwarded < want:
+            forwarded += 1
+            for name, p in procs.items():
+                if name not in codes and p.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        p.send_signal(signal.SIGTERM)
+        time.sleep(0.02)
+    return codes

@@ -1,0 +1,203 @@
+"""What the replay plays: tick sources over historian files or recorded MCAP files.
+
+A tick source has the historian reader's interface (docs/internals.md): ``signals``,
+``iter_batches(max_ticks) -> Iterator[TickBatch]`` and, after iteration, ``accounting``.
+:func:`open_source` picks the reader by content: an MCAP recorded by this project
+(:class:`McapTickSource`: its ``sample`` stream, and its ``raw`` rows), or any historian
+format through ``pipeline.historian.open_historian``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import msgspec
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.historian.types import Accounting, RawBatch, TagMap, TickBatch
+from pipeline.messages import PlantSample, RawPoint
+from pipeline.signals import QUALITIES
+from services import keys
+from services.mcap_store import is_mcap, iter_messages, quick_summary
+
+
+class TickSource(Protocol):
+    @property
+    def signals(self) -> tuple[str, ...]: ...
+    def iter_batches(self, max_ticks: int = 4096) -> Iterator[TickBatch]: ...
+
+
+@dataclass(frozen=True)
+class OpenedSource:
+    """A source factory (each call starts a new pass) and what is known up front."""
+
+    open: Callable[[], TickSource]
+    kind: str  # "historian" | "mcap"
+    tagmap: TagMap | None  # None for MCAP inputs
+    timezone: str = "UTC"  # plant zone for ISO times without an offset
+    end_ns: int | None = None  # last tick time when known before reading [UTC ns]
+    start_ns: int | None = None
+
+
+def _q_codes() -> dict[str, int]:
+    return {q: i for i, q in enumerate(QUALITIES)}
+
+
+class McapTickSource:
+    """The ``sample`` stream (and ``raw`` rows) of an MCAP recorded by this project.
+
+    Samples are grouped into TickBatches of ``max_ticks``; each batch's ``raw`` holds the raw
+    rows recorded since the previous batch's last tick (the recorder keeps the replay's
+    order: a tick's raw rows come before its sample). Signals are the union of the sample
+    values' keys in the order first seen.
+    """
+
+    def __init__(self, path: str, unit: str) -> None:
+        self.path = path
+        self.unit = unit
+        self.sample_topic = keys.sample(unit)
+        self.raw_topic = keys.raw(unit)
+        self._signals: tuple[str, ...] | None = None
+        self.accounting = Accounting(file=path)
+        self.tags: dict[str, str] = {}  # signal -> plant tag, from the recorded raw rows
+
+    @property
+    def signals(self) -> tuple[str, ...]:
+        if self._signals is None:
+            sigs: dict[str, None] = {}
+            for m in iter_messages(self.path, [self.sample_topic]):
+                for s in _sample_decoder.decode(m.payload).values:
+                    sigs.setdefault(s, None)
+                break
+            self._signals = tuple(sigs)
+        return self._signals
+
+    def iter_batches(self, max_ticks: int = 4096) -> Iterator[TickBatch]:
+        qcode = _q_codes()
+        sig_index: dict[str, int] = {s: i for i, s in enumerate(self.signals)}
+        ticks: list[PlantSample] = []
+        raws: list[RawPoint] = []
+        acc = self.accounting
+        for m in iter_messages(self.path, [self.sample_topic, self.raw_topic]):
+            try:
+                if m.topic == self.sample_topic:
+                    s = _sample_decoder.decode(m.payload)
+                    for name in s.values:
+                        if name not in sig_index:
+                            sig_index[name] = len(sig_index)
+                    ticks.append(s)
+                else:
+                    raws.append(_raw_decoder.decode(m.payload))
+                    acc.rows_read += 1
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                raise InputError(f"bad {m.topic} message at t_ns {m.log_time_ns}: {exc}",
+                                 file=self.path) from None
+            if len(ticks) >= max_ticks:
+                yield self._batch(ticks, raws, sig_index, qcode)
+                ticks, raws = [], []
+        if ticks:
+            yield self._batch(ticks, raws, sig_index, qcode)
+        acc.rows_used = acc.rows_read
+
+    def _batch(self, ticks: list[PlantSample], raws: list[RawPoint], sig_index: dict[str, int],
+               qcode: dict[str, int]) -> TickBatch:
+        self._signals = tuple(sig_index)
+        k = len(sig_index)
+        n = len(ticks)
+        values = np.full((n, k), np.nan)
+        quality = np.full((n, k), qcode["bad"], dtype=np.int8)
+        t = np.empty(n, dtype=np.int64)
+        for i, s in enumerate(ticks):
+            t[i] = s.t_ns
+            for name, v in s.values.items():
+                j = sig_index[name]
+                if v is not None:
+                    values[i, j] = v
+                quality[i, j] = qcode.get(s.quality.get(name, "bad"), qcode["bad"])
+        acc = self.accounting
+        acc.ticks += n
+        if acc.start_ns is None:
+            acc.start_ns = int(t[0])
+        acc.end_ns = int(t[-1])
+        raw = RawBatch(
+            t_ns=np.array([r.t_ns for r in raws], dtype=np.int64),
+            signal=np.array([self._raw_signal(r, sig_index) for r in raws], dtype=np.int16),
+            value=np.array([np.nan if r.value is None else r.value for r in raws]),
+            raw_value=np.array([np.nan if r.raw_value is None else r.raw_value for r in raws]),
+            status=[r.status for r in raws],
+            line=np.array([r.line for r in raws], dtype=np.int64),
+        )
+        for r in raws:
+            self.tags.setdefault(r.signal, r.tag)
+        return TickBatch(signals=self._signals, t_ns=t, values=values, quality=quality, raw=raw)
+
+
+    def _raw_signal(self, r: RawPoint, sig_index: dict[str, int]) -> int:
+        j = sig_index.get(r.signal)
+        if j is None:
+            raise InputError(f"raw row of signal {r.signal!r} (t_ns {r.t_ns}) that no sample "
+                             "carries", file=self.path)
+        return j
+
+
+_sample_decoder = msgspec.json.Decoder(PlantSample)
+_raw_decoder = msgspec.json.Decoder(RawPoint)
+
+
+def _historian_api() -> tuple[Callable[..., Any], Callable[..., TagMap], Callable[..., TagMap]]:
+    """``open_historian``, ``load_tagmap``, ``default_tagmap_for`` from pipeline.historian."""
+    try:
+        hist = importlib.import_module("pipeline.historian")
+        open_historian = hist.open_historian
+    except (ImportError, AttributeError):
+        raise InputError("the historian reader (pipeline.historian.open_historian) is not "
+                         "available in this build; replay an MCAP recording instead") from None
+    tm = importlib.import_module("pipeline.historian.tagmap")
+    load = getattr(hist, "load_tagmap", tm.load_tagmap)
+    default = getattr(hist, "default_tagmap_for", tm.default_tagmap_for)
+    return open_historian, load, default
+
+
+def historian_available() -> bool:
+    try:
+        _historian_api()
+    except InputError:
+        return False
+    return True
+
+
+def open_source(file: str, tags: str | None, unit: str) -> OpenedSource:
+    """Open what ``hrsg replay FILE [--tags MAP]`` names; InputError when it cannot be read."""
+    p = Path(file)
+    if not p.exists():
+        raise FileNotFoundError(2, "no such file", file)
+    if p.is_dir():
+        raise IsADirectoryError(21, "is a directory", file)
+    if is_mcap(p):
+        # The summary only: CRCs are checked as the replay reads each chunk.
+        qs = quick_summary(p)
+        if not qs.topics.get(keys.sample(unit)):
+            found = [t for t, n in qs.topics.items() if keys.stream_name(t) == "sample" and n]
+            hint = f" (found {', '.join(found)}: use --unit)" if found else ""
+            raise InputError(f"no {keys.sample(unit)} messages to replay{hint}", file=file)
+        return OpenedSource(lambda: McapTickSource(file, unit), "mcap", None,
+                            start_ns=qs.start_ns, end_ns=qs.end_ns)
+    open_historian, load_tagmap, default_tagmap_for = _historian_api()
+    tagmap = load_tagmap(tags) if tags else default_tagmap_for(file)
+    # Fail early (bad format, unmapped tags) before any service starts.
+    first = open_historian(file, tagmap)
+    opened = [first]
+
+    def factory() -> TickSource:
+        src: TickSource = opened.pop() if opened else open_historian(file, tagmap)
+        return src
+
+    end_ns = getattr(getattr(first, "accounting", None), "end_ns", None)
+    start_ns = getattr(getattr(first, "accounting", None), "start_ns", None)
+    return OpenedSource(factory, "historian", tagmap, tagmap.source.timezone,
+                        end_ns=end_ns, start_ns=start_ns)

@@ -1,0 +1,223 @@
+"""The bus port on Eclipse Zenoh (zenoh-python 1.x).
+
+- Publishers are ``Reliability.RELIABLE`` with ``CongestionControl.BLOCK``: a replay as
+  fast as possible waits for slow subscribers instead of losing messages.
+- Subscribers use ``FifoChannel`` handlers and are pulled from the service's own thread
+  (``try_recv``; ``recv(timeout_s)`` is built on it with short adaptive sleeps, since the
+  channel's blocking ``recv`` has no timeout). No user code runs on Zenoh's threads.
+- Session defaults (DESIGN section 4): peer mode, multicast scouting off, listening on
+  loopback on an ephemeral port; ``--zenoh-config``, ``--connect``, ``--listen`` and
+  ``--mode`` override them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from pipeline.errors import InputError
+from services.bus import Received, Reply, poll_wait, split_selector
+
+DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)  # loopback, ephemeral port
+MODES = ("peer", "client", "router")
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How to open a session. Every field maps to a command-line option."""
+
+    config_file: str | None = None  # --zenoh-config FILE.json5; flags below override it
+    connect: tuple[str, ...] = ()  # --connect endpoints, e.g. "tcp/127.0.0.1:7447"
+    listen: tuple[str, ...] | None = None  # --listen endpoints; None = DEFAULT_LISTEN (peer,
+    #                                        router) or none (client), unless the file sets it
+    mode: str | None = None  # --mode peer|client|router; None = peer (or the file's)
+    multicast_scouting: bool = False  # UDP multicast discovery; off unless a file enables it
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now on ``host`` (for loopback tests and the process runner)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def make_config(opts: ZenohOptions) -> zenoh.Config:
+    """A ``zenoh.Config`` from options.
+
+    Without a file: mode (default peer), multicast scouting off, listen on
+    ``DEFAULT_LISTEN`` unless told otherwise (a client does not listen), connect as given.
+    With a file: the file as written, then only the flags given on top of it.
+    """
+    if opts.mode is not None and opts.mode not in MODES:
+        raise InputError(f"Zenoh mode must be one of {', '.join(MODES)}, not {opts.mode!r}")
+    if opts.config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(opts.config_file)
+        except zenoh.ZError as exc:
+            raise InputError(f"invalid Zenoh configuration: {exc}",
+                             file=opts.config_file) from None
+        if opts.mode is not None:
+            conf.insert_json5("mode", json.dumps(opts.mode))
+        if opts.listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+        if opts.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        return conf
+    mode = opts.mode or "peer"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
+    listen = opts.listen
+    if listen is None:
+        listen = () if mode == "client" else DEFAULT_LISTEN
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if opts.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    return conf
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session; a bad endpoint or an unreachable router is an InputError."""
+    conf = make_config(opts)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        where = ", ".join(list(opts.listen or ()) + list(opts.connect)) or "default endpoints"
+        raise InputError(f"cannot open Zenoh session on {where}: {exc}") from None
+
+
+def _received(sample: Any) -> Received:
+    kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
+    return Received(str(sample.key_expr), sample.payload.to_bytes(), kind)
+
+
+class ZenohPublisher:
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.key = key
+        self._pub: Any = session.declare_publisher(
+            key,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):  # session already closed
+            self._pub.undeclare()
+
+
+class ZenohSubscription:
+    def __init__(self, sub: Any) -> None:
+        self._sub = sub
+
+    def try_recv(self) -> Received | None:
+        s = self._sub.try_recv()
+        return None if s is None else _received(s)
+
+    def recv(self, timeout_s: float | None = None) -> Received | None:
+        return poll_wait(self.try_recv, timeout_s)
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+
+
+class ZenohQuery:
+    def __init__(self, query: Any) -> None:
+        self._query = query
+        self.key = str(query.key_expr)
+        self.parameters = split_selector("?" + str(query.parameters))[1]
+        payload = query.payload
+        self.payload = None if payload is None else payload.to_bytes()
+
+    def reply(self, payload: bytes) -> None:
+        try:
+            self._query.reply(self._query.key_expr, payload,
+                              encoding=zenoh.Encoding.APPLICATION_JSON)
+        finally:
+            self._query.drop()
+
+    def reply_err(self, payload: bytes) -> None:
+        try:
+            self._query.reply_err(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        finally:
+            self._query.drop()
+
+
+class ZenohQueryInbox:
+    def __init__(self, queryable: Any) -> None:
+        self._q = queryable
+
+    def try_recv(self) -> ZenohQuery | None:
+        q = self._q.try_recv()
+        return None if q is None else ZenohQuery(q)
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._q.undeclare()
+
+
+class ZenohToken:
+    def __init__(self, token: Any) -> None:
+        self._token = token
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._token.undeclare()
+
+
+class ZenohBus:
+    """The bus port on a Zenoh session (shared by every service of one process)."""
+
+    def __init__(self, session: zenoh.Session, owns_session: bool = True) -> None:
+        self.session: Any = session
+        self._owns = owns_session
+
+    @classmethod
+    def open(cls, opts: ZenohOptions) -> ZenohBus:
+        return cls(open_session(opts))
+
+    def publisher(self, key: str) -> ZenohPublisher:
+        return ZenohPublisher(self.session, key)
+
+    def subscribe(self, key_expr: str, capacity: int = 4096) -> ZenohSubscription:
+        sub = self.session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        return ZenohSubscription(sub)
+
+    def queryable(self, key: str) -> ZenohQueryInbox:
+        q = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(256), complete=True)
+        return ZenohQueryInbox(q)
+
+    def get(
+        self, selector: str, payload: bytes | None = None, timeout_s: float = 2.0
+    ) -> list[Reply]:
+        replies = self.session.get(selector, payload=payload, timeout=timeout_s)
+        out: list[Reply] = []
+        for r in replies:
+            if r.ok is not None:
+                out.append(Reply(str(r.ok.key_expr), r.ok.payload.to_bytes(), True))
+            elif r.err is not None:
+                out.append(Reply(selector, r.err.payload.to_bytes(), False))
+        return out
+
+    def declare_token(self, key: str) -> ZenohToken:
+        return ZenohToken(self.session.liveliness().declare_token(key))
+
+    def subscribe_liveliness(self, key_expr: str) -> ZenohSubscription:
+        sub = self.session.liveliness().declare_subscriber(
+            key_expr, zenoh.handlers.FifoChannel(1024), history=True
+        )
+        return ZenohSubscription(sub)
+
+    def close(self) -> None:
+        if self._owns and not self.session.is_closed():
+            self.session.close()
