@@ -67,11 +67,13 @@ def test_full_valve_does_not_wind_up() -> None:
         s, out = dcs.step(CFG, s, dcs.CascadePIInputs(560.0, 470.0, 517.0))
     assert out.u_kg_s == CFG.u_max_kg_s and out.saturated
     assert s.i_slave_kg_s <= CFG.u_max_kg_s
+    came_off = None
     for k in range(60):  # once cold, the demand comes off the limit at once
         s, out = dcs.step(CFG, s, dcs.CascadePIInputs(510.0, 400.0, 517.0))
         if out.u_kg_s < CFG.u_max_kg_s:
+            came_off = k
             break
-    assert k <= 2
+    assert came_off is not None and came_off <= 2
 
 
 def test_bad_measurement_holds_last_demand() -> None:

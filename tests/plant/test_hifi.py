@@ -91,7 +91,7 @@ def test_spray_step_gain_time_constant_and_dead_time() -> None:
     assert -8.0 <= y[-1] / dw <= -5.0  # per +1 kg/s of water
     assert 60.0 <= tau <= 180.0
     assert 10.0 <= theta <= 30.0
-    assert K == pytest.approx(y[-1], rel=0.05)
+    assert pytest.approx(y[-1], rel=0.05) == K
 
 
 def test_gt_load_step_raises_open_loop_outlet_8_to_12() -> None:

@@ -88,10 +88,7 @@ def _check_reconstruction(result: SimResult, df: pd.DataFrame) -> None:
         bracket_ok[inside] = (cum_bad[i1[inside] + 1] - cum_bad[i0[inside]]) == 0
         sel = inside & bracket_ok
         assert sel.mean() > 0.7, spec.tag
-        if spec.deadband.step:
-            recon = x[idx[sel]]
-        else:
-            recon = np.interp(t[sel], tt, x)
+        recon = x[idx[sel]] if spec.deadband.step else np.interp(t[sel], tt, x)
         err = np.abs(recon - truth[sel])
         assert err.max() <= spec.deadband_canonical() + 1e-9, spec.tag
         # Compression max time: a good point at least every 60 s while the tag is good.
@@ -129,8 +126,8 @@ def test_sensor_faults_look_as_pi_shows_them(tmp_path: Path, faults: SimResult) 
     assert set(bad_rows["Value"]) <= set(DIGITAL_STATES)
     assert not df[df["Status"] == "Good"]["Value"].isin(DIGITAL_STATES).any()
     for f in faults.spec.faults:
-        a = t0 + int(round(f.start_s)) * 1_000_000_000
-        b = a + int(round(f.duration_s)) * 1_000_000_000
+        a = t0 + round(f.start_s) * 1_000_000_000
+        b = a + round(f.duration_s) * 1_000_000_000
         if f.kind == "gap":
             assert not ((df["t_ns"] >= a) & (df["t_ns"] < b)).any()
         elif f.kind == "bad":
@@ -205,8 +202,8 @@ def test_wide_and_parquet_hold_the_same_events_as_long(
         for tag, v, st, ds in zip(pdf["Tag"], pdf["Value"], pdf["Status"], pdf["DigitalState"],
                                   strict=True)
     ]
-    key_pq = sorted(zip(pdf["Tag"], pdf["Timestamp"].dt.as_unit("ns").astype("int64"), values, pdf["Status"],
-                        strict=True))
+    t_pq = pdf["Timestamp"].dt.as_unit("ns").astype("int64")
+    key_pq = sorted(zip(pdf["Tag"], t_pq, values, pdf["Status"], strict=True))
     assert key_pq == key_long
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -129,7 +130,7 @@ def test_sensor_faults_content() -> None:
         assert len(bad) >= 3 and all(f.text in DIGITAL_STATES for f in bad)
         assert kinds.count("spike") >= 5
         spans = sorted((f.start_s, f.start_s + max(f.duration_s, 1.0)) for f in spec.faults)
-        assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))
+        assert all(a[1] <= b[0] for a, b in itertools.pairwise(spans))
 
 
 def test_training_mix() -> None:
