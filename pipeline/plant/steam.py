@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from iapws import IAPWS97
 
 T_STEAM_MAX_C = 720.0  # top of the steam tables [degC]
 T_WATER_MIN_C = 5.0  # bottom of the water table [degC]
@@ -31,16 +30,22 @@ DH_STEAM_KJ_KG = 0.5  # inverse-table grid step [kJ/kg]
 
 def saturation_temperature_c(p_bar: float) -> float:
     """Saturation temperature at ``p_bar`` (IAPWS-IF97), degC."""
+    from iapws import IAPWS97  # imported when used: it pulls in scipy (and argparse)
+
     return float(IAPWS97(P=p_bar / 10.0, x=1.0).T) - 273.15
 
 
 def iapws_h_steam(T_c: float, p_bar: float) -> float:
     """Reference (slow) IAPWS-IF97 specific enthalpy of steam or water at (T, p), kJ/kg."""
+    from iapws import IAPWS97
+
     return float(IAPWS97(P=p_bar / 10.0, T=T_c + 273.15).h)
 
 
 def iapws_T_from_h(h_kj_kg: float, p_bar: float) -> float:
     """Reference (slow) IAPWS-IF97 temperature at (p, h), degC."""
+    from iapws import IAPWS97
+
     return float(IAPWS97(P=p_bar / 10.0, h=h_kj_kg).T) - 273.15
 
 

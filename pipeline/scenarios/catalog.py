@@ -29,7 +29,6 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import lfilter
 
 from pipeline.errors import InputError
 from pipeline.scenarios.sim import stream_seed
@@ -77,6 +76,8 @@ def agc_noise(
 ) -> NDArray[np.float64]:
     """Slow load wander around the dispatch (AGC, grid frequency): an AR(1) process with
     standard deviation ``sigma_mw`` and correlation time ``tau_s``."""
+    from scipy.signal import lfilter  # imported when used: scipy pulls in argparse
+
     if sigma_mw <= 0:
         return np.zeros(n)
     a = float(np.exp(-PERIOD_S / tau_s))

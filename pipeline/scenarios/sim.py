@@ -20,7 +20,6 @@ from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import lfilter
 
 from pipeline.plant import dcs, gt
 from pipeline.plant.hifi import HifiParams, HifiPlant
@@ -78,6 +77,8 @@ def steady_spray(
 
 def _lag(x: NDArray[np.float64], tau_s: float, dt_s: float) -> NDArray[np.float64]:
     """First-order lag (exact discretisation), started at steady state."""
+    from scipy.signal import lfilter  # imported when used: scipy pulls in argparse
+
     a = float(np.exp(-dt_s / tau_s))
     y, _ = lfilter([1.0 - a], [1.0, -a], x, zi=[a * x[0]])
     out: NDArray[np.float64] = np.asarray(y, dtype=np.float64)
