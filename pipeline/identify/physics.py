@@ -1,0 +1,428 @@
+"""Physical parameters of the paper's model by nonlinear least squares.
+
+Which parameters the data can identify is decided first, from what is measured and how much
+it moves (:func:`choose_free`); the rest are held at the prior with the reason recorded:
+
+* ``K1`` is a scale: only ``K1 d1_0`` and ``K1 g1`` are identifiable (held at the prior, 1).
+* ``d3`` (constant metal storage) is collinear with ``d1_0`` (held, 0).
+* ``g1``/``g4`` need the GT exhaust to move; ``h_evap_c`` needs the spray to move.
+* ``K3``, ``ua`` need the DSH outlet measured; ``d4_0``/``g4`` enter only when the DSH inlet
+  is not measured (when it is, they are fitted by regression of ``T_dsh_in`` on ``T_gt``,
+  the relation the estimator falls back on when that sensor fails).
+* ``m_in`` (weight of dT_dsh_in/dt) only on request (``fit_m_in``): it needs a derivative
+  of a noisy signal, which the estimator does not have.
+
+Then two stages, both ``scipy.optimize.least_squares`` (trf, bounds) over scaled parameters
+``theta_i = p_i / scale_i``:
+
+1. equation error (fast, vectorised over all ticks): the measured change of each state over
+   windows of ``eq_window_s`` against the model's derivatives integrated over the window
+   (rectangle rule) from the measured states: ``x(t+W) - x(t) - sum f(x_k, d_k) T``;
+2. output error (simulation): every training segment is cut into chunks of ``chunk_s``; each
+   chunk is simulated from its first measured state; residuals ``x1_sim - x1`` (and
+   ``x2_sim - x2`` when measured). This is what the free-run error measures.
+
+95 % confidence half-widths come from the output-error Jacobian with a cluster-robust
+(sandwich) covariance, each chunk one cluster: the simulation errors inside a chunk are
+strongly correlated, so the textbook ``s^2 (J^T J)^-1`` would be far too optimistic::
+
+    cov = (J^T J)^-1 (sum_c J_c^T r_c r_c^T J_c) (J^T J)^-1 * C / (C - 1)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from pipeline.identify.simulate import (
+    Chunks,
+    Inputs,
+    simulate_linear,
+    stack_params,
+    substeps,
+    x2_steady,
+)
+from pipeline.plant.model import Disturbances, PaperParams, derivatives
+
+FloatArray = NDArray[np.float64]
+Progress = Callable[[str, float], None]
+
+# Order, typical size (for scaling and for judging a confidence interval) and bounds.
+ORDER = ("K2", "d1_0", "g1", "ua", "K3", "h_evap_c", "d4_0", "g4", "m_in")
+SCALE: dict[str, float] = {
+    "K2": 1e-4, "d1_0": 1000.0, "g1": 10.0, "ua": 10.0, "K3": 1e-3,
+    "h_evap_c": 100.0, "d4_0": 100.0, "g4": 0.5, "m_in": 10.0,
+}
+BOUNDS: dict[str, tuple[float, float]] = {
+    "K2": (1e-8, 1e-1), "d1_0": (-np.inf, np.inf), "g1": (-np.inf, np.inf),
+    "ua": (-50.0, 5000.0), "K3": (1e-7, 1.0), "h_evap_c": (-2000.0, 10000.0),
+    "d4_0": (-np.inf, np.inf), "g4": (-10.0, 10.0), "m_in": (-1e4, 1e4),
+}
+
+
+@dataclass(frozen=True)
+class PhysicsOptions:
+    """Options of the physical fit."""
+
+    eq_window_s: float = 10.0  # equation-error window [s] (at least one tick)
+    chunk_s: float = 900.0  # output-error chunk length [s]
+    min_chunk_ticks: int = 20  # shortest chunk fitted [ticks]
+    max_chunks: int = 96  # at most this many chunks, spread evenly in time [-]
+    max_nfev: int = 60  # output-error function evaluations (each a batch simulation) [-]
+    x2_weight: float = 1.0  # weight of the DSH outlet residual beside the SH outlet's [-]
+    min_T_gt_range_c: float = 2.0  # GT exhaust p5-p95 range below which g1, g4 are held [degC]
+    min_spray_range_kg_s: float = 0.2  # spray p5-p95 range below which h_evap_c is held [kg/s]
+    fit_m_in: bool = False  # fit m_in (weight of dT_dsh_in/dt) when T_dsh_in is measured
+    rel_ci_limit: float = 0.5  # CI half-width / max(|value|, scale) above which: not identified
+    corr_limit: float = 0.98  # |correlation| above which a pair is reported as confounded
+
+
+@dataclass
+class PhysicsFit:
+    """Result of :func:`fit_physics`."""
+
+    params: PaperParams
+    free: tuple[str, ...]  # parameters fitted by output error
+    fixed: dict[str, str]  # parameter -> why it was held
+    regressed: dict[str, float]  # parameters fitted by a side regression -> CI half-width
+    ci95: dict[str, float]  # 95 % half-widths [parameter units]
+    identifiable: dict[str, bool]  # free or regressed parameter -> CI small enough
+    correlated: list[tuple[str, str, float]]  # pairs above corr_limit
+    warnings: list[str] = field(default_factory=list)
+    cost_eq: float = float("nan")  # equation-error RMS after stage 1 [degC]
+    rmse_chunks: float = float("nan")  # output-error RMS after stage 2 [degC]
+    n_chunks: int = 0
+
+
+def _p5_p95(v: FloatArray) -> float:
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return 0.0
+    lo, hi = np.percentile(v, [5.0, 95.0])
+    return float(hi - lo)
+
+
+def choose_free(
+    inp: Inputs, has_T_gt: bool, opt: PhysicsOptions
+) -> tuple[list[str], dict[str, str], list[str]]:
+    """Free parameters, held ones with reasons, and excitation warnings (module docstring)."""
+    fixed: dict[str, str] = {
+        "K1": "scale only: K1 d1_0 and K1 g1 are what the data determine; K1 held at the prior",
+        "d3": "constant metal storage is collinear with d1_0; held at the prior",
+    }
+    warnings: list[str] = []
+    free = ["K2", "d1_0"]
+    tgt_moves = has_T_gt and _p5_p95(inp.T_gt) >= opt.min_T_gt_range_c
+    spray_range = _p5_p95(inp.w)
+    spray_moves = spray_range >= opt.min_spray_range_kg_s
+    x2m = inp.x2 is not None
+    if tgt_moves:
+        free.append("g1")
+    else:
+        why = "T_gt not measured" if not has_T_gt else "GT exhaust barely moves in the window"
+        fixed["g1"] = f"{why}: GT sensitivity not identifiable; held at the prior"
+        warnings.append(f"{why}: g1 (and g4) cannot be identified")
+    if x2m:
+        free += ["ua", "K3"]
+    else:
+        fixed["ua"] = "T_dsh_out not measured: SH attenuation not separable from d1_0"
+        fixed["K3"] = "T_dsh_out not measured: DSH time constant not identifiable"
+        warnings.append("T_dsh_out not measured: DSH parameters (K3, ua) held at the prior")
+    if spray_moves:
+        free.append("h_evap_c")
+    else:
+        fixed["h_evap_c"] = (
+            f"no spray movement (p5-p95 range {spray_range:.3g} kg/s): spray effect not "
+            "identifiable; held at the prior"
+        )
+        warnings.append(
+            f"no spray movement (p5-p95 range {spray_range:.3g} kg/s): the spray's cooling "
+            "effect (h_evap_c) cannot be identified"
+        )
+    if inp.T_dsh_in is None:
+        if x2m:
+            free.append("d4_0")
+            if tgt_moves:
+                free.append("g4")
+            else:
+                fixed["g4"] = "GT exhaust does not move: held at the prior"
+        else:
+            fixed["d4_0"] = "neither DSH inlet nor outlet measured: collinear with d1_0"
+            fixed["g4"] = "neither DSH inlet nor outlet measured: collinear with g1"
+    if inp.T_dsh_in is not None and opt.fit_m_in:
+        free.append("m_in")
+    else:
+        fixed["m_in"] = (
+            "T_dsh_in not measured" if inp.T_dsh_in is None else "not requested (fit_m_in)"
+        ) + "; held at the prior"
+    free = [n for n in ORDER if n in free]
+    return free, fixed, warnings
+
+
+def regress_dsh_inlet(
+    inp: Inputs, idx: NDArray[np.int64], prior: PaperParams, fit_g4: bool
+) -> tuple[dict[str, float], dict[str, float]]:
+    """d4_0, g4 by linear least squares of measured T_dsh_in on (1, T_gt - T_gt0)."""
+    assert inp.T_dsh_in is not None
+    y = inp.T_dsh_in[idx]
+    dT = inp.T_gt[idx] - prior.T_gt0
+    ok = np.isfinite(y) & np.isfinite(dT)
+    y, dT = y[ok], dT[ok]
+    if fit_g4:
+        A = np.column_stack([np.ones_like(dT), dT])
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        r = y - A @ coef
+        s2 = float(r @ r) / max(1, len(y) - 2)
+        cov = s2 * np.linalg.pinv(A.T @ A)
+        # Autocorrelated residuals: inflate by the AR(1) factor (1 + rho) / (1 - rho).
+        rho = float(np.clip(np.corrcoef(r[:-1], r[1:])[0, 1], 0.0, 0.999)) if len(r) > 3 else 0.0
+        cov *= (1 + rho) / (1 - rho)
+        vals = {"d4_0": float(coef[0]), "g4": float(coef[1])}
+        ci = {"d4_0": 1.96 * float(np.sqrt(cov[0, 0])), "g4": 1.96 * float(np.sqrt(cov[1, 1]))}
+        return vals, ci
+    d4_0 = float(np.mean(y - prior.g4 * dT))
+    return {"d4_0": d4_0}, {"d4_0": 1.96 * float(np.std(y)) / np.sqrt(max(1, len(y)))}
+
+
+def _interior(theta: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """theta moved strictly inside finite bounds (least_squares requires lo < x < hi)."""
+    with np.errstate(invalid="ignore"):
+        eps_lo = np.where(np.isfinite(lo), 1e-9 * np.maximum(1.0, np.abs(lo)), 0.0)
+        eps_hi = np.where(np.isfinite(hi), 1e-9 * np.maximum(1.0, np.abs(hi)), 0.0)
+    out: FloatArray = np.minimum(np.maximum(theta, lo + eps_lo), hi - eps_hi)
+    return out
+
+
+def _params(prior: PaperParams, free: list[str], theta: FloatArray) -> PaperParams:
+    return prior.with_(**{n: float(t * SCALE[n]) for n, t in zip(free, theta, strict=True)})
+
+
+def _equation_error(
+    prior: PaperParams,
+    free: list[str],
+    inp: Inputs,
+    pieces: list[tuple[int, int]],
+    opt: PhysicsOptions,
+) -> tuple[PaperParams, float]:
+    """Stage 1 (module docstring). Returns the parameters and the residual RMS [degC]."""
+    T = inp.period_s
+    m = max(1, round(opt.eq_window_s / T))
+    starts_l, ends_l = [], []
+    for a, b in pieces:
+        s = np.arange(a, b - m, m)
+        starts_l.append(s)
+        ends_l.append(s + m)
+    if not starts_l or sum(len(s) for s in starts_l) < 10:
+        return prior, float("nan")
+    starts = np.concatenate(starts_l)
+    ends = np.concatenate(ends_l)
+    ks = (starts[:, None] + np.arange(m)[None, :]).ravel()  # every tick inside the windows
+    x1 = inp.x1[ks]
+    x2m = inp.x2[ks] if inp.x2 is not None else None
+    d = Disturbances(
+        T_gt=inp.T_gt[ks],
+        m_steam=inp.m_steam[ks],
+        T_spray=inp.T_spray[ks],
+        T_dsh_in=None if inp.T_dsh_in is None else inp.T_dsh_in[ks],
+        dT_dsh_in_dt=inp.d6[ks],
+    )
+    w = inp.w[ks]
+    dx1_meas = inp.x1[ends] - inp.x1[starts]
+    dx2_meas = None if inp.x2 is None else inp.x2[ends] - inp.x2[starts]
+    theta0 = np.array([getattr(prior, n) / SCALE[n] for n in free])
+    lo = np.array([BOUNDS[n][0] / SCALE[n] for n in free])
+    hi = np.array([BOUNDS[n][1] / SCALE[n] for n in free])
+    theta0 = _interior(theta0, lo, hi)
+
+    def resid(theta: FloatArray) -> FloatArray:
+        p = _params(prior, free, theta)
+        x2 = x2m if x2m is not None else x2_steady(
+            p, w, d.m_steam, d.T_gt, d.T_spray, d.T_dsh_in
+        )
+        f1, f2 = derivatives(p, x1, x2, w, 0.0, d)
+        r1 = dx1_meas - (np.asarray(f1) * T).reshape(-1, m).sum(axis=1)
+        if dx2_meas is None:
+            return r1
+        r2 = dx2_meas - (np.asarray(f2) * T).reshape(-1, m).sum(axis=1)
+        return np.concatenate([r1, opt.x2_weight * r2])
+
+    res = least_squares(resid, theta0, bounds=(lo, hi), method="trf", x_scale="jac",
+                        max_nfev=200)
+    p = _params(prior, free, res.x)
+    return p, float(np.sqrt(np.mean(res.fun**2)))
+
+
+def fit_physics(
+    prior: PaperParams,
+    inp: Inputs,
+    ch: Chunks,
+    pieces: list[tuple[int, int]],
+    has_T_gt: bool,
+    opt: PhysicsOptions | None = None,
+    progress: Progress | None = None,
+) -> PhysicsFit:
+    """Identify the free parameters (module docstring) from training ``pieces`` (equation
+    error) and their chunks ``ch`` (output error)."""
+    opt = opt or PhysicsOptions()
+    free, fixed, warnings = choose_free(inp, has_T_gt, opt)
+    idx = np.concatenate([np.arange(a, b) for a, b in pieces])
+    regressed: dict[str, float] = {}
+    p0 = prior
+    if inp.T_dsh_in is not None:
+        vals, ci = regress_dsh_inlet(inp, idx, prior, "g1" in free)
+        p0 = p0.with_(**vals)
+        regressed.update(ci)
+        if "g4" not in vals:
+            fixed["g4"] = "GT exhaust does not move: held at the prior"
+    if progress:
+        progress("physics: equation error", 0.0)
+    p1, cost_eq = _equation_error(p0, free, inp, pieces, opt)
+
+    # Stage 2: output error on chunks.
+    theta0 = np.array([getattr(p1, n) / SCALE[n] for n in free])
+    lo = np.array([BOUNDS[n][0] / SCALE[n] for n in free])
+    hi = np.array([BOUNDS[n][1] / SCALE[n] for n in free])
+    theta0 = _interior(theta0, lo, hi)
+    T = inp.period_s
+    m1 = ch.mask.copy()
+    m1[:, 0] = False  # the first tick is the initial condition, not a prediction
+    m2 = m1 & np.isfinite(ch.x2) if ch.x2 is not None else None
+    calls = [0]
+
+    def residuals(x1s: FloatArray, x2s: FloatArray) -> FloatArray:
+        """Residual vector of one simulation: x1 at m1, then weighted x2 at m2."""
+        r = (x1s - ch.x1)[m1]
+        if ch.x2 is not None and m2 is not None:
+            r = np.concatenate([r, opt.x2_weight * (x2s - ch.x2)[m2]])
+        return np.where(np.isfinite(r), r, 1e3)  # a diverged simulation is a very bad fit
+
+    def resid(theta: FloatArray) -> FloatArray:
+        calls[0] += 1
+        if progress:
+            progress("physics: output error", min(1.0, calls[0] / opt.max_nfev))
+        s1, s2 = simulate_linear(_params(p1, free, theta), ch, T)
+        return residuals(s1, s2)
+
+    def jac(theta: FloatArray) -> FloatArray:
+        """Forward differences, all perturbed parameter sets simulated as one batch."""
+        step = 1e-6 * np.maximum(1.0, np.abs(theta))
+        step = np.where(theta + step > hi, -step, step)
+        sets = [_params(p1, free, theta)]
+        for i in range(len(free)):
+            th = theta.copy()
+            th[i] += step[i]
+            sets.append(_params(p1, free, th))
+        s1, s2 = simulate_linear(stack_params(sets), ch, T)
+        base = residuals(s1[0], s2[0])
+        cols = [(residuals(s1[i + 1], s2[i + 1]) - base) / step[i] for i in range(len(free))]
+        return np.column_stack(cols)
+
+    res = least_squares(resid, theta0, jac=jac, bounds=(lo, hi), method="trf",
+                        x_scale="jac", max_nfev=opt.max_nfev)
+    p = _params(p1, free, res.x)
+    n_res = len(res.fun)
+    rmse = float(np.sqrt(np.mean(res.fun**2)))
+
+    # Cluster-robust covariance: sum over chunks of J_c^T r_c r_c^T J_c.
+    J = np.asarray(res.jac)
+    cluster = np.concatenate(
+        [np.nonzero(m1)[0]] + ([np.nonzero(m2)[0]] if m2 is not None else [])
+    )
+    C = ch.shape[0]
+    meat = np.zeros((len(free), len(free)))
+    for c in range(C):
+        sel = cluster == c
+        g = J[sel].T @ res.fun[sel]
+        meat += np.outer(g, g)
+    bread = np.linalg.pinv(J.T @ J)
+    cov = bread @ meat @ bread * (C / max(1, C - 1))
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    ci95 = {n: 1.96 * float(sd[i]) * SCALE[n] for i, n in enumerate(free)}
+    ci95.update(regressed)
+    identifiable: dict[str, bool] = {}
+    for n, half in ci95.items():
+        size = max(abs(float(getattr(p, n))), SCALE.get(n, 1.0))
+        identifiable[n] = bool(np.isfinite(half) and half <= opt.rel_ci_limit * size)
+    for n, ok in identifiable.items():
+        if not ok:
+            warnings.append(
+                f"{n} poorly identified: 95 % interval +/- {ci95[n]:.3g} around "
+                f"{float(getattr(p, n)):.4g}; the data do not excite it enough"
+            )
+    correlated: list[tuple[str, str, float]] = []
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(sd, sd)
+    for i in range(len(free)):
+        for j in range(i + 1, len(free)):
+            cij = float(corr[i, j])
+            if np.isfinite(cij) and abs(cij) >= opt.corr_limit:
+                correlated.append((free[i], free[j], cij))
+                warnings.append(
+                    f"{free[i]} and {free[j]} are confounded (correlation {cij:+.3f}): the data "
+                    "determine a combination of them better than either"
+                )
+    del n_res
+    return PhysicsFit(
+        params=p,
+        free=tuple(free),
+        fixed=fixed,
+        regressed=regressed,
+        ci95=ci95,
+        identifiable=identifiable,
+        correlated=correlated,
+        warnings=warnings,
+        cost_eq=cost_eq,
+        rmse_chunks=rmse,
+        n_chunks=C,
+    )
+
+
+def nominal_point(inp: Inputs, idx: NDArray[np.int64]) -> dict[str, float]:
+    """Medians of the inputs over the training ticks (the point derived figures refer to)."""
+    out = {
+        "w": float(np.nanmedian(inp.w[idx])),
+        "m_steam": float(np.nanmedian(inp.m_steam[idx])),
+        "T_gt": float(np.nanmedian(inp.T_gt[idx])),
+        "T_spray": float(np.nanmedian(inp.T_spray[idx])),
+    }
+    if inp.T_dsh_in is not None:
+        out["T_dsh_in"] = float(np.nanmedian(inp.T_dsh_in[idx]))
+    return out
+
+
+def derived(p: PaperParams, nominal: dict[str, float]) -> dict[str, float]:
+    """Physical figures at the nominal point: time constants and steady-state gains.
+
+    tau_sh = 1 / (K2 (d7 + ua/2)), tau_dsh = 1 / (K3 d7) [s]; spray and GT gains of the SH
+    outlet by central differences of the steady state [degC per kg/s, degC per degC].
+    """
+    from pipeline.plant.model import steady_state
+
+    w = nominal["w"]
+    d = Disturbances(
+        T_gt=nominal["T_gt"], m_steam=nominal["m_steam"], T_spray=nominal["T_spray"],
+        T_dsh_in=nominal.get("T_dsh_in"),
+    )
+    d7 = nominal["m_steam"] + w
+    x1, x2 = steady_state(p, w, 0.0, d)
+    a = steady_state(p, w + 0.05, 0.0, d)[0]
+    b = steady_state(p, max(0.0, w - 0.05), 0.0, d)[0]
+    dw = w + 0.05 - max(0.0, w - 0.05)
+    dg = Disturbances(
+        T_gt=nominal["T_gt"] + 1.0, m_steam=nominal["m_steam"], T_spray=nominal["T_spray"],
+        T_dsh_in=nominal.get("T_dsh_in"),
+    )
+    g = steady_state(p, w, 0.0, dg)[0] - x1
+    return {
+        "tau_sh_s": 1.0 / (p.K2 * (d7 + 0.5 * p.ua)),
+        "tau_dsh_s": 1.0 / (p.K3 * d7),
+        "spray_gain_degc_per_kg_s": (a - b) / dw,
+        "gt_gain_degc_per_degc": g,
+        "x1_steady_degc": x1,
+        "x2_steady_degc": x2,
+        "substeps_at_1s": float(substeps(p, nominal["m_steam"], w, 1.0)),
+    }
