@@ -17,8 +17,11 @@ never fatal. Nothing here raises anything but ``InputError`` on a bad file.
 from __future__ import annotations
 
 import hashlib
+import io
+import itertools
 import json
 import logging
+import operator
 import struct
 import zlib
 from collections.abc import Callable, Collection, Iterator
@@ -26,11 +29,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+import lz4.frame
 import msgspec
 import pandas as pd
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Footer, Metadata, Schema
 
 import schemas
 from pipeline import messages
@@ -44,12 +50,8 @@ ANALYSIS_STREAMS: frozenset[str] = frozenset(
     {"sample", "command", "leak", "estimate", "gains", "event"}
 )
 _TYPES: dict[str, type[Any]] = {t.__name__: t for t in messages.MESSAGE_TYPES}
-# Errors the mcap reader and decompressors raise on damaged bytes.
-try:  # pragma: no branch
-    from zstandard import ZstdError
-except ImportError:  # pragma: no cover - zstandard is a dependency
-    ZstdError = McapError  # type: ignore[misc,assignment]
-_DAMAGE = (McapError, struct.error, ValueError, EOFError, ZstdError, RuntimeError,
+# Errors the mcap reader and the decompressors raise on damaged bytes.
+_DAMAGE = (McapError, struct.error, ValueError, EOFError, zstandard.ZstdError, RuntimeError,
            UnicodeDecodeError, OverflowError, KeyError, IndexError, zlib.error, MemoryError)
 
 
@@ -61,24 +63,125 @@ def split_topic(topic: str) -> tuple[str | None, str]:
     return None, topic
 
 
-def _flatten(d: dict[str, Any], prefix: str, out: dict[str, Any]) -> None:
-    for k, v in d.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            _flatten(v, f"{name}.", out)
+_U64 = struct.Struct("<Q")
+_HEAD = struct.Struct("<BQ")  # record opcode, length
+MAGIC = b"\x89MCAP0\r\n"
+_MSG = struct.Struct("<HIQQ")  # message record: channel_id, sequence, log_time, publish_time
+_BATCH = 8192  # decoded messages turned into columns at a time
+
+
+def _dict_columns(prefix: str, col: list[Any], out: dict[str, list[Any]]) -> None:
+    """Column ``col`` into ``out``; a column of dicts becomes one column per key
+    (``prefix.key``), recursively. Mixed dict / non-dict columns stay as they are."""
+    if not any(type(v) is dict for v in col):
+        out[prefix] = col
+        return
+    if any(v is not None and type(v) is not dict for v in col):
+        out[prefix] = col
+        return
+    keys = dict.fromkeys(itertools.chain.from_iterable(v for v in col if v is not None))
+    for k in keys:
+        sub = [None if v is None else v.get(k) for v in col]
+        _dict_columns(f"{prefix}.{k}" if prefix else str(k), sub, out)
+
+
+def _may_hold_dict(t: Any) -> bool:
+    mi = msgspec.inspect
+    if isinstance(t, mi.AnyType | mi.DictType | mi.StructType | mi.TypedDictType):
+        return True
+    if isinstance(t, mi.UnionType):
+        return any(_may_hold_dict(x) for x in t.types)
+    return False
+
+
+def _field_kinds(typ: type[Any]) -> list[tuple[str, str]]:
+    """Per struct field: "scalar" (no dict), "flat" (a dict of scalars: one column per
+    key) or "any" (may nest: flattened recursively, every value checked)."""
+    out = []
+    for f in msgspec.inspect.type_info(typ).fields:  # type: ignore[attr-defined]
+        t = f.type
+        if isinstance(t, msgspec.inspect.DictType):
+            out.append((f.name, "any" if _may_hold_dict(t.value_type) else "flat"))
         else:
-            out[name] = v
+            out.append((f.name, "any" if _may_hold_dict(t) else "scalar"))
+    return out
 
 
-@dataclass
 class _Topic:
-    topic: str
-    schema: str
-    rows: list[dict[str, Any]] = field(default_factory=list)  # decoded messages
-    seen: int = 0  # messages of this channel in the file
-    rejected: int = 0
-    first: int | None = None
-    last: int | None = None
+    """One channel: counts, and the decoded messages as growing columns."""
+
+    def __init__(self, topic: str, schema: str, decode: bool) -> None:
+        self.topic = topic
+        self.schema = schema
+        self.decode = decode  # decode into a table, or only count
+        self.seen = 0  # messages of this channel in the file
+        self.rejected = 0  # messages that did not decode
+        self.first: int | None = None
+        self.last: int | None = None
+        name = schema or schemas.STREAM_SCHEMAS.get(split_topic(topic)[1].split("/")[0], "")
+        self.typ: type[Any] | None = _TYPES.get(name)
+        self._kinds = _field_kinds(self.typ) if self.typ is not None else []
+        self._dec: msgspec.json.Decoder[Any] = (
+            msgspec.json.Decoder(self.typ) if self.typ is not None else msgspec.json.Decoder()
+        )
+        self._pending: list[Any] = []
+        self._pending_t: list[int] = []
+        self.parts: list[pd.DataFrame] = []  # decoded batches
+        self.rows = 0
+
+    def add(self, log_time: int, payload: bytes) -> None:
+        self.seen += 1
+        self.first = log_time if self.first is None else min(self.first, log_time)
+        self.last = log_time if self.last is None else max(self.last, log_time)
+        if not self.decode:
+            return
+        try:
+            obj = self._dec.decode(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError):
+            self.rejected += 1
+            return
+        if self.typ is None and not isinstance(obj, dict):
+            self.rejected += 1
+            return
+        self._pending.append(obj)
+        self._pending_t.append(log_time)
+        if len(self._pending) >= _BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        objs, self._pending = self._pending, []
+        times, self._pending_t = self._pending_t, []
+        if not objs:
+            return
+        batch: dict[str, list[Any]] = {}
+        if self.typ is not None:
+            for f, kind in self._kinds:
+                col = list(map(operator.attrgetter(f), objs))
+                if kind == "scalar":
+                    batch[f] = col
+                elif kind == "flat":  # dict of scalars: one column per key, None if absent
+                    for k in dict.fromkeys(itertools.chain.from_iterable(col)):
+                        batch[f"{f}.{k}"] = [d.get(k) for d in col]
+                else:
+                    _dict_columns(f, col, batch)
+        else:
+            _dict_columns("", objs, batch)
+        batch["log_time_ns"] = times
+        self.parts.append(pd.DataFrame(batch))  # numpy-backed: 8 bytes a number, not 32
+        self.rows += len(objs)
+
+    def table(self) -> pd.DataFrame:
+        """All decoded messages, one row each, in file order."""
+        self.flush()
+        if not self.parts:
+            return pd.DataFrame()
+        if len(self.parts) == 1:
+            return self.parts[0]
+        # A key missing from a batch is NaN there; object columns that are all numbers
+        # and None (a signal absent for a whole batch) become numeric again.
+        df = pd.concat(self.parts, ignore_index=True, sort=False).infer_objects()
+        self.parts = [df]
+        return df
 
 
 @dataclass
@@ -90,53 +193,123 @@ class _Scan:
     messages: int = 0
 
 
-def _decoder(schema_name: str, stream: str) -> Callable[[bytes], dict[str, Any]]:
-    """bytes -> flat row. Typed (validating) for our message types, generic JSON otherwise."""
-    name = schema_name or schemas.STREAM_SCHEMAS.get(stream.split("/")[0], "")
-    typ = _TYPES.get(name)
-    if typ is not None:
-        dec = msgspec.json.Decoder(typ)
+def _chunk_records(chunk: Chunk) -> list[Any]:
+    """A chunk's records: Schema/Channel objects and ``(channel_id, log_time, payload)``.
 
-        def typed(data: bytes) -> dict[str, Any]:
-            row: dict[str, Any] = {}
-            _flatten(msgspec.to_builtins(dec.decode(data)), "", row)
-            return row
+    Faster than ``mcap.stream_reader.breakup_chunk`` (struct on the decompressed bytes
+    instead of a stream object per field), and checks sizes, bounds and the CRC.
+    """
+    if len(chunk.data) and chunk.uncompressed_size > max(1 << 24, 1000 * len(chunk.data)):
+        raise McapError(f"chunk claims {chunk.uncompressed_size} bytes uncompressed")
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:
+        raise McapError(f"unsupported chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise McapError("chunk size differs from its header")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise McapError("chunk CRC mismatch")
+    out: list[Any] = []
+    off, n = 0, len(data)
+    while off < n:
+        if off + 9 > n:
+            raise McapError("chunk ends inside a record header")
+        op = data[off]
+        (length,) = _U64.unpack_from(data, off + 1)
+        start = off + 9
+        end = start + length
+        if end > n:
+            raise McapError("a record runs past the end of its chunk")
+        if op == Opcode.MESSAGE:
+            if length < _MSG.size:
+                raise McapError("message record too short")
+            ch, _seq, log_time, _pub = _MSG.unpack_from(data, start)
+            out.append((ch, log_time, data[start + _MSG.size : end]))
+        elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+            rs = ReadDataStream(io.BytesIO(data[start:end]))
+            out.append(Schema.read(rs) if op == Opcode.SCHEMA else Channel.read(rs))
+        off = end
+    return out
 
-        return typed
-    generic = msgspec.json.Decoder()
 
-    def untyped(data: bytes) -> dict[str, Any]:
-        obj = generic.decode(data)
-        if not isinstance(obj, dict):
-            raise msgspec.ValidationError("message is not a JSON object")
-        row: dict[str, Any] = {}
-        _flatten(obj, "", row)
-        return row
+_SKIP = frozenset({Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT,
+                   Opcode.ATTACHMENT_INDEX, Opcode.STATISTICS, Opcode.SUMMARY_OFFSET,
+                   Opcode.METADATA_INDEX, Opcode.DATA_END})
+_READ = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata,
+         Opcode.FOOTER: Footer}
+_CHUNK_HEAD = struct.Struct("<QQQI")  # message start, message end, uncompressed size, crc
 
-    return untyped
+
+def _parse_chunk(body: bytes) -> Chunk:
+    start, end, size, crc = _CHUNK_HEAD.unpack_from(body, 0)
+    off = _CHUNK_HEAD.size
+    (n,) = struct.unpack_from("<I", body, off)
+    compression = body[off + 4 : off + 4 + n].decode("utf-8")
+    off += 4 + n
+    (m,) = _U64.unpack_from(body, off)
+    off += 8
+    if off + m > len(body):
+        raise McapError("chunk records run past the chunk")
+    return Chunk(compression=compression, data=body[off : off + m], message_end_time=end,
+                 message_start_time=start, uncompressed_crc=crc, uncompressed_size=size)
 
 
 def _records(f: IO[bytes], size: int, scan: _Scan) -> Iterator[Any]:
-    """Records front to back; chunks opened one by one so a bad chunk is skipped, not fatal."""
-    reader = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=size)
-    it = iter(reader.records)
+    """Records front to back: Schema, Channel, Metadata, Footer objects and messages as
+    ``(channel_id, log_time, payload)``. Index and summary records are skipped unread; a
+    damaged chunk is skipped and noted; damage at the top level ends the read (noted)."""
+    if f.read(8) != MAGIC:
+        scan.damage = "not an MCAP file (bad magic bytes)"
+        return
+    pos = 8
     while True:
-        try:
-            rec = next(it)
-        except StopIteration:
+        head = f.read(9)
+        if not head:
+            return  # end of file without a footer
+        if len(head) < 9:
+            scan.damage = scan.damage or f"truncated at byte {pos} (inside a record header)"
             return
+        op, length = _HEAD.unpack(head)
+        if length > size - pos - 9:
+            scan.damage = scan.damage or (
+                f"truncated at byte {pos} (a record runs past the end of the file)")
+            return
+        pos += 9 + length
+        if op in _SKIP:
+            f.seek(length, io.SEEK_CUR)
+            continue
+        body = f.read(length)
+        try:
+            if op == Opcode.CHUNK:
+                try:
+                    inner = _chunk_records(_parse_chunk(body))
+                except _DAMAGE as exc:
+                    scan.damage = scan.damage or (
+                        f"a damaged chunk was skipped at byte {pos - length - 9} "
+                        f"({_reason(exc)})")
+                    continue
+                yield from inner
+            elif op == Opcode.MESSAGE:
+                if length < _MSG.size:
+                    raise McapError("message record too short")
+                ch, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
+                yield (ch, log_time, body[_MSG.size :])
+            elif op in _READ:
+                rec = _READ[op].read(ReadDataStream(io.BytesIO(body)))  # type: ignore[attr-defined]
+                yield rec
+                if op == Opcode.FOOTER:
+                    if f.read(8) != MAGIC:
+                        scan.damage = scan.damage or "damaged: no closing magic after the footer"
+                    return
+            elif op == 0:  # reserved: zeroed or overwritten bytes
+                raise McapError("record with the reserved opcode 0")
         except _DAMAGE as exc:
             scan.damage = scan.damage or _reason(exc, f)
             return
-        if isinstance(rec, Chunk):
-            try:
-                inner = breakup_chunk(rec, validate_crc=True)
-            except _DAMAGE as exc:
-                scan.damage = scan.damage or f"a damaged chunk was skipped ({_reason(exc)})"
-                continue
-            yield from inner
-        else:
-            yield rec
 
 
 def _reason(exc: BaseException, f: IO[bytes] | None = None) -> str:
@@ -161,46 +334,32 @@ def _scan(path: Path, want: Callable[[str], bool]) -> _Scan:
     scan = _Scan()
     channels: dict[int, Channel] = {}
     schema_names: dict[int, str] = {}
-    decoders: dict[int, Callable[[bytes], dict[str, Any]]] = {}
     size = path.stat().st_size
     if size == 0:
         raise InputError("empty file, not an MCAP recording", file=str(path))
+    topics = scan.topics
     with path.open("rb") as f:
         for rec in _records(f, size, scan):
-            if isinstance(rec, Schema):
+            if type(rec) is tuple:
+                ch_id, log_time, payload = rec
+                scan.messages += 1
+                top = topics.get(ch_id)
+                if top is None:
+                    ch = channels.get(ch_id)
+                    if ch is None:
+                        scan.damage = scan.damage or "a message refers to an unknown channel"
+                        continue
+                    top = topics[ch_id] = _Topic(ch.topic, schema_names.get(ch.schema_id, ""),
+                                                 want(ch.topic))
+                top.add(log_time, payload)
+            elif isinstance(rec, Schema):
                 schema_names[rec.id] = rec.name
             elif isinstance(rec, Channel):
                 channels[rec.id] = rec
-            elif isinstance(rec, Message):
-                scan.messages += 1
-                ch = channels.get(rec.channel_id)
-                if ch is None:
-                    scan.damage = scan.damage or "a message refers to an unknown channel"
-                    continue
-                top = scan.topics.get(ch.id)
-                if top is None:
-                    top = scan.topics[ch.id] = _Topic(ch.topic, schema_names.get(ch.schema_id, ""))
-                top.seen += 1
-                top.first = rec.log_time if top.first is None else min(top.first, rec.log_time)
-                top.last = rec.log_time if top.last is None else max(top.last, rec.log_time)
-                if not want(ch.topic):
-                    continue  # counted only, not decoded
-                dec = decoders.get(ch.id)
-                if dec is None:
-                    dec = decoders[ch.id] = _decoder(top.schema, split_topic(ch.topic)[1])
-                try:
-                    row = dec(rec.data)
-                except (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError):
-                    top.rejected += 1
-                    continue
-                row["log_time_ns"] = rec.log_time
-                top.rows.append(row)
             elif isinstance(rec, Metadata):
                 scan.metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Footer):
                 scan.footer = True
-            elif isinstance(rec, DataEnd):
-                pass
     if not scan.footer and scan.damage is None:
         scan.damage = "truncated (no footer: the recording did not finish)"
     return scan
@@ -275,10 +434,6 @@ def _choose_unit(scan: _Scan, unit: str | None, warnings: list[str]) -> str | No
     return units[0] if units else None
 
 
-def _table(rows: list[dict[str, Any]]) -> pd.DataFrame:
-    return pd.DataFrame.from_records(rows) if rows else pd.DataFrame()
-
-
 def read_run(
     path: str | Path,
     *,
@@ -309,7 +464,7 @@ def read_run(
     for top in scan.topics.values():
         u, s = split_topic(top.topic)
         if want(top.topic) and u == chosen:
-            tables[s] = _table(top.rows)
+            tables[s] = top.table()
     return RunData(
         path=str(p), tables=tables, topics=_summaries(scan), metadata=scan.metadata,
         manifest=_manifest(p, warnings), warnings=warnings, complete=scan.damage is None,
@@ -339,7 +494,7 @@ def read_topic(
     if not found:
         names = ", ".join(sorted(t.topic for t in scan.topics.values())) or "none"
         raise InputError(f"no topic {topic!r} in the recording; topics: {names}", file=str(p))
-    return found[0].topic, _table(found[0].rows)
+    return found[0].topic, found[0].table()
 
 
 def read_truth(path: str | Path) -> pd.DataFrame:
