@@ -8,8 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.writer import Writer
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 
+import schemas
 from pipeline import messages as m
 from pipeline.errors import InputError
 from services import runlog
@@ -65,8 +67,6 @@ def test_all_streams_and_unknown_topics(tmp_path: Path) -> None:
 
 
 def test_undecodable_messages_are_counted_and_skipped(tmp_path: Path) -> None:
-    import schemas
-
     buf = (tmp_path / "bad.mcap").open("wb")
     w = Writer(buf)
     w.start()
@@ -185,7 +185,6 @@ def test_reads_from_a_recorder_that_never_finished(tmp_path: Path) -> None:
     f = io.BytesIO()
     w = Writer(f, chunk_size=4 * 1024)
     w.start()
-    import schemas
     ids: dict[str, int] = {}
     for topic, msg in run.msgs:
         if topic not in ids:
@@ -199,3 +198,47 @@ def test_reads_from_a_recorder_that_never_finished(tmp_path: Path) -> None:
         runlog.read_run(tmp_path / "killed.mcap")
     rd = runlog.read_run(tmp_path / "killed.mcap", salvage=True)
     assert len(rd.tables["sample"]) == 300
+
+
+@pytest.mark.parametrize("kind", ["lz4", "none", "unchunked"])
+def test_other_mcap_encodings_read_the_same(kind: str, small_run: tuple[Path, object],
+                                            tmp_path: Path) -> None:
+    path, run = small_run
+    f = (tmp_path / f"{kind}.mcap").open("wb")
+    w = Writer(f, chunk_size=4096, use_chunking=kind != "unchunked",
+               compression=CompressionType.LZ4 if kind == "lz4" else CompressionType.NONE)
+    w.start()
+    ids: dict[str, int] = {}
+    for topic, msg in run.msgs:  # type: ignore[attr-defined]
+        if topic not in ids:
+            name = type(msg).__name__
+            ids[topic] = w.register_channel(
+                topic, "json", w.register_schema(name, "jsonschema", schemas.load_bytes(name)))
+        w.add_message(ids[topic], msg.t_ns, m.encode(msg), msg.t_ns)
+    w.finish()
+    f.close()
+    ref = runlog.read_run(path)
+    got = runlog.read_run(tmp_path / f"{kind}.mcap")
+    assert got.complete
+    for stream, df in ref.tables.items():
+        assert got.tables[stream].equals(df), stream
+
+
+def test_a_damaged_chunk_is_skipped_and_the_rest_read(small_run: tuple[Path, object],
+                                                      tmp_path: Path) -> None:
+    path, _ = small_run
+    data = bytearray(path.read_bytes())
+    with path.open("rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes  # type: ignore[union-attr]
+    victim = chunks[len(chunks) // 2]
+    mid = victim.chunk_start_offset + victim.chunk_length - 40  # inside its compressed data
+    data[mid : mid + 8] = b"\xff" * 8
+    (tmp_path / "hole.mcap").write_bytes(bytes(data))
+    with pytest.raises(InputError, match="damaged chunk"):
+        runlog.read_run(tmp_path / "hole.mcap")
+    rd = runlog.read_run(tmp_path / "hole.mcap", salvage=True)
+    t = rd.tables["sample"]["t_ns"].to_numpy()
+    full = runlog.read_run(path).tables["sample"]["t_ns"].to_numpy()
+    assert 0 < len(t) < len(full)
+    assert t[-1] == full[-1]  # chunks after the hole were read
+    assert set(t) <= set(full)
