@@ -205,7 +205,8 @@ def _sensor_faults(rng: np.random.Generator, n: int) -> _Parts:
     faults: list[SensorFault] = []
     # One frozen spray flow meter, ~20 min, Status still Good.
     frozen_s = rng.uniform(18.0, 22.0) * 60.0
-    t_frozen = rng.uniform(0.10, 0.30) * T
+    latest = max(0.05 * T, 0.5 * T - frozen_s)  # over before the gap (from 0.55 T)
+    t_frozen = rng.uniform(min(0.10 * T, latest), latest)
     faults.append(SensorFault("frozen", ("m_spray",), t_frozen, frozen_s))
     # One 5-minute gap: no rows at all (collector down).
     t_gap = rng.uniform(0.55, 0.65) * T

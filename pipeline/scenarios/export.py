@@ -12,9 +12,9 @@
     state (``I/O Timeout``...), Status ``Good`` or ``Bad``;
   - ``wide``: CSV ``Timestamp,<tag>,<tag> Status,...``, one row per timestamp at which any
     tag has an archived event, empty cells where a tag has none;
-  - ``parquet``: the long layout as Parquet, typed: ``Tag`` string, ``Timestamp``
-    timestamp[ns] with the plant zone (no DST ambiguity), ``Value`` double (null when bad),
-    ``Status`` string, ``DigitalState`` string (null unless bad).
+  - ``parquet``: the long layout as Parquet: ``Tag``, ``Value`` (the CSV's text: a number
+    or a digital state, as PI's mixed value column), ``Status`` strings, and ``Timestamp``
+    typed timestamp[ns] with the plant zone (an instant: no DST ambiguity).
 
 * ``FILE.tags.toml``: the tag map (DESIGN section 6; ``max_gap_s = 90`` > compression max
   time, so the reader tells a real gap from compression).
@@ -246,7 +246,6 @@ def write_export(
     order = np.lexsort((tag_i, tick))
     texts = [s for e in per_tag for s in e.text]
     bads = np.concatenate([e.bad for e in per_tag])
-    vals = np.concatenate([e.value for e in per_tag])
     uniq, inverse = np.unique(tick, return_inverse=True)
     stamps = local_timestamps(result.t_ns[uniq])
     if fmt == "long":
@@ -272,7 +271,7 @@ def write_export(
             buf.write(stamp + "," + ",".join(row) + "\n")
         out.write_text(buf.getvalue(), encoding="utf-8", newline="")
     else:
-        _write_parquet(out, result, order, tag_i, tick, vals, bads, texts)
+        _write_parquet(out, result, order, tag_i, tick, bads, texts)
     tags_path = Path(str(out) + ".tags.toml")
     tags_path.write_text(tagmap_text(result, fmt, command), encoding="utf-8", newline="")
     truth_path = Path(str(out) + ".truth.csv")
@@ -291,7 +290,6 @@ def _write_parquet(
     order: NDArray[np.int64],
     tag_i: NDArray[np.int64],
     tick: NDArray[np.int64],
-    vals: NDArray[np.float64],
     bads: NDArray[np.bool_],
     texts: list[str],
 ) -> None:
@@ -304,11 +302,8 @@ def _write_parquet(
         {
             "Tag": pa.array([names[i] for i in tag_i[o].tolist()], type=pa.string()),
             "Timestamp": pa.array(result.t_ns[tick[o]], type=pa.timestamp("ns", tz=PLANT_ZONE)),
-            "Value": pa.array(vals[o], type=pa.float64(), from_pandas=True),
+            "Value": pa.array([texts[j] for j in o.tolist()], type=pa.string()),
             "Status": pa.array(["Bad" if b else "Good" for b in bads[o].tolist()]),
-            "DigitalState": pa.array(
-                [texts[j] if bads[j] else None for j in o.tolist()], type=pa.string()
-            ),
         }
     )
     pq.write_table(table, out, compression="zstd")

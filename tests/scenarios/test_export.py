@@ -194,16 +194,11 @@ def test_wide_and_parquet_hold_the_same_events_as_long(
     )
     assert key_wide == key_long
     table = pq.read_table(tmp_path / "p.parquet")
-    assert table.column_names == ["Tag", "Timestamp", "Value", "Status", "DigitalState"]
+    assert table.column_names == ["Tag", "Timestamp", "Value", "Status"]
     assert str(table.schema.field("Timestamp").type) == f"timestamp[ns, tz={ZONE}]"
     pdf = table.to_pandas()
-    values = [
-        ds if st == "Bad" else f"{v:.{next(t.decimals for t in TAGS if t.tag == tag)}f}"
-        for tag, v, st, ds in zip(pdf["Tag"], pdf["Value"], pdf["Status"], pdf["DigitalState"],
-                                  strict=True)
-    ]
     t_pq = pdf["Timestamp"].dt.as_unit("ns").astype("int64")
-    key_pq = sorted(zip(pdf["Tag"], t_pq, values, pdf["Status"], strict=True))
+    key_pq = sorted(zip(pdf["Tag"], t_pq, pdf["Value"], pdf["Status"], strict=True))
     assert key_pq == key_long
 
 

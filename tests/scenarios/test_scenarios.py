@@ -117,8 +117,8 @@ def test_normal_day_has_no_fault_and_follows_load() -> None:
 
 
 def test_sensor_faults_content() -> None:
-    for seed in range(5):
-        spec = build_spec("sensor-faults", seed=seed)
+    for seed, hours in itertools.product(range(5), (1.0, None)):
+        spec = build_spec("sensor-faults", hours=hours, seed=seed)
         kinds = [f.kind for f in spec.faults]
         assert np.all(spec.leak_kg_s == 0)
         assert kinds.count("gap") == 1 and kinds.count("frozen") == 1
