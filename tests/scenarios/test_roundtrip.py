@@ -68,7 +68,7 @@ def test_reader_values_agree_with_truth_within_deadband_noise_and_lag(tmp_path: 
     r = simulate_scenario("ramp-6mw", hours=0.6, seed=3)
     out = tmp_path / "ramp.csv"
     write_export(r, out)
-    t, signals, v, q, _ = _read(out)
+    _, signals, v, q, _ = _read(out)
     p = HifiParams()
     dt = r.spec.period_s
     for sig, sigma, tau_s in (("T_sh_out", p.noise_T_sh_c, p.tc_sh_tau_s),
