@@ -1,0 +1,213 @@
+"""Differentiable torch twin of the paper's model (DESIGN section 5), vectorised over a batch.
+
+Same equations as :func:`pipeline.plant.model.derivatives`, with the water into the DSH
+``w = valve(u) + f`` as one input, and a learned correction ``c`` (5 numbers in [-1, 1],
+zero = the paper's model exactly)::
+
+    K2' = K2 exp(0.7 c0)          SH inertia          K3' = K3 exp(0.7 c1)   DSH inertia
+    s   = exp(0.7 c2)             spray effectiveness (e.g. heat of evaporation left out)
+    dx1/dt = K2' [ K1 d1 + H c3 - ua ((x1 + x2)/2 - t_ref) + d7 (x2 - x1) - d3 ]
+    dx2/dt = K3' [ d7 (d4 - x2) - s w (d4 - d5 + h_evap) + m_in d6 + d7 B c4 ]
+    d7 = d2 + w,   d1 = d1_0 + g1 (T_gt - T_gt0)
+
+with H = ``corr_heat`` (kg/s degC) and B = ``corr_dsh_c`` (degC). Two integrators:
+
+* :func:`rk4_step`: the classical RK4 step of :func:`pipeline.plant.model.rk4_step`, used for
+  the physics residual so that trajectories of the numpy model give a zero residual;
+* :func:`exact_step`: the exact solution over a step with the inputs held. For held inputs
+  the model is linear in the state with an upper-triangular matrix::
+
+      x2(t) = x2s + (x2 - x2s) exp(-l2 t),            l2 = K3' d7
+      x1(t) = x1s + (x1 - x1s) exp(-l1 t) + b (x2 - x2s) (exp(-l2 t) - exp(-l1 t)) / (l1 - l2)
+      l1 = K2' (d7 + ua/2),  b = K2' (d7 - ua/2),  x1s = (b x2s + c) / l1,
+      x2s = d4 - s w (d4 - d5 + h_evap) / d7 + m_in d6 / d7 + B c4,
+      c = K2' (K1 d1 + H c3 + ua t_ref - d3)
+
+  so the closed-loop rollout can take long steps at a few tensor operations each.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from pipeline.pinn.config import PinnConfig
+from pipeline.plant.model import PaperParams
+
+LOG_RANGE = 0.7  # correction factors span exp(+-0.7) = [0.50, 2.0]
+
+
+@dataclass(frozen=True)
+class Dist:
+    """Disturbances as tensors (any broadcastable shape): T_gt, d2 = m_steam, d4 = T_dsh_in,
+    d5 = T_spray [degC, kg/s]; d6 = dT_dsh_in/dt [degC/s]."""
+
+    T_gt: Tensor
+    m_steam: Tensor
+    T_dsh_in: Tensor
+    T_spray: Tensor
+    dT_dsh_in_dt: Tensor | float = 0.0
+
+
+@dataclass(frozen=True)
+class Coeffs:
+    """Correction applied to the paper's parameters (see module docstring)."""
+
+    K2: Tensor | float
+    K3: Tensor | float
+    spray: Tensor | float
+    heat: Tensor | float  # H c3 [kg/s degC]
+    dsh: Tensor | float  # B c4 [degC]
+
+
+def coeffs(p: PaperParams, cfg: PinnConfig, corr: Tensor | None) -> Coeffs:
+    """Corrected coefficients; ``corr`` None or zero gives the paper's parameters exactly."""
+    if corr is None:
+        return Coeffs(K2=p.K2, K3=p.K3, spray=1.0, heat=0.0, dsh=0.0)
+    f = torch.exp(LOG_RANGE * corr[:3])
+    return Coeffs(
+        K2=p.K2 * f[0],
+        K3=p.K3 * f[1],
+        spray=f[2],
+        heat=cfg.corr_heat * corr[3],
+        dsh=cfg.corr_dsh_c * corr[4],
+    )
+
+
+def derivatives(
+    p: PaperParams, k: Coeffs, x1: Tensor, x2: Tensor, w: Tensor, d: Dist
+) -> tuple[Tensor, Tensor]:
+    """(dx1/dt, dx2/dt) [degC/s] of the corrected model (module docstring)."""
+    d1 = p.d1_0 + p.g1 * (d.T_gt - p.T_gt0)
+    d7 = d.m_steam + w
+    pickup = p.K1 * d1 + k.heat - p.ua * (0.5 * (x1 + x2) - p.t_ref)
+    dx1 = k.K2 * (pickup + d7 * (x2 - x1) - p.d3)
+    mix = d7 * (d.T_dsh_in - x2) - k.spray * w * (d.T_dsh_in - d.T_spray + p.h_evap_c)
+    dx2 = k.K3 * (mix + p.m_in * d.dT_dsh_in_dt + d7 * k.dsh)
+    return dx1, dx2
+
+
+def rk4_step(
+    p: PaperParams, k: Coeffs, x1: Tensor, x2: Tensor, w: Tensor, d: Dist, dt_s: float
+) -> tuple[Tensor, Tensor]:
+    """Classical RK4 step with the inputs held, as :func:`pipeline.plant.model.rk4_step`."""
+    k1a, k1b = derivatives(p, k, x1, x2, w, d)
+    k2a, k2b = derivatives(p, k, x1 + 0.5 * dt_s * k1a, x2 + 0.5 * dt_s * k1b, w, d)
+    k3a, k3b = derivatives(p, k, x1 + 0.5 * dt_s * k2a, x2 + 0.5 * dt_s * k2b, w, d)
+    k4a, k4b = derivatives(p, k, x1 + dt_s * k3a, x2 + dt_s * k3b, w, d)
+    return (
+        x1 + dt_s / 6.0 * (k1a + 2 * k2a + 2 * k3a + k4a),
+        x2 + dt_s / 6.0 * (k1b + 2 * k2b + 2 * k3b + k4b),
+    )
+
+
+@dataclass(frozen=True)
+class StepConsts:
+    """The state-independent part of :func:`exact_step` for one rollout step."""
+
+    d1_c: Tensor  # K1 d1 + ua t_ref - d3 [kg/s degC]
+    mix_c: Tensor  # d4 - d5 + h_evap [degC]
+    d4: Tensor  # DSH inlet temperature [degC]
+    m_in_d6: Tensor | float  # m_in d6 [kg/s degC]
+    m_steam: Tensor  # d2 [kg/s]
+
+
+def step_consts(p: PaperParams, d: Dist) -> StepConsts:
+    d1 = p.d1_0 + p.g1 * (d.T_gt - p.T_gt0)
+    return StepConsts(
+        d1_c=p.K1 * d1 + p.ua * p.t_ref - p.d3,
+        mix_c=d.T_dsh_in - d.T_spray + p.h_evap_c,
+        d4=d.T_dsh_in,
+        m_in_d6=p.m_in * d.dT_dsh_in_dt,
+        m_steam=d.m_steam,
+    )
+
+
+def exact_step(
+    p: PaperParams, k: Coeffs, x1: Tensor, x2: Tensor, w: Tensor, s: StepConsts, h_s: float
+) -> tuple[Tensor, Tensor]:
+    """Exact solution of the corrected model over ``h_s`` seconds with inputs held (module
+    docstring); ``s`` from :func:`step_consts`."""
+    d7 = s.m_steam + w
+    l2 = k.K3 * d7
+    x2s = s.d4 - (k.spray * w * s.mix_c - s.m_in_d6) / d7 + k.dsh
+    l1 = k.K2 * (d7 + 0.5 * p.ua)
+    b = k.K2 * (d7 - 0.5 * p.ua)
+    x1s = (b * x2s + k.K2 * (s.d1_c + k.heat)) / l1
+    e1 = torch.exp(-l1 * h_s)
+    e2 = torch.exp(-l2 * h_s)
+    dl = l1 - l2
+    close = dl.abs() < 1e-12
+    safe = torch.where(close, torch.ones_like(dl), dl)
+    g = torch.where(close, h_s * e1, (e2 - e1) / safe)
+    D = x2 - x2s
+    return x1s + (x1 - x1s) * e1 + b * D * g, x2s + D * e2
+
+
+def valve_flow(demand: Tensor, flow: Tensor, u: Tensor) -> Tensor:
+    """Piecewise-linear valve curve (linear beyond the ends, never negative), as
+    :meth:`pipeline.plant.valve.ValveCurve.flow_at`; differentiable in ``u``."""
+    n = demand.shape[0]
+    if n == 2:
+        slope = (flow[1] - flow[0]) / (demand[1] - demand[0])
+        return torch.clamp(flow[0] + slope * (u - demand[0]), min=0.0)
+    i = torch.clamp(torch.searchsorted(demand, u.detach(), right=True) - 1, 0, n - 2)
+    d0, d1 = demand[i], demand[i + 1]
+    q0, q1 = flow[i], flow[i + 1]
+    return torch.clamp(q0 + (q1 - q0) / (d1 - d0) * (u - d0), min=0.0)
+
+
+class HeldStepper:
+    """:func:`exact_step` specialised for a rollout: the correction is a constant (no
+    gradient), and everything that does not depend on the state or the water is computed
+    once for all steps, so each step costs about 20 tensor operations.
+
+    Built from the disturbances of the H steps (tensors (B, H)); ``step(j, x1, x2, w)``
+    advances step ``j`` by ``h_s`` seconds.
+    """
+
+    def __init__(self, p: PaperParams, cfg: PinnConfig, corr: Tensor | None, d: Dist,
+                 h_s: float) -> None:
+        c = [0.0] * 5 if corr is None else [float(x) for x in corr.detach().tolist()]
+        K2 = p.K2 * math.exp(LOG_RANGE * c[0])
+        K3 = p.K3 * math.exp(LOG_RANGE * c[1])
+        s = math.exp(LOG_RANGE * c[2])
+        sc = step_consts(p, d)
+        self.ua = p.ua
+        self.K2, self.K3, self.h = K2, K3, h_s
+        self.M = sc.m_steam.unbind(1)
+        self.C1 = (sc.d1_c + cfg.corr_heat * c[3]).unbind(1)  # K1 d1 + H c3 + ua t_ref - d3
+        self.SM = (s * sc.mix_c).unbind(1)  # s (d4 - d5 + h_evap)
+        self.D4 = (sc.d4 + cfg.corr_dsh_c * c[4]).unbind(1)  # d4 + B c4
+        md = sc.m_in_d6
+        self.MD = md.unbind(1) if isinstance(md, Tensor) and p.m_in else None
+        dk = K2 - K3
+        self.close = abs(dk) < 1e-12 * K3
+        self.coef = K2 / dk if not self.close else 0.0
+
+    def step(self, j: int, x1: Tensor, x2: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        h = self.h
+        d7 = self.M[j] + w
+        if self.MD is None:
+            x2s = self.D4[j] - self.SM[j] * w / d7
+        else:
+            x2s = self.D4[j] - (self.SM[j] * w - self.MD[j]) / d7
+        D = x2 - x2s
+        e2 = torch.exp(d7 * (-self.K3 * h))
+        if self.ua == 0.0:
+            e1 = torch.exp(d7 * (-self.K2 * h))
+            x1s = x2s + self.C1[j] / d7
+            # b (e2 - e1) / (l1 - l2) = K2/(K2 - K3) (e2 - e1); its limit when K2 = K3
+            cross = (self.K2 * h) * d7 * e1 if self.close else self.coef * (e2 - e1)
+        else:
+            l1 = self.K2 * (d7 + 0.5 * self.ua)
+            b = self.K2 * (d7 - 0.5 * self.ua)
+            e1 = torch.exp(-h * l1)
+            x1s = (b * x2s + self.K2 * self.C1[j]) / l1
+            dl = l1 - self.K3 * d7
+            small = dl.abs() < 1e-12
+            cross = b * torch.where(small, h * e1, (e2 - e1) / torch.where(small, 1.0, dl))
+        return x1s + (x1 - x1s) * e1 + cross * D, x2s + D * e2
