@@ -204,7 +204,7 @@ def _sensor_faults(rng: np.random.Generator, n: int) -> _Parts:
     T = n * PERIOD_S
     faults: list[SensorFault] = []
     # One frozen spray flow meter, ~20 min, Status still Good.
-    frozen_s = rng.uniform(18.0, 22.0) * 60.0
+    frozen_s = min(rng.uniform(18.0, 22.0) * 60.0, 0.4 * T)  # shorter only in short runs
     latest = max(0.05 * T, 0.5 * T - frozen_s)  # over before the gap (from 0.55 T)
     t_frozen = rng.uniform(min(0.10 * T, latest), latest)
     faults.append(SensorFault("frozen", ("m_spray",), t_frozen, frozen_s))

@@ -33,7 +33,6 @@ from pathlib import Path
 from zoneinfo import ZoneInfo
 
 import numpy as np
-import pandas as pd
 from numpy.typing import NDArray
 
 from pipeline.errors import InputError
@@ -212,14 +211,20 @@ def tagmap_text(result: SimResult, fmt: str, command: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def truth_frame(result: SimResult, view: HistorianView, every: int = 1) -> pd.DataFrame:
-    """FILE.truth.csv as a DataFrame: t_ns, TRUTH_COLUMNS, sensor_fault."""
+def write_truth(path: Path, result: SimResult, view: HistorianView, every: int = 1) -> None:
+    """FILE.truth.csv: ``t_ns``, TRUTH_COLUMNS (4 decimals, shortest form), ``sensor_fault``."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
     sel = slice(None, None, every)
-    data: dict[str, object] = {"t_ns": result.t_ns[sel]}
+    cols: dict[str, object] = {"t_ns": pa.array(result.t_ns[sel], type=pa.int64())}
     for c in TRUTH_COLUMNS:
-        data[c] = result.truth[c][sel]
-    data["sensor_fault"] = view.labels[sel]
-    return pd.DataFrame(data)
+        cols[c] = pa.array(np.round(result.truth[c][sel], 4) + 0.0, type=pa.float64())
+    cols["sensor_fault"] = pa.array(view.labels[sel], type=pa.string())
+    with open(path, "wb") as fh:
+        fh.write((",".join(cols) + "\n").encode())
+        pacsv.write_csv(pa.table(cols), fh,
+                        pacsv.WriteOptions(include_header=False, quoting_style="none"))
 
 
 def write_export(
@@ -275,9 +280,7 @@ def write_export(
     tags_path = Path(str(out) + ".tags.toml")
     tags_path.write_text(tagmap_text(result, fmt, command), encoding="utf-8", newline="")
     truth_path = Path(str(out) + ".truth.csv")
-    truth_frame(result, view, truth_every).to_csv(
-        truth_path, index=False, float_format="%.4f", lineterminator="\n"
-    )
+    write_truth(truth_path, result, view, truth_every)
     return ExportSummary(
         path=out, tags_path=tags_path, truth_path=truth_path, format=fmt,
         rows=len(tick), rows_by_tag=counts, bad_rows=bad_rows, ticks=result.n,

@@ -131,6 +131,9 @@ def test_sensor_faults_content() -> None:
         assert kinds.count("spike") >= 5
         spans = sorted((f.start_s, f.start_s + max(f.duration_s, 1.0)) for f in spec.faults)
         assert all(a[1] <= b[0] for a, b in itertools.pairwise(spans))
+    short = build_spec("sensor-faults", hours=0.5, seed=0)  # faults shrink, never overlap
+    spans = sorted((f.start_s, f.start_s + max(f.duration_s, 1.0)) for f in short.faults)
+    assert all(a[1] <= b[0] for a, b in itertools.pairwise(spans))
 
 
 def test_training_mix() -> None:
