@@ -36,10 +36,10 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache
+from statistics import NormalDist
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from pipeline.errors import ConfigError, InputError
 from pipeline.estimator.model import (
@@ -129,11 +129,32 @@ def _weights(alpha: float, beta: float, kappa: float) -> tuple[Vec, Vec]:
     return Wm, Wc
 
 
+def chi2_ppf(prob: float, dof: int) -> float:
+    """Chi-square quantile for 1 to 3 degrees of freedom, closed forms (no scipy at import):
+    dof 1: ``Phi^-1((1 + p)/2)^2``; dof 2: ``-2 ln(1 - p)``; dof 3: the root of
+    ``F(x) = erf(sqrt(x/2)) - sqrt(2x/pi) exp(-x/2) = p`` by bisection."""
+    if dof == 1:
+        return NormalDist().inv_cdf(0.5 * (1.0 + prob)) ** 2
+    if dof == 2:
+        return -2.0 * math.log1p(-prob)
+    if dof == 3:
+        lo, hi = 0.0, 200.0
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            cdf = math.erf(math.sqrt(0.5 * mid)) - math.sqrt(2.0 * mid / math.pi) * math.exp(
+                -0.5 * mid)
+            if cdf < prob:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+    raise ValueError("chi2_ppf: dof must be 1, 2 or 3")
+
+
 @lru_cache(maxsize=16)
 def _gates(prob: float) -> tuple[float, float, float, float]:
     """Chi-square quantiles ``prob`` for 0..3 degrees of freedom (index = dof)."""
-    g1, g2, g3 = (float(chi2.ppf(prob, m)) for m in (1, 2, 3))
-    return (0.0, g1, g2, g3)
+    return (0.0, chi2_ppf(prob, 1), chi2_ppf(prob, 2), chi2_ppf(prob, 3))
 
 
 @dataclass(frozen=True, slots=True)

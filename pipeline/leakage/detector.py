@@ -98,7 +98,7 @@ class LeakConfig:
     frozen_window_s: float = 10.0  # meter unchanged this long is frozen [s]
     frozen_min_ticks: int = 3  # ... and for at least this many ticks [-]
     frozen_tol_kg_s: float = 1e-9  # "unchanged": |change| <= this [kg/s]
-    meter_cutoff_kg_s: float = 0.0  # meter low-flow cutoff: a reading at/below it is 0 [kg/s]
+    meter_cutoff_kg_s: float | None = None  # meter low-flow cutoff [kg/s]; None = none
     fault_clear_s: float = 10.0  # healthy readings this long before a meter fault clears [s]
     params: PaperParams = field(default_factory=PaperParams)  # mixing balance (h_evap_c, d4)
     T_spray_default_c: float = 150.0  # d5 when T_spray is not measured [degC]
@@ -433,7 +433,8 @@ def step(
             st.last_m = m
         else:
             st.unchanged_ticks += 1
-        at_cutoff = m <= cfg.meter_cutoff_kg_s and (q_v is None or q_v <= cfg.meter_cutoff_kg_s)
+        cut = cfg.meter_cutoff_kg_s
+        at_cutoff = cut is not None and m <= cut and (q_v is None or q_v <= cut)
         if (st.unchanged_ticks >= cfg.frozen_min_ticks and not at_cutoff
                 and t_ns - st.changed_t_ns >= cfg.frozen_window_s * NS):
             fault_now = "frozen"

@@ -11,7 +11,9 @@ Model, for usable samples ``k`` (flow meter and demand both good)::
     b_K(v)  = max(v - k_{K-1}, 0)              last segment, extended linearly upward
 
 so ``flow(v)`` is continuous piecewise linear with knots ``k_0..k_K`` at quantiles of the
-usable demand, slope ``s_i`` on segment ``i`` (extended linearly beyond both ends), and
+usable demand (the lowest segment split at its quarter and half, so the curvature at low
+openings does not bend the extrapolation), slope ``s_i`` on segment ``i`` (extended
+linearly beyond both ends), and
 ``q0 = flow(0)``: the flow the meter shows at zero demand, i.e. the leak or meter offset
 extrapolated to a shut valve (the real Xin'an valve never goes below 3 % open, so this is an
 extrapolation there, flagged ``extrapolated``). A negative ``q0`` means a valve that passes
@@ -34,7 +36,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import lsq_linear
 
 from pipeline.errors import InputError
 from pipeline.plant.valve import ValveCurve
@@ -107,16 +108,31 @@ def _robust_scale(r: Vec) -> float:
     return float(1.4826 * np.median(np.abs(r - np.median(r))))
 
 
+def _bounded_ls(A: Vec, m: Vec, w: Vec) -> Vec:
+    """``argmin sum w (A c - m)^2`` with ``c_0`` free and ``c_i >= 0``, solved on the
+    normal equations' Cholesky factor (``G = A^T W A = R^T R``: the same objective up to a
+    constant as ``|R c - R^-T A^T W m|^2``), so the bounded solver works on a p x p system."""
+    from scipy.linalg import cholesky, solve_triangular  # imported when used: scipy pulls in
+    from scipy.optimize import lsq_linear  # argparse, which the pure core must not import
+
+    p = A.shape[1]
+    Aw = A * w[:, None]
+    G = Aw.T @ A
+    G += np.eye(p) * (1e-12 * float(np.trace(G)) / p + 1e-300)
+    R = cholesky(G, lower=False)
+    y = solve_triangular(R, Aw.T @ m, trans="T", lower=False)
+    lb = np.zeros(p)
+    lb[0] = -np.inf
+    coef: Vec = lsq_linear(R, y, bounds=(lb, np.full(p, np.inf)), method="bvls").x
+    return coef
+
+
 def _irls(A: Vec, m: Vec, iters: int = 6) -> tuple[Vec, Vec]:
     """Huber IRLS with bounds (intercept free, slopes >= 0): (coefficients, weights)."""
-    lb = np.zeros(A.shape[1])
-    lb[0] = -np.inf
     w = np.ones(len(m))
     coef = np.zeros(A.shape[1])
     for _ in range(iters):
-        sw = np.sqrt(w)
-        coef = lsq_linear(A * sw[:, None], m * sw, bounds=(lb, np.full(A.shape[1], np.inf)),
-                          method="bvls").x
+        coef = _bounded_ls(A, m, w)
         r = m - A @ coef
         s = max(_robust_scale(r), 1e-9)
         c = 1.345 * s
@@ -177,7 +193,11 @@ def fit_valve_curve(
         v = lagged_demand(np.where(np.isfinite(u), u, np.nan), period_s, tau)
         sel = ok & np.isfinite(v)
         vs = v[sel]
-        q = np.quantile(vs, np.linspace(0.0, 1.0, max(1, segments) + 1))
+        K = max(1, segments)
+        probs = np.linspace(0.0, 1.0, K + 1)
+        if len(vs) >= 40 * (K + 2) and K > 1:  # refine the low end, where q0 is extrapolated
+            probs = np.concatenate(([0.0, 0.25 / K, 0.5 / K], probs[1:]))
+        q = np.quantile(vs, probs)
         span = float(q[-1] - q[0])
         if span <= 1e-9 * max(1.0, abs(float(q[-1]))):
             raise InputError("valve fit: the demand does not vary in the usable data")

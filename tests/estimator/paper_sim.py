@@ -35,6 +35,7 @@ class SimSpec:
     T_spray: float = 150.0
     leak_kg_s: float = 0.0
     leak_on_s: float = math.inf
+    leak_off_s: float = math.inf
     offset_kg_s: float = 0.0  # meter offset (reading only)
     offset_on_s: float = math.inf
     frozen_on_s: float = math.inf  # meter reading frozen from then
@@ -85,7 +86,7 @@ def simulate(spec: SimSpec) -> Sim:
     mq = ["good"] * n
     frozen_val: float | None = None
     for k in range(n):
-        f = spec.leak_kg_s if t_s[k] >= spec.leak_on_s else 0.0
+        f = spec.leak_kg_s if spec.leak_on_s <= t_s[k] < spec.leak_off_s else 0.0
         X1[k], X2[k], F[k] = x1, x2, f
         y1 = x1 + spec.sigma_T * rng.standard_normal()
         y2 = x2 + spec.sigma_T * rng.standard_normal()

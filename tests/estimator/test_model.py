@@ -111,3 +111,13 @@ def test_measurement_noise_std_recovers_white_noise_on_a_slow_signal(sigma: floa
     ok = rng.random(len(t)) > 0.05
     est = measurement_noise_std(y, ok)
     assert est == pytest.approx(sigma, rel=0.08)
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3])
+@pytest.mark.parametrize("prob", [0.5, 0.95, 0.999])
+def test_gate_quantiles_equal_scipy_chi2(dof: int, prob: float) -> None:
+    from scipy.stats import chi2
+
+    from pipeline.estimator.ukf import chi2_ppf
+
+    assert chi2_ppf(prob, dof) == pytest.approx(float(chi2.ppf(prob, dof)), rel=1e-9)

@@ -1,0 +1,138 @@
+"""Valve-curve identification: known curves, leaks, dead bands, lags, spikes, real data."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.errors import InputError
+from pipeline.leakage import fit_valve_curve, lagged_demand, long_run_std
+from pipeline.plant.valve import ValveCurve
+
+RNG = np.random.default_rng(11)
+
+
+def _quick_opening(u: np.ndarray) -> np.ndarray:
+    """A concave installed characteristic, 0 at shut, 9 kg/s at 10 kg/s demand."""
+    return 9.0 * np.sqrt(np.clip(u, 0.0, None) / 10.0) ** 1.3
+
+
+def _demand(n: int, lo: float, hi: float) -> np.ndarray:
+    t = np.arange(n)
+    x = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.sin(t / 97.0) * np.cos(t / 31.0)
+    return np.clip(x + 0.05 * (hi - lo) * RNG.standard_normal(n), lo, hi)
+
+
+def test_recovers_a_nonlinear_curve_and_the_leak_at_zero_demand() -> None:
+    u = _demand(6000, 0.0, 8.0)
+    leak = 0.35
+    m = _quick_opening(u) + leak + 0.05 * RNG.standard_normal(len(u))
+    m[RNG.random(len(u)) < 0.01] += 3.0  # spikes
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool), segments=8)
+    grid = np.linspace(1.0, 7.5, 30)
+    np.testing.assert_allclose(fit.curve.flow_at(grid), _quick_opening(grid), atol=0.12)
+    np.testing.assert_allclose(fit.observed_curve().flow_at(grid), _quick_opening(grid) + leak,
+                               atol=0.12)
+    assert fit.zero_flow_kg_s == pytest.approx(leak, abs=0.1)
+    assert fit.residual_std_kg_s == pytest.approx(0.05, rel=0.35)
+    assert np.all(np.diff(fit.curve.flow_at(np.linspace(0, 10, 101))) >= 0)
+    assert fit.curve.flow_of(0.0) == 0.0
+    assert not fit.extrapolated
+
+
+def test_linear_valve_without_leak_has_no_standing_flow() -> None:
+    u = _demand(4000, 1.0, 6.0)
+    m = 1.1 * u + 0.04 * RNG.standard_normal(len(u))
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool))
+    assert fit.zero_flow_kg_s == pytest.approx(0.0, abs=3 * fit.zero_flow_se_kg_s + 0.02)
+    assert fit.curve.flow_of(5.0) == pytest.approx(5.5, abs=0.03)
+    assert fit.extrapolated  # the data never reach zero demand
+
+
+def test_dead_band_valve_passes_nothing_below_its_opening() -> None:
+    u = _demand(4000, 0.0, 6.0)
+    m = np.maximum(u - 1.0, 0.0) * 1.2 + 0.03 * RNG.standard_normal(len(u))
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool), segments=8)
+    assert fit.zero_flow_kg_s == 0.0
+    assert fit.curve.flow_of(0.5) == pytest.approx(0.0, abs=0.08)
+    assert fit.curve.flow_of(4.0) == pytest.approx(3.6, abs=0.08)
+
+
+def test_valve_lag_is_identified() -> None:
+    u = np.repeat(RNG.uniform(1.0, 6.0, 300), 20)  # steps every 20 s
+    v = lagged_demand(u, 1.0, 5.0)
+    m = v + 0.3 + 0.02 * RNG.standard_normal(len(u))
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool), period_s=1.0)
+    assert fit.lag_s == 5.0
+    assert fit.zero_flow_kg_s == pytest.approx(0.3, abs=0.03)
+
+
+def test_unusable_samples_are_ignored() -> None:
+    u = _demand(3000, 1.0, 6.0)
+    m = u + 0.02 * RNG.standard_normal(len(u))
+    ok = np.ones(len(u), bool)
+    ok[::3] = False
+    m[::3] = 50.0  # garbage where not usable
+    fit = fit_valve_curve(u, m, ok)
+    assert fit.n_used == ok.sum()
+    assert fit.curve.flow_of(3.0) == pytest.approx(3.0, abs=0.03)
+
+
+def test_errors() -> None:
+    with pytest.raises(InputError, match="usable"):
+        fit_valve_curve(np.ones(10), np.ones(10), np.ones(10, bool))
+    with pytest.raises(InputError, match="does not vary"):
+        fit_valve_curve(np.full(100, 2.0), np.ones(100), np.ones(100, bool))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    gains=st.lists(st.floats(0.0, 2.0), min_size=3, max_size=3),
+    leak=st.floats(0.0, 1.0),
+    noise=st.floats(0.005, 0.2),
+    seed=st.integers(0, 1000),
+)
+def test_fit_is_monotone_and_non_negative(gains: list[float], leak: float, noise: float,
+                                          seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    truth = ValveCurve((0.0, 2.0, 4.0, 8.0), tuple(np.cumsum([0.0, *gains]).tolist()))
+    u = rng.uniform(0.0, 8.0, 600)
+    m = truth.flow_at(u) + leak + noise * rng.standard_normal(len(u))
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool), lags_s=(0.0,))
+    q = fit.curve.flow_at(np.linspace(0.0, 12.0, 61))
+    assert np.all(q >= 0.0) and np.all(np.diff(q) >= -1e-12)
+    assert fit.zero_flow_kg_s >= 0.0 and fit.residual_lr_std_kg_s >= fit.residual_std_kg_s
+
+
+def test_long_run_std_of_ar1_residuals() -> None:
+    phi, sigma_e = 0.7, 0.1
+    e = sigma_e * np.random.default_rng(2).standard_normal(60000)
+    x = np.empty_like(e)
+    acc = 0.0
+    for i, v in enumerate(e):
+        acc = phi * acc + v
+        x[i] = acc
+    assert long_run_std(x, block=200) == pytest.approx(sigma_e / (1 - phi), rel=0.1)
+
+
+def test_real_xinan_valve_shows_flow_at_a_nearly_shut_valve(xinan_csv: Path) -> None:
+    # The Xin'an valve never goes below ~3 % open and the meter reads ~1.8 t/h there: the
+    # flow extrapolated to zero opening is the standing leak or meter offset (~0.5 kg/s).
+    df = pd.read_csv(xinan_csv, usecols=["TV_8329ZC.AV_0#", "YJJWSLL.AV_0#"])
+    u = df["TV_8329ZC.AV_0#"].to_numpy(float)  # % open
+    m = df["YJJWSLL.AV_0#"].to_numpy(float) / 3.6  # t/h -> kg/s
+    fit = fit_valve_curve(u, m, np.isfinite(u) & np.isfinite(m), period_s=30.0)
+    assert fit.extrapolated and fit.demand_min > 2.0
+    assert 0.3 <= fit.zero_flow_kg_s <= 0.7
+    assert fit.zero_flow_kg_s > 5 * fit.zero_flow_se_kg_s
+    # The observed curve reproduces the meter at the lowest openings seen.
+    low = u < np.quantile(u, 0.02)
+    assert np.median(m[low]) == pytest.approx(
+        float(np.median(fit.observed_curve().flow_at(u[low]))), abs=0.06)
+    assert math.isfinite(fit.residual_lr_std_kg_s)
