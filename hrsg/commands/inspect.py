@@ -14,6 +14,7 @@ import sys
 import time
 from typing import Any
 
+from pipeline.errors import UsageError
 from pipeline.historian import (
     Progress,
     accounting_to_json,
@@ -21,6 +22,7 @@ from pipeline.historian import (
     inspect_file,
     load_tagmap,
 )
+from pipeline.signals import REQUIRED_SIGNALS, SIGNALS
 
 NAME = "inspect"
 HELP = "read and account for a historian export (rows used/rejected, signals, time span)"
@@ -36,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE", help="historian export (.csv, .csv.gz, .parquet)")
     p.add_argument("--tags", metavar="MAP.toml", help="tag map (default: FILE.tags.toml)")
     p.add_argument("--json", action="store_true", help="print the accounting as JSON")
+    p.add_argument("--require", metavar="SIGNALS", default="",
+                   help="comma-separated canonical signals that must be mapped and present "
+                        "(or 'all' for every signal the pipeline needs); exit 2 otherwise")
 
 
 def _progress(quiet: bool) -> tuple[Progress | None, Any]:
@@ -77,12 +82,23 @@ def _progress(quiet: bool) -> tuple[Progress | None, Any]:
     return plain_cb, None
 
 
+def _required(text: str) -> tuple[str, ...]:
+    if text.strip().lower() == "all":
+        return REQUIRED_SIGNALS
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    unknown = [s for s in names if s not in SIGNALS]
+    if unknown:
+        raise UsageError(f"--require: unknown signal {unknown[0]!r} (known: {', '.join(SIGNALS)})")
+    return names
+
+
 def run(args: argparse.Namespace) -> int:
     tagmap = load_tagmap(args.tags) if args.tags else default_tagmap_for(args.file)
+    required = _required(args.require)
     cb, bar = _progress(bool(getattr(args, "quiet", False)))
     t0 = time.perf_counter()
     try:
-        acc = inspect_file(args.file, tagmap, progress=cb)
+        acc = inspect_file(args.file, tagmap, required=required, progress=cb)
     finally:
         if bar is not None and bar.live.is_started:
             bar.stop()

@@ -26,6 +26,13 @@ NANINF_RE = r"^[+-]?(nan|inf|infinity)$"
 STRIP = " \t\r\"'"
 
 
+def take(arr: Any, idx: NDArray[np.int64]) -> Any:
+    """``arr[idx]`` for a pyarrow array and numpy indices (no ``pa.array``: it imports pandas)."""
+    ind = np.ascontiguousarray(idx, dtype=np.int64)
+    indices = pa.Array.from_buffers(pa.int64(), len(ind), [None, pa.py_buffer(ind)])
+    return pc.take(arr, indices)
+
+
 @dataclass
 class Values:
     raw: NDArray[np.float64]  # (n,) number as exported; NaN unless kind == V_NUMBER
@@ -84,7 +91,7 @@ def parse_values(arr: Any, decimal: str = ".") -> Values:
     raw = np.full(n, np.nan)
     idx = np.flatnonzero(num | naninf)
     if len(idx):
-        sub = pc.take(s, pa.array(idx))
+        sub = take(s, idx)
         try:
             vals = np.asarray(pc.cast(sub, pa.float64()), dtype=np.float64)
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
@@ -99,7 +106,7 @@ def parse_values(arr: Any, decimal: str = ".") -> Values:
     text_rows = np.flatnonzero(kind == V_TEXT)
     texts: dict[int, str] = {}
     if len(text_rows):
-        for i, txt in zip(text_rows.tolist(), pc.take(s, pa.array(text_rows)).to_pylist(),
+        for i, txt in zip(text_rows.tolist(), take(s, text_rows).to_pylist(),
                           strict=True):
             texts[i] = str(txt)
     return Values(raw, kind, texts)

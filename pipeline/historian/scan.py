@@ -37,6 +37,7 @@ from pipeline.historian.cells import (
     known_state,
     parse_statuses,
     parse_values,
+    take,
 )
 from pipeline.historian.sources import Chunk, Layout
 from pipeline.historian.spill import RECORD, ROW, SpillStream
@@ -264,11 +265,13 @@ class Scanner:
                         int(counts[j])
         mapped = np.flatnonzero(reason == 0)
         if len(mapped):
-            sub = pa.array(mapped)
-            t_sub, code = self._times(pc.take(time_arr, sub), sig[mapped], lines[mapped])
-            vals = parse_values(pc.take(val_arr, sub), self.decimal or ".")
-            sts = parse_statuses(pc.take(st_arr, sub) if st_arr is not None else None,
-                                 len(mapped))
+            whole = len(mapped) == n
+            t_sub, code = self._times(time_arr if whole else take(time_arr, mapped),
+                                      sig[mapped], lines[mapped])
+            vals = parse_values(val_arr if whole else take(val_arr, mapped),
+                                self.decimal or ".")
+            st_sub = None if st_arr is None else st_arr if whole else take(st_arr, mapped)
+            sts = parse_statuses(st_sub, len(mapped))
             r = np.zeros(len(mapped), dtype=np.int8)
             r[code == 1] = 3
             r[(r == 0) & (code == 2)] = 4

@@ -237,16 +237,15 @@ def sniff(path: str) -> Sniffed:
         return Sniffed("csv", compression, "utf-16", 0)
     bom = 3 if head.startswith(codecs.BOM_UTF8) else 0
     body = head[bom:]
-    nul = body.find(b"\x00")
-    if nul >= 0:
-        raise InputError(f"binary data (a NUL byte at byte {nul + bom}), not a CSV or Parquet "
-                         f"export", file=path)
     text = body.decode("utf-8", errors="replace")
     if len(body) == HEAD_BYTES - bom:
         text = text[:-4]  # a multi-byte character may be cut at the end of the head
-    bad = sum(1 for ch in text if ch == "\ufffd" or (ord(ch) < 32 and ch not in "\t\r\n"))
-    if text and bad > max(2, len(text) // 20):
-        raise InputError("binary data (mostly non-text bytes), not a CSV or Parquet export",
+    bad = [i for i, ch in enumerate(text) if ch == "\ufffd" or (ord(ch) < 32 and ch not in
+                                                                "\t\r\n")]
+    # A stray control byte in a text export is a bad row, not a binary file.
+    if len(bad) > max(8, len(text) // 100):
+        raise InputError(f"binary data ({len(bad)} non-text bytes in the first {len(body)}, "
+                         f"the first at byte {bad[0] + bom}), not a CSV or Parquet export",
                          file=path)
     return Sniffed("csv", compression, "utf-8", bom)
 

@@ -19,6 +19,7 @@ wall time in the zone and is converted by :class:`Localizer`:
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta, tzinfo
@@ -37,6 +38,11 @@ _I64_MAX = np.iinfo(np.int64).max
 _NAIVE_RE = r"^\d{4}-\d{2}-\d{2}([T ]\d{2}:\d{2}(:\d{2}(\.\d{1,9})?)?)?$"
 _OFFSET_RE = r"^\d{4}-\d{2}-\d{2}[T ]\d{2}:\d{2}(:\d{2}(\.\d{1,9})?)?\s?(Z|z|[+-]\d{2}(:?\d{2})?)$"
 _FRACTION_FMT = re.compile(r"%S([.,])%f")
+
+
+def _take(arr: Any, idx: NDArray[np.int64]) -> Any:
+    ind = np.ascontiguousarray(idx, dtype=np.int64)
+    return pc.take(arr, pa.Array.from_buffers(pa.int64(), len(ind), [None, pa.py_buffer(ind)]))
 
 
 def _dt_ns(dt: datetime) -> int | None:
@@ -109,7 +115,7 @@ def _strptime(s: Any, fmt: str) -> tuple[NDArray[np.int64], NDArray[np.int8]]:
     ns = ns + frac_ns
     bad = np.flatnonzero(~valid)
     if len(bad):
-        pns, pkind = _py_parse(pc.take(orig, pa.array(bad)).to_pylist(), fmt)
+        pns, pkind = _py_parse(_take(orig, bad).to_pylist(), fmt)
         ns[bad] = pns
         kind[bad] = pkind
     return ns, kind
@@ -141,7 +147,7 @@ def parse_text(arr: Any, fmt: str | None) -> tuple[NDArray[np.int64], NDArray[np
         idx = np.flatnonzero(mask & ~done)
         if not len(idx):
             continue
-        sub = pc.take(s, pa.array(idx))
+        sub = _take(s, idx)
         if k == KIND_UTC:  # "2022-01-01 00:00:00 +01:00": arrow wants no space before the offset
             sub = pc.replace_substring_regex(sub, pattern=r"\s(Z|z|[+-]\d)", replacement=r"\1")
         ts = _try_cast(sub, typ)
@@ -152,7 +158,7 @@ def parse_text(arr: Any, fmt: str | None) -> tuple[NDArray[np.int64], NDArray[np
             done[idx] = True
     rest = np.flatnonzero(~done)
     if len(rest):
-        pns, pkind = _py_parse(pc.take(s, pa.array(rest)).to_pylist(), None)
+        pns, pkind = _py_parse(_take(s, rest).to_pylist(), None)
         ns[rest] = pns
         kind[rest] = pkind
     return ns, kind
@@ -200,7 +206,9 @@ class _ZoneTable:
     offset_ns: NDArray[np.int64]  # (m + 1,) offset before the first, then after each
 
 
+@functools.lru_cache(maxsize=64)
 def _zone_table(zone: tzinfo, year_lo: int, year_hi: int) -> _ZoneTable:
+    """Transitions of ``zone`` in [year_lo, year_hi] (memoised: a pure function)."""
     t0 = int(datetime(year_lo, 1, 1, tzinfo=UTC).timestamp()) - 2 * 86_400
     t1 = int(datetime(year_hi + 1, 1, 1, tzinfo=UTC).timestamp()) + 2 * 86_400
     step = 6 * 3600

@@ -1,0 +1,144 @@
+"""Row-level rules: duplicates, NaN/inf, digital states, statuses, stuck values, gaps, blank
+and malformed lines; every row accounted for."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.historian import Q_BAD, Q_GOOD, Q_QUESTIONABLE, Q_STALE, Q_SUBSTITUTED, open_historian
+
+from .helpers import collect, tagmap, write_long
+
+TM = {"T_sh_out": {"tag": "TT", "unit": "degC"}, "u_cmd": {"tag": "UU", "unit": "kg/s"}}
+
+
+def ts(sec: int) -> str:
+    return f"2024-03-01 00:{sec // 60:02d}:{sec % 60:02d}"
+
+
+def read(path: Path, **source: object) -> tuple[dict, object, tuple[str, ...]]:
+    tm = tagmap(TM, **({"period_s": 1.0, "max_gap_s": 10.0} | source))
+    with open_historian(path, tm) as r:
+        got = collect(r.iter_batches(max_ticks=16))
+        return got, r.accounting, r.signals
+
+
+def test_duplicates_last_wins(tmp_path: Path) -> None:
+    rows = [("TT", ts(0), 500, "Good"), ("TT", ts(5), 505, "Good"), ("TT", ts(5), 999, "Good"),
+            ("UU", ts(0), 1, "Good"), ("TT", ts(10), 510, "Good"), ("UU", ts(10), 2, "Good")]
+    got, acc, sig = read(write_long(tmp_path / "d.csv", rows))
+    j = sig.index("T_sh_out")
+    assert acc.rows_rejected == {"duplicate": 1}
+    assert acc.examples["duplicate"] == [3]  # the earlier row (line 3) lost
+    assert acc.rows_used == 5 and acc.balanced
+    assert got["values"][5, j] == 999.0  # the later row won
+    assert got["values"][2, j] == pytest.approx(500 + (999 - 500) * 2 / 5)
+
+
+def test_wide_duplicate_lines_later_line_wins(tmp_path: Path) -> None:
+    p = tmp_path / "w.csv"
+    p.write_text("Time,TT,UU\n"
+                 f"{ts(0)},500,1\n{ts(1)},501,\n{ts(1)},511,2\n{ts(2)},502,3\n")
+    got, acc, sig = read(p)
+    assert acc.rows_rejected == {"duplicate": 1} and acc.examples["duplicate"] == [3]
+    assert acc.values_read == 8 and acc.values_used == 6
+    assert acc.values_rejected == {"duplicate": 1, "empty_value": 1}
+    assert got["values"][1, sig.index("T_sh_out")] == 511.0
+    assert acc.balanced
+
+
+def test_nan_inf_empty_rejected(tmp_path: Path) -> None:
+    rows = [("TT", ts(0), 500, "Good"), ("TT", ts(1), "NaN", "Good"), ("TT", ts(2), "inf", "Good"),
+            ("TT", ts(3), "-Infinity", "Good"), ("TT", ts(4), "", "Good"),
+            ("TT", ts(5), 505, "Good"), ("UU", ts(0), 0, "Good")]
+    got, acc, sig = read(write_long(tmp_path / "n.csv", rows))
+    assert acc.rows_rejected == {"non_finite": 3, "empty_value": 1}
+    assert acc.signals["T_sh_out"].rejected == {"non_finite": 3, "empty_value": 1}
+    # the rejected rows do not break interpolation between the good ones
+    np.testing.assert_allclose(got["values"][:6, sig.index("T_sh_out")], 500 + np.arange(6))
+    assert acc.balanced
+
+
+def test_digital_state_bad_until_next_good(tmp_path: Path) -> None:
+    rows = [("TT", ts(0), 500, "Good"), ("TT", ts(2), "I/O Timeout", ""),
+            ("TT", ts(6), 506, "Good"), ("TT", ts(8), "Pump Sulking", ""),
+            ("TT", ts(9), 509, "Good"), ("UU", ts(0), 0, "Good")]
+    got, acc, sig = read(write_long(tmp_path / "ds.csv", rows), max_gap_s=3.0)
+    j = sig.index("T_sh_out")
+    q = got["quality"][:, j].tolist()
+    # 0 good, 1 held toward the digital state (within the deadband of 500), 2-5 bad, 6 good
+    assert q[:7] == [Q_GOOD, Q_GOOD, Q_BAD, Q_BAD, Q_BAD, Q_BAD, Q_GOOD]
+    assert got["values"][1, j] == 500.0 and np.isnan(got["values"][2:6, j]).all()
+    assert acc.notes["digital_state"] == 2 and acc.notes["unknown_digital_state"] == 1
+    assert acc.rows_used == 6 and not acc.rows_rejected
+    raw = got["batches"][0].raw
+    k = [i for i in range(len(raw)) if raw.text and raw.text[i] == "I/O Timeout"]
+    assert k and np.isnan(raw.value[k[0]]) and raw.status[k[0]] == "I/O Timeout"
+    assert raw.quality is not None and raw.quality[k[0]] == Q_BAD
+
+
+@pytest.mark.parametrize(("status", "quality"), [
+    ("Good", Q_GOOD), ("Substituted", Q_SUBSTITUTED), ("Questionable", Q_QUESTIONABLE),
+    ("Bad", Q_BAD), ("192", Q_GOOD), ("64", Q_QUESTIONABLE), ("0x18", Q_BAD),
+    ("Good, Annotated", Q_GOOD), ("Questionable|Substituted", Q_QUESTIONABLE),
+    ("Strange", Q_QUESTIONABLE)])
+def test_status_text_mapping(tmp_path: Path, status: str, quality: int) -> None:
+    delim = ";" if "," in status else ","
+    rows = [("TT", ts(0), 500, status), ("UU", ts(0), 1, "Good")]
+    path = write_long(tmp_path / "s.csv", rows, delimiter=delim)
+    got, acc, sig = read(path)
+    assert got["quality"][0, sig.index("T_sh_out")] == quality
+    assert acc.notes.get("unknown_status", 0) == (1 if status == "Strange" else 0)
+
+
+def test_gap_longer_than_max_gap_is_stale(tmp_path: Path) -> None:
+    rows = [("TT", ts(0), 500, "Good"), ("TT", ts(4), 504, "Good"), ("TT", ts(30), 530, "Good"),
+            ("UU", ts(0), 1, "Good"), ("UU", ts(30), 2, "Good")]
+    got, _, sig = read(write_long(tmp_path / "g.csv", rows))
+    j = sig.index("T_sh_out")
+    u = sig.index("u_cmd")
+    assert (got["quality"][5:30, j] == Q_STALE).all() and np.isnan(got["values"][5:30, j]).all()
+    assert got["values"][30, j] == 530.0
+    assert (got["quality"][1:30, u] == Q_STALE).all()  # a hold signal too: 30 s > 10 s
+
+
+def test_stuck_analog_flagged_not_commands(tmp_path: Path) -> None:
+    rows = []
+    for s in range(0, 60):
+        rows.append(("TT", ts(s), 500.0, "Good"))  # frozen transmitter
+        rows.append(("UU", ts(s), 1.5, "Good"))  # a command held: normal
+    got, acc, sig = read(write_long(tmp_path / "st.csv", rows), stuck_after_s=20.0)
+    j = sig.index("T_sh_out")
+    q = got["quality"][:, j]
+    assert (q[:21] == Q_GOOD).all() and (q[21:] == Q_QUESTIONABLE).all()
+    assert acc.signals["T_sh_out"].stuck == 39 and acc.notes["stuck"] == 39
+    assert acc.signals["u_cmd"].stuck == 0
+    assert (got["quality"][:, sig.index("u_cmd")] == Q_GOOD).all()
+
+
+def test_malformed_blank_truncated_unmapped(tmp_path: Path) -> None:
+    p = tmp_path / "m.csv"
+    p.write_text("Tag,Timestamp,Value,Status\n"
+                 f"TT,{ts(0)},500,Good\n"
+                 "\n"
+                 f"TT,{ts(1)},501,Good,extra\n"
+                 f"XX,{ts(1)},7,Good\n"
+                 f"UU,{ts(0)},1,Good\n"
+                 f"TT,{ts(2)},not-a-time\n"
+                 f"TT,yesterday,502,Good\n"
+                 ",,,\n"
+                 f"TT,{ts(3)},503,Good\n"
+                 f"TT,{ts(4)},50")  # cut off mid-row: no newline, fields missing
+    got, acc, _ = read(p)
+    assert acc.rows_read == 10
+    assert acc.rows_rejected == {"blank_row": 2, "wrong_field_count": 2, "unmapped_tag": 1,
+                                 "bad_timestamp": 1, "truncated_last_line": 1}
+    assert acc.examples["truncated_last_line"] == [11]
+    assert acc.examples["wrong_field_count"] == [4, 7]
+    assert acc.examples["blank_row"] == [3, 9]
+    assert acc.unmapped_tags == {"XX": 1}
+    assert acc.rows_used == 3 and acc.balanced
+    assert sorted(got["raw_line"].tolist()) == [2, 6, 10]

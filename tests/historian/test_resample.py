@@ -1,0 +1,105 @@
+"""Resampling against numpy/scipy interpolation and a tick-by-tick statement of the rules."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.interpolate import interp1d
+
+from pipeline.historian.resample import StuckState, flag_stuck, resample
+from pipeline.historian.types import Q_BAD, Q_GOOD, Q_QUESTIONABLE, Q_STALE, Q_SUBSTITUTED
+
+S = 1_000_000_000
+RANK = {Q_GOOD: 0, Q_SUBSTITUTED: 1, Q_QUESTIONABLE: 2, Q_STALE: 3, Q_BAD: 4}
+
+
+def test_linear_is_numpy_interp_without_gaps() -> None:
+    rng = np.random.default_rng(1)
+    t = np.cumsum(rng.integers(1, 20, 200)) * S
+    v = rng.normal(500, 5, 200)
+    q = np.zeros(200, np.int8)
+    ticks = np.arange(t[0], t[-1] + 1, S // 2)
+    out, qual = resample(t, v, q, ticks, hold=False, max_gap_ns=20 * S)
+    np.testing.assert_allclose(out, np.interp(ticks, t, v), rtol=0, atol=1e-9)
+    assert (qual == Q_GOOD).all()
+
+
+def test_hold_is_previous_value_step() -> None:
+    rng = np.random.default_rng(2)
+    t = np.cumsum(rng.integers(1, 10, 100)) * S
+    v = rng.uniform(0, 10, 100)
+    ticks = np.arange(t[0], t[-1] + 1, S)
+    out, _ = resample(t, v, np.zeros(100, np.int8), ticks, hold=True, max_gap_ns=10 * S)
+    ref = interp1d(t, v, kind="previous")(ticks)
+    np.testing.assert_allclose(out, ref)
+
+
+def reference(t: list[int], v: list[float], q: list[int], tick: int, hold: bool,
+              gap: int) -> tuple[float, int]:
+    """The rules of pipeline.historian.resample, one tick at a time, as written there."""
+    before = [i for i in range(len(t)) if t[i] <= tick]
+    if not before:
+        return math.nan, Q_STALE
+    p = before[-1]
+    p_bad = q[p] == Q_BAD or math.isnan(v[p])
+    if t[p] == tick:
+        return (math.nan, Q_BAD) if p_bad else (v[p], q[p])
+    if p_bad:
+        return math.nan, Q_BAD
+    n = p + 1 if p + 1 < len(t) else None
+    if n is None or t[n] - t[p] > gap:
+        return math.nan, Q_STALE
+    if hold:
+        return v[p], q[p]
+    if q[n] == Q_BAD or math.isnan(v[n]):
+        return v[p], q[p]
+    frac = (tick - t[p]) / (t[n] - t[p])
+    worst = q[n] if RANK[q[n]] > RANK[q[p]] else q[p]
+    return v[p] + (v[n] - v[p]) * frac, worst
+
+
+records = st.lists(
+    st.tuples(st.integers(1, 40), st.one_of(st.floats(-100, 100), st.just(math.nan)),
+              st.sampled_from([Q_GOOD, Q_GOOD, Q_BAD, Q_QUESTIONABLE, Q_SUBSTITUTED])),
+    min_size=0, max_size=30)
+
+
+@settings(max_examples=300, deadline=None)
+@given(recs=records, hold=st.booleans(), gap=st.integers(0, 30), step=st.integers(1, 7))
+def test_vectorised_equals_rules(recs: list[tuple[int, float, int]], hold: bool, gap: int,
+                                 step: int) -> None:
+    t = list(np.cumsum([r[0] for r in recs]).tolist())
+    v = [r[1] for r in recs]
+    q = [r[2] for r in recs]
+    ticks = np.arange(0, (t[-1] if t else 10) + 10, step, dtype=np.int64)
+    out, qual = resample(np.array(t, np.int64), np.array(v, float), np.array(q, np.int8), ticks,
+                         hold=hold, max_gap_ns=gap)
+    for k, tick in enumerate(ticks.tolist()):
+        rv, rq = reference(t, v, q, tick, hold, gap)
+        assert int(qual[k]) == rq, (tick, t, v, q)
+        if math.isnan(rv):
+            assert math.isnan(out[k])
+        else:
+            assert math.isclose(out[k], rv, rel_tol=1e-12, abs_tol=1e-9)
+
+
+def test_stuck_flags_after_threshold_and_carries_state() -> None:
+    t = np.arange(0, 20, dtype=np.int64) * 60 * S  # one record a minute
+    raw = np.full(20, 538.0)
+    raw[:3] = [537.0, 537.5, 537.9]  # moving, then flat from minute 3
+    q = np.zeros(20, np.int8)
+    state = StuckState()
+    q1, n1, state = flag_stuck(t[:10], raw[:10], q[:10], state, 600 * S)
+    q2, n2, state = flag_stuck(t[10:], raw[10:], q[10:], state, 600 * S)
+    flagged = np.concatenate([q1, q2]) == Q_QUESTIONABLE
+    # flat since minute 3: records more than 10 minutes later (minute 14 on) are flagged
+    assert flagged.tolist() == [m >= 14 for m in range(20)]
+    assert n1 + n2 == 6
+    # a bad record ends the run
+    q3 = q.copy()
+    q3[12] = Q_BAD
+    out, _, _ = flag_stuck(t, raw, q3, StuckState(), 600 * S)
+    assert (out[13:] == Q_QUESTIONABLE).sum() == 0  # run restarted at minute 13: 7 min < 10
