@@ -32,7 +32,7 @@ MAX_EVENT_POINTS = 5000
 COLOURS = {
     "T_sh_out": "#1f77b4", "x1_est": "#9467bd", "T_sp": "#2ca02c", "hh": "#d62728",
     "u_adv": "#ff7f0e", "u_cmd": "#1f77b4", "m_spray": "#7f7f7f", "leak_est": "#d62728",
-    "leak_truth": "#2ca02c", "leak_residual": "#8c564b", "leak_statistic": "#1f77b4",
+    "leak_truth": "#17becf", "leak_residual": "#8c564b", "leak_statistic": "#1f77b4",
     "leak_threshold": "#d62728", "leak_state": "#d62728", "kp": "#1f77b4", "ki": "#ff7f0e",
     "kff": "#2ca02c", "weight_norm": "#9467bd", "weight_max_abs": "#8c564b", "loss": "#7f7f7f",
 }
@@ -178,8 +178,16 @@ def build_figure(analyses: Sequence[Analysis]) -> go.Figure:
                           annotation_text=f"high-high {float(hh):g} degC",
                           annotation_position="top left", row=1, col=1)
 
+    span = [x for a, o in zip(analyses, origins, strict=True) for tr in a.series.values()
+            if len(tr.t_ns) for x in (x_of(tr.t_ns[:1], o)[0], x_of(tr.t_ns[-1:], o)[0])]
     for r, row in enumerate(ROWS, start=1):
         if row not in seen_rows:
+            # An invisible trace makes plotly draw the empty subplot (axes, grid), so the
+            # note lands inside it and the shared time axis keeps the run's span.
+            if span:
+                fig.add_trace(go.Scatter(x=[min(span), max(span)], y=[0.0, 1.0], mode="markers",
+                                         marker={"opacity": 0}, showlegend=False,
+                                         hoverinfo="skip"), row=r, col=1)
             ax = "x domain" if r == 1 else f"x{r} domain"
             ay = "y domain" if r == 1 else f"y{_yaxis_number(r)} domain"
             fig.add_annotation(text=f"not in this run: no {_missing_what(row)} recorded",

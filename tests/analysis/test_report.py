@@ -16,7 +16,7 @@ from PIL import Image
 
 from pipeline.report.analysis import Analysis, analyze
 from pipeline.report.decimate import minmax_indices
-from pipeline.report.html import COLOURS, render_report
+from pipeline.report.html import COLOURS, ROWS, build_figure, render_report
 from services import runlog
 from tests.analysis.runs import KEY, closed_loop_run, write_mcap
 
@@ -105,6 +105,14 @@ def test_report_of_a_replay_only_run_says_what_is_missing(tmp_path: Path) -> Non
     run = closed_loop_run(hours=0.2)
     msgs = [(t, x) for t, x in run.msgs if t == KEY + "sample"]
     a = analyze(runlog.read_run(write_mcap(tmp_path / "r.mcap", msgs)))
+    # Every row holds a trace (an invisible one when empty): plotly draws a subplot only
+    # then, and a note placed in an undrawn subplot lands at the epoch on the time axis.
+    fig = build_figure([a])
+    used = {tr.xaxis or "x" for tr in fig.data}
+    assert used == {"x"} | {f"x{r}" for r in range(2, len(ROWS) + 1)}
+    xs = [x for tr in fig.data for x in tr.x if x is not None]
+    first = a.series["T_sh_out"].t_ns
+    assert min(xs) >= first[0] / 1e6 - 1 and max(xs) <= first[-1] / 1e6 + 1
     page = render_report([a])
     assert "not in this run: no gains stream recorded" in page
     assert "not in this run: no leak stream recorded" in page
