@@ -352,6 +352,7 @@ def analyze(
                 series[name] = Trace(lt, v)
     else:
         k.update(kpi.leak_kpis(np.zeros(0), np.zeros(0, dtype=bool)))
+        k["alarms"] = k["alarm_time_s"] = None  # no detector recorded: unknown, not zero
         notes.append("no leak stream: leak KPIs are null")
     if truth is not None and "t_ns" in truth.columns and "leak_kg_s" in truth.columns:
         series["leak_truth"] = Trace(

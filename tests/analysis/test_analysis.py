@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy import integrate as sp_integrate
 
 from pipeline import messages as m
 from pipeline.errors import ConfigError
 from pipeline.report.analysis import AnalysisConfig, analyze, compare, config_from_mapping
+from pipeline.report.html import render_report
 from services import runlog
 from tests.analysis.runs import KEY, T0_NS, analytic_run, write_mcap
 
@@ -71,8 +75,8 @@ def test_a_replay_only_run_scores_the_dcs_and_nulls_the_rest(tmp_path: Path) -> 
     assert k["command_source"] == "dcs"
     assert k["spray_used_kg"] == pytest.approx(2.0 * 599)  # u_cmd = 2 kg/s
     assert k["valve_travel_kg"] == 0.0 and k["valve_reversals"] == 0
-    for key in ("leak_detection_delay_s", "false_alarms", "false_alarms_per_day",
-                "leak_magnitude_error_kg_s", "advisory_dcs_mae_kg_s"):
+    for key in ("leak_detection_delay_s", "false_alarms", "false_alarms_per_day", "alarms",
+                "alarm_time_s", "leak_magnitude_error_kg_s", "advisory_dcs_mae_kg_s"):
         assert k[key] is None, key
     assert k["rmse_c"] == pytest.approx(math.sqrt(2.0), rel=1e-9)
     assert any("no command stream" in n for n in a.notes)
@@ -183,3 +187,48 @@ def test_real_plant_data_replay_only(xinan_csv: Path, tmp_path: Path) -> None:
     assert k["time_above_hh_s"] > 0
     assert k["rmse_c"] is None and k["command_source"] == "dcs"
     assert k["leak_detection_delay_s"] is None
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    streams=st.sets(st.sampled_from(["sample", "command", "leak", "gains", "event"])),
+    n=st.integers(0, 40),
+    data=st.data(),
+)
+def test_analyze_and_render_never_fail_on_partial_runs(
+    tmp_path_factory: pytest.TempPathFactory, streams: set[str], n: int, data: st.DataObject
+) -> None:
+    num = st.one_of(st.none(), st.floats(-1e3, 1e3))
+    msgs: list[tuple[str, object]] = []
+    for k in range(n):
+        t = T0_NS + k * 10**9 * data.draw(st.integers(1, 40))
+        if "sample" in streams:
+            vals = {s: data.draw(num) for s in ("T_sh_out", "T_sp", "u_cmd", "m_spray", "P_gt")}
+            qual = {s: data.draw(st.sampled_from(["good", "bad", "stale", "questionable"]))
+                    for s in vals}
+            msgs.append((KEY + "sample", m.PlantSample(t_ns=t, seq=k, values=vals, quality=qual)))
+        if "command" in streams:
+            msgs.append((KEY + "command", m.ControlCommand(
+                t_ns=t, seq=k, u_kg_s=data.draw(st.floats(0, 10)), p=0, i=0, ff=0,
+                saturated=False, mode="shadow", controller="proposed")))
+        if "leak" in streams:
+            msgs.append((KEY + "leak", m.LeakStatus(
+                t_ns=t, seq=k, residual_kg_s=data.draw(num), leak_kg_s=0.1, statistic=1.0,
+                state=data.draw(st.sampled_from(["normal", "suspected", "confirmed"])),
+                cause="none")))
+        if "gains" in streams:
+            msgs.append((KEY + "gains", m.Gains(t_ns=t, seq=k, kp=0.5, ki=0.01, kff=0.0,
+                                                loss=data.draw(num), weight_norm=1.0,
+                                                weight_max_abs=0.5, adapting=False)))
+        if "event" in streams:
+            msgs.append((KEY + "event", m.Event(t_ns=t, source="x", kind="k",
+                                                severity="info", text="<b>&</b>")))
+    d = tmp_path_factory.mktemp("partial")
+    path = write_mcap(d / "p.mcap", msgs, {"run_id": "p"})
+    truth = pd.DataFrame({"t_ns": [T0_NS, T0_NS + 10**10], "leak_kg_s": [0.0, 0.3]})
+    a = analyze(runlog.read_run(path), truth=truth if data.draw(st.booleans()) else None)
+    j = json.dumps(a.to_json(), allow_nan=False)
+    for key in REQUIRED_KEYS:
+        assert f'"{key}"' in j
+    page = render_report([a])
+    assert "<b>&</b>" not in page  # event text is escaped
