@@ -53,7 +53,9 @@ def run(args: argparse.Namespace) -> int:
         shlex.quote(a)
         for a in [
             "--scenario", spec.name, "--hours", f"{spec.hours:g}", "--seed", str(spec.seed),
-            "--format", args.format, "--out", out.name,
+            "--format", args.format,
+            *(["--truth-every", str(args.truth_every)] if args.truth_every != 1 else []),
+            "--out", out.name,
         ]
     )
     quiet = bool(getattr(args, "quiet", False))

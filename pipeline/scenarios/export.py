@@ -181,6 +181,9 @@ def tagmap_text(result: SimResult, fmt: str, command: str | None = None) -> str:
         f"{spec.hours:g} h.",
         f"# {spec.description}",
     ]
+    if spec.notes:
+        lines.append("# Seeded choices: " + ", ".join(
+            f"{k} = {v:.4g}" for k, v in sorted(spec.notes.items())))
     if command:
         lines.append(f"# Made by: {command}")
     lines += [
