@@ -96,7 +96,7 @@ def substeps(c: StepConstants, f: float, dt_s: float, courant: float) -> int:
     return max(1, min(MAX_SUBSTEPS, math.ceil(dt_s * lam / courant)))
 
 
-def _rk4(c: StepConstants, x1: float, x2: float, f: float, h: float, n: int) -> tuple[float, float]:
+def rk4(c: StepConstants, x1: float, x2: float, f: float, h: float, n: int) -> tuple[float, float]:
     """``n`` RK4 substeps of length ``h`` of (dx1, dx2) at fixed leak ``f``; plain floats."""
     K2, K3, c1, hu, g = c.K2, c.K3, c.c1, c.half_ua, c.g
     D = c.d2_q + f  # outlet flow d2 + q_v + f
@@ -130,7 +130,7 @@ def fx(
     :func:`fx_sigmas` is the same arithmetic over all sigma points at once.
     """
     c = constants(p, held)
-    a, b = _rk4(c, float(x[0]), float(x[1]), float(x[2]), dt_s / n, n)
+    a, b = rk4(c, float(x[0]), float(x[1]), float(x[2]), dt_s / n, n)
     return np.array([a, b, float(x[2])])
 
 
@@ -140,7 +140,7 @@ def fx_sigmas(
     """Transition of every row of ``X`` (m, 3) -> (m, 3); the leak column is unchanged."""
     h = dt_s / n
     rows = X.tolist()
-    out = [(*_rk4(c, r[0], r[1], r[2], h, n), r[2]) for r in rows]
+    out = [(*rk4(c, r[0], r[1], r[2], h, n), r[2]) for r in rows]
     return np.array(out)
 
 

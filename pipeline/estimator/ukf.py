@@ -46,8 +46,8 @@ from pipeline.estimator.model import (
     MEASUREMENTS,
     Held,
     constants,
-    fx_sigmas,
     lag_step,
+    rk4,
     substeps,
     valve_flow,
 )
@@ -353,51 +353,129 @@ def _out(
     )
 
 
+# The filter's arithmetic runs on plain Python floats: for 3 states and at most 3 rows, numpy's
+# per-call overhead (about 1 us per operation) costs more than the arithmetic itself. The
+# public numpy forms below (predict, update) wrap the same functions; the differential test
+# holds all of it to filterpy's UKF.
+M3 = list[list[float]]
+
+
+def _predict_py(cfg: EstimatorConfig, x: list[float], L: M3, held: Held, dt_s: float
+                ) -> tuple[list[float], M3]:
+    Wm, Wc = _weights(cfg.alpha, cfg.beta, cfg.kappa)
+    g = math.sqrt(3.0 + cfg.lambda_)
+    c = constants(cfg.params, held)
+    n = substeps(c, x[2], dt_s, cfg.courant)
+    h = dt_s / n
+    x0, x1, x2 = x
+    pts = [(x0, x1, x2)]
+    for sign in (1.0, -1.0):
+        for i in range(3):  # column i of the lower factor = row i of filterpy's upper U
+            pts.append((x0 + sign * g * L[0][i], x1 + sign * g * L[1][i], x2 + sign * g * L[2][i]))
+    prop = [(*rk4(c, a, b, f, h, n), f) for a, b, f in pts]
+    wm = Wm.tolist()
+    wc = Wc.tolist()
+    m0 = m1 = m2 = 0.0
+    for w, (a, b, f) in zip(wm, prop, strict=True):
+        m0 += w * a
+        m1 += w * b
+        m2 += w * f
+    p00 = p01 = p02 = p11 = p12 = p22 = 0.0
+    for w, (a, b, f) in zip(wc, prop, strict=True):
+        d0, d1, d2 = a - m0, b - m1, f - m2
+        p00 += w * d0 * d0
+        p01 += w * d0 * d1
+        p02 += w * d0 * d2
+        p11 += w * d1 * d1
+        p12 += w * d1 * d2
+        p22 += w * d2 * d2
+    p00 += cfg.q_x1 * dt_s
+    p11 += cfg.q_x2 * dt_s
+    p22 += cfg.q_leak * dt_s
+    return [m0, m1, m2], [[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]]
+
+
+def _inv(S: M3) -> M3:
+    """Inverse of a 1x1, 2x2 or 3x3 symmetric matrix (cofactors)."""
+    m = len(S)
+    if m == 1:
+        return [[1.0 / S[0][0]]]
+    if m == 2:
+        a, b, d = S[0][0], S[0][1], S[1][1]
+        det = a * d - b * b
+        return [[d / det, -b / det], [-b / det, a / det]]
+    a, b, c = S[0]
+    _, d, e = S[1]
+    f = S[2][2]
+    A = d * f - e * e
+    B = c * e - b * f
+    C = b * e - c * d
+    det = a * A + b * B + c * C
+    D = a * f - c * c
+    E = b * c - a * e
+    F = a * d - b * b
+    return [[A / det, B / det, C / det], [B / det, D / det, E / det], [C / det, E / det, F / det]]
+
+
+def _innov_py(xp: list[float], Pp: M3, z: list[float], c: list[float], rows: tuple[int, ...],
+              R: list[float]) -> tuple[list[float], M3, M3]:
+    """(y, S, S^-1) of the ``rows``: ``y = z - (x- + c)``, ``S = P- + R`` on the rows."""
+    y = [z[i] - xp[i] - c[i] for i in rows]
+    S = [[Pp[i][j] + (R[i] if i == j else 0.0) for j in rows] for i in rows]
+    return y, S, _inv(S)
+
+
+def _apply_py(xp: list[float], Pp: M3, y: list[float], Si: M3, rows: tuple[int, ...],
+              R: list[float]) -> tuple[list[float], M3, float]:
+    """Joseph-form update ``P+ = (I - K H) P- (I - K H)^T + K R K^T`` from ``y``, ``S^-1``."""
+    m = len(rows)
+    K = [[sum(Pp[a][rows[k]] * Si[k][j] for k in range(m)) for j in range(m)] for a in range(3)]
+    x = [xp[a] + sum(K[a][j] * y[j] for j in range(m)) for a in range(3)]
+    A = [[1.0 if a == b else 0.0 for b in range(3)] for a in range(3)]
+    for j, col in enumerate(rows):
+        for a in range(3):
+            A[a][col] -= K[a][j]
+    AP = [[A[a][0] * Pp[0][b] + A[a][1] * Pp[1][b] + A[a][2] * Pp[2][b] for b in range(3)]
+          for a in range(3)]
+    Rr = [R[i] for i in rows]
+    P = [[0.0] * 3 for _ in range(3)]
+    for a in range(3):
+        for b in range(a, 3):
+            v = AP[a][0] * A[b][0] + AP[a][1] * A[b][1] + AP[a][2] * A[b][2]
+            for j in range(m):
+                v += K[a][j] * Rr[j] * K[b][j]
+            P[a][b] = P[b][a] = v
+    nis = sum(y[i] * Si[i][j] * y[j] for i in range(m) for j in range(m))
+    return x, P, nis
+
+
+def _chol_py(P: M3, floor: float) -> M3 | None:
+    """Lower Cholesky factor of a 3x3 matrix, or None when a pivot is below ``floor``."""
+    a = P[0][0]
+    if a <= floor:
+        return None
+    l00 = math.sqrt(a)
+    l10 = P[1][0] / l00
+    l20 = P[2][0] / l00
+    b = P[1][1] - l10 * l10
+    if b <= floor:
+        return None
+    l11 = math.sqrt(b)
+    l21 = (P[2][1] - l20 * l10) / l11
+    d = P[2][2] - l20 * l20 - l21 * l21
+    if d <= floor:
+        return None
+    return [[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(d)]]
+
+
 def predict(cfg: EstimatorConfig, x: Vec, L: Vec, held: Held, dt_s: float) -> tuple[Vec, Vec]:
     """Unscented predict over ``dt_s`` with the inputs ``held``: ``(x-, P-)``.
 
     ``L`` is the lower Cholesky factor of the posterior ``P``; the sigma points are
     ``x +- sqrt(n + lambda) L[:, i]`` (filterpy's ``x +- U[i]``, ``U = chol_upper((n+lambda)P)``).
     """
-    Wm, Wc = _weights(cfg.alpha, cfg.beta, cfg.kappa)
-    U = math.sqrt(3.0 + cfg.lambda_) * L.T  # rows U[i] = columns of the lower factor
-    X = np.empty((7, 3))
-    X[0] = x
-    X[1:4] = x + U
-    X[4:7] = x - U
-    c = constants(cfg.params, held)
-    n = substeps(c, float(x[2]), dt_s, cfg.courant)
-    Xf = fx_sigmas(c, X, dt_s, n)
-    xp: Vec = Wm @ Xf
-    dX = Xf - xp
-    Pp: Vec = (dX.T * Wc) @ dX
-    Pp[0, 0] += cfg.q_x1 * dt_s
-    Pp[1, 1] += cfg.q_x2 * dt_s
-    Pp[2, 2] += cfg.q_leak * dt_s
-    return xp, Pp
-
-
-_SUBSETS: dict[tuple[int, ...], tuple[NDArray[np.intp], tuple[NDArray[np.intp], ...]]] = {}
-
-
-def _ix(rows: tuple[int, ...]) -> tuple[NDArray[np.intp], tuple[NDArray[np.intp], ...]]:
-    got = _SUBSETS.get(rows)
-    if got is None:
-        idx = np.array(rows, dtype=np.intp)
-        got = (idx, np.ix_(idx, idx))
-        _SUBSETS[rows] = got
-    return got
-
-
-def _innovation(
-    xp: Vec, Pp: Vec, z: Vec, c: Vec, rows: tuple[int, ...], R: Vec
-) -> tuple[Vec, Vec, Vec]:
-    """(y, S, S^-1) of the ``rows``: ``y = z - (x- + c)``, ``S = P- + R`` on the rows."""
-    idx, ix = _ix(rows)
-    y: Vec = z[idx] - xp[idx] - c[idx]
-    S: Vec = Pp[ix] + np.diag(R[idx])
-    Si: Vec = np.linalg.inv(S).astype(np.float64, copy=False)
-    return y, S, Si
+    xp, Pp = _predict_py(cfg, x.tolist(), L.tolist(), held, dt_s)
+    return np.array(xp), np.array(Pp)
 
 
 def update(
@@ -408,20 +486,10 @@ def update(
     ``z`` (3,) measurements, ``c`` (3,) known offsets of ``h(x) = x + c``, ``R`` (3,) noise
     variances; only ``rows`` are used.
     """
-    y, _, Si = _innovation(xp, Pp, z, c, rows, R)
-    return _apply(xp, Pp, y, Si, rows, R)
-
-
-def _apply(xp: Vec, Pp: Vec, y: Vec, Si: Vec, rows: tuple[int, ...], R: Vec
-           ) -> tuple[Vec, Vec, float]:
-    """Joseph-form update from the innovation ``y`` and ``S^-1`` of ``rows``."""
-    idx, _ = _ix(rows)
-    K = Pp[:, idx] @ Si  # P- H^T S^-1
-    x: Vec = xp + K @ y
-    A = np.eye(3)
-    A[:, idx] -= K  # I - K H
-    P: Vec = A @ Pp @ A.T + (K * R[idx]) @ K.T
-    return x, P, float(y @ Si @ y)
+    xl, Pl, zl, cl, Rl = xp.tolist(), Pp.tolist(), z.tolist(), c.tolist(), R.tolist()
+    y, _, Si = _innov_py(xl, Pl, zl, cl, rows, Rl)
+    x, P, nis = _apply_py(xl, Pl, y, Si, rows, Rl)
+    return np.array(x), np.array(P), nis
 
 
 def step(
@@ -444,66 +512,68 @@ def step(
     if dt_s > cfg.max_dt_s or state.held is None:
         return _start(cfg, t_ns, values, quality, state.ticks, state.held)
 
-    xp, Pp = predict(cfg, state.x, state.L, state.held, dt_s)
+    xp, Pp = _predict_py(cfg, state.x.tolist(), state.L.tolist(), state.held, dt_s)
     held = held_inputs(cfg, state.held, values, quality, dt_s)
 
     zs = [_usable(values, quality, n) for n in MEASUREMENTS]
     avail = tuple(i for i in range(3) if zs[i] is not None)
     skipped = tuple(MEASUREMENTS[i] for i in range(3) if zs[i] is None)
-    z = np.array([0.0 if v is None else v for v in zs])
-    c = np.array([0.0, 0.0, held.q_valve])
+    z = [0.0 if v is None else v for v in zs]
+    c = [0.0, 0.0, held.q_valve]
     r = cfg.r_std
-    R = np.array([r[0] * r[0], r[1] * r[1], r[2] * r[2]])
+    R = [r[0] * r[0], r[1] * r[1], r[2] * r[2]]
     gates = _gates(cfg.gate_prob)
 
-    innov: dict[str, float] = {}
+    innov = {MEASUREMENTS[i]: z[i] - xp[i] - c[i] for i in avail}
     rows = avail
     rejected: list[int] = []
     inflated: list[int] = []
-    if avail:
-        y0 = z - xp - c
-        innov = {MEASUREMENTS[i]: float(y0[i]) for i in avail}
-    y = Si = np.empty(0)
+    y: list[float] = []
+    Si: M3 = []
     while rows:
-        y, S, Si = _innovation(xp, Pp, z, c, rows, R)
-        nis = float(y @ Si @ y)
-        if nis <= gates[len(rows)]:
+        y, S, Si = _innov_py(xp, Pp, z, c, rows, R)
+        m = len(rows)
+        nis = sum(y[a] * Si[a][b] * y[b] for a in range(m) for b in range(m))
+        if nis <= gates[m]:
             break
-        cand = [(y[j] * y[j] / S[j, j], j) for j, i in enumerate(rows) if i not in inflated]
+        cand = [(y[j] * y[j] / S[j][j], j) for j, i in enumerate(rows) if i not in inflated]
         if not cand:
             break
         _, j = max(cand)
         i = rows[j]
         if state.reject_run[i] + 1 >= cfg.reject_persist_ticks:
-            Pp = Pp.copy()
-            Pp[i, i] += max(float(y[j] * y[j] - S[j, j]), 0.0)  # make y_i^2 / S_ii = 1
+            Pp = [row[:] for row in Pp]
+            Pp[i][i] += max(y[j] * y[j] - S[j][j], 0.0)  # make y_i^2 / S_ii = 1
             inflated.append(i)
-            y = np.empty(0)  # recompute with the inflated P-
+            y = []  # recompute with the inflated P-
         else:
             rejected.append(i)
             rows = rows[:j] + rows[j + 1 :]
 
+    nis_out: float | None = None
     if rows:
         if len(y) != len(rows):  # the loop ended without a fresh innovation for these rows
-            y, _, Si = _innovation(xp, Pp, z, c, rows, R)
-        x, P, nis_v = _apply(xp, Pp, y, Si, rows, R)
-        nis_out: float | None = nis_v
+            y, _, Si = _innov_py(xp, Pp, z, c, rows, R)
+        xl, Pl, nis_out = _apply_py(xp, Pp, y, Si, rows, R)
     else:
-        x, P, nis_out = xp, Pp, None
-    if x[2] < 0.0:
-        x = x.copy()
-        x[2] = 0.0
-    P = 0.5 * (P + P.T)
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+        xl, Pl = xp, Pp
+    if xl[2] < 0.0:
+        xl[2] = 0.0
+    if not all(math.isfinite(v) for v in (*xl, *Pl[0], *Pl[1], *Pl[2])):
         return _start(cfg, t_ns, values, quality, state.ticks, held)
-    P, L = _chol(P, cfg.eig_floor)
+    Ll = _chol_py(Pl, cfg.eig_floor)
+    x = np.array(xl)
+    if Ll is None:
+        P, L = _chol(np.array(Pl), cfg.eig_floor)  # eigenvalues floored
+    else:
+        P, L = np.array(Pl), np.array(Ll)
     run = tuple(
         state.reject_run[i] + 1 if i in rejected else (0 if i in rows else state.reject_run[i])
         for i in range(3)
     )
     new = EstimatorState(True, t_ns, x, P, L, held, (run[0], run[1], run[2]), state.ticks + 1)
-    out = _out(
-        t_ns, x, P, nis_out, len(rows), innov,
+    out = EstimateOut(
+        t_ns, xl[0], xl[1], xl[2], Pl[0][0], Pl[1][1], Pl[2][2], nis_out, len(rows), innov,
         tuple(MEASUREMENTS[i] for i in rejected), skipped,
         tuple(MEASUREMENTS[i] for i in inflated), False,
     )
