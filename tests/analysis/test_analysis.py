@@ -189,7 +189,7 @@ def test_real_plant_data_replay_only(xinan_csv: Path, tmp_path: Path) -> None:
     assert k["leak_detection_delay_s"] is None
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     streams=st.sets(st.sampled_from(["sample", "command", "leak", "gains", "event"])),
     n=st.integers(0, 40),

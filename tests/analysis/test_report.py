@@ -54,7 +54,7 @@ def near(img: np.ndarray, hex_colour: str, tol: int = 12) -> int:
 @pytest.fixture(scope="module")
 def loop(tmp_path_factory: pytest.TempPathFactory) -> tuple[Analysis, Path]:
     d = tmp_path_factory.mktemp("report")
-    run = closed_loop_run(hours=1.0)
+    run = closed_loop_run(hours=0.5, leak_at_s=1200.0, ramp_at_s=300.0)
     path = run.write(d / "proposed.mcap")
     return analyze(runlog.read_run(path), truth=run.truth, label="proposed"), d
 
@@ -90,7 +90,8 @@ def test_report_renders_in_headless_chromium(loop: tuple[Analysis, Path]) -> Non
 
 def test_comparison_report_renders(loop: tuple[Analysis, Path]) -> None:
     a, d = loop
-    run_b = closed_loop_run(hours=1.0, controller="baseline", kp=0.3, ki=0.005)
+    run_b = closed_loop_run(hours=0.5, controller="baseline", kp=0.3, ki=0.005,
+                            leak_at_s=1200.0, ramp_at_s=300.0)
     b = analyze(runlog.read_run(run_b.write(d / "baseline.mcap")), truth=run_b.truth,
                 label="baseline")
     html = d / "compare.html"
