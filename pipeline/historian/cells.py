@@ -26,6 +26,17 @@ NANINF_RE = r"^[+-]?(nan|inf|infinity)$"
 STRIP = " \t\r\"'"
 
 
+def text_no_nulls(arr: Any) -> Any:
+    """A text array with nulls as empty strings (skipped when there are none: making the
+    ``""`` scalar costs pyarrow a pandas import)."""
+    return arr if arr.null_count == 0 else arr.fill_null("")
+
+
+def is_empty(arr: Any) -> NDArray[np.bool_]:
+    """Empty strings of a text array without nulls."""
+    return np.asarray(pc.utf8_length(arr), dtype=np.int64) == 0
+
+
 def take(arr: Any, idx: NDArray[np.int64]) -> Any:
     """``arr[idx]`` for a pyarrow array and numpy indices (no ``pa.array``: it imports pandas)."""
     ind = np.ascontiguousarray(idx, dtype=np.int64)
@@ -67,12 +78,12 @@ def parse_values(arr: Any, decimal: str = ".") -> Values:
         t = arr.type
     if pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t) \
             or pa.types.is_decimal(t):
-        raw = np.asarray(pc.cast(arr, pa.float64()).fill_null(np.nan), dtype=np.float64)
+        raw = pc.cast(arr, pa.float64()).to_numpy(zero_copy_only=False).astype(np.float64)
         kind = np.where(np.isfinite(raw), V_NUMBER, V_NONFINITE).astype(np.int8)
         kind[np.asarray(arr.is_null(), dtype=bool)] = V_EMPTY
         raw = np.where(kind == V_NUMBER, raw, np.nan)
         return Values(raw, kind, {})
-    s = _as_text(arr).fill_null("")
+    s = text_no_nulls(_as_text(arr))
     if decimal == ".":
         try:  # fast path: every cell a plain number
             raw = np.asarray(pc.cast(s, pa.float64()), dtype=np.float64)
@@ -87,7 +98,7 @@ def parse_values(arr: Any, decimal: str = ".") -> Values:
     num = np.asarray(pc.match_substring_regex(s, pattern=NUMBER_RE), dtype=bool)
     naninf = np.asarray(pc.match_substring_regex(s, pattern=NANINF_RE, ignore_case=True),
                         dtype=bool)
-    empty = np.asarray(pc.equal(s, ""), dtype=bool)
+    empty = is_empty(s)
     raw = np.full(n, np.nan)
     idx = np.flatnonzero(num | naninf)
     if len(idx):
@@ -125,7 +136,7 @@ def parse_statuses(arr: Any | None, n: int) -> Statuses:
     if arr is None:
         return Statuses(np.full(n, Q_GOOD, dtype=np.int8), [""], np.zeros(n, dtype=np.int32),
                         np.ones(n, dtype=bool))
-    s = pc.utf8_trim(_as_text(arr).fill_null(""), characters=STRIP)
+    s = pc.utf8_trim(text_no_nulls(_as_text(arr)), characters=STRIP)
     enc = pc.dictionary_encode(s)
     texts = [str(x) for x in enc.dictionary.to_pylist()]
     index = np.asarray(enc.indices, dtype=np.int32)

@@ -423,13 +423,17 @@ class HistorianReader:
         else:
             recs, sig = np.zeros(0, dtype=RECORD), np.zeros(0, dtype=np.int16)
         pairs = self._scanner.status.pairs
-        sids = recs["sid"].tolist()
+        status_of = np.empty(len(pairs), dtype=object)
+        status_of[:] = [p[0] for p in pairs]
+        text_of = np.empty(len(pairs), dtype=object)
+        text_of[:] = [p[1] for p in pairs]
+        sids = recs["sid"]
         return RawBatch(
             t_ns=np.ascontiguousarray(recs["t"]), signal=sig,
             value=np.ascontiguousarray(recs["value"]),
-            raw_value=np.ascontiguousarray(recs["raw"]), status=[pairs[i][0] for i in sids],
+            raw_value=np.ascontiguousarray(recs["raw"]), status=status_of[sids].tolist(),
             line=np.ascontiguousarray(recs["line"]), quality=np.ascontiguousarray(recs["qual"]),
-            text=[pairs[i][1] for i in sids],
+            text=text_of[sids].tolist(),
         )
 
     def _finish(self, acc: Accounting) -> None:

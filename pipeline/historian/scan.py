@@ -34,10 +34,12 @@ from pipeline.historian.cells import (
     V_NONFINITE,
     V_NUMBER,
     V_TEXT,
+    is_empty,
     known_state,
     parse_statuses,
     parse_values,
     take,
+    text_no_nulls,
 )
 from pipeline.historian.sources import Chunk, Layout
 from pipeline.historian.spill import RECORD, ROW, SpillStream
@@ -79,7 +81,7 @@ class StatusTable:
 def _empty(arr: Any) -> NDArray[np.bool_]:
     t = arr.type
     if pa.types.is_string(t) or pa.types.is_large_string(t):
-        return np.asarray(pc.equal(pc.utf8_trim(arr, characters=STRIP), ""), dtype=bool)
+        return is_empty(pc.utf8_trim(text_no_nulls(arr), characters=STRIP))
     return np.asarray(arr.is_null(), dtype=bool)
 
 
@@ -238,7 +240,7 @@ class Scanner:
         if not (pa.types.is_string(tag_arr.type) or pa.types.is_large_string(tag_arr.type)):
             tag_arr = pc.cast(tag_arr.cast(tag_arr.type.value_type) if pa.types.is_dictionary(
                 tag_arr.type) else tag_arr, pa.string())
-        tag_arr = pc.utf8_trim(tag_arr.fill_null(""), characters=STRIP)
+        tag_arr = pc.utf8_trim(text_no_nulls(tag_arr), characters=STRIP)
         enc = pc.dictionary_encode(tag_arr)
         dict_tags = [str(x) for x in enc.dictionary.to_pylist()]
         lut = np.array([self.tag_index.get(tg, self.tag_index_ci.get(tg.lower(), -1))
@@ -248,9 +250,11 @@ class Scanner:
         time_arr = chunk.columns[lay.time_col]
         val_arr = chunk.columns[lay.value_col]
         st_arr = chunk.columns[lay.status_col] if lay.status_col else None
-        blank = _empty(tag_arr) & _empty(time_arr) & _empty(val_arr)
-        if st_arr is not None:
-            blank &= _empty(st_arr)
+        blank = _empty(tag_arr)
+        if blank.any():  # rare: look at the other fields only then
+            blank &= _empty(time_arr) & _empty(val_arr)
+            if st_arr is not None:
+                blank &= _empty(st_arr)
         reason = np.zeros(n, dtype=np.int8)  # 0 pending
         reason[blank] = 1
         unm = (sig < 0) & ~blank
@@ -306,6 +310,8 @@ class Scanner:
         cells = [chunk.columns[lay.signal_cols[s]] for s in self.signals]
         blank = _empty(time_arr)
         for c in cells:
+            if not blank.any():
+                break
             blank &= _empty(c)
         t, code = self._times(time_arr, np.zeros(n, dtype=np.int64), lines)
         row_reason = np.zeros(n, dtype=np.int8)

@@ -57,6 +57,7 @@ MAGIC_MCAP = b"\x89MCAP"
 MAGIC_GZIP = b"\x1f\x8b"
 MAGIC_ZIP = b"PK\x03\x04"
 HEAD_BYTES = 1 << 16
+_NON_TEXT = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffd]")
 
 
 def _norm(name: str) -> str:
@@ -240,8 +241,7 @@ def sniff(path: str) -> Sniffed:
     text = body.decode("utf-8", errors="replace")
     if len(body) == HEAD_BYTES - bom:
         text = text[:-4]  # a multi-byte character may be cut at the end of the head
-    bad = [i for i, ch in enumerate(text) if ch == "\ufffd" or (ord(ch) < 32 and ch not in
-                                                                "\t\r\n")]
+    bad = [m.start() for m in _NON_TEXT.finditer(text)]
     # A stray control byte in a text export is a bad row, not a binary file.
     if len(bad) > max(8, len(text) // 100):
         raise InputError(f"binary data ({len(bad)} non-text bytes in the first {len(body)}, "
@@ -329,6 +329,7 @@ class CsvSource:
         self.path = path
         self.sniffed = sn
         self.block_bytes = max(block_bytes, 1 << 10)
+        self.threads = True  # let pyarrow parse big blocks on several cores
         self._stream = _TextBytes(path, sn)
         self._head = b""
         self.header = self._read_header(delimiter)
@@ -426,16 +427,21 @@ class CsvSource:
     def _parse_block(self, block: bytes, names: list[str], delim: str, needed: list[str],
                      first_line: int, last_unterminated: bool) -> tuple[Chunk, int]:
         bad: list[int] = []
+        unnumbered: list[int] = []
 
         def on_invalid(row: Any) -> str:
-            bad.append(int(row.number) if row.number is not None else -1)
+            if row.number is None:
+                unnumbered.append(1)
+            else:
+                bad.append(int(row.number))
             return "skip"
 
-        try:
-            table = pcsv.read_csv(
+        def parse(threads: bool) -> Any:
+            return pcsv.read_csv(
                 io.BytesIO(block),
-                read_options=pcsv.ReadOptions(use_threads=False, column_names=names,
-                                               block_size=max(len(block) + 1, 1 << 16)),
+                read_options=pcsv.ReadOptions(
+                    use_threads=threads, column_names=names,
+                    block_size=(1 << 20) if threads else max(len(block) + 1, 1 << 16)),
                 parse_options=pcsv.ParseOptions(delimiter=delim, quote_char=False,
                                                 escape_char=False, newlines_in_values=False,
                                                 ignore_empty_lines=False,
@@ -445,10 +451,18 @@ class CsvSource:
                     strings_can_be_null=False, quoted_strings_can_be_null=False,
                     null_values=[], check_utf8=False),
             )
+
+        try:
+            # Threaded first; pyarrow numbers invalid rows only when single-threaded, so a
+            # block with invalid rows is parsed again without threads.
+            table = parse(threads=self.threads and len(block) > (2 << 20))
+            if unnumbered:
+                bad, unnumbered = [], []
+                table = parse(threads=False)
+                if unnumbered:
+                    raise ValueError("invalid row without a number")
             columns = {c: table.column(c).combine_chunks() for c in needed}
             n_valid = table.num_rows
-            if -1 in bad:
-                raise ValueError("invalid row without a number")
         except (pa.ArrowInvalid, ValueError, UnicodeDecodeError):
             columns, n_valid, bad = self._parse_block_slow(block, names, delim, needed)
         total = n_valid + len(bad)

@@ -76,8 +76,12 @@ def _ts_to_ns(arr: Any) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
         arr = pc.cast(arr, pa.timestamp("ns", arr.type.tz if pa.types.is_timestamp(arr.type)
                                         else None))
     ints = arr.cast(pa.int64())
+    if ints.null_count == 0:
+        return np.asarray(ints, dtype=np.int64), np.ones(len(ints), dtype=bool)
     valid = np.asarray(ints.is_valid(), dtype=bool)
-    ns = np.asarray(ints.fill_null(0), dtype=np.int64)
+    data = ints.buffers()[1]  # values under nulls are unspecified: zero them
+    ns = np.frombuffer(data, dtype=np.int64, count=len(ints), offset=ints.offset * 8).copy()
+    ns[~valid] = 0
     return ns, valid
 
 
@@ -143,7 +147,7 @@ def parse_text(arr: Any, fmt: str | None) -> tuple[NDArray[np.int64], NDArray[np
     done = np.zeros(n, dtype=bool)
     for pattern, typ, k in ((_NAIVE_RE, pa.timestamp("ns"), KIND_WALL),
                             (_OFFSET_RE, pa.timestamp("ns", "UTC"), KIND_UTC)):
-        mask = np.asarray(pc.match_substring_regex(s, pattern=pattern).fill_null(False), dtype=bool)
+        mask = np.asarray(pc.match_substring_regex(s, pattern=pattern), dtype=bool)
         idx = np.flatnonzero(mask & ~done)
         if not len(idx):
             continue
@@ -182,9 +186,10 @@ def timestamps_from_arrow(arr: Any, fmt: str | None) -> tuple[NDArray[np.int64],
         k = KIND_UTC if t.tz is not None else KIND_WALL
         return ns, np.where(valid, k, KIND_BAD).astype(np.int8)
     if pa.types.is_string(t) or pa.types.is_large_string(t):
-        return parse_text(arr.fill_null(""), fmt)
+        return parse_text(arr if arr.null_count == 0 else arr.fill_null(""), fmt)
     if pa.types.is_binary(t) or pa.types.is_large_binary(t):
-        return parse_text(arr.cast(pa.string()).fill_null(""), fmt)
+        arr = arr.cast(pa.string())
+        return parse_text(arr if arr.null_count == 0 else arr.fill_null(""), fmt)
     raise TypeError(f"timestamp column of type {t} (expected a timestamp or text)")
 
 
