@@ -15,6 +15,10 @@ back-calculated toward the DCS's actual output ``u_dcs`` with time constant ``tr
 so the advice stays near what the plant is really doing, and a switch to ``active`` starts
 exactly from ``u_dcs`` (bumpless).
 
+For ``ff`` and ``proposed`` the law sees T_sh_out through a first-order filter of
+``pv_tau_s`` and T_gt through one of ``ff_tau_s`` (measurement noise would otherwise move the
+valve every tick); the published ``e_c`` is the unfiltered error.
+
 Watchdog: a tick whose inputs are missing, non-finite or implausible, or that arrives out of
 order or after a gap longer than ``max_gap_s``, freezes the output at its last value (the
 integral is not updated) and says why; the step returns a ``control.frozen`` event on entry and
@@ -68,6 +72,9 @@ class ControllerConfig:
     rate_kg_s2: float = 0.5  # output rate limit [kg/s per s]; math.inf = none
     tt_s: float = 10.0  # anti-windup back-calculation time constant [s]
     cutoff_c: float = 3.0  # u = 0 when e <= -cutoff_c [degC]; 0 = the paper's rule; inf = never
+    pv_tau_s: float = 3.0  # first-order filter on T_sh_out before the law (ff, proposed) [s];
+    #                        0 = none
+    ff_tau_s: float = 15.0  # first-order filter on T_gt before the feedforward [s]; 0 = none
     leak_comp: bool = True  # proposed: subtract the leak estimate from the demand
     leak_max_kg_s: float = 5.0  # leak estimates above this are implausible (watchdog) [kg/s]
     track_tau_s: float = 30.0  # shadow: integral tracks the DCS's output with this tau [s];
@@ -87,8 +94,8 @@ class ControllerConfig:
             raise ValueError(f"unknown controller {self.controller!r}")
         if not self.max_gap_s > 0 or not self.period_s > 0:
             raise ValueError("max_gap_s and period_s must be > 0")
-        if not self.track_tau_s >= 0:
-            raise ValueError("track_tau_s must be >= 0")
+        if not self.track_tau_s >= 0 or not self.pv_tau_s >= 0 or not self.ff_tau_s >= 0:
+            raise ValueError("track_tau_s, pv_tau_s and ff_tau_s must be >= 0")
         self.limits  # noqa: B018 - validates the law's limits
 
     @property
@@ -224,6 +231,16 @@ class ControllerState:
     reason: str | None = None
     last: LawOut | None = None  # terms of the last good tick (repeated while frozen)
     baseline: BaselineState | None = None  # baseline: the DCS PI's state
+    T_f: float | None = None  # filtered T_sh_out [degC] (ff, proposed)
+    T_gt_f: float | None = None  # filtered T_gt [degC] (ff, proposed)
+
+
+def _lowpass(y: float | None, x: float, dt_s: float, tau_s: float) -> float:
+    """First-order filter, exact for x held over dt: y + (x - y)(1 - exp(-dt/tau));
+    y None (a restart) or tau 0 gives x."""
+    if y is None or tau_s <= 0.0:
+        return x
+    return y + (x - y) * -math.expm1(-dt_s / tau_s)
 
 
 def initial_state(cfg: ControllerConfig) -> ControllerState:
@@ -303,7 +320,13 @@ def step(
 
     gains = cfg.fixed_gains if cfg.controller == "ff" else inp.gains
     assert gains is not None and inp.T_gt_c is not None
-    dgt = inp.T_gt_c - cfg.t_gt0_c
+    restart = not state.started or state.frozen
+    # Measurement filters (first order, exact): the law sees T_f and T_gt_f.
+    T_f = _lowpass(None if restart else state.T_f, inp.T_sh_out_c, dt_s, cfg.pv_tau_s)
+    T_gt_f = _lowpass(None if restart else state.T_gt_f, inp.T_gt_c, dt_s, cfg.ff_tau_s)
+    e_raw = e
+    e = T_f - sp
+    dgt = T_gt_f - cfg.t_gt0_c
     leak = 0.0
     if cfg.controller == "proposed" and cfg.leak_comp:
         leak = max(0.0, float(inp.leak_kg_s))  # type: ignore[arg-type]
@@ -329,7 +352,7 @@ def step(
     else:
         law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s)
     new = ControllerState(law=law, t_ns=inp.t_ns, mode=inp.mode, started=True, last=out,
-                          baseline=state.baseline)
+                          baseline=state.baseline, T_f=T_f, T_gt_f=T_gt_f)
     return new, CommandOut(
         t_ns=inp.t_ns,
         u_kg_s=out.u_kg_s,
@@ -339,7 +362,7 @@ def step(
         saturated=out.saturated,
         mode=inp.mode,
         controller=cfg.controller,
-        e_c=e,
+        e_c=e_raw,
         dcs_u_kg_s=u_dcs,
         leak_comp_kg_s=out.leak_comp_kg_s,
         frozen=False,

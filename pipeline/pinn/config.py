@@ -58,15 +58,15 @@ class PinnConfig:
     T_spray_default_c: float = 165.0  # spray water temperature when not measured [degC]
     # --- loss = tracking + mu * physics ------------------------------------------------------
     mu: float = 1.0  # weight of the physics residual [-]
-    horizon_steps: int = 12  # closed-loop rollout steps [-]
-    rollout_dt_s: float = 10.0  # rollout step [s] (exact integration, any step is stable)
+    horizon_steps: int = 8  # closed-loop rollout steps [-]
+    rollout_dt_s: float = 15.0  # rollout step [s] (exact integration, any step is stable)
     du_weight: float = 0.05  # weight of the spray-move penalty in the tracking loss [-]
     gain_weight: float = 0.01  # pull of the gains toward (kp0, ki0, kff0), normalised [-]
     # --- online adaptation -------------------------------------------------------------------
     period_s: float = 1.0  # tick [s]
     window_s: float = 400.0  # sliding window of history the loss is evaluated on [s]
     window_stride_s: float = 30.0  # spacing of the rollout windows inside it [s]
-    adapt_every: int = 30  # one Adam step every this many ticks [-]; 0 = never adapt
+    adapt_every: int = 60  # one Adam step every this many ticks [-]; 0 = never adapt
     lr: float = 2e-3  # Adam learning rate (online) [-]
     grad_clip: float = 1.0  # gradient-norm clip [-]
     gain_tau_s: float = 20.0  # low-pass on the published gains [s]; 0 = none

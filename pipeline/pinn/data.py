@@ -1,7 +1,9 @@
-"""Training data for the PINN: closed-loop simulations of the paper's model.
+"""Training data for the PINN: series from historian ticks or scenario simulations, and
+closed-loop simulations of the paper's model; the valve curve fitted from such data.
 
 The ``training`` scenario of :mod:`pipeline.scenarios` (high-fidelity plant) is the intended
-source; this module is the fallback and the test fixture: the paper's model (DESIGN
+source (:func:`series_from_sim`); :func:`paper_model_series` is the fallback and the test
+fixture: the paper's model (DESIGN
 section 5, :func:`pipeline.plant.model.rk4_step`) under the plant's DCS cascade PI
 (:mod:`pipeline.plant.dcs`), driven by random GT load moves (ramps of 1-8 MW/min between
 100 and 200 MW, holds of 5-20 min), with leak episodes. Deterministic under its seed.
@@ -9,11 +11,18 @@ section 5, :func:`pipeline.plant.model.rk4_step`) under the plant's DCS cascade 
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
+
 import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import lsq_linear
 
 from pipeline.pinn.series import COLUMNS, Series
 from pipeline.plant import dcs
 from pipeline.plant.model import Disturbances, PaperParams, dsh_inlet, rk4_step, steady_state
+from pipeline.plant.valve import ValveCurve
+from pipeline.scenarios.spec import SimResult
 
 T_GT_PER_MW = 0.5  # GT exhaust rise per MW of load [degC/MW] (as pipeline.plant.gt)
 STEAM_PER_MW = 0.22  # HP steam flow per MW [kg/s/MW]
@@ -89,3 +98,96 @@ def paper_model_series(
         x1, x2 = rk4_step(p, x1, x2, u, float(leak[k]), d, period_s)
     return Series.from_values(values, period_s), {"P_gt": P, "leak_kg_s": leak}
 
+
+
+USABLE_QUALITY = (0, 3)  # pipeline.historian.types Q_GOOD, Q_SUBSTITUTED
+
+
+def series_from_ticks(
+    signals: Sequence[str],
+    values: NDArray[np.float64],
+    quality: NDArray[np.int8] | None,
+    leak_kg_s: NDArray[np.float64] | None = None,
+    period_s: float = 1.0,
+    *,
+    params: PaperParams | None = None,
+    T_spray_default_c: float = 165.0,
+    setpoint_c: float | None = None,
+) -> Series:
+    """A Series from resampled ticks (the historian reader's ``TickBatch`` columns).
+
+    signals: (k,) canonical names; values: (n, k) canonical units, NaN = null; quality:
+    (n, k) ``Q_*`` codes (None = all good); leak_kg_s: (n,) the true leak when known (a
+    simulation's truth file), else 0. A missing ``T_dsh_in`` column uses the model relation
+    ``d4_0 + g4 (T_gt - T_gt0)``; a missing ``T_spray`` the default; a missing ``T_sp`` the
+    fixed ``setpoint_c``. Values of unusable quality make their row invalid.
+    """
+    idx = {s: i for i, s in enumerate(signals)}
+    n = len(values)
+    ok = np.ones(values.shape, dtype=bool) if quality is None else np.isin(quality,
+                                                                          USABLE_QUALITY)
+
+    def col(name: str) -> NDArray[np.float64] | None:
+        if name not in idx:
+            return None
+        j = idx[name]
+        return np.where(ok[:, j], values[:, j], np.nan)
+
+    missing = [s for s in ("T_sh_out", "T_dsh_out", "u_cmd", "T_gt", "m_steam")
+               if s not in idx]
+    if missing:
+        raise ValueError(f"training data lack signal(s): {', '.join(missing)}")
+    cols: dict[str, NDArray[np.float64]] = {
+        "x1": col("T_sh_out"), "x2": col("T_dsh_out"), "u": col("u_cmd"),  # type: ignore[dict-item]
+        "T_gt": col("T_gt"), "m_steam": col("m_steam"),  # type: ignore[dict-item]
+        "f": np.zeros(n) if leak_kg_s is None else np.asarray(leak_kg_s, dtype=float),
+    }
+    t_in = col("T_dsh_in")
+    cols["T_dsh_in"] = (np.asarray(dsh_inlet(params or PaperParams(), cols["T_gt"]))
+                        if t_in is None else t_in)
+    t_spray = col("T_spray")
+    cols["T_spray"] = np.full(n, T_spray_default_c) if t_spray is None else t_spray
+    sp = col("T_sp")
+    if sp is None:
+        if setpoint_c is None:
+            raise ValueError("training data lack T_sp and no fixed setpoint was given")
+        sp = np.full(n, setpoint_c)
+    cols["T_sp"] = sp
+    return Series.from_columns(cols, period_s)
+
+
+def series_from_sim(result: SimResult) -> Series:
+    """A Series from a scenario simulation: its measured signals and the true leak."""
+    names = tuple(result.measured)
+    values = np.column_stack([result.measured[s] for s in names])
+    return series_from_ticks(names, values, None, result.truth["leak_kg_s"],
+                             result.spec.period_s)
+
+
+def fit_valve(
+    u: NDArray[np.float64], flow: NDArray[np.float64], u_max: float = 10.0, knots: int = 8
+) -> ValveCurve:
+    """Installed characteristic from demand ``u`` and valve flow (measured spray minus the
+    leak) [kg/s]: a monotone piecewise-linear least-squares fit on knots at quantiles of
+    the demand, ``flow = q0 + sum_j s_j clip(u - d_j, 0, d_{j+1} - d_j)``, ``s_j >= 0``
+    (scipy ``lsq_linear``), extended linearly to ``[0, u_max]``."""
+    ok = np.isfinite(u) & np.isfinite(flow)
+    u, flow = u[ok], flow[ok]
+    if len(u) < 10 or np.ptp(u) < 0.2:
+        raise ValueError("too little demand movement to fit the valve curve")
+    d = np.unique(np.round(np.quantile(u, np.linspace(0.0, 1.0, knots + 1)), 2))
+    d = np.unique(np.concatenate([[0.0], d]))
+    d = d[d <= u_max]
+    if len(d) < 2:
+        d = np.array([0.0, float(u.max())])
+    A = np.column_stack([np.ones_like(u)] + [np.clip(u - a, 0.0, b - a)
+                                              for a, b in itertools.pairwise(d)])
+    lo = np.r_[-np.inf, np.zeros(len(d) - 1)]
+    sol = lsq_linear(A, flow, bounds=(lo, np.full(len(d), np.inf)))
+    q = sol.x[0] + np.concatenate([[0.0], np.cumsum(sol.x[1:] * np.diff(d))])
+    if d[-1] < u_max:
+        slope = (q[-1] - q[-2]) / (d[-1] - d[-2])
+        d = np.r_[d, u_max]
+        q = np.r_[q, q[-1] + slope * (u_max - d[-2])]
+    q = np.maximum.accumulate(np.maximum(q, 0.0))
+    return ValveCurve(tuple(float(x) for x in d), tuple(float(x) for x in q))

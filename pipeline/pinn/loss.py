@@ -6,7 +6,8 @@ row ``s_b``:
 * gains ``g_b = net(features(s_b))`` (Kp, Ki, Kff, in their safe ranges);
 * **physics residual** over the rows the window spans (its lead-in and its horizon), the
   one-tick residual of the DESIGN section 5 equations with the learned correction ``c``,
-  integrated with the same RK4 step as :func:`pipeline.plant.model.rk4_step`::
+  integrated with the RK4 step of :func:`pipeline.plant.model.rk4_step` (in the cheaper
+  held-input form :func:`pipeline.pinn.model.rk4_held`)::
 
       R = mean_k || (x_{k+1} - RK4_c(x_k, w_k, d_k)) / s_r ||^2
 
@@ -40,7 +41,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from pipeline.pinn.config import PinnConfig
-from pipeline.pinn.model import Dist, HeldStepper, coeffs, rk4_step, valve_flow
+from pipeline.pinn.model import Dist, HeldStepper, coeffs, rk4_held, valve_flow
 from pipeline.pinn.network import DTYPE, GainNet
 from pipeline.pinn.series import MST, SP, TGT, TIN, TSPR, X1, X2, F, U, features
 
@@ -107,7 +108,7 @@ def physics_residual(cfg: PinnConfig, corr: Tensor | None, span: Tensor, w: Tens
     k = coeffs(p, cfg, corr)
     a, b = span[..., :-1, :], span[..., 1:, :]
     d = Dist(T_gt=a[..., TGT], m_steam=a[..., MST], T_dsh_in=a[..., TIN], T_spray=a[..., TSPR])
-    x1, x2 = rk4_step(p, k, a[..., X1], a[..., X2], w[..., :-1], d, cfg.period_s)
+    x1, x2 = rk4_held(p, k, a[..., X1], a[..., X2], w[..., :-1], d, cfg.period_s)
     return torch.stack([b[..., X1] - x1, b[..., X2] - x2], dim=-1)
 
 

@@ -104,6 +104,42 @@ def rk4_step(
     )
 
 
+def rk4_held(
+    p: PaperParams, k: Coeffs, x1: Tensor, x2: Tensor, w: Tensor, d: Dist, dt_s: float
+) -> tuple[Tensor, Tensor]:
+    """:func:`rk4_step` with the state-independent terms computed once: for held inputs the
+    model is ``dx1 = K2' c1 + b x2 - l1 x1``, ``dx2 = K3' a2 - l2 x2`` with
+    ``b = K2'(d7 - ua/2)``, ``l1 = K2'(d7 + ua/2)``, ``l2 = K3' d7``,
+    ``c1 = K1 d1 + H c3 + ua t_ref - d3`` and
+    ``a2 = d7 (d4 + B c4) - s w (d4 - d5 + h_evap) + m_in d6``.
+    The same RK4 stages; equal to :func:`rk4_step` up to rounding (about 1e-13 relative),
+    in a third of the tensor operations."""
+    d1 = p.d1_0 + p.g1 * (d.T_gt - p.T_gt0)
+    d7 = d.m_steam + w
+    f1 = k.K2 * (p.K1 * d1 + k.heat + (p.ua * p.t_ref - p.d3))
+    b = k.K2 * (d7 - 0.5 * p.ua) if p.ua else k.K2 * d7
+    l1 = k.K2 * (d7 + 0.5 * p.ua) if p.ua else b
+    a2 = d7 * (d.T_dsh_in + k.dsh) - k.spray * w * (d.T_dsh_in - d.T_spray + p.h_evap_c)
+    if p.m_in:
+        a2 = a2 + p.m_in * d.dT_dsh_in_dt
+    f2 = k.K3 * a2
+    l2 = k.K3 * d7
+    h = 0.5 * dt_s
+    k1a = f1 + b * x2 - l1 * x1
+    k1b = f2 - l2 * x2
+    y1, y2 = x1 + h * k1a, x2 + h * k1b
+    k2a = f1 + b * y2 - l1 * y1
+    k2b = f2 - l2 * y2
+    y1, y2 = x1 + h * k2a, x2 + h * k2b
+    k3a = f1 + b * y2 - l1 * y1
+    k3b = f2 - l2 * y2
+    y1, y2 = x1 + dt_s * k3a, x2 + dt_s * k3b
+    k4a = f1 + b * y2 - l1 * y1
+    k4b = f2 - l2 * y2
+    c = dt_s / 6.0
+    return (x1 + c * (k1a + 2 * (k2a + k3a) + k4a), x2 + c * (k1b + 2 * (k2b + k3b) + k4b))
+
+
 @dataclass(frozen=True)
 class StepConsts:
     """The state-independent part of :func:`exact_step` for one rollout step."""

@@ -15,6 +15,7 @@ from pipeline.pinn.model import (
     coeffs,
     derivatives,
     exact_step,
+    rk4_held,
     rk4_step,
     step_consts,
     valve_flow,
@@ -132,3 +133,16 @@ def test_valve_flow_is_differentiable_in_the_demand() -> None:
                torch.tensor(v.flow, dtype=torch.float64), u).sum().backward()
     assert u.grad is not None
     np.testing.assert_allclose(u.grad.numpy(), [0.5, 1.0])
+
+
+@pytest.mark.parametrize("p", [PAPER, EXTENDED], ids=["paper", "extended"])
+def test_rk4_held_equals_rk4_step(p: npm.PaperParams) -> None:
+    s = sample(32, seed=3)
+    corr = torch.tensor([0.2, -0.4, 0.3, 0.5, -0.1], dtype=torch.float64)
+    k = coeffs(p, CFG, corr)
+    d = Dist(T_gt=t(s["T_gt"]), m_steam=t(s["m"]), T_dsh_in=t(s["d4"]), T_spray=t(s["d5"]),
+             dT_dsh_in_dt=t(s["d6"]))
+    a = rk4_step(p, k, t(s["x1"]), t(s["x2"]), t(s["w"]), d, 1.0)
+    b = rk4_held(p, k, t(s["x1"]), t(s["x2"]), t(s["w"]), d, 1.0)
+    torch.testing.assert_close(b[0], a[0], rtol=1e-13, atol=1e-10)
+    torch.testing.assert_close(b[1], a[1], rtol=1e-13, atol=1e-10)
