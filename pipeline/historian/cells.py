@@ -27,14 +27,15 @@ STRIP = " \t\r\"'"
 
 
 def text_no_nulls(arr: Any) -> Any:
-    """A text array with nulls as empty strings (skipped when there are none: making the
-    ``""`` scalar costs pyarrow a pandas import)."""
+    """A text array with nulls as empty strings (a no-op without nulls)."""
     return arr if arr.null_count == 0 else arr.fill_null("")
 
 
 def is_empty(arr: Any) -> NDArray[np.bool_]:
     """Empty strings of a text array without nulls."""
-    return np.asarray(pc.utf8_length(arr), dtype=np.int64) == 0
+    lengths: NDArray[np.int64] = np.asarray(pc.utf8_length(arr), dtype=np.int64)
+    empty: NDArray[np.bool_] = lengths == 0
+    return empty
 
 
 def take(arr: Any, idx: NDArray[np.int64]) -> Any:

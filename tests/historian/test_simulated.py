@@ -73,7 +73,7 @@ def test_values_within_deadband_of_truth(name: str) -> None:
 def test_dst_fall_back_hour_is_continuous() -> None:
     """normal-day crosses 26 Oct 2025 03:00 CEST -> 02:00 CET: the repeated local hour must map
     onto one continuous UTC hour (no gap, no fold), else the values could not match truth."""
-    got, truth, acc, _, _ = load("normal-day")
+    got, _truth, acc, _, _ = load("normal-day")
     assert acc.notes["dst_ambiguous"] > 0 and acc.notes["dst_second_pass"] > 0
     assert (np.diff(got["t_ns"]) == 1_000_000_000).all()
     assert "duplicate" not in acc.rows_rejected
