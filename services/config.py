@@ -39,6 +39,7 @@ class ReplayOptions:
     batch_ticks: int = 4096  # ticks per TickBatch read from the historian reader
     progress: bool = True  # progress bar on stderr (off with -q)
     max_events_per_pass: int = 200  # gap/stale events per pass before one summary event
+    paused: bool = False  # start paused: wait for resume/step on replay/control
 
 
 @dataclass(frozen=True)

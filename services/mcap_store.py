@@ -229,6 +229,12 @@ class McapSink:
     def tell(self) -> int:
         return self._stream.tell()
 
+    def size_estimate(self) -> int:
+        """Bytes written plus the open chunk's uncompressed bytes (an upper estimate)."""
+        cb = getattr(self._w, "_Writer__chunk_builder", None)
+        pending = int(getattr(cb, "count", 0)) if cb is not None else 0
+        return self._stream.tell() + pending
+
     def finish(self) -> None:
         if not self.finished:
             self.finished = True
@@ -306,7 +312,7 @@ class Recording:
                 self._since_size_check += 1
                 if self._since_size_check >= 256:
                     self._since_size_check = 0
-                    if sink.tell() >= self.split_bytes:
+                    if sink.size_estimate() >= self.split_bytes:
                         self._rotate()
         self.sink.write(topic, payload, log_time_ns)
 
@@ -394,6 +400,10 @@ def _reason(exc: BaseException) -> str:
     name = type(exc).__name__
     if name in ("EndOfFile", "EOFError") or (isinstance(exc, McapError) and not text):
         return "truncated (unexpected end of file)"
+    if isinstance(exc, struct.error):
+        return "truncated or damaged record (a record runs past the end of the data)"
+    if name == "CRCValidationError":
+        return f"CRC mismatch: {text}"
     return f"{name}: {text}" if text else name
 
 

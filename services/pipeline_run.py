@@ -117,6 +117,8 @@ def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus |
     if cfg.processes:
         if source is not None and source.kind == "test":
             raise InputError("an injected test source cannot cross processes")
+        if source is not None:
+            source.close()  # each child opens its own
         with stop_on_signals(stop.signal):
             out = run_in_processes(cfg, stop=stop, quiet=quiet, verbose=verbose)
         results, errors, wall_s = out.results, out.errors, out.wall_s

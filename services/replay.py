@@ -87,6 +87,7 @@ class _Pass:
         self.raw_rv: list[float] = []
         self.raw_status: list[str] = []
         self.raw_line: list[int] = []
+        self.raw_text: list[str | None] = []
         self.first_file_t_ns: int | None = None  # first tick of the file
         self.published = 0  # ticks published in this pass
         self.done = False
@@ -104,6 +105,8 @@ class _Pass:
         self.raw_rv = raw.raw_value.tolist()
         self.raw_status = list(raw.status)
         self.raw_line = raw.line.tolist()
+        text = getattr(raw, "text", None)
+        self.raw_text = list(text) if text is not None else [None] * len(self.raw_t)
         self._raw_pos = 0
         self._i = 0
         self._n = len(self._ts)
@@ -119,6 +122,13 @@ class _Pass:
             else:
                 self._load(b)
         return self.first_file_t_ns
+
+    def close(self) -> None:
+        """Release the source (a historian reader removes its spill files)."""
+        self.done = True
+        close = getattr(self.source, "close", None)
+        if close is not None:
+            close()
 
     def next(self) -> _Tick | None:
         while not self.done:
@@ -180,6 +190,9 @@ class ReplayService(Service):
         self._pc = PlayerClock(clock, 1.0 if self.opts.afap else self.opts.speed)
         self._paused = False
         self._steps = 0  # ticks to publish while paused (step)
+        if self.opts.paused:
+            self._paused = True
+            self._pc.pause()
         self._pending: _Tick | None = None
         self._pass: _Pass | None = None
         self._pass_no = 0
@@ -213,6 +226,8 @@ class ReplayService(Service):
 
     def teardown(self) -> None:
         self.progress.close(self._last_t_ns)
+        if self._pass is not None:
+            self._pass.close()
         for p in (self._raw_pub, self._sample_pub):
             if p is not None:
                 p.close()
@@ -286,13 +301,12 @@ class ReplayService(Service):
             p = self._pass
             if p is None:
                 p = self._pass = self._new_pass(shift_ns=0)
-                if p is None:
-                    return None
             tick = p.next()
             if tick is not None:
                 return tick
             # End of a pass.
             self._report_rejected(p)
+            p.close()
             if not (self.opts.loop and p.published and self._last_t_ns is not None
                     and self._window_first_file_t is not None):
                 return None
@@ -307,7 +321,7 @@ class ReplayService(Service):
                                + self._period(), "info",
                                {"pass": self._pass_no, "shift_ns": shift})
 
-    def _new_pass(self, shift_ns: int, lo_ns: int | None = None) -> _Pass | None:
+    def _new_pass(self, shift_ns: int, lo_ns: int | None = None) -> _Pass:
         src = self.source.open()
         p = _Pass(src, shift_ns, self.opts.batch_ticks, None, None)
         first = p.peek_first()
@@ -340,7 +354,7 @@ class ReplayService(Service):
             put = self._raw_pub.put
             shift = p.shift_ns
             sigs = tick.signals
-            tag_of = self._tag_of
+            tag_of = self._tag_of or getattr(p.source, "tags", None) or {}
             for j in range(tick.raw_lo, tick.raw_hi):
                 sig = sigs[p.raw_sig[j]]
                 v = p.raw_val[j]
@@ -348,7 +362,8 @@ class ReplayService(Service):
                 put(encode(RawPoint(
                     t_ns=p.raw_t[j] + shift, tag=tag_of.get(sig, sig), signal=sig,
                     value=v if v == v else None, status=p.raw_status[j], seq=self._raw_seq,
-                    line=p.raw_line[j], raw_value=rv if rv == rv else None)))
+                    line=p.raw_line[j], raw_value=rv if rv == rv else None,
+                    text=p.raw_text[j])))
                 self._raw_seq += 1
             self.published["raw"] = self._raw_seq
         values = {s: (v if v == v else None) for s, v in zip(tick.signals, tick.values,
@@ -375,6 +390,8 @@ class ReplayService(Service):
             self._pc.start(tick.t_ns)
             self._anchored = True
         end_ns = self.source.end_ns
+        if end_ns is None and "ticks" in self.source.hints:
+            end_ns = tick.t_ns + (self.source.hints["ticks"] - 1) * self._period()
         if self._window[1] is not None:
             end_ns = self._window[1]
         self.progress.start(tick.t_ns, None if self.opts.loop else end_ns)
@@ -399,6 +416,7 @@ class ReplayService(Service):
                  "missing_ticks": missing})
         quals = tick.quality
         if Q_STALE in quals or self._stale_since:
+            ended: list[str] = []
             for j, q in enumerate(quals):
                 sig = tick.signals[j]
                 if q == Q_STALE:
@@ -409,14 +427,22 @@ class ReplayService(Service):
                         self._stale_since[sig] = (t, 1)
                     self._stale_last[sig] = t
                 elif sig in self._stale_since:
-                    self._stale_event(sig, t)
+                    ended.append(sig)
+            if ended:
+                self._stale_events(ended, t)
 
-    def _stale_event(self, sig: str, t_now: int) -> None:
-        first, n = self._stale_since.pop(sig)
-        last = self._stale_last.pop(sig, first)
-        self._limited_event(
-            "replay.stale", f"{sig} stale for {n} ticks from {format_t_ns(first)}",
-            t_now, "warning", {"signal": sig, "from_t_ns": first, "to_t_ns": last, "ticks": n})
+    def _stale_events(self, sigs: list[str], t_now: int) -> None:
+        """One event per stale run; signals stale over the same ticks share one event."""
+        runs: dict[tuple[int, int, int], list[str]] = {}
+        for sig in sigs:
+            first, n = self._stale_since.pop(sig)
+            last = self._stale_last.pop(sig, first)
+            runs.setdefault((first, last, n), []).append(sig)
+        for (first, last, n), names in runs.items():
+            self._limited_event(
+                "replay.stale", f"{', '.join(names)} stale for {n} ticks from "
+                f"{format_t_ns(first)}", t_now, "warning",
+                {"signals": names, "from_t_ns": first, "to_t_ns": last, "ticks": n})
 
     def _limited_event(self, kind: str, text: str, t_ns: int, severity: Any,
                        data: dict[str, Any]) -> None:
@@ -454,8 +480,8 @@ class ReplayService(Service):
         if self._pass is not None and not interrupted:
             self._report_rejected(self._pass)
         t = self._last_t_ns if self._last_t_ns is not None else 0
-        for sig in sorted(self._stale_since):
-            self._stale_event(sig, t)
+        if self._stale_since:
+            self._stale_events(sorted(self._stale_since), t)
         data = {"last_seq": self._seq - 1, "last_t_ns": t, "ticks": self._seq,
                 "raw_rows": self._raw_seq, "passes": self._pass_no + 1,
                 "interrupted": interrupted}
@@ -558,6 +584,7 @@ class ReplayService(Service):
         assert self._last_t_ns is not None
         shift = self._last_t_ns + self._period() - target
         self._report_rejected(p)
+        p.close()
         self._pass = self._new_pass(shift_ns=shift, lo_ns=target)
         self._pass_no += 1
         self._events_this_pass = 0

@@ -393,37 +393,88 @@ def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
             errors.setdefault(svc.name, f"stop: {type(exc).__name__}: {exc}")
 
 
+class _PeerWatch:
+    """Which services elsewhere (other processes) have ended or gone, seen from this bus.
+
+    Publishing returns once a message is queued in the session, not once the other side
+    has it, and closing a session drops what is still queued. So a process whose services
+    have finished keeps its session open until every service in other processes has
+    published ``service.end`` (it has processed everything) or its token has gone (the
+    recorder, which ends last, or a crashed service).
+    """
+
+    def __init__(self, bus: Bus, unit: str, others: set[str]) -> None:
+        self.others = others
+        self.ended: set[str] = set()
+        self.gone: set[str] = set()
+        self._alive: set[str] = set()
+        self._events = bus.subscribe(keys.event(unit), capacity=65536) if others else None
+        self._live = bus.subscribe_liveliness(keys.health_all(unit)) if others else None
+
+    def update(self) -> None:
+        if self._events is not None:
+            while (r := self._events.try_recv()) is not None:
+                head = decode_event_head(r.payload)
+                if head is not None and head.kind == END_KIND:
+                    self.ended.add(head.source)
+        if self._live is not None:
+            while (r := self._live.try_recv()) is not None:
+                name = keys.service_of_health(r.key)
+                if name is None:
+                    continue
+                if r.kind == "put":
+                    self._alive.add(name)
+                    self.gone.discard(name)
+                elif name in self._alive:
+                    self.gone.add(name)
+
+    @property
+    def settled(self) -> bool:
+        return self.others <= (self.ended | self.gone)
+
+    def close(self) -> None:
+        for sub in (self._events, self._live):
+            if sub is not None:
+                sub.close()
+
+
 def run_in_threads(
     bus: Bus, services: Sequence[Service], *, barrier: Sequence[str] | None = None,
     stop: StopControl | None = None, startup_timeout_s: float = 30.0, poll_s: float = 0.05,
-    watch_parent: int | None = None,
+    watch_parent: int | None = None, linger_timeout_s: float = 60.0,
+    linger_remote_s: float = 1.0,
 ) -> ThreadsOutcome:
     """Run services, one thread each, on one bus; return when all have finished.
 
     ``barrier``: service names to wait for before any service is polled (default: the
     services given). ``stop``: set ``stop.soft`` (e.g. from a signal handler) to end the
     run cleanly, ``stop.force`` to end it now. ``watch_parent``: a pid; if our parent
-    changes (it died) the run is stopped cleanly.
+    changes (it died) the run is stopped cleanly. Services of the barrier that are not
+    run here are elsewhere: once ours have finished we wait (up to ``linger_timeout_s``)
+    until those have ended or gone, so nothing we queued is dropped with our session; with
+    no such services but remote sessions connected, we wait ``linger_remote_s`` for them.
     """
     stop = stop or StopControl()
     t0 = time.monotonic()
     started: list[Service] = []
     errors: dict[str, str] = {}
     exceptions: dict[str, BaseException] = {}
+    names = [s.name for s in services] if barrier is None else list(barrier)
+    unit = services[0].unit if services else "u1"
+    peers = _PeerWatch(bus, unit, set(names) - {s.name for s in services})
     try:
         for svc in services:
             svc.start()
             started.append(svc)
-        names = [s.name for s in services] if barrier is None else list(barrier)
         log.info("started %s; waiting for %s", ", ".join(s.name for s in services),
                  ", ".join(names))
-        startup_barrier(bus, services[0].unit if services else "u1", names,
-                        startup_timeout_s)
+        startup_barrier(bus, unit, names, startup_timeout_s)
         log.info("all up after %.2f s", time.monotonic() - t0)
     except BaseException:
         for svc in started:
             with contextlib.suppress(Exception):
                 svc.stop()
+        peers.close()
         raise
     threads = [threading.Thread(target=_service_loop, name=f"svc-{s.name}",
                                 args=(s, stop, errors, exceptions, poll_s, watch_parent),
@@ -434,13 +485,36 @@ def run_in_threads(
     while any(t.is_alive() for t in threads):
         for t in threads:
             t.join(0.05)
+        peers.update()
         if stop.soft.is_set():
             for s in services:
                 s.request_stop(force=stop.force.is_set())
     log.info("%s finished after %.2f s", ", ".join(s.name for s in services),
              time.monotonic() - t0)
+    _linger(bus, peers, stop, linger_timeout_s, linger_remote_s)
     return ThreadsOutcome([s.result() for s in services], errors, time.monotonic() - t0,
                           exceptions)
+
+
+def _linger(bus: Bus, peers: _PeerWatch, stop: StopControl, timeout_s: float,
+            remote_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    try:
+        if peers.others:
+            peers.update()
+            while not peers.settled and time.monotonic() < deadline \
+                    and not stop.force.is_set():
+                time.sleep(0.02)
+                peers.update()
+            if not peers.settled:
+                log.warning("closing with %s still running",
+                            ", ".join(sorted(peers.others - peers.ended - peers.gone)))
+        else:
+            remote = getattr(bus, "remote_sessions", None)
+            if remote is not None and remote() > 0 and not stop.force.is_set():
+                time.sleep(remote_s)  # let what we queued reach remote subscribers
+    finally:
+        peers.close()
 
 
 # ---------------------------------------------------------------------------------------
@@ -457,11 +531,13 @@ class ProcessesOutcome:
 
 
 def child_command(name: str, spec: Path, result: Path, quiet: bool, verbose: int) -> list[str]:
-    cmd = [sys.executable, "-m", "hrsg.cli"]
+    """``hrsg serve NAME --spec RUN.json --result OUT.json``, through the serve module's own
+    entry point (it skips importing every other command)."""
+    cmd = [sys.executable, "-m", "hrsg.commands.serve"]
     if quiet:
         cmd.append("-q")
     cmd += ["-v"] * verbose
-    return [*cmd, "serve", name, "--spec", str(spec), "--result", str(result)]
+    return [*cmd, name, "--spec", str(spec), "--result", str(result)]
 
 
 def run_in_processes(

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -42,6 +42,11 @@ class OpenedSource:
     timezone: str = "UTC"  # plant zone for ISO times without an offset
     end_ns: int | None = None  # last tick time when known before reading [UTC ns]
     start_ns: int | None = None
+    hints: dict[str, int] = field(default_factory=dict)  # "ticks": total, once the reader knows
+    dispose: Callable[[], None] = lambda: None  # release a pre-opened reader never used
+
+    def close(self) -> None:
+        self.dispose()
 
 
 def _q_codes() -> dict[str, int]:
@@ -131,6 +136,7 @@ class McapTickSource:
             raw_value=np.array([np.nan if r.raw_value is None else r.raw_value for r in raws]),
             status=[r.status for r in raws],
             line=np.array([r.line for r in raws], dtype=np.int64),
+            text=[r.text for r in raws],
         )
         for r in raws:
             self.tags.setdefault(r.signal, r.tag)
@@ -189,15 +195,30 @@ def open_source(file: str, tags: str | None, unit: str) -> OpenedSource:
                             start_ns=qs.start_ns, end_ns=qs.end_ns)
     open_historian, load_tagmap, default_tagmap_for = _historian_api()
     tagmap = load_tagmap(tags) if tags else default_tagmap_for(file)
-    # Fail early (bad format, unmapped tags) before any service starts.
-    first = open_historian(file, tagmap)
-    opened = [first]
+    hints: dict[str, int] = {}
 
-    def factory() -> TickSource:
-        src: TickSource = opened.pop() if opened else open_historian(file, tagmap)
+    def progress(phase: str, done: int, total: int) -> None:
+        if phase == "resample" and total:
+            hints["ticks"] = int(total)  # ticks of the whole file: the progress bar's total
+
+    def reader() -> TickSource:
+        try:
+            src: TickSource = open_historian(file, tagmap, progress=progress)
+        except TypeError:  # a reader without the progress hook
+            src = open_historian(file, tagmap)
         return src
 
-    end_ns = getattr(getattr(first, "accounting", None), "end_ns", None)
-    start_ns = getattr(getattr(first, "accounting", None), "start_ns", None)
+    # Fail early (bad format, unmapped tags) before any service starts.
+    opened = [reader()]
+
+    def factory() -> TickSource:
+        return opened.pop() if opened else reader()
+
+    def dispose() -> None:
+        while opened:
+            close = getattr(opened.pop(), "close", None)
+            if close is not None:
+                close()
+
     return OpenedSource(factory, "historian", tagmap, tagmap.source.timezone,
-                        end_ns=end_ns, start_ns=start_ns)
+                        hints=hints, dispose=dispose)

@@ -218,6 +218,11 @@ class ZenohBus:
         )
         return ZenohSubscription(sub)
 
+    def remote_sessions(self) -> int:
+        """Peers and routers this session is connected to now."""
+        info = self.session.info
+        return len(info.peers_zid()) + len(info.routers_zid())
+
     def close(self) -> None:
         if self._owns and not self.session.is_closed():
             self.session.close()

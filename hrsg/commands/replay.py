@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop", action="store_true",
                    help="start over at the end (t_ns keeps increasing; stop with Ctrl-C)")
     p.add_argument("--no-raw", action="store_true", help="do not publish the raw stream")
+    p.add_argument("--paused", action="store_true",
+                   help="start paused; resume, step, seek or set the rate through the "
+                   "queryable hrsg/<unit>/replay/control (see docs/replay.md)")
     add_record_arguments(p)
     p.add_argument("--controller", choices=("proposed", "baseline", "ff"), default="proposed",
                    help="control law of the controller service (default proposed)")
@@ -62,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         replay=ReplayOptions(
             file=args.file, tags=args.tags, speed=args.speed, afap=args.afap,
             start=args.start, end=args.end, loop=args.loop, raw=not args.no_raw,
+            paused=args.paused,
             progress=not quiet and sys.stderr.isatty()),
         record=record_options(args),
         controller=args.controller,

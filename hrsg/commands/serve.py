@@ -119,3 +119,32 @@ def run(args: argparse.Namespace) -> int:
         raise RuntimeError(str(exc2))
     return 130 if stop.soft.is_set() and not as_child else 0
 
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hrsg.commands.serve NAME ...``: the same as ``hrsg serve NAME ...``
+    without importing every other command (the process runner starts children this way,
+    which saves seconds per child)."""
+    from hrsg.cli import _setup_logging
+
+    parser = argparse.ArgumentParser(prog="hrsg serve", description=DESCRIPTION)
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("-q", "--quiet", action="store_true")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    args.command = NAME
+    _setup_logging(args.verbose, args.quiet)
+    try:
+        return run(args)
+    except HrsgError as exc:
+        print(f"hrsg serve: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"hrsg serve: error: {exc.filename}: no such file", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

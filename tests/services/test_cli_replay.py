@@ -1,0 +1,156 @@
+"""`hrsg replay`, `hrsg verify`, `hrsg mcap info` end to end: real historian reader, real
+Zenoh, real MCAP files, checked with the mcap reader and the historian's own accounting."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from hrsg.cli import main
+from pipeline.historian import inspect_file, load_tagmap
+from pipeline.messages import Event, PlantSample, RawPoint
+from services import keys
+from services.mcap_store import iter_messages, manifest_path, topic_digests, verify
+from tests.services.export import Export, write_export
+
+pytestmark = pytest.mark.zenoh
+
+
+@pytest.fixture(scope="module")
+def export_2h(tmp_path_factory: pytest.TempPathFactory) -> Export:
+    return write_export(tmp_path_factory.mktemp("exp") / "unit1.csv", hours=2.0, seed=3)
+
+
+def _replay(args: list[str], capsys: pytest.CaptureFixture[str] | None = None) -> int:
+    return main(["-q", "replay", *args])
+
+
+def _streams(path: Path) -> tuple[list[PlantSample], list[RawPoint], list[Event]]:
+    s, r, e = [], [], []
+    for m in iter_messages(path):
+        if m.topic == keys.sample():
+            s.append(msgspec.json.decode(m.payload, type=PlantSample))
+        elif m.topic == keys.raw():
+            r.append(msgspec.json.decode(m.payload, type=RawPoint))
+        elif m.topic == keys.event():
+            e.append(msgspec.json.decode(m.payload, type=Event))
+    return s, r, e
+
+
+def test_every_tick_once_and_every_used_row(export_2h: Export, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run.mcap"
+    assert _replay([str(export_2h.csv), "--afap", "--record", str(out)]) == 0
+    summary = capsys.readouterr().out
+    assert "7,201 ticks" in summary and str(out) in summary
+    acc = inspect_file(export_2h.csv, load_tagmap(export_2h.tags))  # the reader's own count
+    s, raw, ev = _streams(out)
+    assert len(s) == export_2h.ticks == acc.ticks
+    assert [x.seq for x in s] == list(range(len(s)))
+    t = np.array([x.t_ns for x in s])
+    assert t[0] == export_2h.first_ns and t[-1] == export_2h.last_ns and np.all(np.diff(t) > 0)
+    assert len(raw) == acc.rows_used == export_2h.rows
+    assert [r.seq for r in raw] == list(range(len(raw)))
+    assert sorted(r.line for r in raw) == list(range(2, export_2h.rows + 2))  # every line once
+    assert sum(r.value is None for r in raw) == 5  # the digital states: null values
+    assert [e.kind for e in ev][-2:] == ["replay.end", "service.end"]
+    assert verify(out).ok
+
+
+def test_same_file_same_payloads_whatever_speed_or_layout(export_2h: Export,
+                                                          tmp_path: Path) -> None:
+    runs = {
+        "threads-afap": ["--afap"],
+        "processes-afap": ["--afap", "--processes"],
+        "threads-paced": ["--speed", "20000"],
+    }
+    digests = {}
+    for name, extra in runs.items():
+        out = tmp_path / f"{name}.mcap"
+        assert _replay([str(export_2h.csv), "--end", "+1h", "--record", str(out), *extra]) == 0
+        digests[name] = topic_digests(out)  # health topics excluded (wall time inside)
+    base = digests["threads-afap"]
+    assert set(base) >= {keys.sample(), keys.raw(), keys.event()}
+    for name, d in digests.items():
+        assert d == base, name
+
+
+def test_corrupt_and_truncated_mcap_one_line_exit_2(export_2h: Export, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    good = tmp_path / "good.mcap"
+    assert _replay([str(export_2h.csv), "--afap", "--end", "+20m", "--record", str(good)]) == 0
+    capsys.readouterr()
+    data = good.read_bytes()
+    trunc = tmp_path / "trunc.mcap"
+    trunc.write_bytes(data[: len(data) // 2])
+    flipped = tmp_path / "flip.mcap"
+    b = bytearray(data)
+    b[len(b) // 2] ^= 0x5A
+    flipped.write_bytes(bytes(b))
+    notmcap = tmp_path / "not.mcap"
+    notmcap.write_bytes(b"hello")
+    for path in (trunc, flipped):
+        for argv in (["verify", str(path)], ["replay", str(path), "--afap"]):
+            rc = main(["-q", *argv])
+            err = capsys.readouterr().err.strip().splitlines()
+            assert rc == 2, (argv, err)
+            assert len(err) == 1 and str(path) in err[0] and "Traceback" not in err[0], err
+    assert main(["verify", str(notmcap)]) == 2
+    assert main(["mcap", "info", str(trunc)]) == 2
+    capsys.readouterr()
+    assert main(["verify", str(good)]) == 0
+    assert "OK" in capsys.readouterr().out
+
+
+def test_mcap_info_summarises(export_2h: Export, tmp_path: Path,
+                              capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "i.mcap"
+    assert _replay([str(export_2h.csv), "--afap", "--end", "+10m", "--record", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["mcap", "info", str(out), "--json", "--digests"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["complete"] and info["manifest"]
+    assert info["topics"][keys.sample()]["count"] == 601
+    assert info["topics"][keys.sample()]["schema"] == "PlantSample"
+    assert info["metadata"]["hrsg.run"]["input_file"] == str(export_2h.csv)
+    assert info["digests"][keys.sample()] == topic_digests(out)[keys.sample()]
+    assert main(["mcap", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert keys.sample() in text and "PlantSample" in text and "manifest: present" in text
+
+
+def test_replay_of_an_mcap_recording_gives_the_same_samples(export_2h: Export,
+                                                            tmp_path: Path) -> None:
+    first = tmp_path / "first.mcap"
+    again = tmp_path / "again.mcap"
+    assert _replay([str(export_2h.csv), "--afap", "--end", "+30m", "--record", str(first)]) == 0
+    assert _replay([str(first), "--afap", "--record", str(again)]) == 0
+    d1, d2 = topic_digests(first), topic_digests(again)
+    assert d1[keys.sample()] == d2[keys.sample()] and d1[keys.raw()] == d2[keys.raw()]
+    assert manifest_path(again).exists()
+
+
+def test_processes_slow_service_loses_nothing(export_2h: Export, tmp_path: Path) -> None:
+    """One process per service, a slow consumer with a tiny queue: backpressure across
+    processes, every tick processed once, everything recorded."""
+    from services.config import RecordOptions, ReplayOptions, RunConfig
+    from services.pipeline_run import run_replay
+
+    out = tmp_path / "slow.mcap"
+    cfg = RunConfig(
+        replay=ReplayOptions(file=str(export_2h.csv), afap=True, end="+20m", progress=False),
+        record=RecordOptions(out=str(out)), processes=True,
+        services_cfg={"extra": {"echo": "tests.services.fakes:build"},
+                      "echo": {"delay_s": 0.0005, "capacity": 4}},
+    )
+    summary = run_replay(cfg)
+    assert summary.processes and summary.ticks == 1201
+    assert summary.topics[keys.sample()] == summary.topics[keys.estimate()] == 1201
+    echo = next(r for r in summary.results if r["name"] == "echo")
+    assert echo["dropped"] == 0 and echo["expect_seq"] == 1201
+    est = [msgspec.json.decode(m.payload)["seq"] for m in iter_messages(out, [keys.estimate()])]
+    assert est == list(range(1201))

@@ -1,0 +1,191 @@
+"""Faults and outside views, with real processes: SIGKILL while recording, SIGTERM/Ctrl-C,
+an independent Zenoh client (zenoh-cli) watching a live replay, the router."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+
+from pipeline.messages import Event, PlantSample
+from services import keys
+from services.mcap_store import iter_messages, manifest_path, verify
+from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from tests.services.export import Export, write_export
+
+pytestmark = pytest.mark.zenoh
+REPO = Path(__file__).resolve().parents[2]
+HRSG = [sys.executable, "-m", "hrsg.cli"]
+ZENOH_CLI = Path(sys.executable).with_name("zenoh")
+
+
+@pytest.fixture(scope="module")
+def export_2h(tmp_path_factory: pytest.TempPathFactory) -> Export:
+    return write_export(tmp_path_factory.mktemp("exp") / "unit1.csv", hours=2.0, seed=5)
+
+
+def _spawn(args: list[str], **kw: object) -> subprocess.Popen[str]:
+    return subprocess.Popen([*HRSG, "-q", *args], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)  # type: ignore[call-overload]
+
+
+def _observer(port: int) -> tuple[ZenohBus, object]:
+    bus = ZenohBus.open(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), listen=()))
+    return bus, bus.subscribe(keys.sample(), capacity=100_000)
+
+
+def _last_seq_seen(sub: object, until_s: float) -> int:
+    last = -1
+    deadline = time.monotonic() + until_s
+    while time.monotonic() < deadline:
+        r = sub.recv(0.05)  # type: ignore[attr-defined]
+        while r is not None:
+            last = msgspec.json.decode(r.payload, type=PlantSample).seq
+            r = sub.try_recv()  # type: ignore[attr-defined]
+    return last
+
+
+def test_sigkill_loses_at_most_about_2_s(export_2h: Export, tmp_path: Path) -> None:
+    out = tmp_path / "killed.mcap"
+    port = free_tcp_port()
+    speed = 20.0  # ticks (plant seconds) per wall second
+    bus, sub = _observer(port)
+    p = _spawn(["replay", str(export_2h.csv), "--speed", str(speed), "--record", str(out),
+                "--listen", f"tcp/127.0.0.1:{port}"])
+    try:
+        # wait for the stream, let it run 3 s, then kill it without warning
+        first = -1
+        t_end = time.monotonic() + 60
+        while first < 0 and time.monotonic() < t_end:
+            first = _last_seq_seen(sub, 0.2)
+        assert first >= 0, "no samples seen from the replay"
+        last_seen = _last_seq_seen(sub, 3.0)
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        bus.close()
+    assert not manifest_path(out).exists()
+    seqs = [msgspec.json.decode(m.payload, type=PlantSample).seq
+            for m in iter_messages(out, [keys.sample()], partial_ok=True)]
+    assert seqs == list(range(len(seqs))), "the partial file is a prefix of the stream"
+    lost_s = (last_seen - (seqs[-1] if seqs else -1)) / speed
+    assert lost_s <= 2.0, f"lost {lost_s:.2f} s of recording"
+    assert not verify(out).ok  # not finished: verify says so
+
+
+@pytest.mark.parametrize("layout,sig", [("threads", signal.SIGTERM),
+                                        ("processes", signal.SIGINT)])
+def test_stop_signal_finishes_the_recording(export_2h: Export, tmp_path: Path, layout: str,
+                                            sig: int) -> None:
+    out = tmp_path / "stopped.mcap"
+    port = free_tcp_port()
+    bus, sub = _observer(port)
+    extra = ["--processes"] if layout == "processes" else []
+    p = _spawn(["replay", str(export_2h.csv), "--speed", "50", "--record", str(out),
+                "--listen", f"tcp/127.0.0.1:{port}", *extra])
+    try:
+        seen = -1
+        t_end = time.monotonic() + 60
+        while seen < 20 and time.monotonic() < t_end:
+            seen = max(seen, _last_seq_seen(sub, 0.2))
+        assert seen >= 20
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        bus.close()
+    assert p.returncode == 130, err
+    rep = verify(out)
+    assert rep.ok, rep.problems
+    ev = [msgspec.json.decode(m.payload, type=Event) for m in iter_messages(out, [keys.event()])]
+    end = next(e for e in ev if e.kind == "replay.end")
+    assert end.data["interrupted"] is True
+    n = sum(1 for _ in iter_messages(out, [keys.sample()]))
+    assert n == end.data["ticks"] >= seen + 1  # everything published was recorded
+
+
+def test_independent_zenoh_client_sees_live_samples(export_2h: Export, tmp_path: Path) -> None:
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    # The replay starts paused, so the outside client can join before the first tick.
+    rp = _spawn(["replay", str(export_2h.csv), "--speed", "200", "--end", "+5m", "--paused",
+                 "--listen", ep])
+    out_file = tmp_path / "zenoh-cli.txt"
+    cli = None
+    ctl = ZenohBus.open(ZenohOptions(connect=(ep,), listen=()))
+    try:
+        status: list[object] = []
+        t_end = time.monotonic() + 60
+        while not status and time.monotonic() < t_end:
+            status = ctl.get(keys.replay_control(), payload=b'{"op": "status"}', timeout_s=0.5)
+        assert status, "replay control queryable never answered"
+        cli = subprocess.Popen(  # output to a file: a full pipe would stall its callbacks
+            [str(ZENOH_CLI), "--connect", ep, "--cfg", "scouting/multicast/enabled:false",
+             "--cfg", "listen/endpoints:[]", "subscribe", "-k", "hrsg/**", "--decoder", "text",
+             "--line", "{key} {value}"],
+            stdout=out_file.open("w"), stderr=subprocess.DEVNULL, text=True)
+        time.sleep(2.0)  # the client connects and declares its subscriber
+        replies = ctl.get(keys.replay_control(), payload=b'{"op": "resume"}')
+        assert len(replies) == 1 and replies[0].ok
+        rp.communicate(timeout=60)
+        assert rp.returncode == 0
+        time.sleep(1.0)  # the client prints each sample from a Python callback: let it finish
+    finally:
+        ctl.close()
+        if rp.poll() is None:
+            rp.kill()
+        if cli is not None:
+            cli.send_signal(signal.SIGINT)
+            try:
+                cli.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                cli.kill()
+                cli.wait()
+    stdout = out_file.read_text()
+    samples = [line.split(" ", 1)[1] for line in stdout.splitlines()
+               if line.startswith(keys.sample() + " ")]
+    bad = [s for s in samples if not s.endswith('"source":"replay"}')]
+    assert not bad, bad[:2]
+    seqs = [msgspec.json.decode(s, type=PlantSample).seq for s in samples]
+    assert seqs == list(range(301)), stdout[-1000:]
+    events = [line for line in stdout.splitlines() if line.startswith(keys.event() + " ")]
+    assert any('"replay.end"' in e for e in events)
+
+
+def test_serve_router_routes_between_clients(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = _spawn(["serve", "router", "--listen", ep])
+    try:
+        assert router.stderr is not None
+        line = router.stderr.readline()
+        assert "listening on" in line, line
+        a = ZenohBus.open(ZenohOptions(mode="client", connect=(ep,)))
+        b = ZenohBus.open(ZenohOptions(mode="client", connect=(ep,)))
+        sub = b.subscribe("hrsg/**")
+        tok = b.declare_token("hrsg/u1/health/x")
+        live = a.subscribe_liveliness("hrsg/u1/health/*")
+        assert live.recv(10) is not None
+        pub = a.publisher(keys.sample())
+        for i in range(100):
+            pub.put(b'{"seq": %d}' % i)
+        got = [sub.recv(5) for _ in range(100)]
+        assert all(g is not None for g in got)
+        tok.close()
+        a.close()
+        b.close()
+        router.send_signal(signal.SIGTERM)
+        router.wait(10)
+        assert router.returncode == 0
+    finally:
+        if router.poll() is None:
+            router.kill()
+
