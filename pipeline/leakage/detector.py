@@ -4,7 +4,7 @@ Per tick ``k`` (flows kg/s, temperatures degC)::
 
     v_k   = lag(u_cmd)                         demand after the identified valve lag
     r_k   = m_spray_k - valve(v_k)             flow residual: leak + meter offset + noise
-    z_k   = clip(r_k, -c, c)                   spikes bounded, c = max(clip_sigmas sigma, 2 delta)
+    z_k   = clip(r_k, -c, c)                   spikes bounded, c = max(clip_sigmas sigma, delta)
     S+_k  = min(cap h, max(0, S+_{k-1} + z_k - nu))     leak side (more water than the valve)
     S-_k  = min(cap h, max(0, S-_{k-1} - z_k - nu))     meter reading low (never a leak)
 
@@ -26,7 +26,8 @@ Over the episode, with means over a base window before the onset and a post wind
     Z   = (D_T - D_r / 2) / se,          se^2 = var_post/n_eff_post + var_base/n_eff_base
 
 ``Z >= thermal_z``: leak (the temperatures saw the extra water); ``Z <= -thermal_z``: meter
-offset. ``n_eff = n (1 - rho) / (1 + rho)`` with the windows' lag-1 autocorrelation. A scale
+offset; undecided ``thermal_max_s`` after the onset: unresolved (the post window stops there,
+so slow drifts of the balance's own error with the operating point do not decide). ``n_eff = n (1 - rho) / (1 + rho)`` with the windows' lag-1 autocorrelation. A scale
 error of the balance (e.g. ``h_evap_c`` off by 40 %) moves ``D_T`` by that factor, not across
 the ``D_r / 2`` line. Without ``T_dsh_out`` (the real Xin'an data) the cause cannot be told:
 the deviation stays *suspected* (cause ``leak``, ``cause_resolved`` false) unless
@@ -39,10 +40,10 @@ reset and held, no leak alarm can activate, and the fault clears after ``fault_c
 healthy readings. ``on_delay_s >= frozen_window_s`` lets a frozen meter be caught before a
 residual it causes could confirm.
 
-**Magnitude.** From the onset, a Huber running mean ``m`` of ``r`` (window
-``magnitude_window_s``, started at the median of the episode's residuals), variance
-``sigma_lr^2 / n``; when the estimator's ``f`` comes with the tick, the two combine by
-inverse variance, the estimator's variance widened by ``estimator_bias_kg_s^2``.
+**Magnitude.** The median ``m`` of ``r`` over the ticks since the onset, at most the last
+``magnitude_window_s`` (robust to spikes, follows a leak that grows), variance
+``(1.2533 sigma_lr)^2 / n``; when the estimator's ``f`` comes with the tick, the two combine
+by inverse variance, the estimator's variance widened by ``estimator_bias_kg_s^2``.
 
 **Alarm.** :mod:`pipeline.leakage.alarm` (on/off-delay, latching until acknowledged,
 shelving). State ``confirmed`` while the leak alarm is annunciated; ``suspected`` while a
@@ -91,7 +92,7 @@ class LeakConfig:
     period_s: float = 1.0  # nominal tick period, for rates per day [s]
     min_leak_kg_s: float = 0.3  # design leak delta: drift nu = delta / 2 [kg/s]
     false_alarms_per_day: float = 0.01  # target raw CUSUM crossings per day, normal op [1/d]
-    clip_sigmas: float = 4.0  # CUSUM increments clipped at max(this sigma, 2 delta) [-]
+    clip_sigmas: float = 4.0  # CUSUM increments clipped at max(this sigma, delta) [-]
     cap_factor: float = 1.5  # statistic capped at cap_factor h so alarms clear promptly [-]
     deadband_frac: float = 0.3  # condition clears below (1 - deadband) h [-]
     alarm: isa.AlarmConfig = field(default_factory=isa.AlarmConfig)  # ISA-18.2 timing
@@ -107,6 +108,7 @@ class LeakConfig:
     thermal_settle_s: float = 10.0  # skipped after the onset (DSH and sensor lags) [s]
     thermal_min_ticks: int = 10  # samples needed in each window [-]
     thermal_z: float = 3.0  # decision level of Z (about 0.13 % one-sided error) [-]
+    thermal_max_s: float = 300.0  # post window ends here; undecided by then: unresolved [s]
     thermal_min_denominator_c: float = 20.0  # x2 - d5 + h_evap_c below this: unusable [degC]
     confirm_unresolved: bool = False  # confirm a leak when temperatures cannot tell [-]
     magnitude_window_s: float = 300.0  # Huber running-mean window [s]
@@ -224,8 +226,8 @@ class _Episode:
     post_T: _Acc
     last_k: int  # last tick folded into the windows and the magnitude
     cause: Cause = "pending"
-    mag: float = 0.0  # Huber running mean of r since onset [kg/s]
-    n_mag: int = 0
+    mag: float = 0.0  # median of r since the onset, over magnitude_window_s [kg/s]
+    n_mag: int = 0  # samples in that median
 
 
 @dataclass(slots=True)
@@ -255,7 +257,7 @@ class DetectorState:
     last_m: float | None = None  # last meter reading
     changed_t_ns: int = 0  # last time the meter reading changed
     unchanged_ticks: int = 0
-    fault: str | None = None  # present meter fault reason
+    fault: str | None = None  # present meter fault: missing, bad_quality, stale, ... frozen
     healthy_since_ns: int | None = None
     alarm: isa.AlarmState = field(default_factory=isa.AlarmState)
     prev_state: LeakState = "normal"
@@ -282,7 +284,7 @@ def init(cfg: LeakConfig) -> DetectorState:
     return DetectorState(
         h=cfg.threshold(),
         nu=cfg.nu,
-        clip=max(cfg.clip_sigmas * cfg.sigma_kg_s, 2.0 * cfg.min_leak_kg_s),
+        clip=max(cfg.clip_sigmas * cfg.sigma_kg_s, cfg.min_leak_kg_s),
         n_buf=n_buf,
         r_buf=np.full(n_buf, np.nan),
         rT_buf=np.full(n_buf, np.nan),
@@ -342,8 +344,9 @@ def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
     both = np.isfinite(rb) & np.isfinite(tb)
     ep = _Episode(side, onset_k, onset_t, _acc_of(np.where(both, rb, np.nan)),
                   _acc_of(np.where(both, tb, np.nan)), _Acc(), _Acc(), st.k)
-    rp = _window(st.r_buf, st, onset_k + settle, st.k + 1)
-    tp = _window(st.rT_buf, st, onset_k + settle, st.k + 1)
+    end = min(st.k, onset_k + round(cfg.thermal_max_s / cfg.period_s)) + 1
+    rp = _window(st.r_buf, st, onset_k + settle, end)
+    tp = _window(st.rT_buf, st, onset_k + settle, end)
     for r, t in zip(rp.tolist(), tp.tolist(), strict=True):
         ok = math.isfinite(r) and math.isfinite(t)
         ep.post_r.add(r if ok else None)
@@ -425,7 +428,9 @@ def step(
     m = _usable(values, quality, "m_spray")
     fault_now: str | None = None
     if m is None:
-        fault_now = "missing" if raw_m is None else "bad_quality"
+        qm = quality.get("m_spray", "good")
+        fault_now = ("missing" if raw_m is None or qm in ("good", "substituted")
+                     else "bad_quality" if qm == "bad" else qm)
     else:
         if st.last_m is None or abs(m - st.last_m) > cfg.frozen_tol_kg_s:
             st.changed_t_ns = t_ns
@@ -490,20 +495,23 @@ def step(
     thermal_leak: float | None = None
     if ep is not None:
         settle = round(cfg.thermal_settle_s / cfg.period_s)
+        max_post = round(cfg.thermal_max_s / cfg.period_s)
         if k > ep.last_k:  # this tick is not yet in the windows (opened on an earlier tick)
             ep.last_k = k
-            if k >= ep.onset_k + settle:
+            if ep.onset_k + settle <= k <= ep.onset_k + max_post:
                 ok = r is not None and r_T is not None
                 ep.post_r.add(r if ok else None)
                 ep.post_T.add(r_T if ok else None)
-            if r is not None:
-                n_win = min(ep.n_mag + 1, max(1, round(cfg.magnitude_window_s / cfg.period_s)))
-                c = 2.0 * cfg.sigma_kg_s  # Huber clip
-                ep.mag += min(max(r - ep.mag, -c), c) / n_win
-                ep.n_mag += 1
+            n_win = max(1, round(cfg.magnitude_window_s / cfg.period_s))
+            win = _window(st.r_buf, st, max(ep.onset_k, k - n_win + 1), k + 1)
+            win = win[np.isfinite(win)]
+            if len(win):  # median of the residual since the onset, over the last window
+                ep.mag = float(np.median(win))
+                ep.n_mag = len(win)
         cause, thermal_leak = _resolve(cfg, ep)
-        if cause == "pending" and ep.post_T.n == 0 and k - ep.onset_k >= settle:
-            cause = "unresolved"  # no usable temperatures after the onset: cannot tell
+        if cause == "pending" and (ep.post_T.n == 0 and k - ep.onset_k >= settle
+                                   or k - ep.onset_k > max_post):
+            cause = "unresolved"  # no usable temperatures after the onset, or no decision
         if ep.cause in ("pending", "unresolved") and cause != "pending":
             ep.cause = cause
 
@@ -527,7 +535,7 @@ def step(
             offset = mag
         elif est_leak_kg_s is not None and est_leak_var is not None and math.isfinite(
                 est_leak_kg_s) and ep.n_mag > 0:
-            var_r = cfg.sigma_lr**2 / min(ep.n_mag, round(cfg.magnitude_window_s / cfg.period_s))
+            var_r = (1.2533 * cfg.sigma_lr) ** 2 / ep.n_mag  # variance of a median
             var_e = max(est_leak_var, 0.0) + cfg.estimator_bias_kg_s**2
             leak = max((mag / var_r + est_leak_kg_s / var_e) / (1.0 / var_r + 1.0 / var_e), 0.0)
         else:
