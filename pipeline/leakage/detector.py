@@ -27,7 +27,8 @@ Over the episode, with means over a base window before the onset and a post wind
 
 ``Z >= thermal_z``: leak (the temperatures saw the extra water); ``Z <= -thermal_z``: meter
 offset; undecided ``thermal_max_s`` after the onset: unresolved (the post window stops there,
-so slow drifts of the balance's own error with the operating point do not decide). ``n_eff = n (1 - rho) / (1 + rho)`` with the windows' lag-1 autocorrelation. A scale
+so slow drifts of the balance's own error with the operating point do not decide).
+``n_eff = n (1 - rho) / (1 + rho)`` with the windows' lag-1 autocorrelation. A scale
 error of the balance (e.g. ``h_evap_c`` off by 40 %) moves ``D_T`` by that factor, not across
 the ``D_r / 2`` line. Without ``T_dsh_out`` (the real Xin'an data) the cause cannot be told:
 the deviation stays *suspected* (cause ``leak``, ``cause_resolved`` false) unless
@@ -509,7 +510,7 @@ def step(
                 ep.mag = float(np.median(win))
                 ep.n_mag = len(win)
         cause, thermal_leak = _resolve(cfg, ep)
-        if cause == "pending" and (ep.post_T.n == 0 and k - ep.onset_k >= settle
+        if cause == "pending" and ((ep.post_T.n == 0 and k - ep.onset_k >= settle)
                                    or k - ep.onset_k > max_post):
             cause = "unresolved"  # no usable temperatures after the onset, or no decision
         if ep.cause in ("pending", "unresolved") and cause != "pending":
