@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import InputError
-from pipeline.historian.resample import StuckState, flag_stuck, resample
+from pipeline.historian.resample import StuckState, flag_spikes, flag_stuck, resample
 from pipeline.historian.scan import Scanner
 from pipeline.historian.sources import CsvSource, Layout, ParquetSource, resolve_layout, sniff
 from pipeline.historian.spill import RECORD, RunMerger
@@ -251,6 +251,9 @@ class HistorianReader:
         buf: list[NDArray[np.void]] = [np.zeros(0, dtype=RECORD) for _ in range(k)]
         pub = [0] * k  # first unpublished record in buf[s]
         stuck = [StuckState() for _ in range(k)]
+        limits = [self.tagmap.signals[s].spike_limit for s in signals]
+        held = [np.zeros(0, dtype=RECORD) for _ in range(k)]  # spike check waits for a next
+        before: list[tuple[float, bool]] = [(0.0, False)] * k  # record before the checked ones
         next_tick, seq = start, 0
         bound = start + max_ticks * P
         while True:
@@ -259,6 +262,25 @@ class HistorianReader:
             superseded = self._take_rows(row_merger, b_eff, acc)
             for s in range(k):
                 recs = self._take(mergers[s], b_eff, superseded, signals[s], acc)
+                lim = limits[s]
+                if lim is not None:  # hold back the last record until its successor is known
+                    recs = np.concatenate([held[s], recs]) if len(held[s]) else recs
+                    held[s] = recs[-1:] if not final else recs[:0]
+                    check = recs if final else recs[:-1]
+                    if len(check):
+                        nxt = held[s]
+                        after = (float(nxt["value"][0]), bool(np.isfinite(nxt["value"][0]) and
+                                                              nxt["qual"][0] != Q_BAD)) \
+                            if len(nxt) else (0.0, False)
+                        q, nsp = flag_spikes(check["value"], check["qual"], before[s], after,
+                                             lim)
+                        check["qual"] = q
+                        acc.signals[signals[s]].spikes += nsp
+                        acc.note("spike", nsp)
+                        lastv = float(check["value"][-1])
+                        before[s] = (lastv, bool(np.isfinite(lastv) and
+                                                 check["qual"][-1] != Q_BAD))
+                    recs = check
                 if len(recs) and not holds[s]:
                     q, nflag, stuck[s] = flag_stuck(recs["t"], recs["raw"], recs["qual"],
                                                     stuck[s], stuck_ns)
@@ -271,7 +293,7 @@ class HistorianReader:
             if final:
                 horizon = end
             else:
-                horizon = min(self._horizon(buf[s], mergers[s].exhausted, bound, G)
+                horizon = min(self._horizon(buf[s], mergers[s].exhausted, bound, G, held[s])
                               for s in range(k))
                 horizon = min(horizon, end - P)  # the last tick waits for the final window
             while next_tick <= horizon:
@@ -292,8 +314,12 @@ class HistorianReader:
         self._finish(acc)
 
     @staticmethod
-    def _horizon(recs: NDArray[np.void], exhausted: bool, bound: int, G: int) -> int:
-        """Last instant up to which this signal's ticks are determined (records < bound)."""
+    def _horizon(recs: NDArray[np.void], exhausted: bool, bound: int, G: int,
+                 held: NDArray[np.void]) -> int:
+        """Last instant up to which this signal's ticks are determined (records < bound;
+        ``held``: a record taken but not yet final, so the ticks before it must wait)."""
+        if len(held):
+            return int(recs["t"][-1]) if len(recs) else int(held["t"][0]) - 1
         if exhausted:
             return np.iinfo(np.int64).max
         if len(recs) == 0:
@@ -498,6 +524,7 @@ def accounting_to_json(acc: Accounting) -> dict[str, Any]:
             "by_quality": dict(sc.by_quality),
             "records_by_quality": dict(sc.records_by_quality),
             "stuck": sc.stuck,
+            "spikes": sc.spikes,
             "digital_states": sc.digital_states,
             "min": sc.value_min,
             "max": sc.value_max,

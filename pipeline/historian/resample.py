@@ -15,6 +15,10 @@ its first record after ``t`` (records sorted, duplicates resolved). Then, in thi
 
 Stuck values: a run of records of an analog signal with exactly the same exported value
 that has lasted longer than ``stuck_after`` makes its later records questionable.
+
+Spikes (when the tag map gives ``spike_limit``): a good record that lies more than the limit
+away from both its neighbours, on the same side of both, is questionable: an isolated
+excursion that comes straight back, not a step.
 """
 
 from __future__ import annotations
@@ -128,3 +132,35 @@ def flag_stuck(
     new_state = StuckState(bool(valid[last]), float(raw[last]) if valid[last] else 0.0,
                            int(start[last]))
     return new_q, int(np.count_nonzero(flag)), new_state
+
+
+def flag_spikes(
+    value: NDArray[np.float64],
+    qual: NDArray[np.int8],
+    prev: tuple[float, bool],
+    next_: tuple[float, bool],
+    limit: float,
+) -> tuple[NDArray[np.int8], int]:
+    """Flag isolated spikes questionable: ``|v_i - v_(i-1)| > limit``, ``|v_i - v_(i+1)| >
+    limit`` and both differences of the same sign, all three records good.
+
+    value, qual (m,) time-ordered records; ``prev``/``next_`` are (value, usable) of the records
+    just before and after them (usable False when there is none). Returns (qualities, count).
+    """
+    m = len(value)
+    if m == 0:
+        return qual, 0
+    ok = np.isfinite(value) & (qual != Q_BAD)
+    pv = np.concatenate([[prev[0] if prev[1] else np.nan], value[:-1]])
+    pok = np.concatenate([[prev[1]], ok[:-1]])
+    nv = np.concatenate([value[1:], [next_[0] if next_[1] else np.nan]])
+    nok = np.concatenate([ok[1:], [next_[1]]])
+    with np.errstate(invalid="ignore"):
+        d_prev = value - pv
+        d_next = value - nv
+        spike = ok & pok & nok & (np.abs(d_prev) > limit) & (np.abs(d_next) > limit) & (
+            np.sign(d_prev) == np.sign(d_next))
+    spike &= qual != Q_QUESTIONABLE
+    out = qual.copy()
+    out[spike] = Q_QUESTIONABLE
+    return out, int(np.count_nonzero(spike))

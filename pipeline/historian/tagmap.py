@@ -20,6 +20,7 @@ offset = 0.0
 status_column = "10HAH50CT001 Status"   # wide files: this tag's status column
 optional = false                # true: tag absent from the data -> signal dropped, warning
 deadband = 0.1                  # exception deadband (information only)
+spike_limit = 15.0              # isolated jump-and-return larger than this -> questionable
 full_scale_kg_s = 10.0          # unit "%" only: kg/s at 100 %
 ```
 
@@ -51,6 +52,7 @@ _SOURCE_KEYS = {
 }
 _SIGNAL_KEYS = {
     "tag", "unit", "scale", "offset", "full_scale_kg_s", "status_column", "deadband", "optional",
+    "spike_limit",
 }
 _FIXED_OFFSET = re.compile(r"^(?:UTC|GMT)?\s*([+-])(\d{1,2})(?::?(\d{2}))?$", re.IGNORECASE)
 
@@ -205,6 +207,11 @@ def _parse_signal(name: str, raw: Any, path: str | None, text: str) -> SignalMap
     deadband = None
     if "deadband" in raw:
         deadband = _number(raw["deadband"], "value", path, text, t, "deadband")
+    spike_limit = None
+    if "spike_limit" in raw:
+        spike_limit = _number(raw["spike_limit"], "value", path, text, t, "spike_limit")
+        if spike_limit <= 0:
+            raise _err("must be > 0", path, text, t, "spike_limit")
     status_column = None
     if "status_column" in raw:
         status_column = _string(raw["status_column"], path, text, t, "status_column")
@@ -213,7 +220,7 @@ def _parse_signal(name: str, raw: Any, path: str | None, text: str) -> SignalMap
         raise _err("must be true or false", path, text, t, "optional")
     return SignalMap(signal=name, tag=tag, unit=unit.name, scale=scale, offset=offset,
                      full_scale_kg_s=fs, status_column=status_column, deadband=deadband,
-                     optional=optional)
+                     optional=optional, spike_limit=spike_limit)
 
 
 def parse_tagmap(text: str, path: str | None = None) -> TagMap:

@@ -44,6 +44,8 @@ class SignalMap:
     status_column: str | None = None  # wide CSV: column holding this tag's status
     deadband: float | None = None  # exception deadband, for information (canonical units)
     optional: bool = False  # True: a tag absent from the data drops the signal (a warning)
+    spike_limit: float | None = None  # isolated jump and return larger than this (canonical
+    # units) -> questionable; None = no spike check
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,7 @@ class SignalCounts:
     rejected: dict[str, int] = field(default_factory=dict)  # reason -> rows (cells)
     records_by_quality: dict[str, int] = field(default_factory=dict)  # used rows per quality
     stuck: int = 0  # used rows flagged questionable because the value did not change
+    spikes: int = 0  # used rows flagged questionable as isolated spikes (spike_limit)
     digital_states: int = 0  # used rows whose value was digital-state text (value null)
     value_min: float | None = None  # over ticks with a value, canonical units
     value_max: float | None = None

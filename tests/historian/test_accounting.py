@@ -142,3 +142,23 @@ def test_malformed_blank_truncated_unmapped(tmp_path: Path) -> None:
     assert acc.unmapped_tags == {"XX": 1}
     assert acc.rows_used == 3 and acc.balanced
     assert sorted(got["raw_line"].tolist()) == [2, 6, 10]
+
+
+@pytest.mark.parametrize("max_ticks", [1, 3, 4096])
+def test_spikes_flagged_steps_not(tmp_path: Path, max_ticks: int) -> None:
+    vals = [500.0] * 30
+    vals[10] = 530.0  # an isolated spike
+    vals[20:] = [520.0] * 10  # a step: stays up
+    rows = [("TT", ts(s), v, "Good") for s, v in enumerate(vals)] + \
+        [("UU", ts(s), 1.0 + s, "Good") for s in range(30)]
+    path = write_long(tmp_path / "sp.csv", rows)
+    tm = tagmap({"T_sh_out": {"tag": "TT", "unit": "degC", "spike_limit": 10.0},
+                 "u_cmd": {"tag": "UU", "unit": "kg/s"}}, period_s=1.0, max_gap_s=10.0)
+    with open_historian(path, tm) as r:
+        got = collect(r.iter_batches(max_ticks=max_ticks))
+        acc, sig = r.accounting, r.signals
+    q = got["quality"][:, sig.index("T_sh_out")]
+    assert q[10] == Q_QUESTIONABLE and (np.delete(q, 10) == Q_GOOD).all()
+    assert acc.signals["T_sh_out"].spikes == 1 and acc.notes["spike"] == 1
+    assert acc.balanced and acc.ticks == 30
+    np.testing.assert_array_equal(got["values"][:, sig.index("T_sh_out")], vals)

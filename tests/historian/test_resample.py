@@ -103,3 +103,29 @@ def test_stuck_flags_after_threshold_and_carries_state() -> None:
     q3[12] = Q_BAD
     out, _, _ = flag_stuck(t, raw, q3, StuckState(), 600 * S)
     assert (out[13:] == Q_QUESTIONABLE).sum() == 0  # run restarted at minute 13: 7 min < 10
+
+
+@settings(max_examples=200, deadline=None)
+@given(vals=st.lists(st.one_of(st.floats(-50, 50), st.just(math.nan)), max_size=25),
+       bad=st.lists(st.booleans(), min_size=25, max_size=25), limit=st.floats(0.5, 30))
+def test_spikes_equal_a_loop(vals: list[float], bad: list[bool], limit: float) -> None:
+    from pipeline.historian.resample import flag_spikes
+
+    v = np.array(vals, float)
+    q = np.array([Q_BAD if b else Q_GOOD for b in bad[: len(vals)]], np.int8)
+    # split anywhere: the carried neighbours make the halves agree with the whole
+    out, n = flag_spikes(v, q, (0.0, False), (0.0, False), limit)
+    ok = [not math.isnan(x) and qq != Q_BAD for x, qq in zip(vals, q, strict=True)]
+    want = []
+    for i in range(len(vals)):
+        s = 0 < i < len(vals) - 1 and ok[i - 1] and ok[i] and ok[i + 1] and \
+            abs(vals[i] - vals[i - 1]) > limit and abs(vals[i] - vals[i + 1]) > limit and \
+            (vals[i] - vals[i - 1] > 0) == (vals[i] - vals[i + 1] > 0)
+        want.append(s)
+    assert ((out == Q_QUESTIONABLE) == np.array(want, bool)).all()
+    assert n == sum(want)
+    if len(vals) > 2:
+        k = len(vals) // 2
+        a, na = flag_spikes(v[:k], q[:k], (0.0, False), (float(v[k]), ok[k]), limit)
+        b, nb = flag_spikes(v[k:], q[k:], (float(v[k - 1]), ok[k - 1]), (0.0, False), limit)
+        assert (np.concatenate([a, b]) == out).all() and na + nb == n

@@ -105,3 +105,33 @@ def test_sensor_faults_seen_where_the_truth_says() -> None:
     # healthy stretches stay good
     healthy = (fault == "").to_numpy()
     assert (q[healthy] == Q_GOOD).mean() > 0.99
+
+
+def with_spike_limits(tm: object, times_deadband: float) -> object:
+    import dataclasses
+
+    sigs = {k: dataclasses.replace(m, spike_limit=times_deadband * m.deadband)
+            for k, m in tm.signals.items() if m.deadband}  # type: ignore[attr-defined]
+    return dataclasses.replace(tm, signals={**tm.signals, **sigs})  # type: ignore[attr-defined]
+
+
+def test_spikes_found_where_injected_and_nowhere_else() -> None:
+    """spike_limit = 5 deadbands: the sensor-faults spikes are caught, a healthy run has none."""
+    for name, expect_spikes in (("sensor-faults", True), ("demo", False)):
+        path = FILES[name]
+        tm = with_spike_limits(default_tagmap_for(path), 5.0)
+        with open_historian(path, tm) as r:
+            got = collect(r.iter_batches())
+            acc, signals = r.accounting, r.signals
+        n = sum(sc.spikes for sc in acc.signals.values())
+        if not expect_spikes:
+            assert n == 0
+            continue
+        truth = pd.read_csv(Path(str(path) + ".truth.csv"))
+        labelled = truth[truth["sensor_fault"].fillna("").str.startswith("spike:")]
+        assert len(labelled) >= 1
+        assert len(labelled) <= n <= 8  # the scenario injects at most 8 spikes
+        for _, row in labelled.iterrows():
+            i = int(np.searchsorted(got["t_ns"], row["t_ns"]))
+            j = signals.index(row["sensor_fault"].split(":")[1])
+            assert got["quality"][i, j] == Q_QUESTIONABLE
