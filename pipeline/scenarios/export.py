@@ -27,7 +27,6 @@ Same result, same arguments: byte-identical files.
 from __future__ import annotations
 
 import datetime as _dt
-import io
 from dataclasses import dataclass
 from pathlib import Path
 from zoneinfo import ZoneInfo
@@ -44,6 +43,7 @@ from pipeline.scenarios.tags import DIGITAL_STATES, TAGS, TagSpec
 FORMATS = ("long", "wide", "parquet")
 TIMESTAMP_FORMAT = "%d-%b-%Y %H:%M:%S"
 MAX_GAP_S = 90.0  # tag map: longest hole the reader interpolates across [s]
+_CHUNK_ROWS = 65536  # rows formatted per write
 _MONTHS = ("Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec")
 
 
@@ -84,7 +84,7 @@ def historian_view(result: SimResult) -> HistorianView:
     values = {s.signal: result.measured[s.signal].copy() for s in TAGS}
     state = {s.signal: np.zeros(n, dtype=np.int8) for s in TAGS}
     present = np.ones(n, dtype=bool)
-    labels: list[list[str]] = [[] for _ in range(n)]
+    labels: dict[int, list[str]] = {}  # tick -> fault labels (faults are sparse)
     for f in result.spec.faults:
         i0 = min(max(round(f.start_s / dt), 0), n)
         i1 = min(max(i0 + round(f.duration_s / dt), i0 + 1), n)
@@ -110,8 +110,11 @@ def historian_view(result: SimResult) -> HistorianView:
                 values[s][i0] += f.magnitude
             label = f"spike:{'+'.join(sigs)}"
         for k in range(i0, i1):
-            labels[k].append(label)
-    return HistorianView(values, state, present, [";".join(x) for x in labels])
+            labels.setdefault(k, []).append(label)
+    text = [""] * n
+    for k, x in labels.items():
+        text[k] = ";".join(x)
+    return HistorianView(values, state, present, text)
 
 
 @dataclass
@@ -257,27 +260,38 @@ def write_export(
     uniq, inverse = np.unique(tick, return_inverse=True)
     stamps = local_timestamps(result.t_ns[uniq])
     if fmt == "long":
-        buf = io.StringIO()
-        buf.write("Tag,Timestamp,Value,Status\n")
-        for j in order.tolist():
-            buf.write(
-                f"{TAGS[tag_i[j]].tag},{stamps[inverse[j]]},{texts[j]},"
-                f"{'Bad' if bads[j] else 'Good'}\n"
-            )
-        out.write_text(buf.getvalue(), encoding="utf-8", newline="")
+        names = [t.tag for t in TAGS]
+        status = ("Good", "Bad")
+        with open(out, "w", encoding="utf-8", newline="") as fh:
+            fh.write("Tag,Timestamp,Value,Status\n")
+            for a in range(0, len(order), _CHUNK_ROWS):
+                o = order[a:a + _CHUNK_ROWS]
+                fh.write("".join(
+                    f"{names[ti]},{stamps[iv]},{texts[j]},{status[bd]}\n"
+                    for j, ti, iv, bd in zip(o.tolist(), tag_i[o].tolist(),
+                                             inverse[o].tolist(), bads[o].tolist(), strict=True)
+                ))
     elif fmt == "wide":
         k = len(TAGS)
-        cells = [["" for _ in range(2 * k)] for _ in range(len(uniq))]
-        for j in range(len(tick)):
-            row = cells[inverse[j]]
-            row[2 * tag_i[j]] = texts[j]
-            row[2 * tag_i[j] + 1] = "Bad" if bads[j] else "Good"
         header = ["Timestamp"] + [c for t in TAGS for c in (t.tag, f"{t.tag} Status")]
-        buf = io.StringIO()
-        buf.write(",".join(header) + "\n")
-        for stamp, row in zip(stamps, cells, strict=True):
-            buf.write(stamp + "," + ",".join(row) + "\n")
-        out.write_text(buf.getvalue(), encoding="utf-8", newline="")
+        by_row = np.argsort(inverse, kind="stable").tolist()  # events grouped by timestamp
+        inv, ti, bd = inverse.tolist(), tag_i.tolist(), bads.tolist()
+        with open(out, "w", encoding="utf-8", newline="") as fh:
+            fh.write(",".join(header) + "\n")
+            lines: list[str] = []
+            p = 0
+            for r, stamp in enumerate(stamps):
+                row = [""] * (2 * k)
+                while p < len(by_row) and inv[by_row[p]] == r:
+                    j = by_row[p]
+                    row[2 * ti[j]] = texts[j]
+                    row[2 * ti[j] + 1] = "Bad" if bd[j] else "Good"
+                    p += 1
+                lines.append(stamp + "," + ",".join(row) + "\n")
+                if len(lines) >= _CHUNK_ROWS:
+                    fh.write("".join(lines))
+                    lines.clear()
+            fh.write("".join(lines))
     else:
         _write_parquet(out, result, order, tag_i, tick, bads, texts)
     tags_path = Path(str(out) + ".tags.toml")

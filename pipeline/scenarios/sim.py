@@ -16,6 +16,7 @@ lags after the loop, vectorised: the baseline DCS does not use them.
 from __future__ import annotations
 
 import zlib
+from array import array
 from collections.abc import Callable
 
 import numpy as np
@@ -110,12 +111,16 @@ def run(
     m = plant.reset({**first, "u_cmd": u0, "leak_kg_s": float(leak[0])})
     c = dcs.initial_state(cfg, m["T_sh_out"], m["T_dsh_out"], u0, float(sp[0]))
 
-    cols: dict[str, list[float]] = {k: [] for k in TRUTH_COLUMNS}
-    meas: dict[str, list[float]] = {k: [] for k in ("T_sh_out", "T_dsh_out", "m_spray", "p_steam")}
-    d_p: list[float] = []
-    d_i: list[float] = []
-    d_sat: list[float] = []
-    d_trk: list[float] = []
+    # array('d'): appends as fast as a list, 8 bytes a value, and numpy views it in place
+    # (a 120 h run stays small).
+    cols: dict[str, array[float]] = {k: array("d") for k in TRUTH_COLUMNS}
+    meas: dict[str, array[float]] = {
+        k: array("d") for k in ("T_sh_out", "T_dsh_out", "m_spray", "p_steam")
+    }
+    d_p: array[float] = array("d")
+    d_i: array[float] = array("d")
+    d_sat: array[float] = array("d")
+    d_trk: array[float] = array("d")
     bnd = first
     step_every = max(1, n // 200)
     Inputs = dcs.CascadePIInputs
@@ -156,8 +161,8 @@ def run(
         if progress is not None and (k % step_every == 0 or k == n - 1):
             progress(k + 1, n)
 
-    truth = {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()}
-    measured = {k: np.asarray(v, dtype=np.float64) for k, v in meas.items()}
+    truth = {k: np.frombuffer(v, dtype=np.float64) for k, v in cols.items()}
+    measured = {k: np.frombuffer(v, dtype=np.float64) for k, v in meas.items()}
     measured["u_cmd"] = truth["u_cmd_kg_s"].copy()
     measured["T_sp"] = truth["T_sp"].copy()
     rng = np.random.default_rng(stream_seed(spec.name, spec.seed, 2))
@@ -168,7 +173,7 @@ def run(
         measured[sig] = x + sigma * pp.noise_scale * rng.standard_normal(n)
     t_ns = spec.start_ns + np.arange(n, dtype=np.int64) * round(dt * 1e9)
     dcs_arrays = {
-        "p": np.asarray(d_p), "i": np.asarray(d_i),
-        "saturated": np.asarray(d_sat), "tracking": np.asarray(d_trk),
+        k: np.frombuffer(v, dtype=np.float64)
+        for k, v in (("p", d_p), ("i", d_i), ("saturated", d_sat), ("tracking", d_trk))
     }
     return SimResult(spec=spec, t_ns=t_ns, truth=truth, measured=measured, dcs=dcs_arrays)
