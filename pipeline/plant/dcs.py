@@ -23,8 +23,9 @@ Anti-windup, as DCS cascades do it:
 
 A bad (NaN) measurement holds the last demand, as a DCS does on bad quality.
 
-Gains are conservative and fixed, as plants tune them; on a +25 MW GT ramp at 6 MW/min the
-SH outlet overshoots about 6 degC (DESIGN section 1: the field saw about 6 degC).
+Gains are conservative and fixed, as plants tune them; on the high-fidelity plant a +25 MW
+GT ramp makes the SH outlet overshoot about 5.6 degC at 6 MW/min and 4.4 degC at 3 MW/min
+(DESIGN section 1: the field saw about 6 degC).
 
 Step API: ``state = initial_state(cfg, T_sh_out, T_dsh_out, u_kg_s, T_sp)``;
 ``state, out = step(cfg, state, inputs)``.

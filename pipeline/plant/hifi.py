@@ -28,9 +28,11 @@ canonical signal name. ``disturbances`` may carry ``T_gt``, ``m_steam``, ``T_dsh
 (exhaust flow); a missing or NaN entry holds its previous value. :attr:`HifiPlant.truth`
 gives the true states.
 
-Defaults (65 kg/s, 100 bar, 600 degC exhaust, 470 degC DSH inlet, 165 degC spray water) put
-the SH outlet at 517 degC with about 2.5 kg/s of spray; the response to +1 kg/s of spray is
-about -6.5 degC with a dominant time constant near 100 s and 15-25 s of apparent dead time.
+Defaults (65 kg/s, 100 bar, 600 degC exhaust, 423 degC DSH inlet, 165 degC spray water) put
+the SH outlet at 517 degC with about 2.5 kg/s of spray demand; the measured response to
++1 kg/s of demand is about -7 degC, a first-order-plus-dead-time fit giving a time constant
+of about 93 s and 23 s of dead time; 0.5 kg/s of leak with the valve shut cools the outlet
+by 3.4-3.8 degC.
 """
 
 from __future__ import annotations
