@@ -403,18 +403,24 @@ class CsvSource:
                     eof = True
             if not pending:
                 return
-            if eof:
+            if eof and len(pending) <= self.block_bytes:
                 block, pending = pending, b""
             else:
-                cut = pending.rfind(nl)
-                if cut < 0:  # one line longer than the block: read on
-                    more = self._stream.read(self.block_bytes)
-                    if more:
-                        pending += more
-                    else:
-                        eof = True
-                    continue
-                block, pending = pending[: cut + 1], pending[cut + 1:]
+                cut = pending.rfind(nl, 0, self.block_bytes)
+                if cut < 0:  # one line longer than the block
+                    cut = pending.find(nl, self.block_bytes)
+                if cut < 0:
+                    if eof:
+                        block, pending = pending, b""
+                    else:  # read on until the line ends
+                        more = self._stream.read(self.block_bytes)
+                        if more:
+                            pending += more
+                        else:
+                            eof = True
+                        continue
+                else:
+                    block, pending = pending[: cut + 1], pending[cut + 1:]
             last = eof and not pending
             chunk, total = self._parse_block(
                 _clean_utf8(block), names, delim, needed, next_line,

@@ -239,3 +239,18 @@ def test_same_result_whatever_the_order_and_chunking(tmp_path: Path, tr: dict[st
         np.testing.assert_array_equal(g["quality"], g0["quality"])
         np.testing.assert_array_equal(g["raw_t"], g0["raw_t"])
         np.testing.assert_array_equal(np.sort(g["raw_value"]), np.sort(g0["raw_value"]))
+
+
+def test_progress_reports_both_passes(tmp_path: Path, tr: dict[str, Any]) -> None:
+    path = write_csv(tmp_path / "p.csv", ["Tag", "Timestamp", "Value"],
+                     [r[:3] for r in long_rows(tr, grouped=True)])
+    calls: list[tuple[str, int, int]] = []
+    with open_historian(path, the_tagmap(), block_bytes=2048,
+                        progress=lambda ph, d, t: calls.append((ph, d, t))) as r:
+        list(r.iter_batches(max_ticks=100))
+        ticks = r.accounting.ticks
+    scan = [c for c in calls if c[0] == "scan"]
+    res = [c for c in calls if c[0] == "resample"]
+    assert len(scan) > 3 and scan[-1][1] == scan[-1][2] == path.stat().st_size
+    assert all(a[1] <= b[1] for a, b in zip(scan, scan[1:], strict=False))
+    assert res[-1][1] == res[-1][2] == ticks
