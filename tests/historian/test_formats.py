@@ -4,6 +4,7 @@ are numpy's interpolation of the truth converted with the units' definitions."""
 from __future__ import annotations
 
 import gzip
+import itertools
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
@@ -252,5 +253,5 @@ def test_progress_reports_both_passes(tmp_path: Path, tr: dict[str, Any]) -> Non
     scan = [c for c in calls if c[0] == "scan"]
     res = [c for c in calls if c[0] == "resample"]
     assert len(scan) > 3 and scan[-1][1] == scan[-1][2] == path.stat().st_size
-    assert all(a[1] <= b[1] for a, b in zip(scan, scan[1:], strict=False))
+    assert all(a[1] <= b[1] for a, b in itertools.pairwise(scan))
     assert res[-1][1] == res[-1][2] == ticks
