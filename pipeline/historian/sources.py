@@ -5,7 +5,7 @@ the replay service reads MCAP itself), gzip (read through), zip (refused), UTF-8
 skipped; bytes that are not UTF-8 replaced) or UTF-16 text with a BOM; anything else with NUL
 or control bytes is binary and refused.
 
-CSV: the header is the first non-blank line; the delimiter (``,`` ``;`` tab ``|``) is the
+CSV: the header is the first non-blank line (after an Excel ``sep=;`` line); the delimiter (``,`` ``;`` tab ``|``) is the
 one that splits the header and the next lines into the same number of fields. Quotes are
 stripped from fields but do not protect delimiters or newlines: each physical line is one
 row (historian exports never need more, and this keeps every line accounted for). Lines with
@@ -352,6 +352,10 @@ class CsvSource:
             line_no += 1
             raw_line = _clean_utf8(buf[pos:stop]).decode("utf-8").rstrip("\r\n")
             pos = stop
+            m = re.fullmatch(r"\s*\"?sep=(.)\"?\s*", raw_line)
+            if m and delimiter is None:  # Excel's "sep=;" line names the delimiter
+                delimiter = m.group(1)
+                continue
             if raw_line.strip():
                 header_text = raw_line
                 break

@@ -255,3 +255,11 @@ def test_progress_reports_both_passes(tmp_path: Path, tr: dict[str, Any]) -> Non
     assert len(scan) > 3 and scan[-1][1] == scan[-1][2] == path.stat().st_size
     assert all(a[1] <= b[1] for a, b in itertools.pairwise(scan))
     assert res[-1][1] == res[-1][2] == ticks
+
+
+def test_excel_sep_line(tmp_path: Path, tr: dict[str, Any]) -> None:
+    rows = long_rows(tr, grouped=False)
+    path = write_csv(tmp_path / "x.csv", ["Tag", "Timestamp", "Value", "Status"], rows, ";")
+    path.write_text("sep=;\n" + path.read_text())
+    got = check(path, the_tagmap(), tr)
+    assert got["raw_line"].min() == 3  # line 1 sep=, line 2 the header
