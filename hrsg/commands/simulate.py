@@ -37,6 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=FORMATS, default="long",
                    help="long CSV (default), wide CSV or Parquet (long layout)")
     p.add_argument("--out", required=True, type=Path, metavar="FILE", help="export to write")
+    p.add_argument("--no-status-columns", action="store_true",
+                   help="wide format: no '<tag> Status' columns (bad values by their text)")
     p.add_argument("--truth-every", type=int, default=1, metavar="N",
                    help="write every N-th tick to FILE.truth.csv (default 1: every second)")
 
@@ -55,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
             "--scenario", spec.name, "--hours", f"{spec.hours:g}", "--seed", str(spec.seed),
             "--format", args.format,
             *(["--truth-every", str(args.truth_every)] if args.truth_every != 1 else []),
+            *(["--no-status-columns"] if args.no_status_columns else []),
             "--out", out.name,
         ]
     )
@@ -62,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
     if quiet:
         result = simulate_spec(spec)
         summary = write_export(result, out, args.format, command=command,
-                               truth_every=args.truth_every)
+                               truth_every=args.truth_every,
+                               status_columns=not args.no_status_columns)
     else:
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -78,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
             )
             bar.update(task, description=f"writing {out.name}", completed=spec.n)
             summary = write_export(result, out, args.format, command=command,
-                                   truth_every=args.truth_every)
+                                   truth_every=args.truth_every,
+                               status_columns=not args.no_status_columns)
         console.print(
             f"wrote {summary.path} ({summary.rows} rows, {summary.bad_rows} bad, "
             f"{summary.ticks} s simulated), {summary.tags_path.name}, {summary.truth_path.name}",

@@ -10,8 +10,8 @@
 
   - ``long`` (default): CSV ``Tag,Timestamp,Value,Status``; Value a number or a digital
     state (``I/O Timeout``...), Status ``Good`` or ``Bad``;
-  - ``wide``: CSV ``Timestamp,<tag>,<tag> Status,...``, one row per timestamp at which any
-    tag has an archived event, empty cells where a tag has none;
+  - ``wide``: CSV ``Timestamp,<tag>,<tag> Status,...`` (status columns optional), one row
+    per timestamp at which any tag has an archived event, empty cells where a tag has none;
   - ``parquet``: the long layout as Parquet: ``Tag``, ``Value`` (the CSV's text: a number
     or a digital state, as PI's mixed value column), ``Status`` strings, and ``Timestamp``
     typed timestamp[ns] with the plant zone (an instant: no DST ambiguity).
@@ -176,7 +176,9 @@ def _toml_str(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def tagmap_text(result: SimResult, fmt: str, command: str | None = None) -> str:
+def tagmap_text(
+    result: SimResult, fmt: str, command: str | None = None, status_columns: bool = True
+) -> str:
     """The tag map (TOML, DESIGN section 6) of an export of ``result`` in ``fmt``."""
     spec = result.spec
     lines = [
@@ -211,7 +213,7 @@ def tagmap_text(result: SimResult, fmt: str, command: str | None = None) -> str:
                   f"unit = {_toml_str(t.unit)}"]
         if t.full_scale_kg_s is not None:
             lines.append(f"full_scale_kg_s = {t.full_scale_kg_s:.1f}")
-        if fmt == "wide":
+        if fmt == "wide" and status_columns:
             lines.append(f"status_column = {_toml_str(t.tag + ' Status')}")
         lines.append(f"deadband = {t.deadband_canonical():.4g}")
     return "\n".join(lines) + "\n"
@@ -240,8 +242,13 @@ def write_export(
     *,
     command: str | None = None,
     truth_every: int = 1,
+    status_columns: bool = True,
 ) -> ExportSummary:
-    """Write FILE (``out``), FILE.tags.toml and FILE.truth.csv (module docstring)."""
+    """Write FILE (``out``), FILE.tags.toml and FILE.truth.csv (module docstring).
+
+    ``status_columns`` (wide only): write a ``<tag> Status`` column beside each tag; without
+    them a bad value is known by its digital-state text alone.
+    """
     if fmt not in FORMATS:
         raise InputError(f"unknown format {fmt!r}; valid: {', '.join(FORMATS)}")
     if truth_every < 1:
@@ -274,10 +281,12 @@ def write_export(
     elif fmt == "wide":
         k = len(TAGS)
         header = ["Timestamp"] + [c for t in TAGS for c in (t.tag, f"{t.tag} Status")]
+        keep_col = [True, status_columns] * k
         by_row = np.argsort(inverse, kind="stable").tolist()  # events grouped by timestamp
         inv, ti, bd = inverse.tolist(), tag_i.tolist(), bads.tolist()
         with open(out, "w", encoding="utf-8", newline="") as fh:
-            fh.write(",".join(header) + "\n")
+            fh.write(",".join(h for h, keep in zip(header, [True, *keep_col], strict=True)
+                              if keep) + "\n")
             lines: list[str] = []
             p = 0
             for r, stamp in enumerate(stamps):
@@ -287,6 +296,8 @@ def write_export(
                     row[2 * ti[j]] = texts[j]
                     row[2 * ti[j] + 1] = "Bad" if bd[j] else "Good"
                     p += 1
+                if not status_columns:
+                    row = [c for c, keep in zip(row, keep_col, strict=True) if keep]
                 lines.append(stamp + "," + ",".join(row) + "\n")
                 if len(lines) >= _CHUNK_ROWS:
                     fh.write("".join(lines))
@@ -295,7 +306,8 @@ def write_export(
     else:
         _write_parquet(out, result, order, tag_i, tick, bads, texts)
     tags_path = Path(str(out) + ".tags.toml")
-    tags_path.write_text(tagmap_text(result, fmt, command), encoding="utf-8", newline="")
+    tags_path.write_text(tagmap_text(result, fmt, command, status_columns), encoding="utf-8",
+                         newline="")
     truth_path = Path(str(out) + ".truth.csv")
     write_truth(truth_path, result, view, truth_every)
     return ExportSummary(

@@ -94,3 +94,19 @@ def test_reader_handles_the_autumn_dst_hour(tmp_path: Path) -> None:
     assert np.all(q[:, j] == Q_GOOD)
     db = next(s for s in TAGS if s.signal == "T_sh_out").deadband_canonical()
     assert np.max(np.abs(v[:, j] - r.measured["T_sh_out"])) <= db + 1e-6
+
+
+def test_wide_without_status_columns_still_reads_bad_values(
+    tmp_path: Path, faults: SimResult
+) -> None:
+    out = tmp_path / "sf-nostatus.csv"
+    write_export(faults, out, "wide", status_columns=False)
+    header = out.read_text().splitlines()[0].split(",")
+    assert header == ["Timestamp", *[t.tag for t in TAGS]]
+    _, signals, _, q, acc = _read(out)
+    assert acc.rows_used == acc.rows_read
+    view = historian_view(faults)
+    for spec in TAGS:
+        j = signals.index(spec.signal)
+        bad_sim = np.isnan(view.values[spec.signal]) & view.present
+        assert np.all(q[bad_sim, j] == Q_BAD), spec.signal
