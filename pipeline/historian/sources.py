@@ -5,8 +5,9 @@ the replay service reads MCAP itself), gzip (read through), zip (refused), UTF-8
 skipped; bytes that are not UTF-8 replaced) or UTF-16 text with a BOM; anything else with NUL
 or control bytes is binary and refused.
 
-CSV: the header is the first non-blank line (after an Excel ``sep=;`` line); the delimiter (``,`` ``;`` tab ``|``) is the
-one that splits the header and the next lines into the same number of fields. Quotes are
+CSV: the header is the first non-blank line (after an Excel ``sep=;`` line); the delimiter
+(``,`` ``;`` tab ``|``) is the one that splits the header and the next lines into the same
+number of fields. Quotes are
 stripped from fields but do not protect delimiters or newlines: each physical line is one
 row (historian exports never need more, and this keeps every line accounted for). Lines with
 the wrong number of fields are rejected (``wrong_field_count``; the last line of a file that
