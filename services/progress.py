@@ -22,8 +22,10 @@ from services.config import format_t_ns
 
 
 class ReplayProgress:
-    def __init__(self, enabled: bool, refresh_hz: float = 5.0) -> None:
+    def __init__(self, enabled: bool, refresh_hz: float = 5.0,
+                 console: Console | None = None) -> None:
         self.enabled = enabled
+        self._console = console  # None: stderr
         self._period_s = 1.0 / refresh_hz
         self._next = 0.0
         self._progress: Progress | None = None
@@ -41,7 +43,8 @@ class ReplayProgress:
             TextColumn("replay"), BarColumn(), TextColumn("{task.fields[sim]}"),
             TextColumn("{task.fields[rate]}"), TextColumn("elapsed"), TimeElapsedColumn(),
             TextColumn("ETA"), TimeRemainingColumn(),
-            console=Console(stderr=True), auto_refresh=False, transient=False,
+            console=self._console or Console(stderr=True), auto_refresh=False,
+            transient=False,
         )
         self._progress.start()
         self._task = self._progress.add_task("replay", total=total,

@@ -280,12 +280,14 @@ class Service:
 # Startup barrier
 
 
-def startup_barrier(bus: Bus, unit: str, names: Sequence[str], timeout_s: float) -> None:
+def startup_barrier(bus: Bus, unit: str, names: Sequence[str], timeout_s: float,
+                    abort: threading.Event | None = None) -> None:
     """Wait until the liveliness token of every named service is visible on ``bus``.
 
     Tokens are declared after a service's subscribers, so once this session sees a token,
     that service's subscribers are reachable from here: nothing published afterwards is
-    lost. Raises :class:`StartupError` on timeout.
+    lost. Raises :class:`StartupError` on timeout; returns early when ``abort`` is set (a
+    stop request during start-up: the services then end at once, cleanly).
     """
     want = set(names)
     if not want:
@@ -295,6 +297,8 @@ def startup_barrier(bus: Bus, unit: str, names: Sequence[str], timeout_s: float)
     deadline = time.monotonic() + timeout_s
     try:
         while not want <= seen:
+            if abort is not None and abort.is_set():
+                return
             left = deadline - time.monotonic()
             if left <= 0:
                 missing = ", ".join(sorted(want - seen))
@@ -468,7 +472,7 @@ def run_in_threads(
             started.append(svc)
         log.info("started %s; waiting for %s", ", ".join(s.name for s in services),
                  ", ".join(names))
-        startup_barrier(bus, unit, names, startup_timeout_s)
+        startup_barrier(bus, unit, names, startup_timeout_s, abort=stop.soft)
         log.info("all up after %.2f s", time.monotonic() - t0)
     except BaseException:
         for svc in started:

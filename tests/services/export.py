@@ -42,7 +42,7 @@ def write_export(path: Path, hours: float, seed: int = 0, bad_rows: int = 5) -> 
     rng = np.random.default_rng(seed)
     n = int(hours * 3600) + 1
     cols_t, cols_tag, cols_v, cols_s = [], [], [], []
-    for name, (tag, _unit, v0, sd, db) in SIG.items():
+    for tag, _unit, v0, sd, db in SIG.values():
         walk = v0 + np.cumsum(rng.normal(0, 3 * sd, n)) if sd else np.full(n, v0)
         keep = np.zeros(n, dtype=bool)
         last_v, last_t = walk[0], 0

@@ -189,3 +189,30 @@ def test_serve_router_routes_between_clients(tmp_path: Path) -> None:
         if router.poll() is None:
             router.kill()
 
+
+
+def test_serve_services_from_a_site_config(export_2h: Export, tmp_path: Path) -> None:
+    """`hrsg serve replay` and `hrsg serve recorder` as separate processes from one site
+    TOML: each waits for the other (liveliness), the recording is complete."""
+    port = free_tcp_port()
+    out = tmp_path / "site.mcap"
+    site = tmp_path / "site.toml"
+    site.write_text(f'unit = "u1"\n[replay]\nfile = "{export_2h.csv}"\nafap = true\n'
+                    f'end = "+15m"\nprogress = false\n[record]\nout = "{out}"\n')
+    rec = _spawn(["serve", "recorder", "--config", str(site), "--connect",
+                  f"tcp/127.0.0.1:{port}"])
+    rp = _spawn(["serve", "replay", "--config", str(site), "--listen",
+                 f"tcp/127.0.0.1:{port}"])
+    try:
+        _, rp_err = rp.communicate(timeout=90)
+        _, rec_err = rec.communicate(timeout=60)
+    finally:
+        for p in (rp, rec):
+            if p.poll() is None:
+                p.kill()
+    assert rp.returncode == 0, rp_err
+    assert rec.returncode == 0, rec_err
+    assert verify(out).ok
+    seqs = [msgspec.json.decode(m.payload, type=PlantSample).seq
+            for m in iter_messages(out, [keys.sample()])]
+    assert seqs == list(range(901))

@@ -196,7 +196,7 @@ def test_control_pause_step_seek_rate_resume() -> None:
         _control(bus, op="resume")
     finally:
         th.join(10)
-    s = [msgspec.json.decode(x.payload, type=PlantSample) for x in got + [r]]
+    s = [msgspec.json.decode(x.payload, type=PlantSample) for x in [*got, r]]
     while (x := sub.try_recv()) is not None:
         s.append(msgspec.json.decode(x.payload, type=PlantSample))
     assert [x.seq for x in s] == list(range(len(s)))
@@ -223,3 +223,25 @@ def test_seek_backwards_starts_a_new_pass_with_increasing_time() -> None:
         s.append(msgspec.json.decode(x.payload, type=PlantSample))
     assert len(s) == 90 and s[0].t_ns == T0_NS + 50 * S  # ticks 10..99 replayed as new time
     assert np.all(np.diff([x.t_ns for x in s]) > 0)
+
+
+def test_progress_bar_draws_simulated_time_rate_and_eta() -> None:
+    import io
+
+    from rich.console import Console
+
+    from services.progress import ReplayProgress
+
+    buf = io.StringIO()
+    prog = ReplayProgress(True, refresh_hz=1e9,
+                          console=Console(file=buf, force_terminal=True, width=150))
+    prog.start(T0_NS, T0_NS + 3600 * S)
+    prog.update(T0_NS + 1800 * S, force=True)
+    prog.close()
+    text = buf.getvalue()
+    assert "2024-05-01T00:30:00Z" in text and "real time" in text and "ETA" in text
+    # Disabled: nothing drawn, nothing kept.
+    off = ReplayProgress(False)
+    off.start(T0_NS, None)
+    off.update(T0_NS)
+    assert off._progress is None
