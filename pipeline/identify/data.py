@@ -19,6 +19,7 @@ half the window is dropped from the fit (with a warning) rather than excluding t
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -130,7 +131,9 @@ def _runs(flag: NDArray[np.bool_]) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
-def flat_runs(v: FloatArray, ok: NDArray[np.bool_], tol: float, min_len: int) -> list[tuple[int, int]]:
+def flat_runs(
+    v: FloatArray, ok: NDArray[np.bool_], tol: float, min_len: int
+) -> list[tuple[int, int]]:
     """Runs of at least ``min_len`` consecutive ok ticks whose value changes by <= tol."""
     same = np.zeros(len(v), dtype=bool)
     with np.errstate(invalid="ignore"):
@@ -138,12 +141,12 @@ def flat_runs(v: FloatArray, ok: NDArray[np.bool_], tol: float, min_len: int) ->
     # A tick belongs to a flat run when it equals its predecessor or its successor.
     same[1:] |= step_same
     same[:-1] |= step_same
-    out = []
+    out: list[tuple[int, int]] = []
     for a, b in _runs(same):
         # split the run where consecutive ticks differ (two flat plateaus side by side)
         brk = np.flatnonzero(~step_same[a : b - 1]) + a + 1
         edges = [a, *brk.tolist(), b]
-        out.extend((s, e) for s, e in zip(edges[:-1], edges[1:], strict=True) if e - s >= min_len)
+        out.extend((s, e) for s, e in itertools.pairwise(edges) if e - s >= min_len)
     return out
 
 

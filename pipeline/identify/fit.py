@@ -33,6 +33,7 @@ from pipeline.historian.types import TickBatch
 from pipeline.identify.data import FitData, WindowOptions, prepare
 from pipeline.identify.modelfile import FittedModel
 from pipeline.identify.narx import NarxModel, train_lm
+from pipeline.identify.noe import train_output_error
 from pipeline.identify.physics import (
     PhysicsFit,
     PhysicsOptions,
@@ -74,10 +75,17 @@ class NarxOptions:
     hidden: int = 10  # tanh units in the hidden layer [-]
     lags_s: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...] = DEFAULT_LAGS_S
     validation_fraction: float = 0.25  # last part of the training ticks used to choose lags
-    max_samples: int = 20000  # training samples per network (evenly strided in time) [-]
-    weight_decay: float = 1e-3  # ridge penalty on the weights, per mean squared target [-]
-    max_nfev: int = 150  # Levenberg-Marquardt evaluations per network [-]
+    max_samples: int = 4000  # equation-error samples per network (strided in time) [-]
+    weight_decay: float = 1e-3  # ridge penalty on the weights, per mean squared residual [-]
+    max_nfev: int = 40  # equation-error Levenberg-Marquardt evaluations per network [-]
+    oe_candidates: int = 2  # best equation-error networks refined by output error [-]
+    oe_max_nfev: int = 20  # output-error Levenberg-Marquardt evaluations per network [-]
+    oe_chunk_s: float = 600.0  # output-error chunk length [s]
+    oe_max_chunks: int = 48  # output-error chunks, spread evenly over the fit part [-]
+    oe_stride_s: float = 5.0  # output-error residuals every this many seconds [s]
+    oe_x2_weight: float = 0.3  # weight of the x2 free-run residual beside x1's [-]
     eval_chunk_s: float = 1800.0  # validation free-run chunk length [s]
+    min_improvement: float = 0.01  # keep the network only if validation error drops this much
     smooth_s: float = 0.0  # centred moving average of x2 before forming targets [s]; 0 = none
     seed: int = 0  # weight initialisation seed [-]
 
@@ -245,7 +253,16 @@ def fit_narx(
     if not fit_part or not val_part:
         return None, [], float("nan")
     eval_ticks = max(min_len, round(opt.eval_chunk_s / T))
-    base = _errors(p, inp, val_part, None, eval_ticks)["free_run_x1_rmse"]
+    wx2 = opt.oe_x2_weight
+
+    def score(err: dict[str, float]) -> float:
+        """Validation criterion: sqrt(x1^2 + (w2 x2)^2) of the free-run RMSEs."""
+        x2 = err.get("free_run_x2_rmse", 0.0)
+        return float(np.hypot(err["free_run_x1_rmse"], wx2 * x2))
+
+    base_err = _errors(p, inp, val_part, None, eval_ticks)
+    base = base_err["free_run_x1_rmse"]
+    base_score = score(base_err)
     smooth = max(1, round(opt.smooth_s / T)) if opt.smooth_s > 0 else 1
     cands: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
     for x2s, ws in opt.lags_s:
@@ -255,43 +272,96 @@ def fit_narx(
         )
         if c not in cands:
             cands.append(c)
-    table: list[dict[str, Any]] = []
-    best: tuple[float, NarxModel] | None = None
-    for i, (xl, wl) in enumerate(cands):
+    n_steps = len(cands) + opt.oe_candidates
+    done = 0
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
         if progress:
-            progress("narx: lag selection", i / len(cands))
+            progress("narx: lags and training", min(1.0, done / n_steps))
+
+    if progress:
+        progress("narx: lags and training", 0.0)
+    table: list[dict[str, Any]] = []
+    scored: list[tuple[float, NarxModel]] = []
+
+    table.append({
+        "x2_lags": [], "w_lags": [], "training": "none (physics alone)",
+        "validation_free_run_x1_rmse": base,
+        "validation_free_run_x2_rmse": base_err.get("free_run_x2_rmse", float("nan")),
+        "validation_score": base_score,
+    })
+    x1_of: dict[int, float] = {}
+
+    def judge(net: NarxModel, training: str) -> float:
+        err = _errors(p, inp, val_part, net, eval_ticks)
+        v = score(err)
+        x1_of[id(net)] = err["free_run_x1_rmse"]
+        table.append({
+            "x2_lags": list(net.x2_lags), "w_lags": list(net.w_lags), "training": training,
+            "validation_free_run_x1_rmse": err["free_run_x1_rmse"],
+            "validation_free_run_x2_rmse": err.get("free_run_x2_rmse", float("nan")),
+            "validation_score": v,
+        })
+        return v
+
+    # 1. Equation error for every lag set (cheap): the ranking and the starting points.
+    for i, (xl, wl) in enumerate(cands):
         z, t = narx_targets(p, inp, fit_part, xl, wl, smooth)
-        if len(t) < 10 * (opt.hidden * (len(xl) + len(wl) + 2) + 1) ** 0.5:
+        n_theta = opt.hidden * (len(xl) + len(wl) + 2) + 1
+        if len(t) < 2 * n_theta:
+            tick()
             continue
         stride = max(1, len(t) // opt.max_samples)
         net = train_lm(
             z[:, ::stride], t[::stride], xl, wl, T, hidden=opt.hidden,
             weight_decay=opt.weight_decay, max_nfev=opt.max_nfev, seed=opt.seed + i,
         )
-        err = _errors(p, inp, val_part, net, eval_ticks)
-        v = err["free_run_x1_rmse"]
-        table.append({
-            "x2_lags": list(xl), "w_lags": list(wl), "validation_free_run_x1_rmse": v,
-            "validation_free_run_x2_rmse": err.get("free_run_x2_rmse", float("nan")),
-            "train_rmse_degc_s": net.info.get("train_rmse_degc_s", float("nan")),
-        })
-        if np.isfinite(v) and (best is None or v < best[0]):
-            best = (v, net)
+        net.info["training"] = 0.0
+        v = judge(net, "equation error")
+        if np.isfinite(v):
+            scored.append((v, net))
+        tick()
+    # 2. Output error (free-run residuals) from the best few, on chunks of the fit part.
+    scored.sort(key=lambda sv: sv[0])
+    oe_ticks = max(min_len, round(opt.oe_chunk_s / T))
+    pieces = cut(fit_part, oe_ticks, min_len)
+    if len(pieces) > opt.oe_max_chunks:
+        sel = np.linspace(0, len(pieces) - 1, opt.oe_max_chunks).round().astype(int)
+        pieces = [pieces[i] for i in sorted(set(sel.tolist()))]
+    # Equation-error networks are starting points only: what is kept must have been trained
+    # on the free-run it is judged by (unless output error is switched off).
+    results = [] if opt.oe_max_nfev > 0 else list(scored)
+    for _v, net0 in scored[: opt.oe_candidates]:
+        if opt.oe_max_nfev <= 0 or not pieces:
+            break
+        ch = chunks(inp, pieces, history=net0.depth)
+        net = train_output_error(
+            net0, p, ch, T, x2_weight=opt.oe_x2_weight, weight_decay=opt.weight_decay,
+            max_nfev=opt.oe_max_nfev, stride=max(1, round(opt.oe_stride_s / T)),
+        )
+        net.info["training"] = 1.0
+        v = judge(net, "output error")
+        if np.isfinite(v):
+            results.append((v, net))
+        tick()
     if progress:
-        progress("narx: lag selection", 1.0)
-    if best is None or not best[0] < base:
+        progress("narx: lags and training", 1.0)
+    if not results:
         return None, table, base
-    # Retrain the chosen lags on the whole training part, warm-started.
-    net0 = best[1]
-    z, t = narx_targets(p, inp, train, net0.x2_lags, net0.w_lags, smooth)
-    stride = max(1, len(t) // opt.max_samples)
-    net = train_lm(
-        z[:, ::stride], t[::stride], net0.x2_lags, net0.w_lags, T, hidden=opt.hidden,
-        weight_decay=opt.weight_decay, max_nfev=opt.max_nfev, init=net0,
-    )
-    net.info["validation_free_run_x1_rmse"] = best[0]
-    net.info["validation_physics_x1_rmse"] = base
-    return net, table, base
+    # The best by the combined score that also lowers the x1 error itself.
+    ok = [(v, n) for v, n in results if x1_of[id(n)] < base]
+    if not ok:
+        return None, table, base
+    best_v, best = min(ok, key=lambda sv: sv[0])
+    if not best_v < (1.0 - opt.min_improvement) * base_score:
+        return None, table, base
+    best.info["validation_free_run_x1_rmse"] = x1_of[id(best)]
+    best.info["validation_physics_x1_rmse"] = base
+    best.info["validation_score"] = best_v
+    best.info["validation_physics_score"] = base_score
+    return best, table, base
 
 
 def _references(prior: PaperParams, inp: Inputs, idx: NDArray[np.int64], has_T_gt: bool,
@@ -324,13 +394,19 @@ def _fit_valve(data: FitData) -> tuple[ValveCurve | None, str]:
     flow = data.columns["m_spray"]
     usable = np.isfinite(flow) & np.isfinite(data.demand)
     try:
-        res = fitter(data.demand, flow, usable)
+        res = fitter(data.demand, flow, usable, period_s=data.period_s)
     except (ValueError, InputError) as exc:
         return None, f"valve fit failed: {exc}"
     curve = getattr(res, "curve", res)
     if not isinstance(curve, ValveCurve):
         return None, "valve fit returned no ValveCurve"
-    return curve, "fitted by pipeline.leakage.fit_valve_curve"
+    zero = float(getattr(res, "zero_flow_kg_s", float("nan")))
+    lag = float(getattr(res, "lag_s", float("nan")))
+    note = (f"fitted by pipeline.leakage.fit_valve_curve (flow at zero demand {zero:.3g} kg/s, "
+            f"valve lag {lag:g} s)")
+    if getattr(res, "extrapolated", False):
+        note += "; zero demand lies below the data: the flow there is extrapolated"
+    return curve, note
 
 
 def fit_ticks(
@@ -493,7 +569,9 @@ def fit_ticks(
             "candidates": cand_table,
             "chosen": None if narx is None else {
                 "x2_lags": list(narx.x2_lags), "w_lags": list(narx.w_lags),
-                "hidden": narx.hidden, "bound_degc_s": narx.bound(), **narx.info,
+                "hidden": narx.hidden, "bound_degc_s": narx.bound(),
+                "training": "output error" if narx.info.get("training") else "equation error",
+                **{k: v for k, v in narx.info.items() if k != "training"},
             },
             "improvement_free_run_x1": (
                 1.0 - held_narx["free_run_x1_rmse"] / held_phys["free_run_x1_rmse"]

@@ -3,12 +3,14 @@
 One hidden layer of tanh units on delayed DSH outlet temperatures and delayed water flows::
 
     z   = [x2(t - a_1 T) ... x2(t - a_p T), w(t - b_1 T) ... w(t - b_q T)]      (p + q,)
-    s   = (z - mean) / scale                                                    (p + q,)
+    s   = (clip(z, lo, hi) - mean) / scale                                      (p + q,)
     h   = tanh(W1 s + b1)                                                       (hidden,)
     dx2_NARX = out_scale * (W2 . h + b2)                                        degC/s
 
 ``T`` is the fit's period, the lags ``a_i``/``b_j`` are integer tick counts (a lag 0 is the
-current value), ``w = u + f`` is the water actually sprayed (kg/s). The correction is bounded
+current value), ``w = u + f`` is the water actually sprayed (kg/s). ``[lo, hi]`` is the range
+of each input seen in training: outside it the network does not extrapolate, it holds the
+correction of the nearest trained point. The correction is bounded
 (``|dx2_NARX| <= out_scale (sum|W2| + |b2|)``), so a free-run never diverges because of it.
 
 :class:`NarxModel` is callable with :func:`pipeline.plant.model.derivatives`' ``narx`` hook
@@ -69,6 +71,8 @@ class NarxModel:
     W2: FloatArray  # (hidden,) output weights
     b2: float  # output bias
     out_scale: float  # output scaling [degC/s]
+    lo: FloatArray | None = None  # (p + q,) smallest input seen in training; None = no clip
+    hi: FloatArray | None = None  # (p + q,) largest input seen in training
     info: dict[str, float] = field(default_factory=dict)  # training figures (for the report)
 
     @property
@@ -114,8 +118,17 @@ class NarxModel:
             rows.append(wa if lag == 0 or lags is None else lags.w[lag - 1])
         return np.stack([np.broadcast_to(r, shape) for r in rows], axis=0)
 
+    def clip(self, z: FloatArray) -> FloatArray:
+        """z limited to the training range [lo, hi] (per input, along axis 0)."""
+        if self.lo is None or self.hi is None:
+            return z
+        shape = (-1,) + (1,) * (z.ndim - 1)
+        out: FloatArray = np.clip(z, self.lo.reshape(shape), self.hi.reshape(shape))
+        return out
+
     def evaluate(self, z: FloatArray) -> FloatArray:
         """dx2_NARX [degC/s] of features z (p + q, ...)."""
+        z = self.clip(z)
         s = (z - self.mean.reshape((-1,) + (1,) * (z.ndim - 1))) / self.scale.reshape(
             (-1,) + (1,) * (z.ndim - 1)
         )
@@ -148,6 +161,8 @@ class NarxModel:
             "W2": self.W2.tolist(),
             "b2": self.b2,
             "out_scale": self.out_scale,
+            **({} if self.lo is None or self.hi is None
+               else {"lo": self.lo.tolist(), "hi": self.hi.tolist()}),
             "info": dict(self.info),
         }
 
@@ -169,6 +184,12 @@ class NarxModel:
             raise ValueError("narx: lags must be >= 0")
         if np.any(arrays["scale"] <= 0):
             raise ValueError("narx: scale must be positive")
+        lo = hi = None
+        if "lo" in data or "hi" in data:
+            lo = np.asarray(data["lo"], dtype=float)
+            hi = np.asarray(data["hi"], dtype=float)
+            if lo.shape != (n_in,) or hi.shape != (n_in,) or np.any(lo > hi):
+                raise ValueError(f"narx: lo, hi must be {n_in} values with lo <= hi")
         return cls(
             x2_lags=x2_lags,
             w_lags=w_lags,
@@ -180,6 +201,8 @@ class NarxModel:
             W2=_ro(arrays["W2"]),
             b2=float(data["b2"]),
             out_scale=float(data["out_scale"]),
+            lo=None if lo is None else _ro(lo),
+            hi=None if hi is None else _ro(hi),
             info={str(k): float(v) for k, v in dict(data.get("info", {})).items()},
         )
 
@@ -224,6 +247,7 @@ def train_lm(
     the same lags and scaling.
     """
     n_in, m = z.shape
+    lo, hi = z.min(axis=1), z.max(axis=1)
     if init is not None:
         mean, scale, out_scale = init.mean, init.scale, init.out_scale
     else:
@@ -282,6 +306,8 @@ def train_lm(
         W2=_ro(W2),
         b2=float(b2[0]),
         out_scale=out_scale,
+        lo=_ro(lo),
+        hi=_ro(hi),
         info={
             "train_samples": float(m),
             "train_rmse_degc_s": float(np.sqrt(np.mean((fit * out_scale) ** 2))),

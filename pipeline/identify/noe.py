@@ -12,10 +12,11 @@ output ``c_k`` is constant over tick k, so over one tick::
     dx/dt = A_k x + b_k + e2 c_k,   A_k = [[-K2 (d7 + ua/2), K2 (d7 - ua/2)], [0, -K3 d7]]
     b_k = [K2 (K1 d1 + ua t_ref - d3), K3 ((d2 + w) d4 - w (d4 - d5 + h_evap_c) + m_in d6)]
 
-RK4 on it (the same arithmetic as :func:`pipeline.plant.model.rk4_step`) propagates the state
-and, with the same stage formulas, its sensitivities ``S = dx/dtheta``::
+RK4 on it is exactly a linear map per tick (:class:`pipeline.identify.simulate.TickMaps`,
+``x' = P x + r + g c_k``), which propagates the state and its sensitivities
+``S = dx/dtheta`` alike::
 
-    dS/dt = A_k S + e2 (dc_k/dtheta),   dc_k/dtheta = dy/dtheta + sum_i dy/dz_i S2(k - a_i)
+    S' = P S + g (dc_k/dtheta),   dc_k/dtheta = dy/dtheta + sum_i dy/dz_i S2(k - a_i)
 
 so the Jacobian of the residuals is exact, at the cost of one simulation of a (c, P) array.
 """
@@ -31,11 +32,10 @@ from scipy.optimize import least_squares
 from pipeline.identify.narx import NarxModel, _ro, _unpack
 from pipeline.identify.simulate import (
     Chunks,
-    linear_terms,
-    rk4_linear,
+    NarxEval,
     simulate_linear,
-    substeps,
-    x2_steady,
+    tick_maps,
+    x2_start,
 )
 from pipeline.plant.model import PaperParams
 
@@ -48,8 +48,8 @@ def simulate_sensitivities(
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Free-run of the chunks with the network of weights ``theta`` and the sensitivities.
 
-    Returns x1, x2 (c, L) and S1, S2 (c, L, P) (zero where ``keep`` (L,) is False, to save
-    memory: only the kept ticks' sensitivities are stored).
+    Returns x1, x2 (c, L) and S1, S2 (c, kept, P) at the ticks where ``keep`` (L,) is True
+    (all ticks by default).
     """
     if 0 in net.x2_lags:
         raise ValueError("output-error training needs x2 lags >= 1")
@@ -58,25 +58,12 @@ def simulate_sensitivities(
     hidden = net.hidden
     P = theta.size
     W1, b1, W2, b2 = _unpack(theta, n_in, hidden)
-    mean = net.mean[:, None]
-    scale = net.scale[:, None]
-    n_sub = substeps(p, float(np.nanmax(ch.m_steam)), float(np.nanmax(ch.w)), period_s)
-    h = period_s / n_sub
-    H = net.depth
+    mp = tick_maps(p, ch, period_s)
     x1 = ch.x1[:, 0].copy()
-    x2 = (
-        ch.x2[:, 0].copy() if ch.x2 is not None
-        else x2_steady(p, ch.w[:, 0], ch.m_steam[:, 0], ch.T_gt[:, 0], ch.T_spray[:, 0],
-                       None if ch.T_dsh_in is None else ch.T_dsh_in[:, 0])
-    )
-    if ch.hist_x2 is not None and ch.hist_w is not None and ch.hist_x2.shape[0] >= H:
-        hx = ch.hist_x2[:H].copy()
-        hw = ch.hist_w[:H].copy()
-    else:
-        hx = np.broadcast_to(x2, (H, c)).copy()
-        hw = np.broadcast_to(ch.w[:, 0], (H, c)).copy()
-    hS = np.zeros((H, c, P))  # ring buffer: sensitivities of the x2 history
-    head = 0  # hS[(head + j) % H] holds S2 of j + 1 ticks ago
+    x2 = np.asarray(x2_start(p, ch), dtype=float).copy()
+    ev = NarxEval(net, ch, x2)
+    H = ev.H
+    hS = np.zeros((H, c, P))  # ring buffer beside ev's: sensitivities of the x2 history
     S1 = np.zeros((c, P))
     S2 = np.zeros((c, P))
     keep = np.ones(L, dtype=bool) if keep is None else keep
@@ -87,10 +74,11 @@ def simulate_sensitivities(
     oS2 = np.zeros((c, kept, P))
     j = 0
     x2_rows = [lag - 1 for lag in net.x2_lags]
-    w_lags = net.w_lags
     nx = len(net.x2_lags)
     i_W1 = hidden * n_in
-    zero = np.zeros(c)
+    osc = net.out_scale
+    dz_scale = osc / net.scale[:nx, None]
+    dth = np.empty((c, P))
     for k in range(L):
         out1[:, k] = x1
         out2[:, k] = x2
@@ -101,39 +89,31 @@ def simulate_sensitivities(
         if k == L - 1:
             break
         wk = ch.w[:, k]
-        z = np.empty((n_in, c))
-        for i, r in enumerate(x2_rows):
-            z[i] = hx[r]
-        for i, lag in enumerate(w_lags):
-            z[nx + i] = wk if lag == 0 else hw[lag - 1]
-        s = (z - mean) / scale
+        s = ev.inputs(wk)
         hid = np.tanh(W1 @ s + b1[:, None])  # (hidden, c)
-        y = net.out_scale * (W2 @ hid + b2[0])  # (c,)
-        g = (1.0 - hid * hid) * W2[:, None]  # (hidden, c)
+        y = osc * (W2 @ hid + b2[0])  # (c,)
+        g = (1.0 - hid * hid) * W2[:, None]  # dy/d(pre-activation) / osc, (hidden, c)
         # dy/dtheta (c, P)
-        dth = np.empty((c, P))
         dth[:, :i_W1] = (g[:, None, :] * s[None, :, :]).reshape(i_W1, c).T
         dth[:, i_W1 : i_W1 + hidden] = g.T
         dth[:, i_W1 + hidden : i_W1 + 2 * hidden] = hid.T
         dth[:, -1] = 1.0
-        dth *= net.out_scale
-        # through the history of x2: dy/dz_i = out_scale sum_j g_j W1_ji / scale_i
-        dz = net.out_scale * (W1[:, :nx].T @ g) / net.scale[:nx, None]  # (nx, c)
+        dth *= osc
+        # through the x2 history: dy/dz_i = osc sum_j g_j W1_ji / scale_i
+        dz = (W1[:, :nx].T @ g) * dz_scale  # (nx, c)
+        if ev.inside is not None:
+            dz = dz * ev.inside[:nx]  # a clipped input does not move with x2
         for i, r in enumerate(x2_rows):
-            dth += dz[i][:, None] * hS[(head + r) % H]
-        a11, a12, a22, bb1, bb2 = linear_terms(p, ch, k)
-        x2_prev = x2
-        S2_prev = S2
-        for _ in range(n_sub):
-            x1, x2 = rk4_linear(x1, x2, a11, a12, a22, bb1, bb2 + y, h)
-            S1, S2 = rk4_linear(
-                S1, S2, a11[:, None], a12[:, None], a22[:, None], zero[:, None], dth, h
-            )
-        if H > 0:
-            hx = np.concatenate([x2_prev[None], hx[:-1]], axis=0)
-            hw = np.concatenate([wk[None], hw[:-1]], axis=0)
-            head = (head - 1) % H
-            hS[head] = S2_prev
+            dth += dz[i][:, None] * hS[(ev.head + r) % H]
+        P11, P12, P22 = mp.P11[:, k], mp.P12[:, k], mp.P22[:, k]
+        g1, g2 = mp.g1[:, k], mp.g2[:, k]
+        n1 = P11 * x1 + P12 * x2 + mp.r1[:, k] + g1 * y
+        n2 = P22 * x2 + mp.r2[:, k] + g2 * y
+        nS1 = P11[:, None] * S1 + P12[:, None] * S2 + g1[:, None] * dth
+        nS2 = P22[:, None] * S2 + g2[:, None] * dth
+        ev.push(x2, wk)
+        hS[ev.head] = S2
+        x1, x2, S1, S2 = n1, n2, nS1, nS2
     return out1, out2, oS1, oS2
 
 
@@ -150,7 +130,7 @@ def train_output_error(
 ) -> NarxModel:
     """Refine ``net`` by LM on chunk free-run residuals (module docstring). Residuals are
     taken every ``stride`` ticks (the simulation still runs every tick)."""
-    c, L = ch.shape
+    L = ch.shape[1]
     keep = np.zeros(L, dtype=bool)
     keep[1::stride] = True
     mk = ch.mask[:, keep]

@@ -57,6 +57,12 @@ SCALE: dict[str, float] = {
     "K2": 1e-4, "d1_0": 1000.0, "g1": 10.0, "ua": 10.0, "K3": 1e-3,
     "h_evap_c": 100.0, "d4_0": 100.0, "g4": 0.5, "m_in": 10.0,
 }
+# Below these magnitudes a parameter's effect is negligible: its interval is judged against
+# max(|value|, floor) [parameter units].
+FLOOR: dict[str, float] = {
+    "K2": 1e-6, "d1_0": 10.0, "g1": 0.5, "ua": 1.0, "K3": 1e-5,
+    "h_evap_c": 10.0, "d4_0": 1.0, "g4": 0.02, "m_in": 1.0,
+}
 BOUNDS: dict[str, tuple[float, float]] = {
     "K2": (1e-8, 1e-1), "d1_0": (-np.inf, np.inf), "g1": (-np.inf, np.inf),
     "ua": (-50.0, 5000.0), "K3": (1e-7, 1.0), "h_evap_c": (-2000.0, 10000.0),
@@ -77,7 +83,7 @@ class PhysicsOptions:
     min_T_gt_range_c: float = 2.0  # GT exhaust p5-p95 range below which g1, g4 are held [degC]
     min_spray_range_kg_s: float = 0.2  # spray p5-p95 range below which h_evap_c is held [kg/s]
     fit_m_in: bool = False  # fit m_in (weight of dT_dsh_in/dt) when T_dsh_in is measured
-    rel_ci_limit: float = 0.5  # CI half-width / max(|value|, scale) above which: not identified
+    rel_ci_limit: float = 0.5  # CI half-width / max(|value|, FLOOR) above which: not identified
     corr_limit: float = 0.98  # |correlation| above which a pair is reported as confounded
 
 
@@ -244,7 +250,7 @@ def _equation_error(
             p, w, d.m_steam, d.T_gt, d.T_spray, d.T_dsh_in
         )
         f1, f2 = derivatives(p, x1, x2, w, 0.0, d)
-        r1 = dx1_meas - (np.asarray(f1) * T).reshape(-1, m).sum(axis=1)
+        r1: FloatArray = dx1_meas - (np.asarray(f1) * T).reshape(-1, m).sum(axis=1)
         if dx2_meas is None:
             return r1
         r2 = dx2_meas - (np.asarray(f2) * T).reshape(-1, m).sum(axis=1)
@@ -345,7 +351,7 @@ def fit_physics(
     ci95.update(regressed)
     identifiable: dict[str, bool] = {}
     for n, half in ci95.items():
-        size = max(abs(float(getattr(p, n))), SCALE.get(n, 1.0))
+        size = max(abs(float(getattr(p, n))), FLOOR.get(n, 1.0))
         identifiable[n] = bool(np.isfinite(half) and half <= opt.rel_ci_limit * size)
     for n, ok in identifiable.items():
         if not ok:

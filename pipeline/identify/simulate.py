@@ -229,60 +229,95 @@ def simulate_chunks(
 
 
 def stack_params(ps: list[PaperParams]) -> Any:
-    """A batch of parameter sets: every field an (m, 1) array, broadcasting over chunks."""
+    """A batch of parameter sets: every field an (m, 1, 1) array, broadcasting over
+    (chunks, ticks)."""
     return SimpleNamespace(
-        **{f.name: np.array([float(getattr(p, f.name)) for p in ps])[:, None] for f in fields(
-            PaperParams)}
+        **{f.name: np.array([float(getattr(p, f.name)) for p in ps])[:, None, None]
+           for f in fields(PaperParams)}
     )
 
 
-def linear_terms(p: Any, ch: Chunks, k: int) -> tuple[Any, Any, Any, Any, Any]:
-    """a11, a12, a22, b1, b2 at tick k of the model written as ``dx/dt = A x + b``::
+def linear_terms(p: Any, ch: Chunks) -> tuple[Any, Any, Any, Any, Any]:
+    """a11, a12, a22, b1, b2 of the model written as ``dx/dt = A x + b`` for every tick::
 
         dx1/dt = a11 x1 + a12 x2 + b1,  a11 = -K2 (d7 + ua/2),  a12 = K2 (d7 - ua/2),
                                           b1 = K2 (K1 d1 + ua t_ref - d3)
         dx2/dt = a22 x2 + b2,            a22 = -K3 d7,
                                           b2 = K3 (d7 d4 - w (d4 - d5 + h_evap_c) + m_in d6)
 
-    (the equations of :func:`pipeline.plant.model.derivatives`, regrouped: for inputs held
-    over a tick the model is linear in its state). ``p`` is a PaperParams or a batch from
-    :func:`stack_params`; results broadcast to (c,) or (m, c).
+    (the equations of :func:`pipeline.plant.model.derivatives`, regrouped: with the inputs
+    held over a tick the model is linear in its state). ``p`` is a PaperParams or a batch
+    from :func:`stack_params`; results are (c, L) or (m, c, L).
     """
-    w = ch.w[:, k]
-    d2 = ch.m_steam[:, k]
-    d7 = d2 + w
-    Tg = ch.T_gt[:, k]
-    d1 = p.d1_0 + p.g1 * (Tg - p.T_gt0)
-    d4 = p.d4_0 + p.g4 * (Tg - p.T_gt0) if ch.T_dsh_in is None else ch.T_dsh_in[:, k]
-    d5 = ch.T_spray[:, k]
+    w = ch.w
+    d7 = ch.m_steam + w
+    dT = ch.T_gt - p.T_gt0
+    d1 = p.d1_0 + p.g1 * dT
+    d4 = p.d4_0 + p.g4 * dT if ch.T_dsh_in is None else ch.T_dsh_in
     a11 = -p.K2 * (d7 + 0.5 * p.ua)
     a12 = p.K2 * (d7 - 0.5 * p.ua)
     a22 = -p.K3 * d7
     b1 = p.K2 * (p.K1 * d1 + p.ua * p.t_ref - p.d3)
-    b2 = p.K3 * (d7 * d4 - w * (d4 - d5 + p.h_evap_c) + p.m_in * ch.d6[:, k])
+    b2 = p.K3 * (d7 * d4 - w * (d4 - ch.T_spray + p.h_evap_c) + p.m_in * ch.d6)
     return a11, a12, a22, b1, b2
 
 
-def rk4_linear(
-    x1: Any, x2: Any, a11: Any, a12: Any, a22: Any, b1: Any, b2: Any, h: float
-) -> tuple[Any, Any]:
-    """One RK4 step of dx1 = a11 x1 + a12 x2 + b1, dx2 = a22 x2 + b2 (broadcasting): the
-    arithmetic of :func:`pipeline.plant.model.rk4_step` on the linear form."""
-    k1a = a11 * x1 + a12 * x2 + b1
-    k1b = a22 * x2 + b2
-    y1, y2 = x1 + 0.5 * h * k1a, x2 + 0.5 * h * k1b
-    k2a = a11 * y1 + a12 * y2 + b1
-    k2b = a22 * y2 + b2
-    y1, y2 = x1 + 0.5 * h * k2a, x2 + 0.5 * h * k2b
-    k3a = a11 * y1 + a12 * y2 + b1
-    k3b = a22 * y2 + b2
-    y1, y2 = x1 + h * k3a, x2 + h * k3b
-    k4a = a11 * y1 + a12 * y2 + b1
-    k4b = a22 * y2 + b2
-    return (
-        x1 + h / 6.0 * (k1a + 2 * k2a + 2 * k3a + k4a),
-        x2 + h / 6.0 * (k1b + 2 * k2b + 2 * k3b + k4b),
-    )
+@dataclass
+class TickMaps:
+    """The exact effect of one tick of RK4 on the linear form (arrays (c, L) or (m, c, L))::
+
+        x1' = P11 x1 + P12 x2 + r1 + g1 y
+        x2' =          P22 x2 + r2 + g2 y
+
+    ``y`` is an extra dx2 term held over the tick (the NARX output). For one RK4 step of
+    length h, with Z = h A: ``P = I + Z + Z^2/2 + Z^3/6 + Z^4/24`` and ``r = h Q b``,
+    ``Q = I + Z/2 + Z^2/6 + Z^3/24`` (RK4 on a linear system is exactly this polynomial);
+    ``n`` sub-steps compose the map ``n`` times.
+    """
+
+    P11: FloatArray
+    P12: FloatArray
+    P22: FloatArray
+    r1: FloatArray
+    r2: FloatArray
+    g1: FloatArray
+    g2: FloatArray
+
+
+def tick_maps(p: Any, ch: Chunks, period_s: float) -> TickMaps:
+    """:class:`TickMaps` of every tick (RK4 sub-steps as :func:`substeps` chooses)."""
+    K2 = float(np.max(np.abs(np.asarray(p.K2))))
+    K3 = float(np.max(np.abs(np.asarray(p.K3))))
+    ua = float(np.max(np.abs(np.asarray(p.ua))))
+    n = substeps(PaperParams(K2=K2, K3=K3, ua=ua), float(np.nanmax(ch.m_steam)),
+                 float(np.nanmax(ch.w)), period_s)
+    h = period_s / n
+    a11, a12, a22, b1, b2 = linear_terms(p, ch)
+    za, zc, zd = h * a11, h * a12, h * a22
+    za2, zd2, zad = za * za, zd * zd, za * zd
+    s1 = za + zd  # sums of a^i d^j for the off-diagonal of Z^n
+    s2 = za2 + zad + zd2
+    s3 = za2 * za + za2 * zd + za * zd2 + zd2 * zd
+    P11 = 1 + za + za2 / 2 + za2 * za / 6 + za2 * za2 / 24
+    P22 = 1 + zd + zd2 / 2 + zd2 * zd / 6 + zd2 * zd2 / 24
+    P12 = zc * (1 + s1 / 2 + s2 / 6 + s3 / 24)
+    Q11 = 1 + za / 2 + za2 / 6 + za2 * za / 24
+    Q22 = 1 + zd / 2 + zd2 / 6 + zd2 * zd / 24
+    Q12 = zc * (0.5 + s1 / 6 + s2 / 24)
+    # one sub-step: x' = P x + h Q (b + e2 y)
+    r1 = h * (Q11 * b1 + Q12 * b2)
+    r2 = h * (Q22 * b2)
+    g1 = h * Q12 + 0 * za
+    g2 = h * Q22 + 0 * za
+    if n > 1:
+        # compose: after j sub-steps (M, s, g) -> (P M, P s + r, P g + gq)
+        M11, M12, M22, R1, R2, G1, G2 = P11, P12, P22, r1, r2, g1, g2
+        for _ in range(n - 1):
+            M11, M12, M22 = P11 * M11, P11 * M12 + P12 * M22, P22 * M22
+            R1, R2 = P11 * R1 + P12 * R2 + r1, P22 * R2 + r2
+            G1, G2 = P11 * G1 + P12 * G2 + g1, P22 * G2 + g2
+        P11, P12, P22, r1, r2, g1, g2 = M11, M12, M22, R1, R2, G1, G2
+    return TickMaps(P11, P12, P22, r1, r2, g1, g2)
 
 
 def linear_ok(narx: NarxModel | None) -> bool:
@@ -291,55 +326,101 @@ def linear_ok(narx: NarxModel | None) -> bool:
     return narx is None or 0 not in narx.x2_lags
 
 
+def x2_start(p: Any, ch: Chunks) -> Any:
+    """Initial x2 of each chunk, (c,) or (m, c) for a batch: measured, or the DSH
+    equilibrium ``d4 - w (d4 - d5 + h_evap_c) / (d2 + w)`` when not measured."""
+    if ch.x2 is not None:
+        return ch.x2[:, 0]
+    Tg = ch.T_gt[:, :1]  # (c, 1): broadcasts like a tick column against (m, 1, 1) batches
+    d4 = (p.d4_0 + p.g4 * (Tg - p.T_gt0)) if ch.T_dsh_in is None else ch.T_dsh_in[:, :1]
+    w0 = ch.w[:, :1]
+    x2 = d4 - w0 * (d4 - ch.T_spray[:, :1] + p.h_evap_c) / (ch.m_steam[:, :1] + w0)
+    return x2[..., 0]
+
+
+class NarxEval:
+    """The network of a :class:`NarxModel` evaluated on a ring buffer of its inputs for a
+    batch of c trajectories (the inner loop of the simulations)."""
+
+    def __init__(self, net: NarxModel, ch: Chunks, x2_0: FloatArray) -> None:
+        self.net = net
+        c = ch.shape[0]
+        H = net.depth
+        self.H = H
+        if ch.hist_x2 is not None and ch.hist_w is not None and ch.hist_x2.shape[0] >= H:
+            self.hx = ch.hist_x2[:H].copy()
+            self.hw = ch.hist_w[:H].copy()
+        else:
+            self.hx = np.broadcast_to(x2_0, (H, c)).copy()
+            self.hw = np.broadcast_to(ch.w[:, 0], (H, c)).copy()
+        self.head = 0  # row (head + j) % H holds the value j + 1 ticks ago
+        self.nx = len(net.x2_lags)
+        self.z = np.empty((net.n_inputs, c))
+        self.mean = net.mean[:, None]
+        self.scale = net.scale[:, None]
+        self.lo = None if net.lo is None else net.lo[:, None]
+        self.hi = None if net.hi is None else net.hi[:, None]
+        self.inside: NDArray[np.bool_] | None = None  # z strictly inside [lo, hi]
+
+    def inputs(self, wk: FloatArray) -> FloatArray:
+        """Scaled inputs s (n_in, c) at this tick."""
+        H, head, z = self.H, self.head, self.z
+        for i, lag in enumerate(self.net.x2_lags):
+            z[i] = self.hx[(head + lag - 1) % H]
+        for i, lag in enumerate(self.net.w_lags):
+            z[self.nx + i] = wk if lag == 0 else self.hw[(head + lag - 1) % H]
+        if self.lo is not None and self.hi is not None:
+            self.inside = (z > self.lo) & (z < self.hi)
+            out: FloatArray = (np.clip(z, self.lo, self.hi) - self.mean) / self.scale
+            return out
+        self.inside = None
+        out = (z - self.mean) / self.scale
+        return out
+
+    def push(self, x2: FloatArray, wk: FloatArray) -> None:
+        """The tick just simulated started at x2 with water wk."""
+        self.head = (self.head - 1) % self.H
+        self.hx[self.head] = x2
+        self.hw[self.head] = wk
+
+
 def simulate_linear(
     p: Any, ch: Chunks, period_s: float, narx: NarxModel | None = None
 ) -> tuple[FloatArray, FloatArray]:
-    """:func:`simulate_chunks` by the linear form (:func:`linear_terms`), several times
-    faster; ``p`` may be a batch (:func:`stack_params`), then results are (m, c, L).
-    The network, when given, is evaluated once per tick (needs :func:`linear_ok`)."""
+    """:func:`simulate_chunks` through :class:`TickMaps`: the same RK4 arithmetic regrouped,
+    several times faster. ``p`` may be a batch (:func:`stack_params`, then results are
+    (m, c, L), no network). The network, when given, is evaluated once per tick (its x2
+    lags >= 1, :func:`linear_ok`)."""
     if not linear_ok(narx):
         raise ValueError("the linear path needs NARX x2 lags >= 1")
     c, L = ch.shape
-    K2 = np.max(np.abs(np.asarray(p.K2)))
-    K3 = np.max(np.abs(np.asarray(p.K3)))
-    ua = np.max(np.abs(np.asarray(p.ua)))
-    n_sub = substeps(PaperParams(K2=float(K2), K3=float(K3), ua=float(ua)),
-                     float(np.nanmax(ch.m_steam)), float(np.nanmax(ch.w)), period_s)
-    h = period_s / n_sub
+    mp = tick_maps(p, ch, period_s)
     batch = np.ndim(p.K2) > 0
-    shape = (np.shape(p.K2)[0], c) if batch else (c,)
+    if batch and narx is not None:
+        raise ValueError("a parameter batch cannot carry a network")
+    shape = (int(np.shape(p.K2)[0]), c) if batch else (c,)
     x1 = np.broadcast_to(ch.x1[:, 0], shape).copy()
-    if ch.x2 is not None:
-        x2 = np.broadcast_to(ch.x2[:, 0], shape).copy()
-    else:
-        d4 = (p.d4_0 + p.g4 * (ch.T_gt[:, 0] - p.T_gt0)) if ch.T_dsh_in is None else (
-            ch.T_dsh_in[:, 0])
-        w0 = ch.w[:, 0]
-        x2 = np.broadcast_to(
-            d4 - w0 * (d4 - ch.T_spray[:, 0] + p.h_evap_c) / (ch.m_steam[:, 0] + w0), shape
-        ).copy()
-    lags: NarxLags | None = None
-    if narx is not None:
-        H = narx.depth
-        if ch.hist_x2 is not None and ch.hist_w is not None and ch.hist_x2.shape[0] >= H:
-            lags = NarxLags(x2=np.broadcast_to(ch.hist_x2[:H], (H, *shape)).copy(),
-                            w=np.broadcast_to(ch.hist_w[:H], (H, *shape)).copy())
-        else:
-            lags = narx.initial_lags(x2, np.broadcast_to(ch.w[:, 0], shape))
+    x2 = np.broadcast_to(x2_start(p, ch), shape).copy()
     out1 = np.empty((*shape, L))
     out2 = np.empty((*shape, L))
+    ev = NarxEval(narx, ch, x2) if narx is not None else None
+    if narx is not None:
+        W1, b1, W2 = narx.W1, narx.b1[:, None], narx.W2
+        b2, osc = narx.b2, narx.out_scale
     for k in range(L):
         out1[..., k] = x1
         out2[..., k] = x2
         if k == L - 1:
             break
-        a11, a12, a22, b1, b2 = linear_terms(p, ch, k)
-        wk = ch.w[:, k]
-        if narx is not None and lags is not None:
-            b2 = b2 + narx.evaluate(narx.features(x2, wk, lags))
-            lags = narx.push(lags, x2, np.broadcast_to(wk, shape))
-        for _ in range(n_sub):
-            x1, x2 = rk4_linear(x1, x2, a11, a12, a22, b1, b2, h)
+        n1 = mp.P11[..., k] * x1 + mp.P12[..., k] * x2 + mp.r1[..., k]
+        n2 = mp.P22[..., k] * x2 + mp.r2[..., k]
+        if ev is not None:
+            wk = ch.w[:, k]
+            y = osc * (W2 @ np.tanh(W1 @ ev.inputs(wk) + b1) + b2)
+            n1 = n1 + mp.g1[..., k] * y
+            n2 = n2 + mp.g2[..., k] * y
+            ev.push(x2, wk)
+        x1, x2 = n1, n2
     return out1, out2
 
 

@@ -153,3 +153,24 @@ def hifi_run(hours: float = 24.0, seed: int = 1, dt_s: float = 1.0, dither_kg_s:
         "T_sp": sp,
     })
     return _pack(cols, dt_s)
+
+
+def scenario_ticks(name: str, hours: float, seed: int = 0):
+    """Ticks of a named scenario (pipeline.scenarios: the high-fidelity plant under the DCS)
+    as the historian received them (faults applied: bad -> NaN + Q_BAD, collector gap ->
+    NaN + Q_STALE), without the export's compression. Also returns the SimResult."""
+    from pipeline.historian.types import Q_BAD, Q_STALE
+    from pipeline.scenarios import simulate_scenario
+    from pipeline.scenarios.export import historian_view
+
+    res = simulate_scenario(name, hours=hours, seed=seed)
+    view = historian_view(res)
+    sig = tuple(s for s in SIGNALS if s in view.values)
+    values = np.column_stack([view.values[s] for s in sig])
+    quality = np.full(values.shape, Q_GOOD, dtype=np.int8)
+    for j, s in enumerate(sig):
+        quality[view.state[s] > 0, j] = Q_BAD
+        values[view.state[s] > 0, j] = np.nan
+    quality[~view.present] = Q_STALE
+    values[~view.present] = np.nan
+    return sig, res.t_ns, values, quality, res
