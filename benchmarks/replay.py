@@ -10,6 +10,9 @@
    service's publishers write into the same MCAP store, in one thread): the ratio
    direct_wall / zenoh_wall says what the bus costs (1.0 = nothing).
 4. ``--speed 1`` for a short run with recording: tick jitter (published - due) p50/p99/max.
+5. What ``recv(timeout_s)`` costs (try_recv + adaptive sleeps, 20 us doubling to 1 ms) on a
+   sparse stream (one message per 10 ms, two sessions): delivery latency and the CPU time
+   of the waiting thread, against Zenoh's blocking ``FifoChannel.recv()`` (no timeout).
 
 Goals (issue 3): >= 20,000x real time with recording; Zenoh overhead ratio >= 0.5; jitter
 p99 < 10 ms. Prints figures; asserts nothing.
@@ -152,6 +155,54 @@ def pipeline(path: Path, out: Path, processes: bool, speed: float | None = None,
     return run_replay(cfg, quiet=True)
 
 
+def recv_cost(seconds: float) -> None:
+    import threading
+
+    import numpy as np
+
+    from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    a = ZenohBus.open(ZenohOptions(listen=(ep,)))
+    b = ZenohBus.open(ZenohOptions(connect=(ep,), listen=()))
+    try:
+        for mode in ("recv(timeout)", "blocking recv()"):
+            sub = b.subscribe("bench/lat", capacity=1024)
+            time.sleep(0.5)
+            pub = a.publisher("bench/lat")
+            n = int(seconds / 0.01)
+            lat: list[float] = []
+            cpu = [0.0]
+
+            def consume(mode: str, n: int, sub: Any, lat: list[float], cpu: list[float]) -> None:
+                c0 = time.thread_time()
+                raw = sub._sub  # the FifoChannel subscriber, for the blocking variant
+                for _ in range(n):
+                    if mode == "blocking recv()":
+                        payload = raw.recv().payload.to_bytes()
+                    else:
+                        r = sub.recv(5.0)
+                        assert r is not None
+                        payload = r.payload
+                    lat.append(time.perf_counter() - float(payload))
+                cpu[0] = time.thread_time() - c0
+
+            th = threading.Thread(target=consume, args=(mode, n, sub, lat, cpu))
+            th.start()
+            for _ in range(n):
+                pub.put(repr(time.perf_counter()).encode())
+                time.sleep(0.01)
+            th.join()
+            sub.close()
+            ms = np.array(lat) * 1e3
+            print(f"{mode:<16}: latency p50 {np.percentile(ms, 50):.3f} ms, p99 "
+                  f"{np.percentile(ms, 99):.3f} ms; waiting thread CPU "
+                  f"{100 * cpu[0] / seconds:.1f} % of one core")
+    finally:
+        b.close()
+        a.close()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--hours", type=float, default=24.0, help="input length (default 24)")
@@ -159,6 +210,8 @@ def main() -> int:
     ap.add_argument("--jitter-s", type=float, default=30.0,
                     help="length of the --speed 1 run for jitter [s] (default 30; 0 = skip)")
     ap.add_argument("--skip-processes", action="store_true")
+    ap.add_argument("--recv-s", type=float, default=3.0,
+                    help="length of the recv(timeout) cost measurement [s] (0 = skip)")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each layout (best is shown)")
     args = ap.parse_args()
     path = args.input or make_input(args.hours)
@@ -188,6 +241,8 @@ def main() -> int:
             print(f"--speed 1, {s.paced_ticks} paced ticks with recording: jitter p50 "
                   f"{s.jitter_p50_ms:.2f} ms, p99 {s.jitter_p99_ms:.2f} ms, "
                   f"max {s.jitter_max_ms:.2f} ms")
+    if args.recv_s > 0:
+        recv_cost(args.recv_s)
     print("goals: >= 20,000x real time; overhead ratio >= 0.5; jitter p99 < 10 ms")
     return 0
 

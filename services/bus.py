@@ -19,14 +19,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from services import keys
 
 
-@dataclass(frozen=True, slots=True)
-class Received:
-    """One sample taken from a subscription."""
+class Received(NamedTuple):
+    """One sample taken from a subscription (a NamedTuple: cheap to make per message)."""
 
     key: str  # concrete key it was published on
     payload: bytes  # bytes as published

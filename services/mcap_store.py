@@ -161,6 +161,19 @@ def fast_writer_ok(w: Any) -> bool:
         return False
 
 
+class _Chan:
+    """A channel being written: id and running counts."""
+
+    __slots__ = ("cid", "count", "first", "last", "schema")
+
+    def __init__(self, cid: int, schema: str | None) -> None:
+        self.cid = cid
+        self.schema = schema
+        self.count = 0
+        self.first: int | None = None
+        self.last: int | None = None
+
+
 class McapSink:
     """One MCAP file being written. Not thread-safe: owned by the recorder's thread."""
 
@@ -170,19 +183,22 @@ class McapSink:
             raise InputError(f"compression must be one of {', '.join(_COMPRESSION)}")
         self._stream = stream
         self._w: Any = Writer(stream, chunk_size=chunk_size_bytes,
-                         compression=_COMPRESSION[compression], enable_data_crcs=True)
+                              compression=_COMPRESSION[compression], enable_data_crcs=True)
         self._w.start(profile="", library=LIBRARY)
         self._add = (_FastAdd(self._w).add if fast and fast_writer_ok(self._w)
                      else self._w.add_message)
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[int, int] = {}
-        self.stats: dict[str, TopicStats] = {}
+        self._chans: dict[str, _Chan] = {}
         self.message_count = 0
         self.first_t_ns: int | None = None  # first log_time written [UTC ns]
         self.finished = False
 
-    def _channel(self, topic: str) -> int:
+    @property
+    def stats(self) -> dict[str, TopicStats]:
+        """Per topic: count, first and last log_time (file order), schema name."""
+        return {t: TopicStats(c.count, c.first, c.last, c.schema) for t, c in self._chans.items()}
+
+    def _channel(self, topic: str) -> _Chan:
         name = keys.schema_name(topic)
         schema_id = 0
         if name is not None and name in schemas.names():
@@ -192,27 +208,23 @@ class McapSink:
                 self._schemas[name] = schema_id
         else:
             name = None
-        cid: int = self._w.register_channel(topic, "json", schema_id)
-        self._channels[topic] = cid
-        self._seq[cid] = 0
-        self.stats[topic] = TopicStats(schema=name)
-        return cid
+        ch = self._chans[topic] = _Chan(self._w.register_channel(topic, "json", schema_id), name)
+        return ch
 
     def write(self, topic: str, payload: bytes, log_time_ns: int) -> None:
-        """Append one message; ``log_time = publish_time = log_time_ns``."""
-        cid = self._channels.get(topic)
-        if cid is None:
-            cid = self._channel(topic)
-        seq = self._seq[cid]
-        self._seq[cid] = seq + 1
-        self._add(cid, log_time_ns, payload, log_time_ns, seq)
-        st = self.stats[topic]
-        if st.count == 0:
-            st.first_t_ns = log_time_ns
-        st.count += 1
-        st.last_t_ns = log_time_ns
-        if self.first_t_ns is None:
-            self.first_t_ns = log_time_ns
+        """Append one message; ``log_time = publish_time = log_time_ns``; the channel's
+        message sequence counts from 0."""
+        ch = self._chans.get(topic)
+        if ch is None:
+            ch = self._channel(topic)
+        n = ch.count
+        self._add(ch.cid, log_time_ns, payload, log_time_ns, n)
+        if n == 0:
+            ch.first = log_time_ns
+            if self.message_count == 0:
+                self.first_t_ns = log_time_ns
+        ch.count = n + 1
+        ch.last = log_time_ns
         self.message_count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -303,18 +315,23 @@ class Recording:
         self._sink.flush()
 
     def write(self, topic: str, payload: bytes, log_time_ns: int) -> None:
+        if self.splitting:
+            self._maybe_rotate(log_time_ns)
+        self._sink.write(topic, payload, log_time_ns)  # type: ignore[union-attr]
+
+    def _maybe_rotate(self, log_time_ns: int) -> None:
         sink = self.sink
-        if self.splitting and sink.message_count:
-            if self.split_ns is not None and sink.first_t_ns is not None \
-                    and log_time_ns - sink.first_t_ns >= self.split_ns:
-                self._rotate()
-            elif self.split_bytes is not None:
-                self._since_size_check += 1
-                if self._since_size_check >= 256:
-                    self._since_size_check = 0
-                    if sink.size_estimate() >= self.split_bytes:
-                        self._rotate()
-        self.sink.write(topic, payload, log_time_ns)
+        if not sink.message_count:
+            return
+        if self.split_ns is not None and sink.first_t_ns is not None \
+                and log_time_ns - sink.first_t_ns >= self.split_ns:
+            self._rotate()
+        elif self.split_bytes is not None:
+            self._since_size_check += 1
+            if self._since_size_check >= 256:
+                self._since_size_check = 0
+                if sink.size_estimate() >= self.split_bytes:
+                    self._rotate()
 
     def flush(self) -> None:
         self.sink.flush()
@@ -330,14 +347,15 @@ class Recording:
         sink.finish()
         f.close()
         path = self.files[-1]
-        for topic, st in sink.stats.items():
+        stats = sink.stats
+        for topic, st in stats.items():
             tot = self.totals.setdefault(topic, TopicStats(schema=st.schema))
             if tot.count == 0:
                 tot.first_t_ns = st.first_t_ns
             tot.count += st.count
             tot.last_t_ns = st.last_t_ns
         if self.manifest:
-            m = build_manifest(path, sink.stats, run_id=self.run_id,
+            m = build_manifest(path, stats, run_id=self.run_id,
                                split_index=len(self.files) - 1 if self.splitting else None,
                                next_file=next_file)
             manifest_path(path).write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")

@@ -104,28 +104,64 @@ class RecorderService(Service):
     # --- the loop -------------------------------------------------------------------
     def poll(self, timeout_s: float) -> bool:
         sub = self._sub
-        assert sub is not None
+        assert sub is not None and self._recording is not None
         self._watch_liveliness()
         r = sub.recv(min(timeout_s, 0.05))
-        n = 0
-        while r is not None:
-            self._write(r)
-            n += 1
-            if n >= DRAIN_PER_POLL:
-                break
-            if n % 1024 == 0:
-                self._maybe_flush()
-            r = sub.try_recv()
+        if r is not None:
+            # The hot loop: one Python frame per message, locals only.
+            write = self._recording.write
+            decode = _stamp.decode
+            kinds = self._kinds
+            last = self._last_log_ns
+            n = 0
+            top = 0
+            while r is not None:
+                key, payload = r.key, r.payload
+                kind = kinds.get(key)
+                if kind is None:
+                    kind = self._kind_of(key)
+                try:
+                    t = decode(payload).t_ns
+                except (msgspec.DecodeError, msgspec.ValidationError):
+                    t = -1
+                    self.unparsed += 1
+                if t <= 0:
+                    t = self.clock.wall_ns() if (kind == 2 and t == 0) or last == 0 else last
+                write(key, payload, t)
+                last = t
+                n += 1
+                if kind == 1:
+                    self._on_event(payload)
+                elif kind == 0 and t > top:
+                    top = t
+                if n >= DRAIN_PER_POLL:
+                    break
+                if n % 1024 == 0:
+                    self._maybe_flush()
+                r = sub.try_recv()
+            self._last_log_ns = last
+            self.processed += n
+            if top > self.last_t_ns:
+                self.last_t_ns = top
         self._maybe_flush()
         return not self._should_finish()
 
+    def _kind_of(self, key: str) -> int:
+        stream = keys.stream_name(key)
+        kind = self._kinds[key] = 1 if stream == "event" else 2 if stream == "health" else 0
+        return kind
+
+    def _on_event(self, payload: bytes) -> None:
+        head = self.note_event(payload)
+        if head is not None and head.kind == END_KIND:
+            self.ended_services.add(head.source)
+
     def _write(self, r: Received) -> None:
-        key = r.key
+        """One message outside the hot loop (teardown drain)."""
+        key, payload = r.key, r.payload
         kind = self._kinds.get(key)
         if kind is None:
-            stream = keys.stream_name(key)
-            kind = self._kinds[key] = 1 if stream == "event" else 2 if stream == "health" else 0
-        payload = r.payload
+            kind = self._kind_of(key)
         try:
             t = _stamp.decode(payload).t_ns
         except (msgspec.DecodeError, msgspec.ValidationError):
@@ -141,9 +177,7 @@ class RecorderService(Service):
         self._last_log_ns = t
         self.processed += 1
         if kind == 1:
-            head = self.note_event(payload)
-            if head is not None and head.kind == END_KIND:
-                self.ended_services.add(head.source)
+            self._on_event(payload)
         elif kind == 0 and t > self.last_t_ns:
             self.last_t_ns = t
 

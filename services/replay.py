@@ -51,12 +51,16 @@ POLL_SLICE_S = 0.05  # longest sleep inside one poll() [s]
 CONTROL_EVERY_AFAP = 64  # check the control queryable every N ticks when not pacing
 
 
+_QNAMES = np.array(QUALITIES, dtype=object)  # Q_* code -> quality name
+
+
 @dataclass(slots=True)
 class _Tick:
     t_ns: int  # published time (file time + pass shift) [UTC ns]
     file_t_ns: int  # time in the file [UTC ns]
-    values: list[float]  # canonical units, NaN = null; column order of ``signals``
+    values: list[float | None]  # canonical units, None = null; column order of ``signals``
     quality: list[int]  # Q_* codes
+    qnames: list[str]  # quality names
     signals: tuple[str, ...]
     raw_lo: int  # this tick's raw rows are rows raw_lo..raw_hi-1 of the pass's batch lists
     raw_hi: int
@@ -75,16 +79,17 @@ class _Pass:
         self._i = 0
         self._n = 0
         self._ts: list[int] = []
-        self._vals: list[list[float]] = []
+        self._vals: list[list[float | None]] = []
         self._quals: list[list[int]] = []
+        self._qnames: list[list[str]] = []
         self._raw_end: list[int] = []
         self._raw_pos = 0
         self.signals: tuple[str, ...] = ()
         # raw rows of the current batch, as Python lists
         self.raw_t: list[int] = []
-        self.raw_sig: list[int] = []
-        self.raw_val: list[float] = []
-        self.raw_rv: list[float] = []
+        self.raw_sig: list[str] = []  # signal name per raw row
+        self.raw_val: list[float | None] = []  # None where NaN
+        self.raw_rv: list[float | None] = []
         self.raw_status: list[str] = []
         self.raw_line: list[int] = []
         self.raw_text: list[str | None] = []
@@ -93,16 +98,25 @@ class _Pass:
         self.done = False
 
     def _load(self, b: TickBatch) -> None:
+        """Turn a batch into Python lists once (vectorised), so a tick costs dict(zip())."""
         self.signals = tuple(b.signals)
         self._ts = b.t_ns.tolist()
-        self._vals = b.values.tolist()
+        v = b.values
+        nan = np.isnan(v)
+        # JSON has no NaN: null. Rows without NaN stay plain floats (the common case).
+        self._vals = (np.where(nan, None, v).tolist() if nan.any()  # type: ignore[call-overload]
+                      else v.tolist())
         self._quals = b.quality.tolist()
+        self._qnames = _QNAMES[b.quality].tolist()
         raw: RawBatch = b.raw
         self._raw_end = np.searchsorted(raw.t_ns, b.t_ns, side="right").tolist()
         self.raw_t = raw.t_ns.tolist()
-        self.raw_sig = raw.signal.tolist()
-        self.raw_val = raw.value.tolist()
-        self.raw_rv = raw.raw_value.tolist()
+        names = np.array(self.signals, dtype=object)
+        self.raw_sig = names[raw.signal].tolist()
+        rv = raw.value
+        self.raw_val = np.where(np.isnan(rv), None, rv).tolist()  # type: ignore[call-overload]
+        rr = raw.raw_value
+        self.raw_rv = np.where(np.isnan(rr), None, rr).tolist()  # type: ignore[call-overload]
         self.raw_status = list(raw.status)
         self.raw_line = raw.line.tolist()
         text = getattr(raw, "text", None)
@@ -149,8 +163,8 @@ class _Pass:
             if self.hi_ns is not None and t > self.hi_ns:
                 self.done = True
                 return None
-            return _Tick(t + self.shift_ns, t, self._vals[i], self._quals[i], self.signals,
-                         lo, hi)
+            return _Tick(t + self.shift_ns, t, self._vals[i], self._quals[i], self._qnames[i],
+                         self.signals, lo, hi)
         return None
 
 
@@ -353,24 +367,20 @@ class ReplayService(Service):
         if self.opts.raw and tick.raw_hi > tick.raw_lo and self._raw_pub is not None:
             put = self._raw_pub.put
             shift = p.shift_ns
-            sigs = tick.signals
             tag_of = self._tag_of or getattr(p.source, "tags", None) or {}
+            seq = self._raw_seq
             for j in range(tick.raw_lo, tick.raw_hi):
-                sig = sigs[p.raw_sig[j]]
-                v = p.raw_val[j]
-                rv = p.raw_rv[j]
+                sig = p.raw_sig[j]
                 put(encode(RawPoint(
                     t_ns=p.raw_t[j] + shift, tag=tag_of.get(sig, sig), signal=sig,
-                    value=v if v == v else None, status=p.raw_status[j], seq=self._raw_seq,
-                    line=p.raw_line[j], raw_value=rv if rv == rv else None,
-                    text=p.raw_text[j])))
-                self._raw_seq += 1
+                    value=p.raw_val[j], status=p.raw_status[j], seq=seq,
+                    line=p.raw_line[j], raw_value=p.raw_rv[j], text=p.raw_text[j])))
+                seq += 1
+            self._raw_seq = seq
             self.published["raw"] = self._raw_seq
-        values = {s: (v if v == v else None) for s, v in zip(tick.signals, tick.values,
-                                                               strict=True)}
-        quality = {s: QUALITIES[q] for s, q in zip(tick.signals, tick.quality, strict=True)}
-        self._sample_pub.put(encode(PlantSample(t_ns=t, seq=self._seq, values=values,
-                                                quality=quality)))  # type: ignore[arg-type]
+        self._sample_pub.put(encode(PlantSample(
+            t_ns=t, seq=self._seq, values=dict(zip(tick.signals, tick.values, strict=True)),
+            quality=dict(zip(tick.signals, tick.qnames, strict=True)))))  # type: ignore[arg-type]
         self._seq += 1
         self.published["sample"] = self._seq
         self.processed = self._seq

@@ -144,6 +144,7 @@ class Service:
         self._token: Token | None = None
         self._outbox: _Outbox | None = None
         self._stopped = False
+        self.cpu_s = 0.0  # CPU time of the service's thread, set by the runner [s]
 
     # --- lifecycle ------------------------------------------------------------------
     def start(self) -> None:
@@ -204,7 +205,7 @@ class Service:
     def result(self) -> dict[str, Any]:
         """What the service reports to the runner at the end (JSON-able)."""
         return {"name": self.name, "status": self.status, "processed": self.processed,
-                "dropped": self.dropped, "last_t_ns": self.last_t_ns}
+                "dropped": self.dropped, "last_t_ns": self.last_t_ns, "cpu_s": self.cpu_s}
 
     # --- publishing helpers -----------------------------------------------------------
     def _put(self, pub: Publisher | None, payload: bytes) -> None:
@@ -369,6 +370,7 @@ class ThreadsOutcome:
 def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
                   exceptions: dict[str, BaseException], poll_s: float,
                   watch_parent: int | None) -> None:
+    cpu0 = time.thread_time()
     try:
         while True:
             if stop.soft.is_set():
@@ -395,6 +397,7 @@ def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
         except Exception as exc:
             log.exception("service %s failed to stop", svc.name)
             errors.setdefault(svc.name, f"stop: {type(exc).__name__}: {exc}")
+        svc.cpu_s = time.thread_time() - cpu0
 
 
 class _PeerWatch:

@@ -92,9 +92,12 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
         raise InputError(f"cannot open Zenoh session on {where}: {exc}") from None
 
 
+_PUT = zenoh.SampleKind.PUT
+
+
 def _received(sample: Any) -> Received:
-    kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
-    return Received(str(sample.key_expr), sample.payload.to_bytes(), kind)
+    return Received(str(sample.key_expr), sample.payload.to_bytes(),
+                    "put" if sample.kind == _PUT else "delete")
 
 
 class ZenohPublisher:
