@@ -174,8 +174,10 @@ def kpis(tr: Trace) -> dict[str, float | None]:
     reach = steady & ~(shut & (e < 0))
     cold = steady & shut & (e < 0)
     kp_rate = np.abs(np.diff(tr.kp)) / np.diff(tr.t_s) if np.isfinite(tr.kp).all() else []
+    everywhere = ~(shut & (e < 0))
     return {
         "rmse_c": k["rmse_c"],
+        "rmse_reach_c": float(np.sqrt(np.mean(e[everywhere] ** 2))) if everywhere.any() else None,
         "peak_overshoot_c": k["peak_overshoot_c"],
         "time_above_hh_s": k["time_above_hh_s"],
         "sse_c": float(np.mean(np.abs(e[reach]))) if reach.any() else None,
@@ -233,10 +235,12 @@ def _mean(vals: list[float | None]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
-COLS = (("rmse_c", "RMSE", 2), ("peak_overshoot_c", "peak+", 2), ("time_above_hh_s", ">HH s", 0),
-        ("sse_c", "SSE", 2), ("leak_undershoot_c", "leak-", 2), ("spray_used_kg", "spray kg", 0),
-        ("valve_travel_kg", "travel", 1), ("max_dkp_dt", "|dKp/dt|", 4), ("max_V", "max V", 1),
-        ("us_per_tick", "us/tick", 0))
+COLS = (
+    ("rmse_c", "RMSE", 2), ("rmse_reach_c", "RMSE*", 2), ("peak_overshoot_c", "peak+", 2),
+    ("time_above_hh_s", ">HH s", 0), ("sse_c", "SSE", 2), ("leak_undershoot_c", "leak-", 2),
+    ("spray_used_kg", "spray kg", 0), ("valve_travel_kg", "travel", 1),
+    ("max_dkp_dt", "|dKp/dt|", 4), ("max_V", "max V", 1), ("us_per_tick", "us/tick", 0),
+)
 
 
 def print_table(res: dict[tuple[str, str], list[dict[str, float | None]]]) -> None:
@@ -254,12 +258,15 @@ def print_table(res: dict[tuple[str, str], list[dict[str, float | None]]]) -> No
             cells.append(f"{'-':>9s}" if m is None else f"{m:9.{nd}f}")
         print(f"{sc:16s} {c:10s} " + " ".join(cells))
     print()
+    print("RMSE* excludes the ticks where spray cannot act (valve shut, steam below the "
+          "setpoint); leak- is the mean undershoot there.")
     for sc in dict.fromkeys(s for s, _ in res):
-        b = _mean([r["rmse_c"] for r in res.get((sc, "baseline"), [])])
-        p = _mean([r["rmse_c"] for r in res.get((sc, "proposed"), [])])
-        if b and p is not None:
-            print(f"{sc:16s} RMSE proposed vs baseline: {100 * (1 - p / b):5.1f} % lower "
-                  f"(goal >= 65 %)")
+        for key in ("rmse_c", "rmse_reach_c"):
+            b = _mean([r[key] for r in res.get((sc, "baseline"), [])])
+            p = _mean([r[key] for r in res.get((sc, "proposed"), [])])
+            if b and p is not None:
+                print(f"{sc:16s} {'RMSE ' if key == 'rmse_c' else 'RMSE*'} proposed vs "
+                      f"baseline: {100 * (1 - p / b):5.1f} % lower (goal >= 65 %)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

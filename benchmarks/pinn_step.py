@@ -9,7 +9,8 @@ with one torch thread (as the gain service runs it), and times:
 * the controller step (``proposed``, pipeline.control).
 
 Each figure is the best of several repeats (the machine is shared; the minimum is the least
-disturbed), in wall-clock microseconds; CPU time of the whole run is printed beside it.
+disturbed), in wall-clock and in thread CPU microseconds (CPU time does not count the time
+other processes hold the cores, so it is the steadier figure on a loaded machine).
 
     .venv/bin/python benchmarks/pinn_step.py [--model recordings/models/pinn-small.pt]
         [--adapt-every N] [--ticks 2400]
@@ -39,14 +40,16 @@ from pipeline.scenarios import simulate_scenario  # noqa: E402
 DEFAULT_MODEL = ROOT / "recordings" / "models" / "pinn-small.pt"
 
 
-def best_us(fn, repeats: int = 5, number: int = 1) -> float:  # type: ignore[no-untyped-def]
-    best = float("inf")
+def best_us(fn, repeats: int = 5, number: int = 1) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """(wall, CPU) microseconds per call, each the best of ``repeats``."""
+    wall = cpu = float("inf")
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         for _ in range(number):
             fn()
-        best = min(best, (time.perf_counter() - t) / number)
-    return best * 1e6
+        wall = min(wall, (time.perf_counter() - t) / number)
+        cpu = min(cpu, (time.thread_time() - c) / number)
+    return wall * 1e6, cpu * 1e6
 
 
 def main() -> int:
@@ -85,17 +88,18 @@ def main() -> int:
     for x in ins[:warm]:
         st, _ = online.step(quiet, st, x)
     rest = ins[warm:]
-    per_tick = []
+    walls, cpus = [], []
     for r in range(5):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         for x in rest[r * 300:(r + 1) * 300]:
             st, _ = online.step(quiet, st, x)
-        per_tick.append((time.perf_counter() - t) / 300 * 1e6)
-    tick_us = min(per_tick)
+        walls.append((time.perf_counter() - t) / 300 * 1e6)
+        cpus.append((time.thread_time() - c) / 300 * 1e6)
+    tick = (min(walls), min(cpus))
 
     # One adaptation step on the full window (as the online step runs it).
     st.opt = torch.optim.Adam(st.net.parameters(), lr=cfg.lr, foreach=True)
-    adapt_us = best_us(lambda: online.adapt(cfg, st), repeats=7, number=3)
+    adapt = best_us(lambda: online.adapt(cfg, st), repeats=7, number=3)
     values, _, valid = st.hist.window()
 
     # End-to-end: the real online step with adaptation every N ticks, CPU time.
@@ -121,22 +125,29 @@ def main() -> int:
         for x in cins[:600]:
             s, _ = ctrl_step(ccfg, s, x)
 
-    ctrl_us = best_us(ctrl_run, repeats=5) / 600
+    cw, cc = best_us(ctrl_run, repeats=5)
+    ctrl = (cw / 600, cc / 600)
 
     N = cfg.adapt_every
-    amort = tick_us + (adapt_us / N if N else 0.0)
-    total = amort + ctrl_us
+    amort = tuple(tick[i] + (adapt[i] / N if N else 0.0) for i in (0, 1))
+    total = tuple(amort[i] + ctrl[i] for i in (0, 1))
     print(f"model: {src}")
     print(f"window {cfg.window_s:g} s ({len(values)} rows, {int(valid.sum())} valid), "
           f"horizon {cfg.horizon_steps} x {cfg.rollout_dt_s:g} s, adapt every {N} ticks, "
           f"torch threads {torch.get_num_threads()}")
-    print(f"  PINN per tick, no adaptation   {tick_us:8.1f} us")
-    print(f"  PINN adaptation step           {adapt_us:8.1f} us  (/{N} = "
-          f"{adapt_us / N if N else 0:.1f} us per tick)")
-    print(f"  PINN amortised per tick        {amort:8.1f} us")
-    print(f"  controller step                {ctrl_us:8.1f} us")
-    print(f"  total per tick                 {total:8.1f} us   goal <= 300 us: "
-          f"{'met' if total <= 300 else 'NOT met'} (ratio {total / 300:.2f})")
+    print(f"{'':33s}{'wall us':>10s}{'CPU us':>10s}")
+
+    def line(name: str, v: tuple[float, float], note: str = "") -> None:
+        print(f"  {name:31s}{v[0]:10.1f}{v[1]:10.1f}  {note}")
+
+    line("PINN per tick, no adaptation", tick)
+    line("PINN adaptation step", adapt, f"(/{N} per tick)")
+    line("PINN amortised per tick", amort)  # type: ignore[arg-type]
+    line("controller step", ctrl)
+    line("total per tick", total,  # type: ignore[arg-type]
+         f"goal <= 300 us: wall {'met' if total[0] <= 300 else 'NOT met'} "
+         f"(ratio {total[0] / 300:.2f}), CPU {'met' if total[1] <= 300 else 'NOT met'} "
+         f"(ratio {total[1] / 300:.2f})")
     print(f"  end-to-end online step over {n} ticks ({st2.steps - steps0} adaptations): "
           f"{e2e_wall:.1f} us wall, {e2e_cpu:.1f} us CPU per tick")
     return 0

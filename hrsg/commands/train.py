@@ -275,8 +275,7 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {**report.as_dict(), "seed": args.seed, "lr": args.lr, "batch": args.batch,
-            "model": model_note, "command": "hrsg train " + " ".join(
-                shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else "hrsg train",
+            "model": model_note, "command": "hrsg " + shlex.join(sys.argv[1:]),
             "wall_s": wall}
     checkpoint.save(args.out, net, cfg, data=record, train=meta)
     first = report.loss_history[0] if report.loss_history else float("nan")

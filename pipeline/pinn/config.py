@@ -53,6 +53,8 @@ class PinnConfig:
     valve_demand: tuple[float, ...] = (0.0, 10.0)  # valve curve: demand breakpoints [kg/s]
     valve_flow: tuple[float, ...] = (0.0, 10.0)  # valve curve: flow at them [kg/s]
     spray_delay_s: float = 0.0  # transport + actuator delay of the spray's effect [s]
+    physics_horizon_s: float = 16.0  # the physics residual predicts this far ahead [s]
+    #                                  (a power of two in ticks is cheapest)
     corr_heat: float = 500.0  # heat-pickup bias per unit of correction [kg/s degC]
     corr_dsh_c: float = 20.0  # DSH mixing bias per unit of correction [degC]
     T_spray_default_c: float = 165.0  # spray water temperature when not measured [degC]
@@ -69,7 +71,9 @@ class PinnConfig:
     adapt_every: int = 60  # one Adam step every this many ticks [-]; 0 = never adapt
     lr: float = 2e-3  # Adam learning rate (online) [-]
     grad_clip: float = 1.0  # gradient-norm clip [-]
-    gain_tau_s: float = 20.0  # low-pass on the published gains [s]; 0 = none
+    gain_tau_s: float = 120.0  # low-pass on the published gains [s]; 0 = none. Slower than
+    #                            the loop (~100 s), so the scheduling cannot close a fast
+    #                            nonlinear loop (20 s gave a 0.8 degC limit cycle at low load)
     seed: int = 0  # initial weights (torch.Generator) [-]
 
     def __post_init__(self) -> None:
@@ -100,6 +104,10 @@ class PinnConfig:
     @property
     def delay_ticks(self) -> int:
         return max(1, round(self.delay_s / self.period_s))
+
+    @property
+    def physics_ticks(self) -> int:
+        return max(1, round(self.physics_horizon_s / self.period_s))
 
     @property
     def resid_ticks(self) -> int:

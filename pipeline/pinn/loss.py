@@ -4,16 +4,19 @@ For a batch of ``B`` windows cut from a series (:func:`make_batch`), window ``b`
 row ``s_b``:
 
 * gains ``g_b = net(features(s_b))`` (Kp, Ki, Kff, in their safe ranges);
-* **physics residual** over the rows the window spans (its lead-in and its horizon), the
-  one-tick residual of the DESIGN section 5 equations with the learned correction ``c``,
-  integrated with the RK4 step of :func:`pipeline.plant.model.rk4_step` (in the cheaper
-  held-input form :func:`pipeline.pinn.model.rk4_held`)::
+* **physics residual** over the rows the window spans (its lead-in and its horizon): the
+  error of the DESIGN section 5 equations, with the learned correction ``c``, predicting
+  each measured state M = ``physics_horizon_s`` ticks ahead from the measured state, the
+  measured inputs held tick by tick, integrated with the RK4 step of
+  :func:`pipeline.plant.model.rk4_step` (composed as affine maps, vectorised)::
 
-      R = mean_k || (x_{k+1} - RK4_c(x_k, w_k, d_k)) / s_r ||^2
+      R = mean_k || (x_{k+M} - RK4_c^M(x_k; w, d)) / s_r ||^2
 
-  The measured rows were produced in closed loop under the gains in force, so this is the
-  residual of the equations along trajectories of the controlled plant; it is zero for
-  trajectories of the model itself and grows with model error. It trains ``c``.
+  Predicting M ticks ahead rather than one keeps measurement noise on the starting state
+  from biasing the fitted time constants (errors in variables). The measured rows were
+  produced in closed loop under the gains in force, so this is the residual of the
+  equations along trajectories of the controlled plant; it is zero for trajectories of the
+  model itself and grows with model error. It trains ``c``.
 * **tracking**: from the measured state at ``s_b`` the law of :mod:`pipeline.control.law`
   (PI + FF, leak compensation, valve range, rate limit, back-calculation, cut-off) drives the
   corrected model (``c`` held fixed here: the model is fitted by the physics term only, never
@@ -41,7 +44,14 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from pipeline.pinn.config import PinnConfig
-from pipeline.pinn.model import Dist, HeldStepper, coeffs, rk4_held, valve_flow
+from pipeline.pinn.model import (
+    Dist,
+    HeldStepper,
+    coeffs,
+    compose_ahead,
+    rk4_affine,
+    valve_flow,
+)
 from pipeline.pinn.network import DTYPE, GainNet
 from pipeline.pinn.series import MST, SP, TGT, TIN, TSPR, X1, X2, F, U, features
 
@@ -103,13 +113,18 @@ def make_batch(
 
 
 def physics_residual(cfg: PinnConfig, corr: Tensor | None, span: Tensor, w: Tensor) -> Tensor:
-    """One-tick residuals x_{k+1} - RK4_c(x_k, w_k, d_k) [degC], shape (..., S - 1, 2)."""
+    """M-tick-ahead residuals x_{k+M} - RK4_c^M(x_k; w, d) [degC], shape (..., S - M, 2),
+    M = ``physics_ticks``: the corrected model's RK4 steps (per-tick inputs held) composed
+    over M ticks from each measured state (:func:`pipeline.pinn.model.compose_ahead`)."""
     p = cfg.params
     k = coeffs(p, cfg, corr)
-    a, b = span[..., :-1, :], span[..., 1:, :]
+    m = min(cfg.physics_ticks, span.shape[-2] - 1)
+    a = span[..., :-1, :]
     d = Dist(T_gt=a[..., TGT], m_steam=a[..., MST], T_dsh_in=a[..., TIN], T_spray=a[..., TSPR])
-    x1, x2 = rk4_held(p, k, a[..., X1], a[..., X2], w[..., :-1], d, cfg.period_s)
-    return torch.stack([b[..., X1] - x1, b[..., X2] - x2], dim=-1)
+    f = compose_ahead(rk4_affine(p, k, w[..., :-1], d, cfg.period_s), m)
+    n = span.shape[-2] - m
+    x1, x2 = f.apply(span[..., :n, X1], span[..., :n, X2])
+    return torch.stack([span[..., m:, X1] - x1, span[..., m:, X2] - x2], dim=-1)
 
 
 def rollout(

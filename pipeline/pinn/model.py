@@ -223,6 +223,15 @@ class HeldStepper:
         dk = K2 - K3
         self.close = abs(dk) < 1e-12 * K3
         self.coef = K2 / dk if not self.close else 0.0
+        # With ua: l1 - l2 = (K2 - K3) d7 + K2 ua/2 is linear in d7 = m + w. When it keeps
+        # one sign, well away from zero, over every d7 the rollout can reach (the DSH much
+        # faster than the SH, as in any real plant), the guarded division is not needed.
+        m = sc.m_steam.detach()
+        lo = float(m.min()) if m.numel() else 0.0
+        hi = float(m.max()) + cfg.u_max_kg_s * 2.0 + 50.0 if m.numel() else 0.0
+        ends = [dk * d7 + 0.5 * K2 * p.ua for d7 in (lo, hi)]
+        scale = K3 * max(hi, 1.0)
+        self.guard = not (min(ends) > 1e-9 * scale or max(ends) < -1e-9 * scale)
 
     def step(self, j: int, x1: Tensor, x2: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         h = self.h
@@ -244,6 +253,100 @@ class HeldStepper:
             e1 = torch.exp(-h * l1)
             x1s = (b * x2s + self.K2 * self.C1[j]) / l1
             dl = l1 - self.K3 * d7
-            small = dl.abs() < 1e-12
-            cross = b * torch.where(small, h * e1, (e2 - e1) / torch.where(small, 1.0, dl))
+            if self.guard:
+                small = dl.abs() < 1e-12
+                cross = b * torch.where(small, h * e1, (e2 - e1) / torch.where(small, 1.0, dl))
+            else:
+                cross = b * (e2 - e1) / dl
         return x1s + (x1 - x1s) * e1 + cross * D, x2s + D * e2
+
+
+@dataclass(frozen=True)
+class Affine:
+    """Per-tick affine maps x' = A x + c with A upper triangular, tensors of one shape:
+    ``A = [[a11, a12], [0, a22]]``, ``c = (c1, c2)``."""
+
+    a11: Tensor
+    a12: Tensor
+    a22: Tensor
+    c1: Tensor
+    c2: Tensor
+
+    def shift(self, lo: int, hi: int | None = None) -> Affine:
+        """The maps of ticks lo..hi along the last axis."""
+        s = slice(lo, hi)
+        return Affine(self.a11[..., s], self.a12[..., s], self.a22[..., s], self.c1[..., s],
+                      self.c2[..., s])
+
+    def then(self, later: Affine) -> Affine:
+        """``later`` applied after ``self``: (A2, c2) o (A1, c1) = (A2 A1, A2 c1 + c2)."""
+        return Affine(
+            a11=later.a11 * self.a11,
+            a12=later.a11 * self.a12 + later.a12 * self.a22,
+            a22=later.a22 * self.a22,
+            c1=later.a11 * self.c1 + later.a12 * self.c2 + later.c1,
+            c2=later.a22 * self.c2 + later.c2,
+        )
+
+    def apply(self, x1: Tensor, x2: Tensor) -> tuple[Tensor, Tensor]:
+        return self.a11 * x1 + self.a12 * x2 + self.c1, self.a22 * x2 + self.c2
+
+
+def rk4_affine(p: PaperParams, k: Coeffs, w: Tensor, d: Dist, dt_s: float) -> Affine:
+    """The RK4 step of :func:`rk4_held` as the affine map it is for held inputs: with
+    ``dx/dt = M x + f``, ``M = [[-l1, b], [0, -l2]]``, the stages give
+    ``x' = P(hM) x + h Q(hM) f``, ``P(Z) = I + Z + Z^2/2 + Z^3/6 + Z^4/24``,
+    ``Q(Z) = I + Z/2 + Z^2/6 + Z^3/24``. For upper-triangular ``Z = [[z1, z12], [0, z2]]``
+    the off-diagonal of ``Z^n`` is ``z12 S_n``, ``S_n = sum_i z1^i z2^(n-1-i)``."""
+    d1 = p.d1_0 + p.g1 * (d.T_gt - p.T_gt0)
+    d7 = d.m_steam + w
+    f1 = k.K2 * (p.K1 * d1 + k.heat + (p.ua * p.t_ref - p.d3))
+    b = k.K2 * (d7 - 0.5 * p.ua) if p.ua else k.K2 * d7
+    l1 = k.K2 * (d7 + 0.5 * p.ua) if p.ua else b
+    a2 = d7 * (d.T_dsh_in + k.dsh) - k.spray * w * (d.T_dsh_in - d.T_spray + p.h_evap_c)
+    if p.m_in:
+        a2 = a2 + p.m_in * d.dT_dsh_in_dt
+    f2 = k.K3 * a2
+    h = dt_s
+    z1 = -h * l1
+    z2 = -h * (k.K3 * d7)
+    z12 = h * b
+    s2 = z1 + z2
+    z1s, z2s = z1 * z1, z2 * z2
+    s3 = z1s + z1 * z2 + z2s
+    s4 = s2 * (z1s + z2s)
+    # P and Q on the diagonal (Horner) and off it (z12 times sums of S_n).
+    p1 = 1 + z1 * (1 + z1 * (0.5 + z1 * (1 / 6 + z1 / 24)))
+    p2 = 1 + z2 * (1 + z2 * (0.5 + z2 * (1 / 6 + z2 / 24)))
+    p12 = z12 * (1 + s2 / 2 + s3 / 6 + s4 / 24)
+    q1 = 1 + z1 * (0.5 + z1 * (1 / 6 + z1 / 24))
+    q2 = 1 + z2 * (0.5 + z2 * (1 / 6 + z2 / 24))
+    q12 = z12 * (0.5 + s2 / 6 + s3 / 24)
+    return Affine(a11=p1, a12=p12, a22=p2, c1=h * (q1 * f1 + q12 * f2), c2=h * (q2 * f2))
+
+
+def compose_ahead(f: Affine, m: int) -> Affine:
+    """Maps over ``m`` ticks from every start: ``F_m(k) = F(k + m - 1) o ... o F(k)``, for
+    k = 0..n-m along the last axis (n ticks in ``f``), by binary doubling: about 12 tensor
+    operations per bit of ``m`` instead of ``m`` steps."""
+    if m < 1:
+        raise ValueError("m must be >= 1")
+    result: Affine | None = None
+    span = 0  # ticks covered by result
+    power, plen = f, 1  # maps over plen ticks
+    while m:
+        if m & 1:
+            if result is None:
+                result, span = power, plen
+            else:
+                n = result.a11.shape[-1] - plen
+                result = result.shift(0, n).then(power.shift(span, span + n))
+                span += plen
+        m >>= 1
+        if m:
+            n = power.a11.shape[-1] - plen
+            power = power.shift(0, n).then(power.shift(plen, plen + n))
+            plen *= 2
+    assert result is not None
+    n = f.a11.shape[-1] - span + 1
+    return result.shift(0, n)

@@ -13,8 +13,10 @@ from pipeline.pinn.model import (
     Dist,
     HeldStepper,
     coeffs,
+    compose_ahead,
     derivatives,
     exact_step,
+    rk4_affine,
     rk4_held,
     rk4_step,
     step_consts,
@@ -146,3 +148,28 @@ def test_rk4_held_equals_rk4_step(p: npm.PaperParams) -> None:
     b = rk4_held(p, k, t(s["x1"]), t(s["x2"]), t(s["w"]), d, 1.0)
     torch.testing.assert_close(b[0], a[0], rtol=1e-13, atol=1e-10)
     torch.testing.assert_close(b[1], a[1], rtol=1e-13, atol=1e-10)
+
+
+@pytest.mark.parametrize("m", [1, 5, 16])
+def test_composed_affine_maps_equal_stepping_tick_by_tick(m: int) -> None:
+    s = sample(40, seed=4)
+    corr = torch.tensor([0.1, -0.2, 0.3, 0.1, 0.05], dtype=torch.float64)
+    k = coeffs(EXTENDED, CFG, corr)
+    d = Dist(T_gt=t(s["T_gt"]), m_steam=t(s["m"]), T_dsh_in=t(s["d4"]), T_spray=t(s["d5"]),
+             dT_dsh_in_dt=t(s["d6"]))
+    one = rk4_affine(EXTENDED, k, t(s["w"]), d, 1.0)
+    y = one.apply(t(s["x1"]), t(s["x2"]))
+    z = rk4_held(EXTENDED, k, t(s["x1"]), t(s["x2"]), t(s["w"]), d, 1.0)
+    torch.testing.assert_close(y[0], z[0], rtol=1e-13, atol=1e-10)
+    f = compose_ahead(one, m)
+    assert f.a11.shape[-1] == 40 - m + 1
+    for start in (0, 7, 40 - m):
+        a, b = t(s["x1"][start:start + 1]), t(s["x2"][start:start + 1])
+        for j in range(start, start + m):
+            dj = Dist(T_gt=d.T_gt[j], m_steam=d.m_steam[j], T_dsh_in=d.T_dsh_in[j],
+                      T_spray=d.T_spray[j], dT_dsh_in_dt=d.dT_dsh_in_dt[j])  # type: ignore[index]
+            a, b = rk4_held(EXTENDED, k, a, b, t(s["w"])[j], dj, 1.0)
+        got = f.shift(start, start + 1).apply(t(s["x1"][start:start + 1]),
+                                              t(s["x2"][start:start + 1]))
+        torch.testing.assert_close(got[0], a, rtol=1e-13, atol=1e-9)
+        torch.testing.assert_close(got[1], b, rtol=1e-13, atol=1e-9)
