@@ -291,6 +291,7 @@ class Recording:
         self._file: IO[bytes] | None = None
         self._sink: McapSink | None = None
         self._since_size_check = 0
+        self._span_start_ns: int | None = None  # first plant-time log_time of this file
         self._open_next()
 
     @property
@@ -316,21 +317,23 @@ class Recording:
 
     def write(self, topic: str, payload: bytes, log_time_ns: int) -> None:
         if self.splitting:
-            self._maybe_rotate(log_time_ns)
+            self._maybe_rotate(topic, log_time_ns)
         self._sink.write(topic, payload, log_time_ns)  # type: ignore[union-attr]
 
-    def _maybe_rotate(self, log_time_ns: int) -> None:
-        sink = self.sink
-        if not sink.message_count:
-            return
-        if self.split_ns is not None and sink.first_t_ns is not None \
-                and log_time_ns - sink.first_t_ns >= self.split_ns:
-            self._rotate()
-        elif self.split_bytes is not None:
+    def _maybe_rotate(self, topic: str, log_time_ns: int) -> None:
+        if self.split_ns is not None and keys.stream_name(topic) != "health":
+            # Recorded duration counts plant time only: health messages may carry wall time.
+            if self._span_start_ns is None:
+                self._span_start_ns = log_time_ns
+            elif log_time_ns - self._span_start_ns >= self.split_ns:
+                self._rotate()
+                self._span_start_ns = log_time_ns
+                return
+        if self.split_bytes is not None and self.sink.message_count:
             self._since_size_check += 1
             if self._since_size_check >= 256:
                 self._since_size_check = 0
-                if sink.size_estimate() >= self.split_bytes:
+                if self.sink.size_estimate() >= self.split_bytes:
                     self._rotate()
 
     def flush(self) -> None:

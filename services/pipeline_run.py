@@ -64,7 +64,11 @@ class RunSummary:
             f"{'one process per service' if self.processes else 'threads'})"
             + (" - interrupted" if self.interrupted else "")
         ]
-        if self.files:
+        if len(self.files) > 3:
+            n_man = sum(manifest_path(f).exists() for f in self.files)
+            lines.append(f"recorded {len(self.files)} files {self.files[0]} .. "
+                         f"{self.files[-1]} ({n_man} manifests)")
+        elif self.files:
             lines.append("recorded " + ", ".join(
                 f"{f}" + (" (+ manifest)" if manifest_path(f).exists() else "")
                 for f in self.files))

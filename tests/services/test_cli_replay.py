@@ -154,3 +154,35 @@ def test_processes_slow_service_loses_nothing(export_2h: Export, tmp_path: Path)
     assert echo["dropped"] == 0 and echo["expect_seq"] == 1201
     est = [msgspec.json.decode(m.payload)["seq"] for m in iter_messages(out, [keys.estimate()])]
     assert est == list(range(1201))
+
+
+def test_real_plant_data_replays_every_tick(xinan_csv: Path, tmp_path: Path) -> None:
+    """The Xin'an CFB boiler export (real DCS data, wide, 30 s) through the whole chain."""
+    tags = Path(__file__).resolve().parents[2] / "recordings" / "tagmaps" / "xinan-cfb.toml"
+    out = tmp_path / "xinan.mcap"
+    assert _replay([str(xinan_csv), "--tags", str(tags), "--afap", "--record", str(out)]) == 0
+    acc = inspect_file(xinan_csv, load_tagmap(tags))
+    s, raw, _ = _streams(out)
+    assert len(s) == acc.ticks and [x.seq for x in s] == list(range(acc.ticks))
+    assert np.all(np.diff([x.t_ns for x in s]) == 30 * 10**9)  # the tag map's 30 s period
+    # A wide file: one raw row per used value (cell), every line once per mapped signal.
+    assert len(raw) == acc.values_used == sum(sc.used for sc in acc.signals.values())
+    assert len({(r.line, r.signal) for r in raw}) == len(raw)
+    assert verify(out).ok
+
+
+def test_split_by_recorded_duration(export_2h: Export, tmp_path: Path) -> None:
+    out = tmp_path / "split.mcap"
+    assert _replay([str(export_2h.csv), "--afap", "--record", str(out),
+                    "--split-duration", "30m"]) == 0
+    files = sorted(tmp_path.glob("split-*.mcap"))
+    assert len(files) >= 4
+    seqs: list[int] = []
+    for f in files:
+        assert verify(f).ok
+        s = [msgspec.json.decode(m.payload, type=PlantSample)
+             for m in iter_messages(f, [keys.sample()])]
+        if s:
+            assert s[-1].t_ns - s[0].t_ns < 30 * 60 * 10**9
+        seqs += [x.seq for x in s]
+    assert seqs == list(range(export_2h.ticks))
