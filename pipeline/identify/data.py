@@ -266,14 +266,6 @@ def prepare(
             f"(need {opt.min_segment_s:g} s of consecutive good ticks)"
         )
 
-    ex = Exclusions(total_ticks=n, used_ticks=int(usable.sum()))
-    for r in REASONS:
-        ex.ticks[r] = int(np.sum(tick_code == code_of[r]))
-    for s, c in codes.items():
-        counts = {r: int(np.sum(c == code_of[r])) for r in REASONS[:-1]}
-        ex.by_signal[s] = {r: k for r, k in counts.items() if k}
-    ex.stuck_runs = stuck_runs
-
     # 80/20 by time: the split tick is where the cumulative usable count reaches the fraction.
     cum = np.cumsum(usable)
     target = opt.train_fraction * cum[-1]
@@ -286,10 +278,20 @@ def prepare(
         elif a >= split:
             test.append((a, b))
         else:
-            if split - a >= min_seg:
-                train.append((a, split))
-            if b - split >= min_seg:
-                test.append((split, b))
+            for lo, hi, part in ((a, split, train), (split, b, test)):
+                if hi - lo >= min_seg:
+                    part.append((lo, hi))
+                else:  # a sliver cut off by the split: too short to simulate
+                    tick_code[lo:hi] = code_of["short_segment"]
+                    usable[lo:hi] = False
+    ex = Exclusions(total_ticks=n, used_ticks=int(usable.sum()))
+    for r in REASONS:
+        ex.ticks[r] = int(np.sum(tick_code == code_of[r]))
+    for s, c in codes.items():
+        counts = {r: int(np.sum(c == code_of[r])) for r in REASONS[:-1]}
+        ex.by_signal[s] = {r: k for r, k in counts.items() if k}
+    ex.stuck_runs = stuck_runs
+
     if not train:
         raise InputError("no usable stretch of data left to fit before the held-out part")
     if not test:

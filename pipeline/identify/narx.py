@@ -26,6 +26,7 @@ each measured one-tick change of x2 the physics does not explain, divided by ``T
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -226,6 +227,40 @@ def _unpack(theta: FloatArray, n_in: int, hidden: int) -> tuple[FloatArray, ...]
     return W1, b1, W2, b2
 
 
+def lm_problem(
+    s: FloatArray, t: FloatArray, hidden: int, weight_decay: float
+) -> tuple[Callable[[FloatArray], FloatArray], Callable[[FloatArray], FloatArray]]:
+    """Residual and analytic Jacobian of the equation-error problem on scaled inputs ``s``
+    (n_in, m) and scaled targets ``t`` (m,): ``r = [(y - t) / sqrt(m); sqrt(decay) theta]``
+    with ``y = W2 . tanh(W1 s + b1) + b2``."""
+    n_in, m = s.shape
+    n_theta = hidden * n_in + 2 * hidden + 1
+    lam = np.sqrt(weight_decay)
+    sq = np.sqrt(m)  # decay measured against the mean squared error, not the sum
+
+    def resid(theta: FloatArray) -> FloatArray:
+        W1, b1, W2, b2 = _unpack(theta, n_in, hidden)
+        h = np.tanh(W1 @ s + b1[:, None])
+        y = W2 @ h + b2
+        return np.concatenate([(y - t) / sq, lam * theta])
+
+    def jac(theta: FloatArray) -> FloatArray:
+        W1, b1, W2, _ = _unpack(theta, n_in, hidden)
+        h = np.tanh(W1 @ s + b1[:, None])  # (hidden, m)
+        g = (1.0 - h * h) * W2[:, None]  # d y / d (pre-activation), (hidden, m)
+        J = np.empty((m + n_theta, n_theta))
+        Jd = J[:m]
+        Jd[:, : hidden * n_in] = (g[:, None, :] * s[None, :, :]).reshape(hidden * n_in, m).T
+        Jd[:, hidden * n_in : hidden * n_in + hidden] = g.T
+        Jd[:, hidden * n_in + hidden : hidden * n_in + 2 * hidden] = h.T
+        Jd[:, -1] = 1.0
+        Jd /= sq
+        J[m:] = lam * np.eye(n_theta)
+        return J
+
+    return resid, jac
+
+
 def train_lm(
     z: FloatArray,
     target: FloatArray,
@@ -256,7 +291,6 @@ def train_lm(
         out_scale = max(float(np.std(target)), 1e-9)
     s = (z - mean[:, None]) / scale[:, None]  # (n_in, m)
     t = target / out_scale
-    n_theta = hidden * n_in + 2 * hidden + 1
     if init is not None:
         theta0 = np.concatenate([init.W1.ravel(), init.b1, init.W2, [init.b2]])
     else:
@@ -269,32 +303,10 @@ def train_lm(
                 [0.0],
             ]
         )
-    lam = np.sqrt(weight_decay)
-    sq = np.sqrt(m)  # decay measured against the mean squared error, not the sum
-
-    def resid(theta: FloatArray) -> FloatArray:
-        W1, b1, W2, b2 = _unpack(theta, n_in, hidden)
-        h = np.tanh(W1 @ s + b1[:, None])
-        y = W2 @ h + b2
-        return np.concatenate([(y - t) / sq, lam * theta])
-
-    def jac(theta: FloatArray) -> FloatArray:
-        W1, b1, W2, _ = _unpack(theta, n_in, hidden)
-        h = np.tanh(W1 @ s + b1[:, None])  # (hidden, m)
-        g = (1.0 - h * h) * W2[:, None]  # d y / d (pre-activation), (hidden, m)
-        J = np.empty((m + n_theta, n_theta))
-        Jd = J[:m]
-        Jd[:, : hidden * n_in] = (g[:, None, :] * s[None, :, :]).reshape(hidden * n_in, m).T
-        Jd[:, hidden * n_in : hidden * n_in + hidden] = g.T
-        Jd[:, hidden * n_in + hidden : hidden * n_in + 2 * hidden] = h.T
-        Jd[:, -1] = 1.0
-        Jd /= sq
-        J[m:] = lam * np.eye(n_theta)
-        return J
-
+    resid, jac = lm_problem(s, t, hidden, weight_decay)
     res = least_squares(resid, theta0, jac=jac, method="lm", max_nfev=max_nfev)
     W1, b1, W2, b2 = _unpack(res.x, n_in, hidden)
-    fit = resid(res.x)[:m] * sq
+    fit = resid(res.x)[:m] * np.sqrt(m)
     return NarxModel(
         x2_lags=tuple(x2_lags),
         w_lags=tuple(w_lags),

@@ -85,14 +85,17 @@ PAPER_TRUE = PaperParams(K2=1.0 / 6500.0, K3=1.0 / 380.0, d1_0=4100.0, g1=17.0,
 
 
 def paper_run(hours: float = 6.0, seed: int = 1, dt_s: float = 1.0,
-              params: PaperParams = PAPER_TRUE, noise: float = 1.0):
-    """Ticks of the paper model with known ``params`` (module docstring). Also returns the
-    true states (x1, x2)."""
+              params: PaperParams = PAPER_TRUE, noise: float = 1.0,
+              spray_kg_s: float | None = None):
+    """Ticks of the paper model with known ``params`` (module docstring); ``spray_kg_s``
+    holds the spray constant instead of the random steps. Also returns the true states."""
     rng = np.random.default_rng(seed)
     n = int(hours * 3600 / dt_s)
     P = load_profile(n, dt_s, rng)
     b = boundaries(P, dt_s)
     w = random_steps(n, dt_s, rng, 0.5, 5.0)
+    if spray_kg_s is not None:
+        w = np.full(n, spray_kg_s)
     d = Disturbances(T_gt=b["T_gt"], m_steam=b["m_steam"], T_spray=b["T_spray"],
                      T_dsh_in=b["T_dsh_in"])
     d0 = Disturbances(T_gt=float(b["T_gt"][0]), m_steam=float(b["m_steam"][0]),
