@@ -16,6 +16,7 @@ the undershoot a leak causes with the valve shut, spray used, valve travel, the 
 
     .venv/bin/python benchmarks/closed_loop.py [--seeds 2] [--scenarios ramp-3mw ramp-6mw]
         [--controllers baseline ff proposed] [--model recordings/models/pinn-small.pt]
+        [--valve-gain 1.3] [--time-scale 0.7]   (a plant unlike the one trained on)
 """
 
 from __future__ import annotations
@@ -239,7 +240,8 @@ COLS = (
     ("rmse_c", "RMSE", 2), ("rmse_reach_c", "RMSE*", 2), ("peak_overshoot_c", "peak+", 2),
     ("time_above_hh_s", ">HH s", 0), ("sse_c", "SSE", 2), ("leak_undershoot_c", "leak-", 2),
     ("spray_used_kg", "spray kg", 0), ("valve_travel_kg", "travel", 1),
-    ("max_dkp_dt", "|dKp/dt|", 4), ("max_V", "max V", 1), ("us_per_tick", "us/tick", 0),
+    ("max_dkp_dt", "|dKp/dt|", 4), ("max_V", "max V", 1), ("max_wabs", "max|th|", 3),
+    ("us_per_tick", "us/tick", 0),
 )
 
 
@@ -269,6 +271,20 @@ def print_table(res: dict[tuple[str, str], list[dict[str, float | None]]]) -> No
                       f"baseline: {100 * (1 - p / b):5.1f} % lower (goal >= 65 %)")
 
 
+def plant_variant(valve_gain: float = 1.0, time_scale: float = 1.0) -> HifiParams | None:
+    """The high-fidelity plant with its process gain and time constants scaled (the
+    robustness check: the PINN was trained on the nominal plant)."""
+    if valve_gain == 1.0 and time_scale == 1.0:
+        return None
+    p = HifiParams()
+    v = p.valve
+    return p.with_(
+        valve=type(v)(v.demand, tuple(valve_gain * q for q in v.flow)),
+        metal_kj_k=p.metal_kj_k * time_scale, pipe_steam_kg=p.pipe_steam_kg * time_scale,
+        tc_sh_tau_s=p.tc_sh_tau_s * time_scale, tc_dsh_tau_s=p.tc_dsh_tau_s * time_scale,
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
@@ -280,6 +296,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "untrained network when missing)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a PinnConfig field (float), e.g. --set adapt_every=60")
+    ap.add_argument("--valve-gain", type=float, default=1.0,
+                    help="plant variant: scale the valve's flow (the process gain) by this")
+    ap.add_argument("--time-scale", type=float, default=1.0,
+                    help="plant variant: scale the SH metal heat capacity, the DSH-SH "
+                    "transport mass and the thermocouple lags (the time constants) by this")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     pcfg, net = load_pinn(a.model)
@@ -288,7 +309,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 for k, v in (s.split("=", 1) for s in a.set)})
     print(f"PINN: {a.model if a.model and a.model.exists() else 'untrained'}; "
           f"adapt every {pcfg.adapt_every} ticks; torch threads 1")
-    res = evaluate(a.scenarios, a.controllers, range(a.seeds), (pcfg, net), a.hours)
+    plant = plant_variant(a.valve_gain, a.time_scale)
+    if plant is not None:
+        print(f"plant variant: valve gain x{a.valve_gain:g}, time constants x{a.time_scale:g}")
+    res = evaluate(a.scenarios, a.controllers, range(a.seeds), (pcfg, net), a.hours, plant)
     print_table(res)
     return 0
 

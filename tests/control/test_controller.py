@@ -198,3 +198,19 @@ def test_state_is_immutable_between_steps() -> None:
     _, a = step(cfg, s1, tick(1))
     _, b = step(cfg, replace(s1), tick(1))
     assert a == b
+
+
+def test_measurement_filters_hand_case() -> None:
+    # T_sh_out steps 519 -> 521 at tick 1: with pv_tau 3 s the law sees
+    # 519 + 2 (1 - exp(-1/3)); T_gt steps 620 -> 640, ff_tau 15 s: 620 + 20 (1 - exp(-1/15)).
+    cfg = ControllerConfig(controller="ff", kp=0.5, ki=0.0, kff=0.1, rate_kg_s2=math.inf,
+                           pv_tau_s=3.0, ff_tau_s=15.0)
+    _, b = run(cfg, [tick(0), tick(1, T=521.0, T_gt_c=640.0)])
+    T_f = 519.0 + 2.0 * (1 - math.exp(-1 / 3))
+    gt_f = 620.0 + 20.0 * (1 - math.exp(-1 / 15))
+    assert b.p == pytest.approx(0.5 * (T_f - 517.0), rel=1e-12)
+    assert b.ff == pytest.approx(0.1 * (gt_f - 600.0), rel=1e-12)
+    assert b.e_c == pytest.approx(4.0)  # the published error is unfiltered
+    nofilt = replace(cfg, pv_tau_s=0.0, ff_tau_s=0.0)
+    _, c = run(nofilt, [tick(0), tick(1, T=521.0, T_gt_c=640.0)])
+    assert c.p == pytest.approx(2.0) and c.ff == pytest.approx(4.0)
