@@ -108,6 +108,9 @@ class Gains(_Msg):
     tracking_loss: float | None = None
     physics_loss: float | None = None
     lyapunov_v: float | None = None  # V = e^2/2 + |theta - theta0|^2/2
+    frozen: bool = False  # inputs bad (gains held) or nothing valid to learn from
+    reason: str | None = None  # why frozen, null when not
+    steps: int = 0  # adaptation steps since the start
 
 
 class ControlCommand(_Msg):
@@ -126,6 +129,12 @@ class ControlCommand(_Msg):
     dcs_u_kg_s: float | None = None  # what the DCS commanded on this tick (shadow compare)
     leak_comp_kg_s: float = 0.0  # leak subtracted from the demand
     frozen: bool = False  # watchdog: inputs stale or bad, output held
+    reason: str | None = None  # why frozen (watchdog), null when not
+    gated: bool = False  # the law's cut-off (e <= -cutoff) forced the demand to 0
+    rate_limited: bool = False  # the output rate limit changed the demand
+    kp: float | None = None  # gains used on this tick: (kg/s)/degC
+    ki: float | None = None  # (kg/s)/(degC s)
+    kff: float | None = None  # (kg/s)/degC
 
 
 class Event(_Msg):

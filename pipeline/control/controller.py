@@ -197,7 +197,7 @@ class CommandOut:
     reason: str | None = None  # why frozen
     gated: bool = False  # the paper's cut-off (e <= -cutoff) forced the demand to 0
     rate_limited: bool = False  # the rate limit changed the output
-    gains: PiffGains | None = None  # gains used on this tick
+    gains: PiffGains | None = None  # gains of the law on this tick (None for the cascade)
     events: tuple[ControlEvent, ...] = ()
 
     def message(self, seq: int) -> ControlCommand:
@@ -216,6 +216,12 @@ class CommandOut:
             dcs_u_kg_s=self.dcs_u_kg_s,
             leak_comp_kg_s=self.leak_comp_kg_s,
             frozen=self.frozen,
+            reason=self.reason,
+            gated=self.gated,
+            rate_limited=self.rate_limited,
+            kp=self.gains.kp if self.gains else None,
+            ki=self.gains.ki if self.gains else None,
+            kff=self.gains.kff if self.gains else None,
         )
 
 

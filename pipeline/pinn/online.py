@@ -158,7 +158,8 @@ class GainsOut:
             t_ns=self.t_ns, kp=self.kp, ki=self.ki, kff=self.kff, loss=self.loss,
             weight_norm=self.weight_norm, weight_max_abs=self.weight_max_abs,
             adapting=self.adapting, seq=seq, tracking_loss=self.tracking_loss,
-            physics_loss=self.physics_loss, lyapunov_v=self.lyapunov_v,
+            physics_loss=self.physics_loss, lyapunov_v=self.lyapunov_v, frozen=self.frozen,
+            reason=self.reason, steps=self.steps,
         )
 
 

@@ -173,6 +173,11 @@ def test_command_message_validates_against_schema() -> None:
     msg = o.message(seq=1)
     jsonschema.validate(json.loads(encode(msg)), schemas.load("ControlCommand"))
     assert msg.controller == "proposed" and msg.seq == 1 and msg.u_kg_s == o.u_kg_s
+    assert (msg.kp, msg.ki, msg.kff) == (GAINS.kp, GAINS.ki, GAINS.kff)
+    _, held = run(cfg, [tick(0), tick(1, gains=None)])
+    m2 = held.message(seq=2)
+    assert m2.frozen and m2.reason == "gains bad or missing" and m2.kp is None
+    jsonschema.validate(json.loads(encode(m2)), schemas.load("ControlCommand"))
 
 
 def test_config_from_dict_and_validation() -> None:

@@ -4,9 +4,11 @@ the offline ones."""
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
+import jsonschema
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+import schemas
+from pipeline.messages import encode
 from pipeline.pinn import online
 from pipeline.pinn.config import PinnConfig
 from pipeline.pinn.loss import loss, make_batch, valid_starts
@@ -181,6 +185,8 @@ def test_gains_message_fields(paper_series: Series, cfg: PinnConfig) -> None:
     m = outs[-1].message(seq=7)
     assert m.seq == 7 and m.kp == outs[-1].kp and m.weight_max_abs <= 1.0
     assert m.lyapunov_v == outs[-1].lyapunov_v
+    assert m.steps == outs[-1].steps > 0 and m.frozen is False and m.reason is None
+    jsonschema.validate(json.loads(encode(m)), schemas.load("Gains"))
 
 
 @settings(max_examples=50, deadline=None)
