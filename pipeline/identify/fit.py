@@ -8,11 +8,14 @@ line, and the estimator fitting itself from the first hours of a replay
 2. physical parameters by nonlinear least squares (:mod:`pipeline.identify.physics`);
 3. the valve's installed characteristic from demand and measured flow (when the leak
    detector's ``pipeline.leakage.fit_valve_curve`` is available and both are measured);
-4. the NARX correction of dx2 (:mod:`pipeline.identify.narx`): for every candidate lag set,
-   a network is trained by Levenberg-Marquardt on the first part of the training data and
-   judged by its free-run error on the last part (validation, still inside the 80 %); the
-   best is retrained on the whole training part and kept only if it beats physics alone
-   on validation;
+4. the NARX correction of dx2 (:mod:`pipeline.identify.narx`, :mod:`pipeline.identify.noe`):
+   for every candidate lag set a network is trained by Levenberg-Marquardt on equation
+   error (the one-tick change of x2 physics does not explain) over the first 75 % of the
+   training part; the best few are refined by Levenberg-Marquardt on output error (the
+   free-run residuals of chunks, exact sensitivities); every network is judged by its
+   free-run on the last 25 % of the training part (validation, still inside the 80 %) with
+   the score ``sqrt(rmse_x1^2 + (w2 rmse_x2)^2)``. The best output-error network is kept
+   only if it lowers both that score and the x1 error of physics alone;
 5. held-out (last 20 %) one-step and free-run errors with and without the NARX term.
 
 Free-run on held-out data: each held-out segment is simulated from its first measured state
@@ -453,6 +456,8 @@ def fit_ticks(
     p = phys.params
 
     valve, valve_note = (None, "not requested")
+    if progress:
+        progress("valve", 0.0)
     if opt.fit_valve:
         valve, valve_note = _fit_valve(data)
 

@@ -32,7 +32,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from pipeline.plant.model import Disturbances, PaperParams
 
@@ -304,6 +303,8 @@ def train_lm(
             ]
         )
     resid, jac = lm_problem(s, t, hidden, weight_decay)
+    from scipy.optimize import least_squares  # lazily: scipy is heavy to import
+
     res = least_squares(resid, theta0, jac=jac, method="lm", max_nfev=max_nfev)
     W1, b1, W2, b2 = _unpack(res.x, n_in, hidden)
     fit = resid(res.x)[:m] * np.sqrt(m)

@@ -27,7 +27,6 @@ from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from pipeline.identify.narx import NarxModel, _ro, _unpack
 from pipeline.identify.simulate import (
@@ -162,6 +161,8 @@ def train_output_error(
         jm = np.concatenate(J, axis=0) / sq
         jm = np.where(np.isfinite(jm), jm, 0.0)
         return np.concatenate([jm, lam * np.eye(theta.size)], axis=0)
+
+    from scipy.optimize import least_squares  # lazily: scipy is heavy to import
 
     res = least_squares(resid, theta0, jac=jac, method="lm", max_nfev=max_nfev)
     W1, b1, W2, b2 = _unpack(res.x, net.n_inputs, net.hidden)

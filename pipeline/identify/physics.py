@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from pipeline.identify.simulate import (
     Chunks,
@@ -256,6 +255,8 @@ def _equation_error(
         r2 = dx2_meas - (np.asarray(f2) * T).reshape(-1, m).sum(axis=1)
         return np.concatenate([r1, opt.x2_weight * r2])
 
+    from scipy.optimize import least_squares  # lazily: scipy is heavy to import
+
     res = least_squares(resid, theta0, bounds=(lo, hi), method="trf", x_scale="jac",
                         max_nfev=200)
     p = _params(prior, free, res.x)
@@ -326,6 +327,8 @@ def fit_physics(
         base = residuals(s1[0], s2[0])
         cols = [(residuals(s1[i + 1], s2[i + 1]) - base) / step[i] for i in range(len(free))]
         return np.column_stack(cols)
+
+    from scipy.optimize import least_squares  # lazily: scipy is heavy to import
 
     res = least_squares(resid, theta0, jac=jac, bounds=(lo, hi), method="trf",
                         x_scale="jac", max_nfev=opt.max_nfev)

@@ -42,6 +42,10 @@ def test_reports_what_is_and_is_not_identifiable(xinan_fit: FitResult) -> None:
     assert st["K2"] == "identified" and st["d1_0"] == "identified"
     assert any("T_dsh_out not measured" in w for w in rep["warnings"])
     assert any("T_spray not measured" in w for w in rep["warnings"])
+    # the spray barely moves and the furnace temperature is a poor heat proxy: the report
+    # says which of the freed parameters the data still fail to pin down
+    weak = [n for n, d in rep["params"].items() if d["status"] == "poorly identified"]
+    assert weak or rep["correlated"]
     assert xinan_fit.model.narx is None  # no DSH outlet: nothing to train it on
     # the furnace temperature (in the T_gt slot) is far from a GT's 600 degC: re-centred
     assert 700.0 < xinan_fit.model.params.T_gt0 < 850.0
