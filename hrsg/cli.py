@@ -22,18 +22,33 @@ from pipeline.errors import HrsgError
 log = logging.getLogger(__name__)
 
 
-def _command_modules() -> list[ModuleType]:
-    mods = []
-    for info in sorted(pkgutil.iter_modules(hrsg.commands.__path__), key=lambda i: i.name):
-        if info.name.startswith("_"):
-            continue
-        mod = importlib.import_module(f"hrsg.commands.{info.name}")
-        if hasattr(mod, "NAME") and hasattr(mod, "run"):
-            mods.append(mod)
-    return mods
+def _command_names() -> list[str]:
+    """Command words: one module per command, named after it (no import needed)."""
+    return sorted(
+        info.name
+        for info in pkgutil.iter_modules(hrsg.commands.__path__)
+        if not info.name.startswith("_")
+    )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _load(name: str) -> ModuleType:
+    mod = importlib.import_module(f"hrsg.commands.{name}")
+    if getattr(mod, "NAME", None) != name or not hasattr(mod, "run"):
+        raise RuntimeError(f"hrsg/commands/{name}.py must define NAME = {name!r} and run()")
+    return mod
+
+
+def _chosen(argv: Sequence[str], names: list[str]) -> str | None:
+    """The command word on the line, if any (the first argument that is not an option)."""
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in names else None
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser. Only the chosen command's module is imported (heavy libraries such as
+    torch or scipy load only for the commands that use them); ``--help`` imports all."""
     parser = argparse.ArgumentParser(
         prog="hrsg",
         description="HRSG steam-temperature pipeline: replay historian logs over Zenoh through "
@@ -46,9 +61,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for mod in _command_modules():
-        p = sub.add_parser(mod.NAME, help=mod.HELP, description=getattr(mod, "DESCRIPTION", None)
-                           or mod.HELP)
+    names = _command_names()
+    chosen = _chosen(list(sys.argv[1:] if argv is None else argv), names)
+    for name in names:
+        if chosen is not None and name != chosen:
+            # Listed so argparse knows the word; never parsed in this invocation.
+            sub.add_parser(name, add_help=False)
+            continue
+        mod = _load(name)
+        p = sub.add_parser(name, help=mod.HELP,
+                           description=getattr(mod, "DESCRIPTION", None) or mod.HELP)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser
@@ -66,7 +88,7 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
     try:
