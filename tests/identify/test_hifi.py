@@ -64,3 +64,36 @@ def test_narx_goals_on_a_day_of_the_training_scenario() -> None:
     assert res.model.narx is not None
     assert ho["narx"]["free_run_x1_rmse"] <= 0.5
     assert ho["narx"]["free_run_x1_rmse"] <= 0.7 * ho["physics"]["free_run_x1_rmse"]
+
+
+def test_fitted_twin_reproduces_the_plant_in_closed_loop(hifi_physics: FitResult) -> None:
+    # What-if credibility: the plant's DCS cascade on the fitted twin, driven by the
+    # disturbances of another run, regulates like it did on the plant itself (DESIGN 7 KPIs).
+    import numpy as np
+
+    from pipeline import kpi
+    from pipeline.identify import FittedPlant
+    from pipeline.plant import dcs
+    from pipeline.scenarios import simulate_scenario
+
+    run = simulate_scenario("training", hours=3.0, seed=9)
+    tr, meas = run.truth, run.measured
+    plant = FittedPlant(hifi_physics.model)
+    first = {k: float(meas[k][0]) for k in ("T_sh_out", "T_dsh_out", "T_gt", "m_steam",
+                                             "T_dsh_in", "T_spray", "u_cmd")}
+    m = plant.reset(first)
+    cfg = dcs.CascadePIConfig()
+    st = dcs.initial_state(cfg, m["T_sh_out"], m["T_dsh_out"], first["u_cmd"],
+                           float(tr["T_sp"][0]))
+    x1 = np.empty(run.n)
+    for k in range(run.n):
+        st, out = dcs.step(cfg, st, dcs.CascadePIInputs(m["T_sh_out"], m["T_dsh_out"],
+                                                        float(tr["T_sp"][k]), 1.0))
+        dist = {s: float(meas[s][k]) for s in ("T_gt", "m_steam", "T_dsh_in", "T_spray")}
+        dist["leak_kg_s"] = float(tr["leak_kg_s"][k])
+        m = plant.step(out.u_kg_s, dist, 1.0)
+        x1[k] = m["T_sh_out"]
+    twin = kpi.rmse(x1 - tr["T_sp"])
+    real = kpi.rmse(tr["T_sh_out"] - tr["T_sp"])
+    assert twin == pytest.approx(real, rel=0.2)
+    assert np.max(x1) == pytest.approx(np.max(tr["T_sh_out"]), abs=1.5)
