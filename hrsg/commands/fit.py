@@ -13,6 +13,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start from (and hold unidentifiable parameters at) this model's "
                    "parameters instead of the paper's defaults")
     p.add_argument("--no-narx", action="store_true", help="physics only, no NARX term")
+    p.add_argument("--narx-x2-weight", type=float, default=None, metavar="W",
+                   help="weight of the DSH outlet's free-run error beside the SH outlet's "
+                   "when training and choosing the NARX term (default 0.3; higher keeps "
+                   "T_dsh_out closer at some cost in T_sh_out)")
     p.add_argument("--no-valve", action="store_true", help="do not fit the valve curve")
     p.add_argument("--seed", type=int, default=0, help="NARX weight initialisation seed")
 
@@ -168,9 +173,14 @@ def run(args: argparse.Namespace) -> int:
     prior = PaperParams()
     if args.prior is not None:
         prior = load_model(args.prior).params
+    narx = NarxOptions(enabled=not args.no_narx, seed=args.seed)
+    if args.narx_x2_weight is not None:
+        if not args.narx_x2_weight >= 0:
+            raise InputError(f"--narx-x2-weight must be >= 0, got {args.narx_x2_weight}")
+        narx = replace(narx, oe_x2_weight=args.narx_x2_weight)
     opts = FitOptions(
         prior=prior,
-        narx=NarxOptions(enabled=not args.no_narx, seed=args.seed),
+        narx=narx,
         fit_valve=not args.no_valve,
     )
     (read_cb, fit_cb), bar = _progress(bool(getattr(args, "quiet", False)))
