@@ -45,6 +45,23 @@ def has_record(cfg: RunConfig) -> bool:
     return cfg.record is not None
 
 
+def _enabled(cfg: RunConfig, name: str) -> bool:
+    """``[services.NAME] enabled = false`` leaves a registered service out of a run."""
+    return bool(cfg.services_cfg.get(name, {}).get("enabled", True))
+
+
+def wants_controller(cfg: RunConfig) -> bool:  # services.controller (issue 5)
+    return _enabled(cfg, "controller")
+
+
+def wants_gains(cfg: RunConfig) -> bool:  # services.gains: the PINN, for proposed only
+    return cfg.controller == "proposed" and _enabled(cfg, "gains")
+
+
+def wants_plant(cfg: RunConfig) -> bool:  # services.plant: the closed-loop twin
+    return cfg.mode == "twin" and _enabled(cfg, "plant")
+
+
 @dataclass(frozen=True)
 class ServiceEntry:
     name: str  # service name: key chunk of hrsg/<unit>/health/<name>, `hrsg serve NAME`
@@ -55,6 +72,9 @@ class ServiceEntry:
 
 REGISTRY: list[ServiceEntry] = [
     ServiceEntry("recorder", "services.recorder:build", has_record, order=0),
+    ServiceEntry("controller", "services.controller:build", wants_controller, order=30),
+    ServiceEntry("gains", "services.gains:build", wants_gains, order=35),
+    ServiceEntry("plant", "services.plant:build", wants_plant, order=90),
     ServiceEntry("replay", "services.replay:build", has_replay, order=100),
 ]
 

@@ -14,6 +14,9 @@ increasing and ``seq`` keeps counting. The queryable ``hrsg/<unit>/replay/contro
 JSON ``{"op": "pause" | "resume" | "step" (n) | "seek" (t) | "rate" (speed | afap) |
 "status"}`` (or the same as selector parameters) and answers JSON.
 
+In twin mode (``--mode twin``) the ticks go to ``hrsg/<unit>/disturbance`` instead, and the
+plant service (:mod:`services.plant`) publishes ``sample`` in lock-step with the controller.
+
 Events (``hrsg/<unit>/event``, source ``replay``): ``replay.start``, ``replay.pass`` (a new
 loop pass or a backwards seek), ``replay.gap`` (tick spacing above 1.5 periods),
 ``replay.stale`` (a signal stale for a run of ticks, one event per run), ``replay.rejected``
@@ -235,7 +238,10 @@ class ReplayService(Service):
     # --- lifecycle ------------------------------------------------------------------
     def setup(self) -> None:
         self._raw_pub = self.bus.publisher(keys.raw(self.unit))
-        self._sample_pub = self.bus.publisher(keys.sample(self.unit))
+        # Twin mode: the ticks are the plant's disturbances; the plant service publishes
+        # the samples (services/plant.py).
+        self._sample_pub = self.bus.publisher(
+            keys.disturbance(self.unit) if self.cfg.mode == "twin" else keys.sample(self.unit))
         self._control = self.bus.queryable(keys.replay_control(self.unit))
 
     def teardown(self) -> None:
@@ -382,7 +388,7 @@ class ReplayService(Service):
             t_ns=t, seq=self._seq, values=dict(zip(tick.signals, tick.values, strict=True)),
             quality=dict(zip(tick.signals, tick.qnames, strict=True)))))  # type: ignore[arg-type]
         self._seq += 1
-        self.published["sample"] = self._seq
+        self.published["disturbance" if self.cfg.mode == "twin" else "sample"] = self._seq
         self.processed = self._seq
         self.last_t_ns = t
         self._last_t_ns = t

@@ -1,0 +1,491 @@
+"""Controller service: ``sample`` (+ ``gains``, ``estimate`` or ``leak``) -> ``command``.
+
+Per tick ``t`` of the sample stream it joins, by ``t_ns``, the streams it waits for
+(:func:`wait_streams`): the PINN's ``gains(t)`` for ``proposed``, the leak estimate
+``estimate(t)`` (or the detector's ``leak(t)``) for the leak compensation; then runs
+:func:`pipeline.control.step` and publishes one ``ControlCommand`` on
+``hrsg/<unit>/command``, every tick, frozen ticks included. The join is deterministic
+(:class:`TickJoin`): a tick waits until every stream it needs has delivered that tick, a
+later tick (that one is missing) or has ended, so the commands do not depend on timing,
+speed or process layout.
+
+Modes: ``twin`` in ``--mode twin`` (the plant service applies the command); otherwise
+``shadow`` (advisory, tracking the DCS's ``u_cmd`` for a bumpless transfer). ``active``
+only labels the output as the one that would be applied (nothing in this project writes
+to a DCS) and needs both ``mode = "active"`` in ``[services.controller]`` and the
+environment flag ``HRSG_ALLOW_ACTIVE=1``.
+
+Watchdog events from the core (``control.frozen``, ``control.resumed``, ``control.mode``)
+are published as Events of this service. A bad message (undecodable, out of order, a
+secondary message for a tick that never came) is counted in ``dropped``, reported as
+``message.rejected`` and skipped.
+
+:class:`JoinedService` (the subscribe-join-poll loop) is shared with the gains service.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import msgspec
+
+from pipeline.control import (
+    CONTROLLER_KINDS,
+    CommandOut,
+    ControllerConfig,
+    ControllerState,
+    PiffGains,
+    initial_state,
+    inputs_from_sample,
+    step,
+)
+from pipeline.control.controller import Mode
+from pipeline.errors import ConfigError
+from pipeline.messages import Gains, LeakStatus, PlantSample, StateEstimate, encode
+from services import keys
+from services.bus import Bus, Publisher, Subscription
+from services.clock import Clock
+from services.config import RunConfig
+from services.runtime import END_KIND, Service
+
+ACTIVE_ENV = "HRSG_ALLOW_ACTIVE"  # must be "1" for mode = "active"
+LEAK_SOURCES = ("auto", "estimate", "leak", "none")
+MIN_SLEEP_S = 20e-6  # first sleep when nothing has arrived [s]
+MAX_SLEEP_S = 1e-3  # longest sleep between looks at the subscriptions [s]
+POLL_SLICE_S = 0.05  # longest time inside one poll() [s]
+
+# Secondary streams a service may join with a sample: key, message type, producing service.
+STREAMS: dict[str, tuple[Any, type[Any], str]] = {
+    "gains": (keys.gains, Gains, "gains"),
+    "estimate": (keys.estimate, StateEstimate, "estimator"),
+    "leak": (keys.leak, LeakStatus, "leakage"),
+}
+
+_sample_dec = msgspec.json.Decoder(PlantSample)
+
+
+# ---------------------------------------------------------------------------------------
+# Options
+
+
+def resolve_leak_source(cfg: RunConfig, source: str) -> str:
+    """Which stream gives the leak estimate: ``estimate`` (the estimator's ``leak_kg_s``),
+    ``leak`` (the detector's), or ``none`` (no estimate: 0 kg/s). ``auto``: the estimator
+    when it takes part in the run (``cfg.services``), else the detector, else none."""
+    if source not in LEAK_SOURCES:
+        raise ConfigError(f"leak_source must be one of {', '.join(LEAK_SOURCES)}, "
+                          f"not {source!r}")
+    if source != "auto":
+        return source
+    if "estimator" in cfg.services:
+        return "estimate"
+    if "leakage" in cfg.services:
+        return "leak"
+    return "none"
+
+
+def leak_of(source: str, got: Mapping[str, Any]) -> float | None:
+    """The leak estimate [kg/s] of one joined tick: None when its stream missed the tick."""
+    if source == "none":
+        return 0.0
+    msg = got.get(source)
+    return None if msg is None else float(msg.leak_kg_s)
+
+
+def _table(cfg: RunConfig, name: str) -> dict[str, Any]:
+    t = cfg.services_cfg.get(name, {})
+    if not isinstance(t, Mapping):
+        raise ConfigError(f"[services.{name}] must be a table")
+    return dict(t)
+
+
+@dataclass(frozen=True)
+class ControllerServiceOptions:
+    """``[services.controller]`` of a site TOML (or ``RunConfig.services_cfg``)."""
+
+    mode: str = "shadow"  # output mode outside twin runs: shadow | active (needs the env flag)
+    leak_source: str = "auto"  # auto | estimate | leak | none (module docstring)
+    wait_for: tuple[str, ...] | None = None  # streams joined per tick; None = wait_streams()
+    max_pending_ticks: int = 256  # samples read ahead of the join at most [ticks]
+    law: ControllerConfig = field(default_factory=ControllerConfig)  # [services.controller.law]
+
+    @classmethod
+    def from_run(cls, cfg: RunConfig) -> ControllerServiceOptions:
+        t = _table(cfg, "controller")
+        known = {f.name for f in fields(cls)} | {"enabled"}
+        unknown = sorted(set(t) - known)
+        if unknown:
+            raise ConfigError(f"[services.controller]: unknown option(s) {', '.join(unknown)}")
+        if cfg.controller not in CONTROLLER_KINDS:
+            raise ConfigError(f"controller must be one of {', '.join(CONTROLLER_KINDS)}, "
+                              f"not {cfg.controller!r}")
+        law_t = dict(t.get("law", {}))
+        law_t.setdefault("controller", cfg.controller)
+        try:
+            law = ControllerConfig.from_dict(law_t)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"[services.controller.law]: {exc}") from None
+        mode = str(t.get("mode", "shadow"))
+        if mode not in ("shadow", "active"):
+            raise ConfigError(f"[services.controller] mode must be shadow or active, not {mode!r}")
+        if mode == "active" and os.environ.get(ACTIVE_ENV) != "1":
+            raise ConfigError(f"[services.controller] mode = \"active\" also needs the "
+                              f"environment flag {ACTIVE_ENV}=1 (active only labels the "
+                              "output; nothing is written to a DCS)")
+        wait = t.get("wait_for")
+        wait_t = None if wait is None else tuple(str(s) for s in wait)
+        if wait_t is not None:
+            bad = [s for s in wait_t if s not in STREAMS]
+            if bad:
+                raise ConfigError(f"[services.controller] wait_for: unknown stream(s) "
+                                  f"{', '.join(bad)}; known: {', '.join(STREAMS)}")
+        opts = cls(mode=mode, leak_source=str(t.get("leak_source", "auto")), wait_for=wait_t,
+                   max_pending_ticks=int(t.get("max_pending_ticks", 256)), law=law)
+        resolve_leak_source(cfg, opts.leak_source)  # validates
+        return opts
+
+
+def wait_streams(cfg: RunConfig, controller: str, leak_source: str,
+                 explicit: tuple[str, ...] | None = None) -> tuple[str, ...]:
+    """Streams the controller joins per tick: ``gains`` for ``proposed``, and the stream of
+    the (resolved) leak source for ``proposed``; ``explicit`` overrides."""
+    if explicit is not None:
+        return explicit
+    out: list[str] = []
+    if controller == "proposed":
+        out.append("gains")
+        src = resolve_leak_source(cfg, leak_source)
+        if src != "none":
+            out.append(src)
+    return tuple(out)
+
+
+# ---------------------------------------------------------------------------------------
+# The join
+
+
+class TickJoin:
+    """Deterministic join of a primary stream (samples, in order) with secondary streams.
+
+    ``push_primary(t, item)`` and ``push(stream, t, item)`` in arrival order (each stream's
+    ``t_ns`` strictly increasing); :meth:`pop` returns the oldest primary tick once every
+    secondary stream has, for its ``t_ns``, either
+
+    - delivered a message with that ``t_ns`` (joined),
+    - delivered a message with a later ``t_ns`` (its producer skipped the tick: None), or
+    - ended (:meth:`end`: its producer finished or vanished: None from then on).
+
+    Secondary messages older than the tick being joined belong to no primary tick: they are
+    returned as orphans. The result depends only on the streams' contents, never on the
+    interleaving of their arrival.
+    """
+
+    def __init__(self, streams: Sequence[str]) -> None:
+        self.streams = tuple(streams)
+        self._prim: deque[tuple[int, Any]] = deque()
+        self._q: dict[str, deque[tuple[int, Any]]] = {s: deque() for s in self.streams}
+        self._ended: set[str] = set()
+
+    @property
+    def pending(self) -> int:
+        """Primary ticks waiting."""
+        return len(self._prim)
+
+    def push_primary(self, t_ns: int, item: Any) -> None:
+        self._prim.append((t_ns, item))
+
+    def push(self, stream: str, t_ns: int, item: Any) -> None:
+        self._q[stream].append((t_ns, item))
+
+    def end(self, stream: str) -> None:
+        """No more messages will come on ``stream``."""
+        if stream in self._q:
+            self._ended.add(stream)
+
+    def ended(self, stream: str) -> bool:
+        return stream in self._ended
+
+    def pop(self) -> tuple[int, Any, dict[str, Any], list[tuple[str, int, Any]]] | None:
+        """``(t_ns, primary, {stream: message or None}, orphans)`` or None (still waiting)."""
+        if not self._prim:
+            return None
+        t, item = self._prim[0]
+        for s in self.streams:  # ready? (look only)
+            q = self._q[s]
+            if not (s in self._ended or (q and q[-1][0] >= t)):
+                return None
+        got: dict[str, Any] = {}
+        orphans: list[tuple[str, int, Any]] = []
+        for s in self.streams:
+            q = self._q[s]
+            while q and q[0][0] < t:
+                ts, m = q.popleft()
+                orphans.append((s, ts, m))
+            got[s] = q.popleft()[1] if q and q[0][0] == t else None
+        self._prim.popleft()
+        return t, item, got, orphans
+
+
+# ---------------------------------------------------------------------------------------
+# The shared service loop
+
+
+class JoinedService(Service):
+    """A service driven by the sample stream joined with secondary streams by ``t_ns``.
+
+    Subclasses set ``streams`` (in ``__init__``, before :meth:`start`), implement
+    :meth:`setup_outputs` and :meth:`on_tick`. The loop: events (``replay.end``; a
+    producer's ``service.end`` ends its stream), liveliness (a producer whose token goes
+    ends its stream), every secondary message, samples up to ``max_pending`` ahead, then
+    every tick the join releases, in order. Finishes (``service.end``) once the last tick
+    the replay announced has been handled.
+    """
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
+        super().__init__(cfg, bus, clock)
+        self.streams: tuple[str, ...] = ()
+        self.max_pending = 256
+        self.join = TickJoin(())
+        self.missing: dict[str, int] = {}  # ticks joined without a message, per stream
+        self._sample_sub: Subscription | None = None
+        self._event_sub: Subscription | None = None
+        self._live_sub: Subscription | None = None
+        self._subs: dict[str, Subscription] = {}
+        self._last_seq = -1  # seq of the last sample accepted
+        self._last_t: int | None = None  # its t_ns
+        self._last_sec_t: dict[str, int] = {}
+        self._done_seq = -1  # seq of the last tick handled
+        self._producers: dict[str, str] = {}  # producing service -> stream
+
+    # --- lifecycle ------------------------------------------------------------------
+    def setup(self) -> None:
+        self.join = TickJoin(self.streams)
+        self.missing = {s: 0 for s in self.streams}
+        self._producers = {STREAMS[s][2]: s for s in self.streams}
+        self.setup_outputs()
+        self._event_sub = self.bus.subscribe(keys.event(self.unit), capacity=65536)
+        if self.streams:
+            self._live_sub = self.bus.subscribe_liveliness(keys.health_all(self.unit))
+        for s in self.streams:
+            self._subs[s] = self.bus.subscribe(STREAMS[s][0](self.unit))
+        self._sample_sub = self.bus.subscribe(keys.sample(self.unit))
+
+    def setup_outputs(self) -> None:
+        """Declare publishers (subclasses)."""
+
+    def close_outputs(self) -> None:
+        """Close publishers (subclasses)."""
+
+    def teardown(self) -> None:
+        for sub in (self._sample_sub, self._event_sub, self._live_sub, *self._subs.values()):
+            if sub is not None:
+                sub.close()
+        self.close_outputs()
+
+    def on_tick(self, sample: PlantSample, got: dict[str, Any]) -> None:
+        """Handle one joined tick (subclasses)."""
+        raise NotImplementedError
+
+    def result(self) -> dict[str, Any]:
+        r = super().result()
+        r.update(waits_for=list(self.streams), missing=dict(self.missing))
+        return r
+
+    # --- the loop -------------------------------------------------------------------
+    def poll(self, timeout_s: float) -> bool:
+        return poll_loop(self, timeout_s, self._pump, self._finished)
+
+    def _finished(self) -> bool:
+        if self.force_requested:
+            self.finish()
+            return True
+        end = self.replay_end
+        if end is not None and self._done_seq >= end[0]:
+            self.finish()
+            return True
+        if self.stop_requested and (end is not None or "replay" not in self.cfg.services):
+            self.finish()
+            return True
+        return False
+
+    def _pump(self) -> bool:
+        """Take what has arrived and handle the ticks that are ready; True if any work."""
+        worked = False
+        ended: list[str] = []
+        assert self._event_sub is not None and self._sample_sub is not None
+        while (e := self._event_sub.try_recv()) is not None:
+            head = self.note_event(e.payload)
+            if head is not None and head.kind == END_KIND and head.source in self._producers:
+                ended.append(self._producers[head.source])
+        if self._live_sub is not None:
+            while (lv := self._live_sub.try_recv()) is not None:
+                name = keys.service_of_health(lv.key)
+                if lv.kind == "delete" and name in self._producers:
+                    ended.append(self._producers[name])
+        for s, sub in self._subs.items():
+            typ = STREAMS[s][1]
+            while (r := sub.try_recv()) is not None:
+                worked = True
+                try:
+                    m = msgspec.json.decode(r.payload, type=typ)
+                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                    self.reject(r.key, f"not a {typ.__name__}: {exc}")
+                    continue
+                prev = self._last_sec_t.get(s)
+                if prev is not None and m.t_ns <= prev:
+                    self.reject(r.key, f"t_ns {m.t_ns} not after the previous {prev}", m.t_ns)
+                    continue
+                self._last_sec_t[s] = m.t_ns
+                self.join.push(s, m.t_ns, m)
+        for s in ended:  # after draining: what the producer sent before its end is in
+            self.join.end(s)
+        while self.join.pending < self.max_pending:
+            r = self._sample_sub.try_recv()
+            if r is None:
+                break
+            worked = True
+            try:
+                smp = _sample_dec.decode(r.payload)
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                self.reject(r.key, f"not a PlantSample: {exc}")
+                continue
+            if smp.seq <= self._last_seq or (self._last_t is not None
+                                              and smp.t_ns <= self._last_t):
+                self.reject(r.key, f"out of order: seq {smp.seq}, t_ns {smp.t_ns} after seq "
+                            f"{self._last_seq}, t_ns {self._last_t}", smp.t_ns)
+                continue
+            self._last_seq, self._last_t = smp.seq, smp.t_ns
+            self.join.push_primary(smp.t_ns, smp)
+        while (j := self.join.pop()) is not None:
+            worked = True
+            t, smp, got, orphans = j
+            for s, ts, _ in orphans:
+                self.reject(STREAMS[s][0](self.unit), f"no sample at t_ns {ts}", ts)
+            for s, m in got.items():
+                if m is None:
+                    self.missing[s] += 1
+            self.on_tick(smp, got)
+            self.processed += 1
+            self.last_t_ns = t
+            self._done_seq = smp.seq
+        return worked
+
+
+def poll_loop(svc: Service, timeout_s: float, pump: Any, finished: Any) -> bool:
+    """``pump()`` until ``finished()`` (return False) or ``timeout_s`` (at most
+    POLL_SLICE_S) has passed without work (return True); sleeps adaptively from MIN_SLEEP_S
+    to MAX_SLEEP_S while nothing arrives, on the service's clock."""
+    clock = svc.clock
+    end_ns = clock.monotonic_ns() + round(min(timeout_s, POLL_SLICE_S) * 1e9)
+    delay = MIN_SLEEP_S
+    while True:
+        worked = pump()
+        if finished():
+            return False
+        now = clock.monotonic_ns()
+        if worked:
+            delay = MIN_SLEEP_S
+            if now >= end_ns:
+                return True
+            continue
+        left = (end_ns - now) / 1e9
+        if left <= 0:
+            return True
+        clock.sleep(min(delay, left))
+        delay = min(2 * delay, MAX_SLEEP_S)
+
+
+# ---------------------------------------------------------------------------------------
+# The controller
+
+
+class ControllerCore:
+    """The controller of one run without the bus: sample + gains + leak -> CommandOut.
+
+    The service and ``benchmarks/control_eval.py`` both drive this, so the benchmark's
+    pure-core loop computes exactly what the service publishes.
+    """
+
+    def __init__(self, law: ControllerConfig, mode: Mode) -> None:
+        self.law = law
+        self.mode: Mode = mode
+        self.state: ControllerState = initial_state(law)
+
+    def step(self, sample: PlantSample, gains: Gains | None, leak_kg_s: float | None
+             ) -> CommandOut:
+        g = None if gains is None else PiffGains(kp=gains.kp, ki=gains.ki, kff=gains.kff)
+        inp = inputs_from_sample(sample.t_ns, sample.values, sample.quality, mode=self.mode,
+                                 leak_kg_s=leak_kg_s, gains=g)
+        self.state, out = step(self.law, self.state, inp)
+        return out
+
+
+def run_mode(cfg: RunConfig, opts: ControllerServiceOptions) -> Mode:
+    """``twin`` in twin runs, else the configured shadow or active."""
+    if cfg.mode == "twin":
+        return "twin"
+    return "active" if opts.mode == "active" else "shadow"
+
+
+class ControllerService(JoinedService):
+    """Publishes ``command`` per sample (module docstring)."""
+
+    name = "controller"
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
+        super().__init__(cfg, bus, clock)
+        self.opts = ControllerServiceOptions.from_run(cfg)
+        self.leak_source = resolve_leak_source(cfg, self.opts.leak_source)
+        self.streams = wait_streams(cfg, cfg.controller, self.opts.leak_source,
+                                    self.opts.wait_for)
+        if cfg.controller == "proposed" and "gains" not in self.streams:
+            raise ConfigError("the proposed controller needs the gains stream "
+                              "([services.controller] wait_for must include gains)")
+        if self.leak_source != "none" and cfg.controller == "proposed" \
+                and self.leak_source not in self.streams:
+            raise ConfigError(f"leak_source {self.leak_source} is not in wait_for")
+        self.max_pending = max(1, self.opts.max_pending_ticks)
+        self.mode = run_mode(cfg, self.opts)
+        self.core = ControllerCore(self.opts.law, self.mode)
+        self.frozen_ticks = 0
+        self._seq = 0
+        self._pub: Publisher | None = None
+
+    def setup_outputs(self) -> None:
+        self._pub = self.bus.publisher(keys.command(self.unit))
+
+    def close_outputs(self) -> None:
+        if self._pub is not None:
+            self._pub.close()
+
+    def on_tick(self, sample: PlantSample, got: dict[str, Any]) -> None:
+        assert self._pub is not None
+        leak = leak_of(self.leak_source, got) if self.cfg.controller == "proposed" else None
+        out = self.core.step(sample, got.get("gains"), leak)
+        self._pub.put(encode(out.message(self._seq)))
+        self._seq += 1
+        self.frozen_ticks += out.frozen
+        for ev in out.events:
+            self.publish_event(ev.kind, ev.text, out.t_ns, ev.severity, dict(ev.data))
+
+    def result(self) -> dict[str, Any]:
+        r = super().result()
+        r.update(commands=self._seq, frozen_ticks=self.frozen_ticks, mode=self.mode,
+                 controller=self.cfg.controller, leak_source=self.leak_source)
+        return r
+
+
+def build(cfg: RunConfig, bus: Bus, clock: Clock) -> ControllerService:
+    """Registry factory (services.registry)."""
+    return ControllerService(cfg, bus, clock)
+
+
+def with_controller_options(cfg: RunConfig, **options: Any) -> RunConfig:
+    """``cfg`` with ``[services.controller]`` options set (tests, benchmarks)."""
+    sc = dict(cfg.services_cfg)
+    sc["controller"] = {**sc.get("controller", {}), **options}
+    return replace(cfg, services_cfg=sc)

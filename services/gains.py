@@ -1,0 +1,194 @@
+"""Gains service: the online PINN. ``sample`` (+ the leak estimate) -> ``gains``.
+
+Per tick ``t`` of the sample stream it joins, by ``t_ns``, the leak estimate of the same
+tick when the run has one (``estimate(t)`` from the estimator, or the leak detector's
+``leak(t)``; :func:`services.controller.resolve_leak_source`), runs one
+:func:`pipeline.pinn.online.step` (one Adam step every ``adapt_every`` ticks, weights
+projected to ``|theta| <= 1``) and publishes one ``Gains`` message on ``hrsg/<unit>/gains``
+(DESIGN fields plus ``weight_max_abs``, the loss terms, ``lyapunov_v``, ``frozen``), every
+tick. ``gains.frozen`` / ``gains.resumed`` events when adaptation stops on bad inputs and
+resumes. It never waits for the command of the same tick (the controller of tick k takes
+the gains of tick k), so the closed loop of ``--mode twin`` has no cycle.
+
+The spray fed to the PINN is the sample's ``u_cmd``: the DCS's demand in shadow mode, the
+command the twin plant applied over the previous tick in twin mode.
+
+Options, ``[services.gains]``::
+
+    checkpoint = "recordings/models/pinn-small.pt"   # PINN checkpoint; "none" = untrained
+    leak_source = "auto"                             # auto | estimate | leak | none
+    max_pending_ticks = 256
+    [services.gains.pinn]                            # PinnConfig fields to override
+    adapt_every = 60
+
+``torch.set_num_threads(1)``: the service is one thread; more threads cost more than they
+give for a 3 x 12 network, and one thread keeps the results bit-for-bit reproducible.
+Runs only with ``--controller proposed`` (registry).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import ConfigError, InputError
+from pipeline.messages import Gains, PlantSample, encode
+from pipeline.signals import is_usable
+from services import keys
+from services.bus import Bus, Publisher
+from services.clock import Clock
+from services.config import RunConfig
+from services.controller import JoinedService, leak_of, resolve_leak_source
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_CHECKPOINT = REPO / "recordings" / "models" / "pinn-small.pt"
+
+
+@dataclass(frozen=True)
+class GainsOptions:
+    """``[services.gains]`` of a site TOML (or ``RunConfig.services_cfg``)."""
+
+    checkpoint: str | None = str(DEFAULT_CHECKPOINT)  # PINN checkpoint; None = untrained net
+    leak_source: str = "auto"  # auto | estimate | leak | none
+    max_pending_ticks: int = 256  # samples read ahead of the join at most [ticks]
+    pinn: Mapping[str, Any] | None = None  # PinnConfig fields overriding the checkpoint's
+
+    @classmethod
+    def from_run(cls, cfg: RunConfig) -> GainsOptions:
+        t = cfg.services_cfg.get("gains", {})
+        if not isinstance(t, Mapping):
+            raise ConfigError("[services.gains] must be a table")
+        known = {f.name for f in fields(cls)} | {"enabled"}
+        unknown = sorted(set(t) - known)
+        if unknown:
+            raise ConfigError(f"[services.gains]: unknown option(s) {', '.join(unknown)}")
+        ck = t.get("checkpoint", str(DEFAULT_CHECKPOINT))
+        if ck is not None and str(ck).lower() in ("", "none"):
+            ck = None
+        pinn = t.get("pinn")
+        if pinn is not None and not isinstance(pinn, Mapping):
+            raise ConfigError("[services.gains.pinn] must be a table")
+        opts = cls(checkpoint=None if ck is None else str(ck),
+                   leak_source=str(t.get("leak_source", "auto")),
+                   max_pending_ticks=int(t.get("max_pending_ticks", 256)),
+                   pinn=None if pinn is None else dict(pinn))
+        resolve_leak_source(cfg, opts.leak_source)  # validates
+        return opts
+
+
+def pinn_inputs(sample: PlantSample, leak_kg_s: float | None) -> Any:
+    """``PinnInputs`` of one sample (bad-quality signals -> None, as the controller does)."""
+    from pipeline.pinn.online import PinnInputs
+
+    v, q = sample.values, sample.quality
+
+    def get(name: str) -> float | None:
+        x = v.get(name)
+        return None if x is None or not is_usable(q.get(name, "good")) else float(x)
+
+    return PinnInputs(
+        t_ns=sample.t_ns, T_sh_out_c=get("T_sh_out"), T_dsh_out_c=get("T_dsh_out"),
+        T_gt_c=get("T_gt"), m_steam_kg_s=get("m_steam"), u_kg_s=get("u_cmd"),
+        leak_kg_s=leak_kg_s, T_sp_c=get("T_sp"), T_dsh_in_c=get("T_dsh_in"),
+        T_spray_c=get("T_spray"))
+
+
+class GainsCore:
+    """The PINN of one run without the bus: sample + leak -> GainsOut (the service and the
+    benchmark's pure-core loop both drive this)."""
+
+    def __init__(self, checkpoint: str | Path | None = DEFAULT_CHECKPOINT,
+                 overrides: Mapping[str, Any] | None = None) -> None:
+        import torch
+
+        from pipeline.pinn import checkpoint as ckpt
+        from pipeline.pinn import online
+        from pipeline.pinn.config import PinnConfig
+        from pipeline.pinn.network import GainNet
+
+        torch.set_num_threads(1)
+        self._online = online
+        if checkpoint is None:
+            cfg, net = PinnConfig(), None
+        else:
+            try:
+                ck = ckpt.load(checkpoint)
+            except FileNotFoundError:
+                raise InputError("PINN checkpoint not found", file=str(checkpoint)) from None
+            cfg, net = ck.config, ck.net
+        if overrides:
+            try:
+                cfg = PinnConfig.from_dict({**cfg.as_dict(), **dict(overrides)})
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(f"[services.gains.pinn]: {exc}") from None
+            if net is not None:
+                fresh = GainNet(cfg)  # the weights kept, the gain ranges (buffers) new
+                kept = {k: v for k, v in net.state_dict().items() if k not in ("lo", "span")}
+                fresh.load_state_dict(kept, strict=False)
+                net = fresh
+        self.cfg = cfg
+        self.state = online.initial_state(cfg, net)
+
+    def step(self, sample: PlantSample, leak_kg_s: float | None) -> Any:
+        """One tick: ``GainsOut`` (``.message(seq)``, ``.gains``, ``.events``)."""
+        self.state, out = self._online.step(self.cfg, self.state, pinn_inputs(sample, leak_kg_s))
+        return out
+
+
+class GainsService(JoinedService):
+    """Publishes ``gains`` per sample (module docstring)."""
+
+    name = "gains"
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
+        super().__init__(cfg, bus, clock)
+        self.opts = GainsOptions.from_run(cfg)
+        self.leak_source = resolve_leak_source(cfg, self.opts.leak_source)
+        self.streams = () if self.leak_source == "none" else (self.leak_source,)
+        self.max_pending = max(1, self.opts.max_pending_ticks)
+        self.core = GainsCore(self.opts.checkpoint, self.opts.pinn)
+        self._seq = 0
+        self.adapt_steps = 0
+        self.frozen_ticks = 0
+        self.max_weight_abs = 0.0
+        self._pub: Publisher | None = None
+
+    def setup_outputs(self) -> None:
+        self._pub = self.bus.publisher(keys.gains(self.unit))
+
+    def close_outputs(self) -> None:
+        if self._pub is not None:
+            self._pub.close()
+
+    def on_tick(self, sample: PlantSample, got: dict[str, Any]) -> None:
+        assert self._pub is not None
+        out = self.core.step(sample, leak_of(self.leak_source, got))
+        msg: Gains = out.message(self._seq)
+        self._pub.put(encode(msg))
+        self._seq += 1
+        self.adapt_steps = msg.steps
+        self.frozen_ticks += msg.frozen
+        self.max_weight_abs = max(self.max_weight_abs, msg.weight_max_abs)
+        for ev in out.events:
+            self.publish_event(ev.kind, ev.text, out.t_ns, ev.severity, dict(ev.data))
+
+    def result(self) -> dict[str, Any]:
+        r = super().result()
+        r.update(gains=self._seq, adapt_steps=self.adapt_steps, frozen_ticks=self.frozen_ticks,
+                 max_weight_abs=self.max_weight_abs, leak_source=self.leak_source,
+                 checkpoint=self.opts.checkpoint)
+        return r
+
+
+def build(cfg: RunConfig, bus: Bus, clock: Clock) -> GainsService:
+    """Registry factory (services.registry)."""
+    return GainsService(cfg, bus, clock)
+
+
+def with_gains_options(cfg: RunConfig, **options: Any) -> RunConfig:
+    """``cfg`` with ``[services.gains]`` options set (tests, benchmarks)."""
+    sc = dict(cfg.services_cfg)
+    sc["gains"] = {**sc.get("gains", {}), **options}
+    return replace(cfg, services_cfg=sc)

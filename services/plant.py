@@ -1,0 +1,379 @@
+"""Plant service: the closed-loop digital twin of ``hrsg replay --mode twin``.
+
+In twin mode the replay publishes the historian's ticks on ``hrsg/<unit>/disturbance``
+instead of ``sample``. This service runs a plant model in lock-step with the controller::
+
+    tick 0:  measured = plant.reset(first historian values + true leak)
+    tick k:  wait for command(t_{k-1})          (the controller's answer to sample k-1)
+             measured = plant.step(u_{k-1}, historian values of tick k + true leak,
+                                   dt = t_k - t_{k-1})
+    publish sample(t_k, seq_k): the historian's values with the plant's measured signals
+             replacing them (quality good), source = "plant"
+
+so sample k is the plant's state after the spray commanded at k-1 was applied over
+``[t_{k-1}, t_k)``. Nothing depends on timing: the same file, config and plant give the
+same streams at any speed and in any process layout.
+
+Disturbances handed to the plant: every historian value of the tick that is a finite
+number of usable quality (good, substituted; others are left out, and a plant holds its
+last value for a missing key: DESIGN section 4), plus ``leak_kg_s``, the true leak, from
+``FILE.truth.csv`` beside the replayed file when there is one (linear between its rows,
+held beyond them; ``[services.plant] truth = false`` turns it off).
+
+Which plant (``--plant``, ``RunConfig.plant``):
+
+- none: our high-fidelity plant, :class:`pipeline.plant.hifi.HifiPlant`;
+- ``module:Class``: a user's class, built with no arguments, DESIGN section 4's protocol
+  (``reset(first) -> measured``, ``step(u_kg_s, disturbances, dt_s) -> measured``);
+- a model file written by ``hrsg fit`` (a path that exists): ``FittedPlant.from_file``.
+
+A bad message (undecodable, out of order, a command for a tick not simulated or already
+used) is counted in ``dropped``, reported as ``message.rejected`` and skipped.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Protocol
+
+import msgspec
+import numpy as np
+
+from pipeline.errors import ConfigError, HrsgError, InputError
+from pipeline.messages import ControlCommand, PlantSample, encode
+from pipeline.signals import is_usable
+from services import keys
+from services.bus import Bus, Publisher, Subscription
+from services.clock import Clock
+from services.config import RunConfig
+from services.controller import poll_loop
+from services.runtime import Service
+
+_sample_dec = msgspec.json.Decoder(PlantSample)
+_command_dec = msgspec.json.Decoder(ControlCommand)
+
+
+class PlantModel(Protocol):
+    """DESIGN section 4: built with no arguments."""
+
+    def reset(self, first: dict[str, float]) -> dict[str, float]: ...
+    def step(self, u_kg_s: float, disturbances: dict[str, float], dt_s: float
+             ) -> dict[str, float]: ...
+
+
+class PlantError(HrsgError):
+    """The plant model failed (its exception, or a result that is not a dict of numbers)."""
+
+
+@dataclass(frozen=True)
+class PlantOptions:
+    """``[services.plant]`` of a site TOML (or ``RunConfig.services_cfg``)."""
+
+    truth: bool = True  # take the true leak from FILE.truth.csv beside the replayed file
+    truth_file: str | None = None  # an explicit truth file instead [CSV: t_ns, leak_kg_s]
+    max_pending_ticks: int = 256  # disturbance ticks read ahead at most [ticks]
+
+    @classmethod
+    def from_run(cls, cfg: RunConfig) -> PlantOptions:
+        t = cfg.services_cfg.get("plant", {})
+        if not isinstance(t, Mapping):
+            raise ConfigError("[services.plant] must be a table")
+        known = {f.name for f in fields(cls)} | {"enabled"}
+        unknown = sorted(set(t) - known)
+        if unknown:
+            raise ConfigError(f"[services.plant]: unknown option(s) {', '.join(unknown)}")
+        tf = t.get("truth_file")
+        return cls(truth=bool(t.get("truth", True)), truth_file=None if tf is None else str(tf),
+                   max_pending_ticks=int(t.get("max_pending_ticks", 256)))
+
+
+# ---------------------------------------------------------------------------------------
+# Plant and truth loading
+
+
+def load_plant(spec: str | None) -> PlantModel:
+    """The plant named by ``--plant`` (module docstring); ConfigError when it cannot be
+    built."""
+    if spec is None or spec in ("", "hifi"):
+        from pipeline.plant.hifi import HifiPlant
+
+        return HifiPlant()
+    if Path(spec).is_file():
+        try:
+            from pipeline.identify.twin import FittedPlant
+        except ImportError as exc:
+            raise ConfigError(f"--plant {spec}: a model file needs pipeline.identify.twin "
+                              f"({exc})") from None
+        return FittedPlant.from_file(spec)
+    module, sep, cls_name = spec.partition(":")
+    if not sep or not module or not cls_name:
+        raise ConfigError(f"--plant {spec!r}: expected module:Class (or a model file from "
+                          "hrsg fit)")
+    try:
+        cls = getattr(importlib.import_module(module), cls_name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"--plant {spec}: cannot load it: {exc}") from None
+    try:
+        plant = cls()
+    except HrsgError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"--plant {spec}: building it with no arguments failed: "
+                          f"{type(exc).__name__}: {exc}") from None
+    for meth in ("reset", "step"):
+        if not callable(getattr(plant, meth, None)):
+            raise ConfigError(f"--plant {spec}: has no {meth}() (DESIGN section 4)")
+    return plant  # type: ignore[no-any-return]
+
+
+@dataclass(frozen=True)
+class LeakTruth:
+    """The true leak of a simulated file, by time: linear between rows, held beyond."""
+
+    t_ns: np.ndarray  # (n,) int64, increasing [UTC ns]
+    leak_kg_s: np.ndarray  # (n,) float64 [kg/s]
+
+    def at(self, t_ns: int) -> float:
+        return float(np.interp(float(t_ns), self.t_ns, self.leak_kg_s))
+
+    @classmethod
+    def read(cls, path: str | Path) -> LeakTruth:
+        """From a truth CSV (columns ``t_ns``, ``leak_kg_s``); InputError when unusable."""
+        import pandas as pd
+
+        p = str(path)
+        try:
+            df = pd.read_csv(p, usecols=["t_ns", "leak_kg_s"])
+        except FileNotFoundError:
+            raise InputError("no such truth file", file=p) from None
+        except (ValueError, OSError, UnicodeDecodeError, pd.errors.ParserError) as exc:
+            raise InputError(f"not a truth file (t_ns, leak_kg_s): {exc}", file=p) from None
+        t = pd.to_numeric(df["t_ns"], errors="coerce")
+        f = pd.to_numeric(df["leak_kg_s"], errors="coerce")
+        ok = (t.notna() & f.notna()).to_numpy()
+        if not ok.any():
+            raise InputError("truth file has no usable leak_kg_s rows", file=p)
+        tt = t.to_numpy()[ok].astype(np.int64)
+        order = np.argsort(tt, kind="stable")
+        return cls(tt[order], np.maximum(f.to_numpy(dtype=np.float64)[ok][order], 0.0))
+
+
+def truth_for(cfg: RunConfig, opts: PlantOptions) -> LeakTruth | None:
+    """The leak truth this run uses, or None."""
+    if opts.truth_file is not None:
+        return LeakTruth.read(opts.truth_file)
+    if not opts.truth or cfg.replay is None:
+        return None
+    p = Path(cfg.replay.file)
+    for cand in (p.with_name(p.name + ".truth.csv"), p.with_suffix(".truth.csv")):
+        if cand.is_file():
+            return LeakTruth.read(cand)
+    return None
+
+
+# ---------------------------------------------------------------------------------------
+# The twin without the bus
+
+
+def disturbances_of(sample: PlantSample) -> dict[str, float]:
+    """The historian values a plant sees: finite numbers of usable quality."""
+    q = sample.quality
+    return {k: float(v) for k, v in sample.values.items()
+            if v is not None and math.isfinite(v) and is_usable(q.get(k, "good"))}
+
+
+def _checked(out: Any, where: str) -> dict[str, float]:
+    if not isinstance(out, Mapping):
+        raise PlantError(f"plant {where}() returned {type(out).__name__}, not a dict of "
+                         "measured signals (DESIGN section 4)")
+    res: dict[str, float] = {}
+    for k, v in out.items():
+        if not isinstance(k, str):
+            raise PlantError(f"plant {where}() returned a non-string key {k!r}")
+        try:
+            res[k] = float(v)
+        except (TypeError, ValueError):
+            raise PlantError(f"plant {where}() returned {k} = {v!r}, not a number") from None
+    return res
+
+
+class TwinCore:
+    """The lock-step twin of one run without the bus: disturbance tick (+ command) -> sample.
+
+    ``first(d)`` resets the plant on the first tick; ``step(d, u_kg_s)`` advances it over
+    ``[t_prev, d.t_ns)`` with the spray commanded at ``t_prev``. Both return the published
+    sample. The service and ``benchmarks/control_eval.py`` both drive this.
+    """
+
+    def __init__(self, plant: PlantModel, truth: LeakTruth | None = None) -> None:
+        self.plant = plant
+        self.truth = truth
+        self.t_ns: int | None = None  # time of the last sample produced [UTC ns]
+
+    def _inputs(self, d: PlantSample) -> dict[str, float]:
+        dist = disturbances_of(d)
+        if self.truth is not None:
+            dist["leak_kg_s"] = self.truth.at(d.t_ns)
+        return dist
+
+    def _call(self, t_ns: int, where: str, *args: Any) -> dict[str, float]:
+        try:
+            out = getattr(self.plant, where)(*args)
+        except HrsgError:
+            raise
+        except Exception as exc:
+            raise PlantError(f"plant {where}() failed at t_ns {t_ns}: "
+                             f"{type(exc).__name__}: {exc}") from exc
+        return _checked(out, where)
+
+    def first(self, d: PlantSample) -> PlantSample:
+        measured = self._call(d.t_ns, "reset", self._inputs(d))
+        self.t_ns = d.t_ns
+        return self._sample(d, measured)
+
+    def step(self, d: PlantSample, u_kg_s: float) -> PlantSample:
+        assert self.t_ns is not None, "first() comes first"
+        dt_s = (d.t_ns - self.t_ns) / 1e9
+        measured = self._call(d.t_ns, "step", float(u_kg_s), self._inputs(d), dt_s)
+        self.t_ns = d.t_ns
+        return self._sample(d, measured)
+
+    @staticmethod
+    def _sample(d: PlantSample, measured: Mapping[str, float]) -> PlantSample:
+        values = dict(d.values)
+        quality = dict(d.quality)
+        for k, v in measured.items():
+            ok = math.isfinite(v)
+            values[k] = v if ok else None
+            quality[k] = "good" if ok else "bad"
+        return PlantSample(t_ns=d.t_ns, seq=d.seq, values=values, quality=quality,
+                           source="plant")
+
+
+# ---------------------------------------------------------------------------------------
+# The service
+
+
+class PlantService(Service):
+    """The twin plant (module docstring)."""
+
+    name = "plant"
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock,
+                 plant: PlantModel | None = None) -> None:
+        super().__init__(cfg, bus, clock)
+        self.opts = PlantOptions.from_run(cfg)
+        self.twin = TwinCore(plant if plant is not None else load_plant(cfg.plant),
+                             truth_for(cfg, self.opts))
+        self.max_pending = max(1, self.opts.max_pending_ticks)
+        self._pending: deque[PlantSample] = deque()  # disturbance ticks read, not simulated
+        self._last_seq = -1  # seq of the last disturbance tick accepted
+        self._last_t: int | None = None  # its t_ns
+        self._u: float | None = None  # command for the last sample, once it has come
+        self._done_seq = -1  # seq of the last sample published
+        self._dist_sub: Subscription | None = None
+        self._cmd_sub: Subscription | None = None
+        self._event_sub: Subscription | None = None
+        self._pub: Publisher | None = None
+
+    def setup(self) -> None:
+        self._pub = self.bus.publisher(keys.sample(self.unit))
+        self._event_sub = self.bus.subscribe(keys.event(self.unit), capacity=65536)
+        self._cmd_sub = self.bus.subscribe(keys.command(self.unit))
+        self._dist_sub = self.bus.subscribe(keys.disturbance(self.unit))
+
+    def teardown(self) -> None:
+        for sub in (self._dist_sub, self._cmd_sub, self._event_sub):
+            if sub is not None:
+                sub.close()
+        if self._pub is not None:
+            self._pub.close()
+
+    def result(self) -> dict[str, Any]:
+        r = super().result()
+        r.update(plant=type(self.twin.plant).__module__ + ":" + type(self.twin.plant).__name__,
+                 truth=self.twin.truth is not None, samples=self.processed)
+        return r
+
+    def poll(self, timeout_s: float) -> bool:
+        return poll_loop(self, timeout_s, self._pump, self._finished)
+
+    def _finished(self) -> bool:
+        if self.force_requested:
+            self.finish()
+            return True
+        end = self.replay_end
+        if end is not None and self._done_seq >= end[0]:
+            self.finish()
+            return True
+        if self.stop_requested and (end is not None or "replay" not in self.cfg.services):
+            self.finish()
+            return True
+        return False
+
+    def _pump(self) -> bool:
+        assert self._event_sub is not None and self._cmd_sub is not None
+        assert self._dist_sub is not None and self._pub is not None
+        worked = False
+        while (e := self._event_sub.try_recv()) is not None:
+            self.note_event(e.payload)
+        while (r := self._cmd_sub.try_recv()) is not None:
+            worked = True
+            try:
+                c = _command_dec.decode(r.payload)
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                self.reject(r.key, f"not a ControlCommand: {exc}")
+                continue
+            need = self.twin.t_ns
+            if need is None or c.t_ns > need:
+                self.reject(r.key, f"command for t_ns {c.t_ns}: no such tick simulated yet",
+                            c.t_ns)
+            elif c.t_ns < need or self._u is not None:
+                self.reject(r.key, f"command for t_ns {c.t_ns} came after its tick was used",
+                            c.t_ns)
+            elif not math.isfinite(c.u_kg_s):
+                self.reject(r.key, f"command u_kg_s {c.u_kg_s} is not finite", c.t_ns)
+            else:
+                self._u = c.u_kg_s
+        while len(self._pending) < self.max_pending:
+            r = self._dist_sub.try_recv()
+            if r is None:
+                break
+            worked = True
+            try:
+                d = _sample_dec.decode(r.payload)
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                self.reject(r.key, f"not a PlantSample: {exc}")
+                continue
+            if d.seq <= self._last_seq or (self._last_t is not None and d.t_ns <= self._last_t):
+                self.reject(r.key, f"out of order: seq {d.seq}, t_ns {d.t_ns} after seq "
+                            f"{self._last_seq}, t_ns {self._last_t}", d.t_ns)
+                continue
+            self._last_seq, self._last_t = d.seq, d.t_ns
+            self._pending.append(d)
+        while self._pending:
+            d = self._pending[0]
+            if self.twin.t_ns is None:
+                s = self.twin.first(d)
+            elif self._u is not None:
+                s = self.twin.step(d, self._u)
+            else:
+                break  # lock-step: wait for the command of the previous tick
+            self._pending.popleft()
+            self._u = None
+            self._pub.put(encode(s))
+            worked = True
+            self.processed += 1
+            self.last_t_ns = s.t_ns
+            self._done_seq = s.seq
+        return worked
+
+
+def build(cfg: RunConfig, bus: Bus, clock: Clock) -> PlantService:
+    """Registry factory (services.registry)."""
+    return PlantService(cfg, bus, clock)
