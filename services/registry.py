@@ -45,6 +45,12 @@ def has_record(cfg: RunConfig) -> bool:
     return cfg.record is not None
 
 
+def has_tail(cfg: RunConfig) -> bool:
+    """A live tail source: ``[services.tail]`` with a file (services/tail.py)."""
+    t = cfg.services_cfg.get("tail") or {}
+    return "file" in t and t.get("enabled", True) is not False
+
+
 def _enabled(cfg: RunConfig, name: str) -> bool:
     """``[services.NAME] enabled = false`` leaves a registered service out of a run."""
     return bool(cfg.services_cfg.get(name, {}).get("enabled", True))
@@ -76,6 +82,7 @@ REGISTRY: list[ServiceEntry] = [
     ServiceEntry("gains", "services.gains:build", wants_gains, order=35),
     ServiceEntry("plant", "services.plant:build", wants_plant, order=90),
     ServiceEntry("replay", "services.replay:build", has_replay, order=100),
+    ServiceEntry("tail", "services.tail:build", has_tail, order=100),  # live feed (ops)
 ]
 
 

@@ -1,0 +1,86 @@
+"""``hrsg up --config site.toml``: every service of a site as supervised processes."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+
+from hrsg.options import add_zenoh_arguments, split_modes, zenoh_options
+from pipeline.errors import UsageError
+
+NAME = "up"
+HELP = "run every service of a site configuration as supervised processes (shadow mode)"
+DESCRIPTION = (
+    "Start every service the site configuration implies (a source: [replay] or the live tail "
+    "[services.tail]; the pipeline services; the recorder with [record]) each in its own "
+    "process, under a supervisor that restarts a crashed or hung service with exponential "
+    "backoff and reports every restart as an Event (hrsg/<unit>/event, source supervisor). "
+    "--only runs a subset on this host (multi-host deployments: docs/deployment.md). "
+    "Ctrl-C or SIGTERM stops everything cleanly (the recording is finished). Nothing is "
+    "written to a DCS: the controller's output is advisory unless [services.controller] "
+    "mode = \"active\" and HRSG_ALLOW_ACTIVE=1 (and even then only labelled)."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="site.toml", required=True, help="site configuration")
+    p.add_argument("--only", metavar="NAME[,NAME]", action="append", default=None,
+                   help="run only these services here (repeatable or comma-separated); the "
+                   "others run on other hosts")
+    p.add_argument("--timeout", metavar="S", type=float, default=None,
+                   help=argparse.SUPPRESS)  # tests: stop everything after S seconds
+    add_zenoh_arguments(p)
+
+
+def _only(args: argparse.Namespace) -> tuple[str, ...]:
+    names: list[str] = []
+    for item in args.only or ():
+        names += [n.strip() for n in item.split(",") if n.strip()]
+    return tuple(dict.fromkeys(names))
+
+
+def run(args: argparse.Namespace) -> int:
+    from services import registry
+    from services.clock import WallClock
+    from services.config import load_site_config, new_run_id
+    from services.pipeline_run import prepare
+    from services.runtime import StopControl, stop_on_signals
+    from services.supervisor import run_supervised, supervisor_options
+
+    split_modes(args)
+    cfg = load_site_config(args.config)
+    given = zenoh_options(args)
+    if given.connect or given.listen or given.mode or given.config_file:
+        cfg = replace(cfg, zenoh=given)
+    if args.unit != "u1" or not cfg.unit:
+        cfg = replace(cfg, unit=args.unit)
+    only = _only(args)
+    names = registry.selected(cfg)
+    if "replay" in names and (not only or "replay" in only):
+        cfg, source = prepare(replace(cfg, command_line=tuple(sys.argv)))
+        if source is not None:
+            source.close()  # fail early; the replay child opens its own
+    else:
+        cfg = replace(cfg, services=names, run_id=cfg.run_id or new_run_id(),
+                      command_line=tuple(sys.argv))
+    if not cfg.services:
+        raise UsageError("nothing to run: the site configuration names no source ([replay] "
+                         "or [services.tail]) and no recording ([record])")
+    opts = supervisor_options(cfg, only)
+    stop = StopControl()
+    quiet = bool(getattr(args, "quiet", False))
+    verbose = int(getattr(args, "verbose", 0))
+    ran = opts.only or cfg.services
+    print(f"hrsg up: {', '.join(ran)} (run {cfg.run_id[:8]}, unit {cfg.unit}); "
+          "Ctrl-C to stop", file=sys.stderr, flush=True)
+    with stop_on_signals(stop.signal):
+        out = run_supervised(cfg, opts, WallClock(), stop=stop, quiet=quiet, verbose=verbose,
+                             timeout_s=args.timeout)
+    print(out.format(), file=sys.stderr)
+    if out.fatal:
+        print(f"hrsg up: error: {out.fatal}", file=sys.stderr)
+        return 2
+    if out.gave_up:
+        return 1
+    return 0
