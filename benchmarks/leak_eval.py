@@ -11,7 +11,8 @@ Per run:
 
 * onset: ``leak_onset_s`` of leak-onset and leak-persistent; for leak-growing (which starts
   at zero size) the first tick at which the true leak reaches 0.3 kg/s;
-* detection delay: first ``confirmed`` tick at or after the onset, minus the onset;
+* detection delay: first ``confirmed`` tick while the leak is present, minus the onset
+  (negative for leak-growing when confirmed before the leak reached 0.3 kg/s);
 * false alarm: an activation of ``confirmed`` while the true leak is below 0.05 kg/s;
   false alarms per day = count / leak-free hours * 24;
 * magnitude error: ``|leak_kg_s - truth| / truth`` 10 minutes after the onset;
@@ -58,12 +59,14 @@ SUITE: dict[str, tuple[int, float | None]] = {
     "leak-persistent": (20, None),
     "leak-growing": (20, None),
     "sensor-faults": (20, None),
+    "meter-offset": (20, None),
     "ramp-3mw": (20, None),
     "ramp-6mw": (20, None),
     "normal-day": (10, None),
 }
 QUICK_HOURS = {"leak-onset": 1.0, "leak-persistent": 1.0, "leak-growing": 2.0,
-               "sensor-faults": 1.0, "ramp-3mw": 1.0, "ramp-6mw": 1.0, "normal-day": 4.0}
+               "sensor-faults": 1.0, "meter-offset": 1.0, "ramp-3mw": 1.0, "ramp-6mw": 1.0,
+               "normal-day": 4.0}
 LEAK_SCENARIOS = ("leak-onset", "leak-persistent", "leak-growing")
 TRAIN = (("ramp-3mw", 10000), ("ramp-6mw", 10001))
 MIN_LEAK = 0.3  # kg/s: the goal's smallest leak
@@ -84,6 +87,8 @@ class Run:
 
 
 def load_run(name: str, seed: int, hours: float | None, cache: Path) -> Run:
+    if name == "meter-offset":
+        return meter_offset_run(seed, hours, cache)
     key = f"{name}-s{seed}-h{'default' if hours is None else f'{hours:g}'}.npz"
     path = cache / key
     if path.exists():
@@ -105,6 +110,23 @@ def load_run(name: str, seed: int, hours: float | None, cache: Path) -> Run:
     np.savez_compressed(path, t_ns=run.t_ns, present=run.present, leak=run.leak,
                         signals=json.dumps(sigs), notes=json.dumps(run.notes), **arrays)
     return run
+
+
+def meter_offset_run(seed: int, hours: float | None, cache: Path) -> Run:
+    """A healthy ramp-6mw run (seeds 500+) whose spray-flow meter gains an offset of
+    0.3-1.0 kg/s, either sign, at 10-25 min (historian side: the plant is untouched)."""
+    run = load_run("ramp-6mw", 500 + seed, hours, cache)
+    rng = np.random.default_rng(seed)
+    t_off = float(rng.uniform(600.0, 1500.0))
+    b = float(rng.uniform(0.3, 1.0) * rng.choice([-1.0, 1.0]))
+    k0 = round(t_off)
+    m = run.values["m_spray"].copy()
+    m[k0:] += b
+    values = dict(run.values)
+    values["m_spray"] = m
+    notes = dict(run.notes)
+    notes.update(offset_start_s=t_off, offset_kg_s=b)
+    return Run(run.t_ns, values, run.bad, run.present, run.leak, notes)
 
 
 def ticks(run: Run) -> list[tuple[int, dict[str, float | None], dict[str, str]]]:
@@ -172,6 +194,7 @@ class Result:
     hours: float
     onset_s: float | None = None
     delay_s: float | None = None  # None: not confirmed after the onset
+    leak_at_confirm: float | None = None  # true leak when confirmed [kg/s]
     mag_err: float | None = None  # relative, 10 min after the onset
     false_alarms: int = 0
     suspected_no_leak: int = 0  # suspected episodes begun while no leak
@@ -179,6 +202,8 @@ class Result:
     frozen_reported_s: float | None = None  # sensor-faults: delay of meter_fault [s]
     bad_meter_ticks: int = 0
     bad_meter_reported: int = 0
+    offset_reported_s: float | None = None  # meter-offset: delay of cause meter_offset [s]
+    offset_err: float | None = None  # relative error of meter_offset_kg_s after 10 min
     us_per_tick: float = 0.0
     causes: dict[str, int] = field(default_factory=dict)
 
@@ -195,6 +220,8 @@ def evaluate(job: tuple[str, int, float | None, Setup, Path]) -> Result:
     state = np.zeros(n, dtype=np.int8)
     leak_out = np.zeros(n)
     fault = np.zeros(n, dtype=bool)
+    offset_cause = np.zeros(n, dtype=bool)
+    offset_out = np.full(n, np.nan)
     res = Result(name, seed, n * period / 3600.0)
     t0 = time.perf_counter()
     prev = "normal"
@@ -208,6 +235,9 @@ def evaluate(job: tuple[str, int, float | None, Setup, Path]) -> Result:
         state[k] = STATE_CODE[s.state]
         leak_out[k] = s.leak_kg_s
         fault[k] = s.cause == "meter_fault"
+        offset_cause[k] = s.cause == "meter_offset"
+        if s.meter_offset_kg_s is not None:
+            offset_out[k] = s.meter_offset_kg_s
         res.causes[s.cause] = res.causes.get(s.cause, 0) + 1
         if run.leak[k] < NO_LEAK:
             if s.state == "confirmed" and prev != "confirmed":
@@ -226,12 +256,24 @@ def evaluate(job: tuple[str, int, float | None, Setup, Path]) -> Result:
             k_on = round(run.notes.get("leak_onset_s", 0.0) / period)
         if k_on is not None:
             res.onset_s = k_on * period
-            conf = np.nonzero(state[k_on:] == 2)[0]
+            # first confirmation of this leak (a growing leak may be confirmed before it
+            # reaches 0.3 kg/s: a negative delay)
+            conf = np.nonzero((state == 2) & (run.leak >= NO_LEAK))[0]
             if len(conf):
-                res.delay_s = float(conf[0]) * period
+                res.delay_s = float(conf[0] - k_on) * period
+                res.leak_at_confirm = float(run.leak[int(conf[0])])
             k_mag = k_on + round(600.0 / period)
             if k_mag < n and run.leak[k_mag] > 0:
                 res.mag_err = abs(leak_out[k_mag] - run.leak[k_mag]) / run.leak[k_mag]
+    if name == "meter-offset":
+        k0 = round(run.notes["offset_start_s"] / period)
+        rep_k = np.nonzero(offset_cause[k0:])[0]
+        if len(rep_k):
+            res.offset_reported_s = float(rep_k[0]) * period
+        k_mag = k0 + round(600.0 / period)
+        b = run.notes["offset_kg_s"]
+        if k_mag < n and np.isfinite(offset_out[k_mag]):
+            res.offset_err = abs(offset_out[k_mag] - b) / abs(b)
     if name == "sensor-faults":
         k_fr = round(run.notes["frozen_start_s"] / period)
         rep = np.nonzero(fault[k_fr:])[0]
@@ -316,6 +358,22 @@ def report(results: list[Result], setup: Setup, wall_s: float) -> bool:
               f"{caught}/{len(sf)} runs; bad/missing meter ticks reported {bad_r}/{bad_t} -> "
               f"{'PASS' if g4 else 'FAIL'}")
         ok &= g4
+    mo = by.get("meter-offset", [])
+    if mo:
+        fa = sum(r.false_alarms for r in mo)
+        rep_s = [r.offset_reported_s for r in mo]
+        told = sum(1 for x in rep_s if x is not None and x <= 300.0)
+        errs = [r.offset_err for r in mo if r.offset_err is not None]
+        told_s = [x for x in rep_s if x is not None]
+        print(f"meter-offset (not a goal of the issue; the cause test on the plant): {fa} leak "
+              f"alarms; offset reported within 5 min in {told}/{len(mo)} runs (median "
+              f"{_fmt(statistics.median(told_s) if told_s else None, '.0f', ' s')}); size error "
+              f"after 10 min max {_fmt(100 * max(errs) if errs else None, '.1f', ' %')}")
+    conf_sizes = [r.leak_at_confirm for r in results if r.leak_at_confirm is not None
+                  and r.scenario == "leak-growing"]
+    if conf_sizes:
+        print(f"leak-growing: true leak when confirmed: median {statistics.median(conf_sizes):.2f}"
+              f", min {min(conf_sizes):.2f}, max {max(conf_sizes):.2f} kg/s")
     print(f"false confirmed alarms over all leak-free time: {total_fa} in {total_free_h:.0f} h")
     return ok
 

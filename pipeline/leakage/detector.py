@@ -19,16 +19,22 @@ meter offset does not. From the DSH balance at equilibrium (DESIGN 5,
 
     w_T = d2 (d4 - x2) / (x2 - d5 + h_evap_c),      r_T = w_T - valve(v)
 
-Over the episode, with means over a base window before the onset and a post window after it
-(``thermal_settle_s`` skipped for the DSH and sensor lags)::
+The balance has its own error (model, sensors), so ``r_T`` is compared with its *reference*:
+an exponentially weighted mean (time constant ``thermal_ref_s``) over the ticks at which the
+flow residual says "no extra water" (``|EWMA_20s(r)| <= nu / 3``, no deviation open, meter
+healthy). The reference stops learning as soon as a leak, even a slowly growing one, shows
+in ``r``. During a deviation, over the post window (the last ``thermal_window_s`` of ticks
+from ``thermal_settle_s`` after the onset, skipping the DSH and sensor lags)::
 
-    D_r = mean_post(r) - mean_base(r),   D_T = mean_post(r_T) - mean_base(r_T)
-    Z   = (D_T - D_r / 2) / se,          se^2 = var_post/n_eff_post + var_base/n_eff_base
+    D_r = mean_post(r)                   the flow residual's reference is 0 (the valve curve)
+    D_T = mean_post(r_T) - ref_T
+    Z   = (D_T - D_r / 2) / se,          se^2 = var_post / n_eff + var(ref_T)
 
 ``Z >= thermal_z``: leak (the temperatures saw the extra water); ``Z <= -thermal_z``: meter
-offset; undecided ``thermal_max_s`` after the onset: unresolved (the post window stops there,
-so slow drifts of the balance's own error with the operating point do not decide).
-``n_eff = n (1 - rho) / (1 + rho)`` with the windows' lag-1 autocorrelation. A scale
+offset; either decision is kept for the episode. Still undecided ``thermal_window_s`` after
+the onset: *unresolved* (reported as a presumed leak) while the test goes on with the
+sliding window, so a leak that grows is decided once it is large enough.
+``n_eff = n (1 - rho) / (1 + rho)`` with the window's lag-1 autocorrelation. A scale
 error of the balance (e.g. ``h_evap_c`` off by 40 %) moves ``D_T`` by that factor, not across
 the ``D_r / 2`` line. Without ``T_dsh_out`` (the real Xin'an data) the cause cannot be told:
 the deviation stays *suspected* (cause ``leak``, ``cause_resolved`` false) unless
@@ -105,11 +111,12 @@ class LeakConfig:
     params: PaperParams = field(default_factory=PaperParams)  # mixing balance (h_evap_c, d4)
     T_spray_default_c: float = 150.0  # d5 when T_spray is not measured [degC]
     thermal_use_d4_model: bool = True  # without T_dsh_in, use d4 = d4_0 + g4 (T_gt - T_gt0)
-    thermal_base_s: float = 120.0  # base window before the onset [s]
+    thermal_ref_s: float = 600.0  # time constant of the clean-operation reference of r_T [s]
+    thermal_clean_tau_s: float = 20.0  # EWMA of r that decides "clean" (|.| <= nu / 3) [s]
     thermal_settle_s: float = 10.0  # skipped after the onset (DSH and sensor lags) [s]
-    thermal_min_ticks: int = 10  # samples needed in each window [-]
+    thermal_min_ticks: int = 10  # samples needed in the post window and the reference [-]
     thermal_z: float = 3.0  # decision level of Z (about 0.13 % one-sided error) [-]
-    thermal_max_s: float = 300.0  # post window ends here; undecided by then: unresolved [s]
+    thermal_window_s: float = 300.0  # post window length; undecided by then: unresolved [s]
     thermal_min_denominator_c: float = 20.0  # x2 - d5 + h_evap_c below this: unusable [degC]
     confirm_unresolved: bool = False  # confirm a leak when temperatures cannot tell [-]
     magnitude_window_s: float = 300.0  # Huber running-mean window [s]
@@ -127,8 +134,10 @@ class LeakConfig:
             raise ConfigError("leakage: cap_factor must be >= 1 + deadband_frac")
         if self.sigma_lr_kg_s < 0 or self.valve_lag_s < 0:
             raise ConfigError("leakage: sigma_lr_kg_s and valve_lag_s must be >= 0")
-        if self.buffer_s < self.thermal_base_s + 2 * self.thermal_settle_s:
-            raise ConfigError("leakage: buffer_s must cover the thermal windows")
+        if self.buffer_s < max(self.thermal_window_s, self.magnitude_window_s) + self.period_s:
+            raise ConfigError("leakage: buffer_s must cover the thermal and magnitude windows")
+        if not (self.thermal_ref_s > 0 and self.thermal_clean_tau_s > 0):
+            raise ConfigError("leakage: thermal_ref_s and thermal_clean_tau_s must be > 0")
 
     @classmethod
     def from_fit(cls, fit: ValveFit, *, standing_flow_is_fault: bool = True,
@@ -162,53 +171,20 @@ class LeakConfig:
         return cusum.threshold(arl0, self.nu, self.sigma_kg_s, self.sigma_lr)
 
 
-@dataclass(slots=True)
-class _Acc:
-    """Running sums of a windowed series, for mean, variance and lag-1 autocorrelation."""
-
-    n: int = 0
-    s: float = 0.0
-    s2: float = 0.0
-    sp: float = 0.0  # sum of x_k x_{k-1} over consecutive valid pairs
-    npairs: int = 0
-    prev: float | None = None
-
-    def add(self, x: float | None) -> None:
-        if x is None:
-            self.prev = None
-            return
-        self.n += 1
-        self.s += x
-        self.s2 += x * x
-        if self.prev is not None:
-            self.sp += x * self.prev
-            self.npairs += 1
-        self.prev = x
-
-    def mean(self) -> float:
-        return self.s / self.n
-
-    def var(self) -> float:
-        if self.n < 2:
-            return 0.0
-        mu = self.s / self.n
-        return max(self.s2 / self.n - mu * mu, 0.0) * self.n / (self.n - 1)
-
-    def n_eff(self) -> float:
-        v = self.var()
-        if self.npairs < 2 or v <= 0.0:
-            return float(self.n)
-        mu = self.s / self.n
-        rho = (self.sp / self.npairs - mu * mu) / v
-        rho = min(max(rho, 0.0), 0.95)
-        return self.n * (1.0 - rho) / (1.0 + rho)
-
-
-def _acc_of(x: NDArray[np.float64]) -> _Acc:
-    a = _Acc()
-    for v in x.tolist():
-        a.add(v if math.isfinite(v) else None)
-    return a
+def _stats(x: NDArray[np.float64]) -> tuple[float, float, float]:
+    """(mean, variance, n_eff) of a window; ``n_eff = n (1 - rho) / (1 + rho)``, rho the
+    lag-1 autocorrelation clipped to [0, 0.95]."""
+    n = len(x)
+    mu = float(np.mean(x))
+    if n < 3:
+        return mu, 0.0, float(n)
+    d = x - mu
+    var = float(d @ d) / (n - 1)
+    if var <= 0.0:
+        return mu, 0.0, float(n)
+    rho = float(d[1:] @ d[:-1]) / ((n - 1) * var)
+    rho = min(max(rho, 0.0), 0.95)
+    return mu, var, n * (1.0 - rho) / (1.0 + rho)
 
 
 Cause = Literal["pending", "leak", "meter_offset", "unresolved"]
@@ -221,11 +197,9 @@ class _Episode:
     side: int  # +1: S+ (more water than the valve), -1: S- (meter reads low)
     onset_k: int  # tick index of the onset
     onset_t_ns: int
-    base_r: _Acc  # flow residual over the base window (pairs with r_T)
-    base_T: _Acc  # thermal residual over the base window
-    post_r: _Acc
-    post_T: _Acc
-    last_k: int  # last tick folded into the windows and the magnitude
+    ref_T: float | None  # clean-operation reference of r_T when the episode opened [kg/s]
+    ref_var: float  # its variance [(kg/s)^2]
+    last_k: int  # last tick folded into the magnitude
     cause: Cause = "pending"
     mag: float = 0.0  # median of r since the onset, over magnitude_window_s [kg/s]
     n_mag: int = 0  # samples in that median
@@ -254,7 +228,10 @@ class DetectorState:
     raw_lo: bool = False
     episode: _Episode | None = None
     last_cause: LeakCause = "none"  # cause of the last leak alarm (kept while latched)
-    last_leak_kg_s: float = 0.0  # magnitude of the last leak alarm
+    r_fast: float | None = None  # EWMA of r over thermal_clean_tau_s [kg/s]
+    ref_T: float = 0.0  # clean-operation reference of r_T (EWMA) [kg/s]
+    ref_T2: float = 0.0  # EWMA of r_T^2, for its spread [(kg/s)^2]
+    ref_n: int = 0  # clean ticks seen by the reference
     last_m: float | None = None  # last meter reading
     changed_t_ns: int = 0  # last time the meter reading changed
     unchanged_ticks: int = 0
@@ -338,20 +315,14 @@ def _window(buf: NDArray[np.float64], st: DetectorState, a: int, b: int) -> NDAr
 
 def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
     onset_k, onset_t = st.onset_hi if side > 0 else st.onset_lo
-    base_n = round(cfg.thermal_base_s / cfg.period_s)
-    settle = round(cfg.thermal_settle_s / cfg.period_s)
-    rb = _window(st.r_buf, st, onset_k - base_n, onset_k)
-    tb = _window(st.rT_buf, st, onset_k - base_n, onset_k)
-    both = np.isfinite(rb) & np.isfinite(tb)
-    ep = _Episode(side, onset_k, onset_t, _acc_of(np.where(both, rb, np.nan)),
-                  _acc_of(np.where(both, tb, np.nan)), _Acc(), _Acc(), st.k)
-    end = min(st.k, onset_k + round(cfg.thermal_max_s / cfg.period_s)) + 1
-    rp = _window(st.r_buf, st, onset_k + settle, end)
-    tp = _window(st.rT_buf, st, onset_k + settle, end)
-    for r, t in zip(rp.tolist(), tp.tolist(), strict=True):
-        ok = math.isfinite(r) and math.isfinite(t)
-        ep.post_r.add(r if ok else None)
-        ep.post_T.add(t if ok else None)
+    ref: float | None = None
+    ref_var = 0.0
+    if st.ref_n >= cfg.thermal_min_ticks:
+        ref = st.ref_T
+        spread = max(st.ref_T2 - st.ref_T * st.ref_T, 0.0)
+        # variance of an EWMA of n_ref = 2 tau / T effective samples (before correlation)
+        ref_var = spread / max(1.0, 2.0 * cfg.thermal_ref_s / cfg.period_s)
+    ep = _Episode(side, onset_k, onset_t, ref, ref_var, st.k)
     since = _window(st.r_buf, st, onset_k, st.k + 1)
     since = since[np.isfinite(since)]
     if len(since):
@@ -360,23 +331,27 @@ def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
     return ep
 
 
-def _resolve(cfg: LeakConfig, ep: _Episode) -> tuple[Cause, float | None]:
-    """Decide leak vs meter offset from the thermal windows: (cause, thermal leak D_T)."""
+def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, float | None]:
+    """Leak vs meter offset from the thermal residual (module docstring): (cause, D_T)."""
     if ep.side < 0:
         return "meter_offset", None
-    n_min = cfg.thermal_min_ticks
-    if ep.post_T.n < n_min:
+    settle = round(cfg.thermal_settle_s / cfg.period_s)
+    n_win = max(1, round(cfg.thermal_window_s / cfg.period_s))
+    a = max(ep.onset_k + settle, st.k - n_win + 1)
+    r = _window(st.r_buf, st, a, st.k + 1)
+    t = _window(st.rT_buf, st, a, st.k + 1)
+    both = np.isfinite(r) & np.isfinite(t)
+    if int(both.sum()) < cfg.thermal_min_ticks:
         return ep.cause, None
-    have_base = ep.base_T.n >= n_min
-    d_T = ep.post_T.mean() - (ep.base_T.mean() if have_base else 0.0)
-    d_r = ep.post_r.mean() - (ep.base_r.mean() if have_base else 0.0)
-    se2 = ep.post_T.var() / max(ep.post_T.n_eff(), 1.0)
-    if have_base:
-        se2 += ep.base_T.var() / max(ep.base_T.n_eff(), 1.0)
-    se = max(math.sqrt(se2), 1e-9)
-    z = (d_T - 0.5 * d_r) / se
+    rs, ts = r[both], t[both]
+    d_r = float(np.mean(rs))
+    mu_T, var_T, n_eff = _stats(ts)
+    d_T = mu_T - (ep.ref_T if ep.ref_T is not None else 0.0)
+    se = max(math.sqrt(var_T / max(n_eff, 1.0) + ep.ref_var * len(ts) / max(n_eff, 1.0)),
+             1e-9)
     if ep.cause in ("leak", "meter_offset"):
         return ep.cause, d_T
+    z = (d_T - 0.5 * d_r) / se
     if d_r > 0 and z >= cfg.thermal_z:
         return "leak", d_T
     if z <= -cfg.thermal_z:
@@ -474,6 +449,20 @@ def step(
     st.r_buf[i] = math.nan if (r is None or st.fault is not None) else r
     st.rT_buf[i] = math.nan if r_T is None else r_T
 
+    # Clean-operation reference of the thermal residual (module docstring).
+    if r is not None and st.fault is None:
+        a = 1.0 - math.exp(-max(dt_s, cfg.period_s) / cfg.thermal_clean_tau_s)
+        st.r_fast = r if st.r_fast is None else st.r_fast + a * (r - st.r_fast)
+        if (r_T is not None and st.episode is None and not st.raw_hi and not st.raw_lo
+                and abs(st.r_fast) <= st.nu / 3.0):
+            b = 1.0 - math.exp(-max(dt_s, cfg.period_s) / cfg.thermal_ref_s)
+            if st.ref_n == 0:
+                st.ref_T, st.ref_T2 = r_T, r_T * r_T
+            else:
+                st.ref_T += b * (r_T - st.ref_T)
+                st.ref_T2 += b * (r_T * r_T - st.ref_T2)
+            st.ref_n += 1
+
     # CUSUMs with hysteresis (held while the meter is faulted or the demand unknown).
     h = st.h
     if r is not None and st.fault is None:
@@ -496,23 +485,19 @@ def step(
     thermal_leak: float | None = None
     if ep is not None:
         settle = round(cfg.thermal_settle_s / cfg.period_s)
-        max_post = round(cfg.thermal_max_s / cfg.period_s)
-        if k > ep.last_k:  # this tick is not yet in the windows (opened on an earlier tick)
+        max_post = round(cfg.thermal_window_s / cfg.period_s)
+        if k > ep.last_k:  # this tick is not yet in the magnitude (opened on an earlier tick)
             ep.last_k = k
-            if ep.onset_k + settle <= k <= ep.onset_k + max_post:
-                ok = r is not None and r_T is not None
-                ep.post_r.add(r if ok else None)
-                ep.post_T.add(r_T if ok else None)
             n_win = max(1, round(cfg.magnitude_window_s / cfg.period_s))
             win = _window(st.r_buf, st, max(ep.onset_k, k - n_win + 1), k + 1)
             win = win[np.isfinite(win)]
             if len(win):  # median of the residual since the onset, over the last window
                 ep.mag = float(np.median(win))
                 ep.n_mag = len(win)
-        cause, thermal_leak = _resolve(cfg, ep)
-        if cause == "pending" and ((ep.post_T.n == 0 and k - ep.onset_k >= settle)
-                                   or k - ep.onset_k > max_post):
-            cause = "unresolved"  # no usable temperatures after the onset, or no decision
+        cause, thermal_leak = _resolve(cfg, st, ep)
+        if cause == "pending" and ((thermal_leak is None and r_T is None
+                                    and k - ep.onset_k >= settle) or k - ep.onset_k > max_post):
+            cause = "unresolved"  # no usable temperatures after the onset, or no decision yet
         if ep.cause in ("pending", "unresolved") and cause != "pending":
             ep.cause = cause
 
@@ -543,7 +528,6 @@ def step(
             leak = max(mag, 0.0)
     if st.alarm.annunciated and is_leak:
         st.last_cause = "leak"
-        st.last_leak_kg_s = leak
 
     # Close the episode once the deviation has cleared and no alarm is active.
     if ep is not None and not st.raw_hi and not st.raw_lo and not st.alarm.active:

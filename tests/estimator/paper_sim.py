@@ -36,6 +36,7 @@ class SimSpec:
     leak_kg_s: float = 0.0
     leak_on_s: float = math.inf
     leak_off_s: float = math.inf
+    leak_ramp_s: float = 0.0  # the leak grows linearly to leak_kg_s over this time [s]
     offset_kg_s: float = 0.0  # meter offset (reading only)
     offset_on_s: float = math.inf
     frozen_on_s: float = math.inf  # meter reading frozen from then
@@ -87,6 +88,8 @@ def simulate(spec: SimSpec) -> Sim:
     frozen_val: float | None = None
     for k in range(n):
         f = spec.leak_kg_s if spec.leak_on_s <= t_s[k] < spec.leak_off_s else 0.0
+        if f > 0.0 and spec.leak_ramp_s > 0.0:
+            f *= min((t_s[k] - spec.leak_on_s) / spec.leak_ramp_s, 1.0)
         X1[k], X2[k], F[k] = x1, x2, f
         y1 = x1 + spec.sigma_T * rng.standard_normal()
         y2 = x2 + spec.sigma_T * rng.standard_normal()

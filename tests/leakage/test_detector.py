@@ -78,6 +78,18 @@ def test_leak_is_confirmed_within_two_minutes_with_its_size(cfg: LeakConfig, lea
     assert all(s.state == "confirmed" for s in statuses[k_conf:])
 
 
+def test_slowly_growing_leak_is_confirmed_as_a_leak(cfg: LeakConfig) -> None:
+    # 0 -> 0.8 kg/s over 4 hours: the CUSUM onset comes when the leak is already ~nu, so
+    # the temperatures are compared with the clean-operation reference, not the onset.
+    sim = simulate(replace(BASE, n=6000, seed=13, leak_kg_s=0.8, leak_on_s=300.0,
+                           leak_ramp_s=14400.0))
+    statuses, _ = _run(cfg, sim)
+    k = _first(statuses, lambda s: s.state == "confirmed")
+    assert k is not None and sim.leak[k] < 0.3
+    assert statuses[k].cause == "leak" and statuses[k].cause_resolved
+    assert statuses[-1].leak_kg_s == pytest.approx(sim.leak[-1], abs=0.05)
+
+
 @pytest.mark.parametrize("offset", [0.4, -0.4])
 def test_meter_offset_is_not_a_leak(cfg: LeakConfig, offset: float) -> None:
     sim = simulate(replace(BASE, seed=6, offset_kg_s=offset, offset_on_s=300.0))
