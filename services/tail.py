@@ -349,9 +349,6 @@ class TailResampler:
         b.recs = merged
         tl = int(merged["t"][-1])
         self.t_max = tl if self.t_max is None else max(self.t_max, tl)
-        if self.next_tick is None:
-            first = min(int(x.recs["t"][0]) for x in self.bufs if len(x.recs))
-            self.next_tick = -(-first // self.P) * self.P
         return late
 
     def horizon(self, watermark_ns: int) -> int:
@@ -369,9 +366,14 @@ class TailResampler:
 
     def ready(self, watermark_ns: int, final: bool = False, max_ticks: int = 4096
               ) -> TickOut | None:
-        """The ticks determined now, at most ``max_ticks`` (None when there are none)."""
+        """The ticks determined now, at most ``max_ticks`` (None when there are none).
+
+        The grid starts at the first whole period at or after the earliest record."""
         if self.next_tick is None:
-            return None
+            firsts = [int(b.recs["t"][0]) for b in self.bufs if len(b.recs)]
+            if not firsts:
+                return None
+            self.next_tick = -(-min(firsts) // self.P) * self.P
         if final:
             if self.t_max is None:
                 return None
@@ -381,7 +383,9 @@ class TailResampler:
         last = (hz // self.P) * self.P
         if last < self.next_tick:
             return None
+        end_of_data = final and last == (hz // self.P) * self.P
         last = min(last, self.next_tick + (max_ticks - 1) * self.P)
+        end_of_data = end_of_data and last == (hz // self.P) * self.P
         ticks = np.arange(self.next_tick, last + 1, self.P, dtype=np.int64)
         k = len(self.bufs)
         values = np.full((len(ticks), k), np.nan)
@@ -394,7 +398,7 @@ class TailResampler:
                             max_gap_ns=self.G)
             values[:, s] = v
             quality[:, s] = q
-            upto = int(np.searchsorted(r["t"], last, side="right"))
+            upto = len(r) if end_of_data else int(np.searchsorted(r["t"], last, side="right"))
             if upto > b.raw_from:
                 parts.append(r[b.raw_from:upto])
                 sigs.append(np.full(upto - b.raw_from, s, dtype=np.int16))
@@ -578,7 +582,8 @@ class TailService(Service):
 
     def _catch_up(self, until_ns: int | None) -> None:
         """Read what the file holds now as history: ticks begin after ``until_ns`` (a
-        resume point) or, when None, after the last row (start = "end")."""
+        resume point) or, when None, at the time of the last row (start = "end"; rows of
+        that instant may still be coming)."""
         assert self._follower is not None and self.resampler is not None
         while True:
             data, _ = self._follower.read()
@@ -586,8 +591,11 @@ class TailService(Service):
                 break
             self._feed(data)
         rs = self.resampler
-        u = until_ns if until_ns is not None else rs.t_max
-        if u is None:
+        if until_ns is not None:
+            u = until_ns
+        elif rs.t_max is not None:  # rows of the last instant may still be coming
+            u = rs.t_max - 1 - round(self.opts.watermark_lag_s * 1e9)
+        else:
             return
         rs.next_tick = (u // self.period_ns + 1) * self.period_ns
         rs.published_upto = u

@@ -47,9 +47,10 @@ def run(args: argparse.Namespace) -> int:
     from services.pipeline_run import prepare
     from services.runtime import StopControl, stop_on_signals
     from services.supervisor import run_supervised, supervisor_options
+    from services.tail import resolve_site_paths
 
     split_modes(args)
-    cfg = load_site_config(args.config)
+    cfg = resolve_site_paths(load_site_config(args.config), args.config)
     given = zenoh_options(args)
     if given.connect or given.listen or given.mode or given.config_file:
         cfg = replace(cfg, zenoh=given)
