@@ -28,15 +28,9 @@ unit = "degC"
 tag = "UU"
 unit = "kg/s"
 """
-# The real `hrsg` entry point (parser, error handling, exit status) with only this command
-# registered: other engineers' commands are not under test here and may be mid-edit.
-ONLY_INSPECT = "import hrsg.cli, hrsg.commands.inspect as m; hrsg.cli._command_modules = " \
-    "lambda: [m]; raise SystemExit(hrsg.cli.main())"
-
-
-@pytest.fixture(autouse=True)
-def _only_inspect(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(hrsg.cli, "_command_modules", lambda: [hrsg.commands.inspect])
+# The real `hrsg` entry point (parser, error handling, exit status); it imports only the
+# chosen command's module.
+ONLY_INSPECT = "import hrsg.cli; raise SystemExit(hrsg.cli.main())"
 
 
 def main(argv: list[str]) -> int:

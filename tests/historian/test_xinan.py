@@ -82,11 +82,9 @@ def test_sensible_plant_values(read: dict) -> None:
     assert 94 < v[:, s.index("p_steam")].mean() < 101
 
 
-def test_inspect_json_on_real_data(capsys: pytest.CaptureFixture[str],
-                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_inspect_json_on_real_data(capsys: pytest.CaptureFixture[str]) -> None:
     from ..conftest import XINAN_CSV
 
-    monkeypatch.setattr(hrsg.cli, "_command_modules", lambda: [hrsg.commands.inspect])
     rc = hrsg.cli.main(["inspect", str(XINAN_CSV), "--tags", str(TAGMAP), "--json"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
