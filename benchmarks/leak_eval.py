@@ -325,13 +325,22 @@ def report(results: list[Result], setup: Setup, wall_s: float) -> bool:
               f"{statistics.fmean(r.us_per_tick for r in rs):>9.0f}")
     print()
     leak_rs = [r for r in results if r.scenario in LEAK_SCENARIOS and r.onset_s is not None]
+    step_rs = [r for r in leak_rs if r.scenario != "leak-growing"]
     if leak_rs:
-        delays = [r.delay_s if r.delay_s is not None else math.inf for r in leak_rs]
-        med = statistics.median(delays)
-        g1 = max(delays) <= 120.0 and med <= 60.0
-        print(f"goal: leak >= 0.3 kg/s confirmed within 120 s (median 60 s): max "
-              f"{max(delays):.0f} s, median {med:.0f} s over {len(leak_rs)} runs -> "
-              f"{'PASS' if g1 else 'FAIL'}")
+        g1 = True
+        if step_rs:  # leaks that appear at >= 0.3 kg/s: the delay goal
+            delays = [r.delay_s if r.delay_s is not None else math.inf for r in step_rs]
+            med = statistics.median(delays)
+            g1 = max(delays) <= 120.0 and med <= 60.0
+            print(f"goal: leak >= 0.3 kg/s confirmed within 120 s (median 60 s): max "
+                  f"{max(delays):.0f} s, median {med:.0f} s over {len(step_rs)} runs of "
+                  f"leak-onset/leak-persistent -> {'PASS' if g1 else 'FAIL'}")
+        grow = [r for r in leak_rs if r.scenario == "leak-growing"]
+        if grow:
+            late = [r for r in grow if r.delay_s is None or r.delay_s > 120.0]
+            print(f"goal: leak-growing confirmed by 120 s after reaching 0.3 kg/s in "
+                  f"{len(grow) - len(late)}/{len(grow)} runs -> {'PASS' if not late else 'FAIL'}")
+            g1 &= not late
         mags = [r.mag_err for r in leak_rs if r.mag_err is not None]
         g3 = bool(mags) and max(mags) <= 0.10
         print(f"goal: magnitude within 10 % after 10 min: max {100 * max(mags):.1f} % over "
