@@ -310,7 +310,11 @@ def _window(buf: NDArray[np.float64], st: DetectorState, a: int, b: int) -> NDAr
     a = max(a, st.k - st.n_buf + 1, 0)
     if b <= a:
         return np.empty(0)
-    return buf[np.arange(a, b) % st.n_buf]
+    n = st.n_buf
+    i, j = a % n, b % n
+    if i < j or j == 0:
+        return buf[i : j or n]  # one contiguous slice (a view)
+    return np.concatenate((buf[i:], buf[:j]))
 
 
 def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
@@ -344,13 +348,14 @@ def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, f
     if int(both.sum()) < cfg.thermal_min_ticks:
         return ep.cause, None
     rs, ts = r[both], t[both]
+    ref = ep.ref_T if ep.ref_T is not None else 0.0
+    if ep.cause in ("leak", "meter_offset"):  # decided: only the reported D_T
+        return ep.cause, float(np.mean(ts)) - ref
     d_r = float(np.mean(rs))
     mu_T, var_T, n_eff = _stats(ts)
-    d_T = mu_T - (ep.ref_T if ep.ref_T is not None else 0.0)
+    d_T = mu_T - ref
     se = max(math.sqrt(var_T / max(n_eff, 1.0) + ep.ref_var * len(ts) / max(n_eff, 1.0)),
              1e-9)
-    if ep.cause in ("leak", "meter_offset"):
-        return ep.cause, d_T
     z = (d_T - 0.5 * d_r) / se
     if d_r > 0 and z >= cfg.thermal_z:
         return "leak", d_T
