@@ -10,7 +10,10 @@ own Zenoh session. The supervisor
 - watches liveliness tokens (``hrsg/<unit>/health/<name>``) and heartbeats: a child whose
   process is alive but whose heartbeat (matched by pid) has not come for
   ``heartbeat_timeout_s``, or whose token has been gone that long, is hung: SIGKILL, then
-  restarted like a crash;
+  restarted like a crash. A hung subscriber stalls every reliable publisher (congestion
+  control BLOCK), and a service blocked in a put cannot beat either: while no sample
+  moves, a silent service counts as hung only when its process is stopped or after
+  ``stall_timeout_s``; after one such kill the others get a full timeout to speak again;
 - reports each restart, hang and give-up as an :class:`~pipeline.messages.Event` on
   ``hrsg/<unit>/event`` (``source = "supervisor"``); its own Heartbeat (restarts in
   ``processed``, ticks lost in ``dropped``, per child state in ``detail``) on
@@ -81,7 +84,9 @@ class SupervisorOptions:
     stable_after_s: float = 30.0  # a child up this long has its failure count reset [s]
     max_restarts: int = 10  # consecutive failures before giving up (the run stops)
     heartbeat_timeout_s: float = 10.0  # alive but silent this long: hung, SIGKILL [s]
-    startup_grace_s: float = 60.0  # a (re)started child has this long to show its token [s]
+    stall_timeout_s: float = 120.0  # ... but while no sample moves (backpressure), this long
+    startup_grace_s: float = 60.0  # a (re)started child has this long to get past the startup
+    #                                barrier (its second heartbeat) [s]
     stop_timeout_s: float = 30.0  # after SIGTERM, wait this long before SIGKILL [s]
     watch: tuple[str, ...] = WATCH_DEFAULT  # streams whose seq gaps are counted
     poll_s: float = 0.02  # main loop period [s]
@@ -114,6 +119,16 @@ def supervisor_options(cfg: RunConfig, only: Sequence[str] = ()) -> SupervisorOp
         raise ConfigError(f"--only: {', '.join(unknown)} not part of this configuration (it "
                           f"runs: {', '.join(cfg.services) or 'nothing'})")
     return opts
+
+
+def _stopped(pid: int) -> bool:
+    """True when the process is stopped (SIGSTOP, a debugger): certainly not working."""
+    try:
+        import psutil
+
+        return bool(psutil.Process(pid).status() == psutil.STATUS_STOPPED)
+    except Exception:  # gone, or psutil unavailable: not known to be stopped
+        return False
 
 
 def backoff_s(opts: SupervisorOptions, failures: int) -> float:
@@ -258,6 +273,23 @@ def resumed_replay(cfg: RunConfig, bus: Bus, clock: Clock) -> Any:
     return svc
 
 
+def supervised_recorder(cfg: RunConfig, bus: Bus, clock: Clock) -> Any:
+    """Registry factory of the recorder under the supervisor: a service whose token comes
+    back (restarted) is no longer counted as lost, so the recording goes on until it ends.
+
+    The plain recorder keeps a vanished service as lost for good (right for a one-shot
+    run, where nothing comes back), and would finish once every service had vanished once.
+    """
+    from services.recorder import RecorderService
+
+    class SupervisedRecorder(RecorderService):
+        def _watch_liveliness(self) -> None:
+            super()._watch_liveliness()
+            self.lost_services -= self._alive
+
+    return SupervisedRecorder(cfg, bus, clock)
+
+
 # ---------------------------------------------------------------------------------------
 # The shell
 
@@ -278,12 +310,13 @@ class Child:
     token: bool = False
     token_lost_mono: float | None = None
     last_hb_mono: float | None = None
+    heartbeats: int = 0  # of this process; the 2nd comes from its loop (past the barrier)
     last_t_ns: int = 0  # plant time of its last heartbeat
     returncodes: list[int] = field(default_factory=list)
     reasons: list[str] = field(default_factory=list)  # why each restart
     result_paths: list[Path] = field(default_factory=list)
     stop_sent: int = 0
-    killed_for: str | None = None  # "hung" | "no_token" when we SIGKILLed it
+    killed_for: str | None = None  # "hung" | "token_lost" | "no_start" when we SIGKILLed it
 
     def detail(self) -> dict[str, Any]:
         return {"state": self.state, "pid": self.pid, "restarts": self.restarts,
@@ -359,6 +392,16 @@ class Supervisor:
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self.child_zenoh: ZenohOptions = cfg.zenoh
         self._bus_opts: ZenohOptions = cfg.zenoh
+        # The recorder (here or on another host): what it did not see is counted, and our
+        # events from while it was down are published again when its token is back.
+        self.recorder_expected = "recorder" in cfg.services
+        self.recorder_up = False
+        self._recorder_seen = False
+        self._unrecorded_events: list[bytes] = []
+        self.unrecorded_samples = 0  # samples seen here while the recorder was down
+        self._hung_grace_until = 0.0  # no hang detection before this (monotonic s)
+        self._last_sample_mono = 0.0  # when the last sample was seen (monotonic s)
+        self._unrecorded_since: tuple[int, int] | None = None  # (t_ns, seq) of the first
 
     # --- session layout ---------------------------------------------------------------
     def _layout(self) -> None:
@@ -419,8 +462,11 @@ class Supervisor:
         ev = Event(t_ns=self._t(), source=SUPERVISOR, kind=kind, severity=severity, text=text,
                    seq=self._event_seq, data=data)
         self._event_seq += 1
+        payload = encode(ev)
         if self._event_pub is not None:
-            self._event_pub.put(encode(ev))
+            self._event_pub.put(payload)
+        if self.recorder_expected and not self.recorder_up:
+            self._unrecorded_events.append(payload)  # published again once it is back
 
     def heartbeat(self, status: str = "running") -> None:
         hb = Heartbeat(service=SUPERVISOR, status=status,
@@ -436,6 +482,11 @@ class Supervisor:
     def _spawn(self, c: Child) -> None:
         assert self._tmp is not None
         cfg = replace(self.cfg, processes=True, zenoh=self.child_zenoh)
+        if c.name == "recorder" and "recorder" not in cfg.services_cfg.get("extra", {}):
+            sc = dict(cfg.services_cfg)
+            sc["extra"] = {**sc.get("extra", {}),
+                           "recorder": "services.supervisor:supervised_recorder"}
+            cfg = replace(cfg, services_cfg=sc)
         if c.attempt > 0:
             cfg = restart_config(cfg, c.name, c.attempt, self.last_sample)
         spec = Path(self._tmp.name) / f"{c.name}.{c.attempt}.json"
@@ -450,6 +501,7 @@ class Supervisor:
         c.token = False
         c.token_lost_mono = None
         c.last_hb_mono = None
+        c.heartbeats = 0
         c.killed_for = None
         c.stop_sent = 0
         log.info("started %s (pid %d, attempt %d)", c.name, c.pid, c.attempt)
@@ -464,6 +516,8 @@ class Supervisor:
         c.returncodes.append(rc)
         c.proc = None
         c.token = False
+        if c.name == "recorder":
+            self._recorder_token(False)  # before its token's delete arrives
         now = time.monotonic()
         if rc == 0 and c.killed_for is None:
             c.state = "done"
@@ -525,8 +579,32 @@ class Supervisor:
     # --- watching ---------------------------------------------------------------------
     def _drain(self) -> None:
         now = time.monotonic()
+        # Streams first, liveliness after: a sample routed before the recorder's token came
+        # back is counted as unrecorded (never the other way round).
+        for sub, is_sample in self._watched:
+            n = 0
+            while n < 50_000 and (r := sub.try_recv()) is not None:
+                n += 1
+                try:
+                    h = _seq_head.decode(r.payload)
+                except (msgspec.DecodeError, msgspec.ValidationError):
+                    continue
+                if h.seq < 0:
+                    continue
+                if is_sample:
+                    self.last_sample = (h.t_ns, h.seq)
+                    self._last_sample_mono = now
+                    if self.recorder_expected and self._recorder_seen and not self.recorder_up:
+                        self.unrecorded_samples += 1
+                        if self._unrecorded_since is None:
+                            self._unrecorded_since = (h.t_ns, h.seq)
+                loss = self.loss.observe(r.key, h.seq, h.t_ns, is_sample)
+                if loss is not None:
+                    self._report_loss(loss)
         while (r := self._live.try_recv()) is not None:
             name = keys.service_of_health(r.key)
+            if name == "recorder":
+                self._recorder_token(r.kind == "put")
             c = self.children.get(name or "")
             if c is None or c.state != "running":
                 continue
@@ -544,6 +622,7 @@ class Supervisor:
             c = self.children.get(hb.service)
             if c is not None and c.state == "running" and hb.pid == c.pid:
                 c.last_hb_mono = now
+                c.heartbeats += 1
                 if hb.t_ns:
                     c.last_t_ns = hb.t_ns
         while (r := self._ev.try_recv()) is not None:
@@ -551,21 +630,29 @@ class Supervisor:
             if head is not None and head.kind == REPLAY_END_KIND \
                     and not head.data.get("interrupted"):
                 self.source_ended = True
-        for sub, is_sample in self._watched:
-            n = 0
-            while n < 50_000 and (r := sub.try_recv()) is not None:
-                n += 1
-                try:
-                    h = _seq_head.decode(r.payload)
-                except (msgspec.DecodeError, msgspec.ValidationError):
-                    continue
-                if h.seq < 0:
-                    continue
-                if is_sample:
-                    self.last_sample = (h.t_ns, h.seq)
-                loss = self.loss.observe(r.key, h.seq, h.t_ns, is_sample)
-                if loss is not None:
-                    self._report_loss(loss)
+
+    def _recorder_token(self, alive: bool) -> None:
+        if alive == self.recorder_up:
+            return
+        self.recorder_up = alive
+        if not alive:
+            return
+        self._recorder_seen = True
+        if self._unrecorded_since is not None and self.last_sample is not None:
+            n = self.unrecorded_samples
+            t0, s0 = self._unrecorded_since
+            self._unrecorded_since = None
+            self.publish_event("supervisor.unrecorded",
+                               f"supervisor: the recorder was down for {n} samples (seq {s0} "
+                               f"to {self.last_sample[1]}); they are not in the recording",
+                               "warning", {"samples": n, "from_seq": s0,
+                                           "to_seq": self.last_sample[1], "from_t_ns": t0,
+                                           "to_t_ns": self.last_sample[0]})
+            self.unrecorded_samples = 0
+        if self._event_pub is not None:
+            for payload in self._unrecorded_events:
+                self._event_pub.put(payload)
+        self._unrecorded_events = []
 
     def _report_loss(self, loss: Loss) -> None:
         self.losses.append(loss)
@@ -588,14 +675,33 @@ class Supervisor:
         if c.killed_for is not None:
             return
         o = self.opts
-        if not c.token and c.last_hb_mono is None:
+        if c.heartbeats < 2:
+            # Starting: a service sends one heartbeat, then waits at the startup barrier
+            # (silent) until every service of the run is up; only its loop beats again.
             if now - c.started_mono > o.startup_grace_s:
-                self._kill(c, "no_token")
+                self._kill(c, "no_start")
             return
-        if c.last_hb_mono is not None and now - c.last_hb_mono > o.heartbeat_timeout_s:
-            self._kill(c, "hung")
+        if now < self._hung_grace_until:
+            return
+        silent = None if c.last_hb_mono is None else now - c.last_hb_mono
+        if silent is not None and silent > o.heartbeat_timeout_s:
+            # The whole pipeline waiting (no new sample) is backpressure behind a slow or
+            # restarting consumer, not a hang of this one: unless the process is stopped,
+            # it only counts as hung after stall_timeout_s.
+            stalled = now - self._last_sample_mono > o.heartbeat_timeout_s
+            if not (stalled and silent <= o.stall_timeout_s) or _stopped(c.pid):
+                log.info("%s silent for %.1f s (pipeline %s)", c.name, silent,
+                         "stalled" if stalled else "moving")
+                self._kill(c, "hung")
+            else:
+                return
         elif c.token_lost_mono is not None and now - c.token_lost_mono > o.heartbeat_timeout_s:
             self._kill(c, "token_lost")
+        else:
+            return
+        # A hung subscriber holds every reliable publisher back (congestion control BLOCK),
+        # so the others fall silent too: give them a full timeout after this kill.
+        self._hung_grace_until = now + o.heartbeat_timeout_s
 
     # --- the loop ---------------------------------------------------------------------
     def run(self, stop: StopControl, timeout_s: float | None = None) -> SupervisorOutcome:
@@ -717,6 +823,7 @@ __all__ = [
     "restart_config",
     "resumed_replay",
     "run_supervised",
+    "supervised_recorder",
     "supervisor_options",
 ]
 
