@@ -1,0 +1,90 @@
+"""Cut the link between two hosts' services and restore it: the far side reconnects,
+the run completes, and the loss is counted from seq gaps and reported, never silent.
+
+Host A (replay + recorder) connects straight to the router; host B (the pipeline
+services) connects through a TCP proxy that drops every connection for a while."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services import keys
+from services.mcap_store import verify
+from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from tests.reliability.helpers import REPO, Recorded, finish, site_services, write_site
+from tests.reliability.proxy import CuttableProxy
+from tests.services.export import write_export
+
+pytestmark = pytest.mark.zenoh
+HRSG = [sys.executable, "-m", "hrsg.cli"]
+
+
+def test_link_cut_and_restored_loss_is_counted(tmp_path: Path) -> None:
+    write_export(tmp_path / "unit1.csv", hours=0.3, seed=41)
+    site = write_site(tmp_path / "site.toml", """
+unit = "u1"
+startup_timeout_s = 60.0
+[replay]
+file = "unit1.csv"
+speed = 100.0
+[record]
+out = "run.mcap"
+[services.supervisor]
+heartbeat_timeout_s = 20.0
+""")
+    pipeline = [n for n in site_services(site) if n not in ("replay", "recorder")]
+    if not pipeline:
+        pytest.skip("no pipeline service registered to put on the far side")
+    hub_port, proxy_port = free_tcp_port(), free_tcp_port()
+    hub = ZenohBus.open(ZenohOptions(mode="router", listen=(f"tcp/127.0.0.1:{hub_port}",)))
+    proxy = CuttableProxy(proxy_port, hub_port)
+    samples = hub.subscribe(keys.sample(), capacity=100_000)
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        for only, port in (("replay,recorder", hub_port), (",".join(pipeline), proxy_port)):
+            procs.append(subprocess.Popen(
+                [*HRSG, "-q", "up", "--config", str(site), "--only", only, "--mode", "client",
+                 "--connect", f"tcp/127.0.0.1:{port}"], cwd=REPO, stderr=subprocess.PIPE,
+                text=True))
+        assert samples.recv(90.0) is not None
+        time.sleep(2.0)
+        proxy.cut()  # host B loses the router
+        time.sleep(2.0)
+        proxy.restore()
+        results = [finish(p, 120.0) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        proxy.close()
+        hub.close()
+    for rc, err in results:
+        assert rc == 0, err
+    assert proxy.accepted > len(pipeline) + 1  # host B's sessions connected again
+    out = tmp_path / "run.mcap"
+    assert verify(out).ok
+    rec = Recorded.read([out])
+    ticks = [t for t, _ in rec.heads("sample")]
+    assert len(ticks) == 1081  # host A saw everything
+    gaps = rec.events_of("supervisor.gap")  # host B's supervisor: samples it never got
+    sample_gaps = [e for e in gaps if e.data["key"] == keys.sample()]
+    assert sample_gaps, "the loss on host B was not reported"
+    lost = sum(e.data["missing"] for e in sample_gaps)
+    # 2 s cut at 100x, plus the client's reconnection delay (retry period about 1 s)
+    assert 100 <= lost <= 700
+    # Every tick without a command is accounted for: host B never got its sample (B's
+    # supervisor counted it), or B's command was lost on the way back (host A's supervisor
+    # counted the command seq gap).
+    if "controller" in pipeline:
+        have = {t for t, _ in rec.heads("command")}
+        no_cmd = sum(t not in have for t in ticks)
+        cmd_lost = sum(e.data["missing"] for e in gaps if e.data["key"] == keys.command())
+        counted = lost + cmd_lost
+        # never silent: no tick lacks a command without a count; the counts may include a
+        # few ticks at the edges of the cut that made it after all
+        assert counted - 0.05 * counted <= no_cmd <= counted, (no_cmd, lost, cmd_lost)
