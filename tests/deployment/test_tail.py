@@ -8,6 +8,7 @@ late-row, rotation, start and resume behaviours are checked on their own.
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from pathlib import Path
@@ -86,7 +87,7 @@ def _appender(src: bytes, live: Path, pieces: int, pause_s: float,
 
     def run() -> None:
         time.sleep(delay_s)
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        for a, b in itertools.pairwise(bounds):
             with open(live, "ab") as f:
                 f.write(src[a:b])  # cuts fall anywhere: partial lines are normal
             time.sleep(pause_s)
@@ -164,7 +165,7 @@ def test_late_rows_are_counted_not_used(tmp_path: Path) -> None:
 
     cfg = _cfg(live, ex.tags, start="beginning", idle_grace_s=1000.0, stop_after_idle_s=0.6)
     samples, _, events, res = _run_tail(cfg, threading.Thread(target=write_late))
-    ts, vals, _, _ = _reader_ticks(ex.csv, ex.tags)
+    _ts, vals, _, _ = _reader_ticks(ex.csv, ex.tags)
     assert res["late_rows"] == 1
     assert [s.values for s in samples] == vals  # the late row changed nothing published
     late = [e for e in events if e.kind == "tail.late"]
