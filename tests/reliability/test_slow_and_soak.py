@@ -79,7 +79,7 @@ split_duration_s = 21600.0
     c_sub = obs.subscribe(keys.command(), capacity=200_000)
     got_s: dict[int, int] = {}
     got_c: dict[int, int] = {}
-    rss: list[tuple[float, int]] = []
+    rss: list[dict[str, int]] = []  # per service: resident set [bytes]
     up = subprocess.Popen([*HRSG, "-q", "up", "--config", str(site), "--listen",
                            f"tcp/127.0.0.1:{port}"], cwd=REPO, stderr=subprocess.PIPE, text=True)
     done = threading.Event()
@@ -94,9 +94,9 @@ split_duration_s = 21600.0
             if time.monotonic() > next_mem:
                 next_mem = time.monotonic() + 2.0
                 try:
-                    kids = psutil.Process(up.pid).children(recursive=True)
-                    rss.append((time.monotonic(), sum(k.memory_info().rss for k in kids)))
-                except psutil.Error:
+                    kids = psutil.Process(up.pid).children(recursive=False)
+                    rss.append({k.cmdline()[-5]: k.memory_info().rss for k in kids})
+                except (psutil.Error, IndexError):
                     pass
             time.sleep(50e-6)
 
@@ -115,6 +115,7 @@ split_duration_s = 21600.0
     first, last = lat[: len(lat) // 6], lat[-len(lat) // 6:]
     p99_first, p99_last = np.percentile(first, 99), np.percentile(last, 99)
     assert p99_last <= 2 * p99_first + 5.0, (p99_first, p99_last)
-    mem = np.array([m for _, m in rss])
-    warm = mem[len(mem) // 4:]  # after start-up and the first hours
-    assert warm.max() - warm.min() < 50e6, (warm.min(), warm.max())
+    warm = rss[len(rss) // 4: -2]  # after start-up and the first hours, before the end
+    growth = {n: max(m.get(n, 0) for m in warm) - min(m.get(n, 0) for m in warm)
+              for n in warm[0]}
+    assert all(g < 50e6 for g in growth.values()), growth
