@@ -234,15 +234,100 @@ class TickJoin:
 # The shared service loop
 
 
-class JoinedService(Service):
+class StreamService(Service):
+    """Base of the controller, gains and plant services: the event and liveliness watch,
+    the adaptive poll loop and the end of the run.
+
+    Subclasses implement :meth:`setup_io`, :meth:`close_io` and :meth:`pump` (take what has
+    arrived, handle it, return True if there was work) and set ``done_seq`` to the seq of
+    the last tick handled. The service finishes (``service.end``) once the last tick the
+    replay announced has been handled; after a stop request, once the replay has announced
+    its end or has gone (crashed), or there is no replay in the run, or ``stop_wait_s``
+    has passed.
+    """
+
+    stop_wait_s = 10.0  # after a stop request, finish at the latest this much later [s]
+
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
+        super().__init__(cfg, bus, clock)
+        self.done_seq = -1  # seq of the last tick handled
+        self.gone: set[str] = set()  # services whose token went away
+        self.ended_services: set[str] = set()  # services that published service.end
+        self._event_sub: Subscription | None = None
+        self._live_sub: Subscription | None = None
+        self._stop_seen_ns: int | None = None
+
+    def setup(self) -> None:
+        self.setup_io()
+        self._event_sub = self.bus.subscribe(keys.event(self.unit), capacity=65536)
+        self._live_sub = self.bus.subscribe_liveliness(keys.health_all(self.unit))
+
+    def setup_io(self) -> None:
+        """Declare publishers and data subscribers (subclasses)."""
+
+    def close_io(self) -> None:
+        """Close what :meth:`setup_io` opened (subclasses)."""
+
+    def teardown(self) -> None:
+        for sub in (self._event_sub, self._live_sub):
+            if sub is not None:
+                sub.close()
+        self.close_io()
+
+    def pump(self) -> bool:
+        """Take what has arrived and handle it; True if there was any work (subclasses)."""
+        raise NotImplementedError
+
+    def watch(self) -> set[str]:
+        """Drain events (``replay.end``, ``service.end``) and liveliness; returns the
+        services that ended or went away since the last call."""
+        assert self._event_sub is not None and self._live_sub is not None
+        out: set[str] = set()
+        while (e := self._event_sub.try_recv()) is not None:
+            head = self.note_event(e.payload)
+            if head is not None and head.kind == END_KIND and head.source:
+                self.ended_services.add(head.source)
+                out.add(head.source)
+        while (lv := self._live_sub.try_recv()) is not None:
+            name = keys.service_of_health(lv.key)
+            if name is None:
+                continue
+            if lv.kind == "delete":
+                self.gone.add(name)
+                out.add(name)
+            else:
+                self.gone.discard(name)
+        return out
+
+    def poll(self, timeout_s: float) -> bool:
+        return poll_loop(self, timeout_s, self.pump, self._finished)
+
+    def _finished(self) -> bool:
+        if self.force_requested:
+            self.finish()
+            return True
+        end = self.replay_end
+        if end is not None and self.done_seq >= end[0]:
+            self.finish()
+            return True
+        if self.stop_requested:
+            now = self.clock.monotonic_ns()
+            if self._stop_seen_ns is None:
+                self._stop_seen_ns = now
+            if (end is not None or "replay" not in self.cfg.services or "replay" in self.gone
+                    or now - self._stop_seen_ns >= self.stop_wait_s * 1e9):
+                self.finish()
+                return True
+        return False
+
+
+class JoinedService(StreamService):
     """A service driven by the sample stream joined with secondary streams by ``t_ns``.
 
     Subclasses set ``streams`` (in ``__init__``, before :meth:`start`), implement
-    :meth:`setup_outputs` and :meth:`on_tick`. The loop: events (``replay.end``; a
-    producer's ``service.end`` ends its stream), liveliness (a producer whose token goes
-    ends its stream), every secondary message, samples up to ``max_pending`` ahead, then
-    every tick the join releases, in order. Finishes (``service.end``) once the last tick
-    the replay announced has been handled.
+    :meth:`setup_outputs` and :meth:`on_tick`. Each pump: events and liveliness (a
+    producer's ``service.end`` or lost token ends its stream), every secondary message,
+    samples up to ``max_pending`` ahead, then every tick the join releases, in order.
     """
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
@@ -252,24 +337,18 @@ class JoinedService(Service):
         self.join = TickJoin(())
         self.missing: dict[str, int] = {}  # ticks joined without a message, per stream
         self._sample_sub: Subscription | None = None
-        self._event_sub: Subscription | None = None
-        self._live_sub: Subscription | None = None
         self._subs: dict[str, Subscription] = {}
         self._last_seq = -1  # seq of the last sample accepted
         self._last_t: int | None = None  # its t_ns
         self._last_sec_t: dict[str, int] = {}
-        self._done_seq = -1  # seq of the last tick handled
         self._producers: dict[str, str] = {}  # producing service -> stream
 
     # --- lifecycle ------------------------------------------------------------------
-    def setup(self) -> None:
+    def setup_io(self) -> None:
         self.join = TickJoin(self.streams)
         self.missing = {s: 0 for s in self.streams}
         self._producers = {STREAMS[s][2]: s for s in self.streams}
         self.setup_outputs()
-        self._event_sub = self.bus.subscribe(keys.event(self.unit), capacity=65536)
-        if self.streams:
-            self._live_sub = self.bus.subscribe_liveliness(keys.health_all(self.unit))
         for s in self.streams:
             self._subs[s] = self.bus.subscribe(STREAMS[s][0](self.unit))
         self._sample_sub = self.bus.subscribe(keys.sample(self.unit))
@@ -280,8 +359,8 @@ class JoinedService(Service):
     def close_outputs(self) -> None:
         """Close publishers (subclasses)."""
 
-    def teardown(self) -> None:
-        for sub in (self._sample_sub, self._event_sub, self._live_sub, *self._subs.values()):
+    def close_io(self) -> None:
+        for sub in (self._sample_sub, *self._subs.values()):
             if sub is not None:
                 sub.close()
         self.close_outputs()
@@ -296,36 +375,11 @@ class JoinedService(Service):
         return r
 
     # --- the loop -------------------------------------------------------------------
-    def poll(self, timeout_s: float) -> bool:
-        return poll_loop(self, timeout_s, self._pump, self._finished)
-
-    def _finished(self) -> bool:
-        if self.force_requested:
-            self.finish()
-            return True
-        end = self.replay_end
-        if end is not None and self._done_seq >= end[0]:
-            self.finish()
-            return True
-        if self.stop_requested and (end is not None or "replay" not in self.cfg.services):
-            self.finish()
-            return True
-        return False
-
-    def _pump(self) -> bool:
+    def pump(self) -> bool:
         """Take what has arrived and handle the ticks that are ready; True if any work."""
         worked = False
-        ended: list[str] = []
-        assert self._event_sub is not None and self._sample_sub is not None
-        while (e := self._event_sub.try_recv()) is not None:
-            head = self.note_event(e.payload)
-            if head is not None and head.kind == END_KIND and head.source in self._producers:
-                ended.append(self._producers[head.source])
-        if self._live_sub is not None:
-            while (lv := self._live_sub.try_recv()) is not None:
-                name = keys.service_of_health(lv.key)
-                if lv.kind == "delete" and name in self._producers:
-                    ended.append(self._producers[name])
+        assert self._sample_sub is not None
+        ended = [self._producers[n] for n in self.watch() if n in self._producers]
         for s, sub in self._subs.items():
             typ = STREAMS[s][1]
             while (r := sub.try_recv()) is not None:
@@ -371,7 +425,7 @@ class JoinedService(Service):
             self.on_tick(smp, got)
             self.processed += 1
             self.last_t_ns = t
-            self._done_seq = smp.seq
+            self.done_seq = smp.seq
         return worked
 
 

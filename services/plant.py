@@ -51,8 +51,7 @@ from services import keys
 from services.bus import Bus, Publisher, Subscription
 from services.clock import Clock
 from services.config import RunConfig
-from services.controller import poll_loop
-from services.runtime import Service
+from services.controller import StreamService
 
 _sample_dec = msgspec.json.Decoder(PlantSample)
 _command_dec = msgspec.json.Decoder(ControlCommand)
@@ -259,7 +258,7 @@ class TwinCore:
 # The service
 
 
-class PlantService(Service):
+class PlantService(StreamService):
     """The twin plant (module docstring)."""
 
     name = "plant"
@@ -275,20 +274,17 @@ class PlantService(Service):
         self._last_seq = -1  # seq of the last disturbance tick accepted
         self._last_t: int | None = None  # its t_ns
         self._u: float | None = None  # command for the last sample, once it has come
-        self._done_seq = -1  # seq of the last sample published
         self._dist_sub: Subscription | None = None
         self._cmd_sub: Subscription | None = None
-        self._event_sub: Subscription | None = None
         self._pub: Publisher | None = None
 
-    def setup(self) -> None:
+    def setup_io(self) -> None:
         self._pub = self.bus.publisher(keys.sample(self.unit))
-        self._event_sub = self.bus.subscribe(keys.event(self.unit), capacity=65536)
         self._cmd_sub = self.bus.subscribe(keys.command(self.unit))
         self._dist_sub = self.bus.subscribe(keys.disturbance(self.unit))
 
-    def teardown(self) -> None:
-        for sub in (self._dist_sub, self._cmd_sub, self._event_sub):
+    def close_io(self) -> None:
+        for sub in (self._dist_sub, self._cmd_sub):
             if sub is not None:
                 sub.close()
         if self._pub is not None:
@@ -300,28 +296,11 @@ class PlantService(Service):
                  truth=self.twin.truth is not None, samples=self.processed)
         return r
 
-    def poll(self, timeout_s: float) -> bool:
-        return poll_loop(self, timeout_s, self._pump, self._finished)
-
-    def _finished(self) -> bool:
-        if self.force_requested:
-            self.finish()
-            return True
-        end = self.replay_end
-        if end is not None and self._done_seq >= end[0]:
-            self.finish()
-            return True
-        if self.stop_requested and (end is not None or "replay" not in self.cfg.services):
-            self.finish()
-            return True
-        return False
-
-    def _pump(self) -> bool:
-        assert self._event_sub is not None and self._cmd_sub is not None
+    def pump(self) -> bool:
+        assert self._cmd_sub is not None
         assert self._dist_sub is not None and self._pub is not None
         worked = False
-        while (e := self._event_sub.try_recv()) is not None:
-            self.note_event(e.payload)
+        self.watch()
         while (r := self._cmd_sub.try_recv()) is not None:
             worked = True
             try:
@@ -370,7 +349,7 @@ class PlantService(Service):
             worked = True
             self.processed += 1
             self.last_t_ns = s.t_ns
-            self._done_seq = s.seq
+            self.done_seq = s.seq
         return worked
 
 

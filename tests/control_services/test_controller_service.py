@@ -1,0 +1,218 @@
+"""Controller service on the in-memory bus and a manual clock.
+
+What a command should be comes from the pure core (pipeline.control.step, itself tested
+against hand-derived cases in tests/control) fed with the same tick's inputs; the service is
+tested for the join, the modes, the watchdog events and the handling of bad messages."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import msgspec
+import pytest
+
+from pipeline.control import ControllerConfig, PiffGains, inputs_from_sample
+from pipeline.control import initial_state as ctrl_init
+from pipeline.control import step as ctrl_step
+from pipeline.errors import ConfigError
+from pipeline.messages import Gains, PlantSample
+from services import keys
+from services.bus import InMemoryBus
+from services.clock import ManualClock
+from services.config import RunConfig
+from services.controller import ControllerService, with_controller_options
+from tests.control_services.helpers import (
+    S_NS,
+    T0_NS,
+    Tap,
+    estimate,
+    pump,
+    put,
+    replay_end,
+    sample,
+)
+
+
+def _gains(k: int, kp: float = 0.5, ki: float = 0.008, kff: float = 0.1) -> Gains:
+    return Gains(t_ns=T0_NS + k * S_NS, kp=kp, ki=ki, kff=kff, loss=None, weight_norm=3.0,
+                 weight_max_abs=0.9, adapting=False, seq=k)
+
+
+def _service(cfg: RunConfig) -> tuple[ControllerService, InMemoryBus, Tap]:
+    bus = InMemoryBus()
+    tap = Tap(bus)
+    svc = ControllerService(cfg, bus, ManualClock())
+    svc.start()
+    return svc, bus, tap
+
+
+def _samples(n: int) -> list[PlantSample]:
+    # A hot excursion and back: the law's P, I and FF terms all move.
+    return [sample(k, T_sh_out=517.0 + 3.0 * math.sin(k / 15.0), T_gt=600.0 + 0.2 * k,
+                   u_cmd=2.5 + 0.01 * k) for k in range(n)]
+
+
+def test_ff_shadow_commands_equal_the_core_step_per_tick() -> None:
+    cfg = RunConfig(controller="ff", services=("replay", "controller"))
+    svc, bus, tap = _service(cfg)
+    smp = _samples(40)
+    for s in smp:
+        put(bus, keys.sample(), s)
+    put(bus, keys.event(), replay_end(len(smp) - 1))
+    pump([svc])
+    assert svc.ended and not svc.poll(0.0)
+    law = ControllerConfig(controller="ff")
+    st = ctrl_init(law)
+    cmds = tap.commands()
+    assert [c.seq for c in cmds] == list(range(len(smp)))
+    for s, c in zip(smp, cmds, strict=True):
+        st, want = ctrl_step(law, st, inputs_from_sample(s.t_ns, s.values, s.quality, "shadow"))
+        assert c == want.message(c.seq)
+        assert c.mode == "shadow" and c.controller == "ff" and c.t_ns == s.t_ns
+    # Shadow tracking: the advice follows what the DCS actually does (within the terms).
+    assert cmds[0].u_kg_s == pytest.approx(smp[0].values["u_cmd"])
+    assert [e.kind for e in tap.events()][-1] == "service.end"
+
+
+def test_proposed_joins_gains_and_leak_estimate_by_t_ns() -> None:
+    cfg = RunConfig(controller="proposed", services=("replay", "estimator", "gains",
+                                                     "controller"))
+    svc, bus, tap = _service(cfg)
+    assert svc.streams == ("gains", "estimate")
+    smp = _samples(20)
+    # Arrival order scrambled across streams: estimates early, gains late, samples between.
+    for k in range(20):
+        put(bus, keys.estimate(), estimate(k, leak=0.3 if k >= 10 else 0.0))
+    for s in smp[:12]:
+        put(bus, keys.sample(), s)
+    pump([svc])
+    assert tap.commands() == []  # nothing without the gains of the tick
+    for k in range(20):
+        if k != 7:  # the gains service skipped tick 7
+            put(bus, keys.gains(), _gains(k, kp=0.4 + 0.01 * k))
+    for s in smp[12:]:
+        put(bus, keys.sample(), s)
+    put(bus, keys.event(), replay_end(19))
+    pump([svc])
+    cmds = tap.commands()
+    assert len(cmds) == 20 and svc.missing == {"gains": 1, "estimate": 0}
+    law = ControllerConfig(controller="proposed")
+    st = ctrl_init(law)
+    for k, (s, c) in enumerate(zip(smp, cmds, strict=True)):
+        g = None if k == 7 else PiffGains(0.4 + 0.01 * k, 0.008, 0.1)
+        st, want = ctrl_step(law, st, inputs_from_sample(
+            s.t_ns, s.values, s.quality, "shadow", leak_kg_s=0.3 if k >= 10 else 0.0, gains=g))
+        assert c == want.message(k)
+    assert cmds[7].frozen and cmds[7].reason == "gains bad or missing"
+    assert not cmds[8].frozen and cmds[12].leak_comp_kg_s == pytest.approx(0.3)
+    kinds = [e.kind for e in tap.events() if e.source == "controller"]
+    assert kinds == ["control.frozen", "control.resumed", "service.end"]
+
+
+def test_bad_messages_are_counted_reported_and_skipped() -> None:
+    cfg = RunConfig(controller="ff", services=("replay", "controller"))
+    svc, bus, tap = _service(cfg)
+    smp = _samples(6)
+    put(bus, keys.sample(), smp[0])
+    put(bus, keys.sample(), b"{not json")
+    put(bus, keys.sample(), b'{"t_ns": "soon", "seq": 1}')  # wrong types
+    put(bus, keys.sample(), smp[1])
+    put(bus, keys.sample(), smp[1])  # duplicate: out of order
+    put(bus, keys.sample(), msgspec.structs.replace(smp[0], seq=2))  # time going backwards
+    for s in smp[2:]:
+        put(bus, keys.sample(), s)
+    put(bus, keys.event(), replay_end(5))
+    pump([svc])
+    assert svc.dropped == 4
+    assert [c.seq for c in tap.commands()] == list(range(6))  # every good tick, once
+    assert [c.t_ns for c in tap.commands()] == [s.t_ns for s in smp]
+    rej = tap.events("message.rejected")
+    assert len(rej) == 4 and all(e.source == "controller" for e in rej)
+    assert {e.data["key"] for e in rej} == {keys.sample()}
+
+
+def test_secondary_stream_garbage_and_orphans_are_rejected() -> None:
+    cfg = RunConfig(controller="proposed", services=("replay", "gains", "controller"))
+    svc, bus, tap = _service(cfg)
+    assert svc.streams == ("gains",)  # no estimator, no detector: no leak stream to wait for
+    put(bus, keys.gains(), b"garbage")
+    orphan = msgspec.structs.replace(_gains(0), t_ns=T0_NS - S_NS)  # a tick that never came
+    put(bus, keys.gains(), orphan)
+    for k in range(3):
+        put(bus, keys.gains(), _gains(k))
+        put(bus, keys.sample(), sample(k))
+    put(bus, keys.gains(), _gains(1))  # out of order
+    put(bus, keys.event(), replay_end(2))
+    pump([svc])
+    assert len(tap.commands()) == 3 and not any(c.frozen for c in tap.commands())
+    assert svc.dropped == 3
+    reasons = sorted(e.data["reason"] for e in tap.events("message.rejected"))
+    assert reasons[0] == f"no sample at t_ns {T0_NS - S_NS}"
+    assert reasons[1].startswith("not a Gains")
+    assert reasons[2] == f"t_ns {T0_NS + S_NS} not after the previous {T0_NS + 2 * S_NS}"
+
+
+def test_producer_that_ends_early_does_not_hang_the_join() -> None:
+    from pipeline.messages import Event, encode
+
+    cfg = RunConfig(controller="proposed", services=("replay", "gains", "controller"))
+    svc, bus, tap = _service(cfg)
+    put(bus, keys.gains(), _gains(0))
+    put(bus, keys.sample(), sample(0))
+    put(bus, keys.sample(), sample(1))
+    pump([svc])
+    assert len(tap.commands()) == 1  # tick 1 waits for gains(1)
+    put(bus, keys.event(), encode(Event(t_ns=T0_NS, source="gains", kind="service.end",
+                                        severity="info", text="")))
+    put(bus, keys.event(), replay_end(1))
+    pump([svc])
+    cmds = tap.commands()
+    assert len(cmds) == 2 and cmds[1].frozen and svc.ended
+
+
+def test_modes_twin_and_active_behind_config_and_flag(monkeypatch: pytest.MonkeyPatch) -> None:
+    base = RunConfig(controller="ff", services=("replay", "controller"))
+    svc, bus, tap = _service(replace(base, mode="twin"))
+    put(bus, keys.sample(), sample(0))
+    pump([svc])
+    assert tap.commands()[0].mode == "twin"
+    active = with_controller_options(base, mode="active")
+    monkeypatch.delenv("HRSG_ALLOW_ACTIVE", raising=False)
+    with pytest.raises(ConfigError, match="HRSG_ALLOW_ACTIVE"):
+        ControllerService(active, InMemoryBus(), ManualClock())
+    monkeypatch.setenv("HRSG_ALLOW_ACTIVE", "1")
+    svc, bus, tap = _service(active)
+    put(bus, keys.sample(), sample(0))
+    pump([svc])
+    assert tap.commands()[0].mode == "active"
+    with pytest.raises(ConfigError, match="mode must be shadow or active"):
+        ControllerService(with_controller_options(base, mode="twin"), InMemoryBus(),
+                          ManualClock())
+
+
+def test_config_errors_are_one_line_config_errors() -> None:
+    base = RunConfig(controller="proposed", services=("replay", "gains", "controller"))
+    for opts, match in (
+        ({"leak_source": "psychic"}, "leak_source must be one of"),
+        ({"wait_for": ["gains", "weather"]}, "unknown stream"),
+        ({"wait_for": []}, "needs the gains stream"),
+        ({"law": {"kp": 1.0, "kd": 2.0}}, "unknown controller option"),
+        ({"colour": "red"}, "unknown option"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            ControllerService(with_controller_options(base, **opts), InMemoryBus(),
+                              ManualClock())
+    with pytest.raises(ConfigError, match="controller must be one of"):
+        ControllerService(replace(base, controller="pid"), InMemoryBus(), ManualClock())
+
+
+def test_law_options_reach_the_core() -> None:
+    cfg = with_controller_options(RunConfig(controller="ff", services=("controller",)),
+                                  law={"kp": 0.9, "setpoint_c": 520.0})
+    svc, bus, tap = _service(cfg)
+    put(bus, keys.sample(), sample(0, T_sh_out=521.0))
+    put(bus, keys.sample(), sample(1, T_sh_out=522.0))
+    pump([svc])
+    c = tap.commands()[1]
+    assert c.kp == 0.9 and c.e_c == pytest.approx(2.0)  # against the configured setpoint

@@ -1,0 +1,216 @@
+"""Twin plant service on the in-memory bus and a manual clock: lock-step with the command
+stream, the plant's measured signals replacing the historian's, the true leak from a truth
+file, user plants through DESIGN section 4's protocol, bad messages."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from pipeline.errors import ConfigError
+from pipeline.messages import ControlCommand, PlantSample
+from pipeline.plant.hifi import HifiPlant
+from services import keys
+from services.bus import InMemoryBus
+from services.clock import ManualClock
+from services.config import ReplayOptions, RunConfig
+from services.plant import (
+    LeakTruth,
+    PlantError,
+    PlantService,
+    disturbances_of,
+    load_plant,
+)
+from tests.control_services import user_plant
+from tests.control_services.helpers import S_NS, T0_NS, Tap, pump, put, replay_end, sample
+
+USER = "tests.control_services.user_plant:FirstOrderPlant"
+
+
+def _cmd(t_ns: int, u: float, seq: int = 0) -> ControlCommand:
+    return ControlCommand(t_ns=t_ns, u_kg_s=u, p=0.0, i=u, ff=0.0, saturated=False,
+                          mode="twin", controller="ff", seq=seq)
+
+
+def _service(cfg: RunConfig) -> tuple[PlantService, InMemoryBus, Tap]:
+    bus = InMemoryBus()
+    tap = Tap(bus)
+    svc = PlantService(cfg, bus, ManualClock())
+    svc.start()
+    return svc, bus, tap
+
+
+def _twin_cfg(plant: str | None = None, **kw: object) -> RunConfig:
+    return RunConfig(mode="twin", plant=plant, services=("replay", "controller", "plant"),
+                     **kw)  # type: ignore[arg-type]
+
+
+def test_lock_step_with_the_command_of_the_previous_tick() -> None:
+    svc, bus, tap = _service(_twin_cfg(USER))
+    dist = [sample(k, T_gt=600.0 + (5.0 if k >= 3 else 0.0), T_sh_out=999.0, u_cmd=2.5)
+            for k in range(6)]
+    for d in dist:
+        put(bus, keys.disturbance(), d)
+    pump([svc])
+    assert [s.seq for s in tap.samples()] == [0]  # sample 1 needs command(t0)
+    u = [2.5, 3.0, 3.0, 1.0, 0.0]
+    for k in range(5):
+        put(bus, keys.command(), _cmd(dist[k].t_ns, u[k], k))
+        pump([svc])
+        assert [s.seq for s in tap.samples()] == list(range(k + 2))
+    put(bus, keys.event(), replay_end(5))
+    pump([svc])
+    assert svc.ended
+    out = tap.samples()
+    assert all(s.source == "plant" for s in out)
+    assert [s.t_ns for s in out] == [d.t_ns for d in dist]
+    # The plant's measured signals replace the historian's; the rest pass through.
+    assert all(s.values["T_sh_out"] != 999.0 and s.quality["T_sh_out"] == "good" for s in out)
+    assert [s.values["u_cmd"] for s in out[1:]] == u
+    assert all(s.values["T_gt"] == d.values["T_gt"] for s, d in zip(out, dist, strict=True))
+    # The exact first-order solution, tick by tick (user_plant's docstring).
+    K, G, tau = user_plant.K_C_PER_KG_S, user_plant.G_GT, user_plant.TAU_S
+    T = 517.0
+    base = 517.0 + K * 2.5
+    for k in range(1, 6):
+        target = base + G * (dist[k].values["T_gt"] - 600.0) - K * u[k - 1]  # type: ignore[operator]
+        T = target + (T - target) * math.exp(-1.0 / tau)
+        assert out[k].values["T_sh_out"] == pytest.approx(T, abs=1e-12)
+
+
+def test_default_plant_is_the_high_fidelity_one_driven_exactly() -> None:
+    svc, bus, tap = _service(_twin_cfg())
+    assert isinstance(svc.twin.plant, HifiPlant)
+    dist = [sample(k, T_gt=600.0 + 0.5 * k, m_steam=65.0 - 0.05 * k,
+                   quality={"T_dsh_in": "bad"} if k == 4 else None) for k in range(30)]
+    u = [2.5 + 0.05 * k for k in range(30)]
+    for k, d in enumerate(dist):
+        put(bus, keys.disturbance(), d)
+        if k:
+            put(bus, keys.command(), _cmd(dist[k - 1].t_ns, u[k - 1], k - 1))
+        pump([svc], 1)
+    out = tap.samples()
+    ref = HifiPlant()
+    want = [ref.reset(disturbances_of(dist[0]))]
+    want += [ref.step(u[k - 1], disturbances_of(dist[k]), 1.0) for k in range(1, 30)]
+    assert "T_dsh_in" not in disturbances_of(dist[4])  # bad quality: the plant holds it
+    for s, w in zip(out, want, strict=True):
+        for name, v in w.items():
+            assert s.values[name] == v, name
+
+
+def test_gaps_give_the_plant_the_real_interval() -> None:
+    svc, bus, _ = _service(_twin_cfg(USER))
+    ts = [T0_NS, T0_NS + S_NS, T0_NS + 31 * S_NS]  # a 30 s gap in the historian
+    for k, t in enumerate(ts):
+        put(bus, keys.disturbance(), sample(k, t_ns=t))
+        if k:
+            put(bus, keys.command(), _cmd(ts[k - 1], 1.0, k - 1))
+        pump([svc])
+    calls = svc.twin.plant.calls  # type: ignore[attr-defined]
+    assert [c[3] for c in calls] == [0.0, 1.0, 30.0]
+
+
+def test_true_leak_from_the_truth_file(tmp_path: Path) -> None:
+    csv = tmp_path / "x.csv"
+    csv.write_text("")
+    truth = tmp_path / "x.csv.truth.csv"
+    # Decimated truth (every 2 s), as the bundled recordings have it.
+    truth.write_text("t_ns,T_sh_out,leak_kg_s\n" + "".join(
+        f"{T0_NS + 2 * k * S_NS},517,{0.1 * k}\n" for k in range(5)))
+    cfg = _twin_cfg(USER, replay=ReplayOptions(file=str(csv)))
+    svc, bus, _ = _service(cfg)
+    for k in range(9):
+        put(bus, keys.disturbance(), sample(k))
+        if k:
+            put(bus, keys.command(), _cmd(T0_NS + (k - 1) * S_NS, 1.0, k - 1))
+        pump([svc])
+    leaks = [c[2]["leak_kg_s"] for c in svc.twin.plant.calls]  # type: ignore[attr-defined]
+    assert leaks == pytest.approx([0.05 * k for k in range(9)])  # linear between the rows
+    off = PlantService(_twin_cfg(USER, replay=ReplayOptions(file=str(csv)),
+                                 services_cfg={"plant": {"truth": False}}),
+                       InMemoryBus(), ManualClock())
+    assert off.twin.truth is None
+
+
+def test_leak_truth_reader_rejects_what_is_not_a_truth_file(tmp_path: Path) -> None:
+    from pipeline.errors import InputError
+
+    bad = tmp_path / "bad.truth.csv"
+    bad.write_text("time,value\n1,2\n")
+    with pytest.raises(InputError, match=r"bad\.truth\.csv"):
+        LeakTruth.read(bad)
+    t = LeakTruth(np.array([10, 20]), np.array([0.0, 1.0]))
+    assert (t.at(5), t.at(15), t.at(25)) == (0.0, 0.5, 1.0)
+
+
+def test_bad_commands_and_disturbances_are_counted_and_skipped() -> None:
+    svc, bus, tap = _service(_twin_cfg(USER))
+    put(bus, keys.disturbance(), sample(0))
+    put(bus, keys.disturbance(), b"not json")
+    put(bus, keys.disturbance(), sample(0))  # duplicate
+    pump([svc])
+    put(bus, keys.command(), _cmd(T0_NS + 5 * S_NS, 1.0))  # a tick not simulated yet
+    put(bus, keys.command(), b'{"t_ns": 1}')  # not a ControlCommand
+    put(bus, keys.command(), _cmd(T0_NS, 1.0))
+    put(bus, keys.command(), _cmd(T0_NS, 2.0))  # a second command for the same tick
+    put(bus, keys.disturbance(), sample(1))
+    pump([svc])
+    put(bus, keys.command(), _cmd(T0_NS, 3.0))  # late: its tick is done
+    put(bus, keys.event(), replay_end(1))
+    pump([svc])
+    assert [s.seq for s in tap.samples()] == [0, 1] and svc.ended
+    assert svc.dropped == 6
+    assert svc.twin.plant.calls[1][1] == 1.0  # type: ignore[attr-defined]
+    assert len(tap.events("message.rejected")) == 6
+
+
+def test_user_plant_loading_errors(tmp_path: Path) -> None:
+    for spec, match in (("no_colon_here", "expected module:Class"),
+                        ("tests.control_services.nowhere:Plant", "cannot load"),
+                        ("tests.control_services.user_plant:Missing", "cannot load"),
+                        ("tests.control_services.user_plant:NeedsArguments", "no arguments")):
+        with pytest.raises(ConfigError, match=match):
+            load_plant(spec)
+    svc, bus, _ = _service(_twin_cfg("tests.control_services.user_plant:NotAPlant"))
+    put(bus, keys.disturbance(), sample(0))
+    pump([svc])
+    put(bus, keys.disturbance(), sample(1))
+    put(bus, keys.command(), _cmd(T0_NS, 1.0))
+    with pytest.raises(PlantError, match="returned list"):
+        pump([svc])
+
+
+def test_fitted_model_file_as_plant(tmp_path: Path) -> None:
+    from pipeline.identify import FittedModel, FittedPlant, save_model
+    from pipeline.plant.model import PaperParams
+
+    path = tmp_path / "model.toml"
+    model = FittedModel(params=PaperParams())
+    save_model(model, path)
+    svc, bus, tap = _service(_twin_cfg(str(path)))
+    assert isinstance(svc.twin.plant, FittedPlant)
+    ref = FittedPlant(model)
+    dist = [sample(k) for k in range(10)]
+    want = [ref.reset(disturbances_of(dist[0]))]
+    for k, d in enumerate(dist):
+        put(bus, keys.disturbance(), d)
+        if k:
+            put(bus, keys.command(), _cmd(dist[k - 1].t_ns, 3.0, k - 1))
+            want.append(ref.step(3.0, disturbances_of(d), 1.0))
+        pump([svc])
+    got = tap.samples()
+    assert [s.values["T_sh_out"] for s in got] == [w["T_sh_out"] for w in want]
+
+
+def test_sample_messages_validate_against_their_type() -> None:
+    svc, bus, tap = _service(_twin_cfg(USER))
+    put(bus, keys.disturbance(), sample(0))
+    pump([svc])
+    raw = tap.drain().got[keys.sample()][0]
+    s = msgspec.json.decode(raw, type=PlantSample)
+    assert s.source == "plant" and set(s.values) >= {"T_sh_out", "m_spray", "T_sp"}
