@@ -247,12 +247,15 @@ class StreamService(Service):
     """
 
     stop_wait_s = 10.0  # after a stop request, finish at the latest this much later [s]
+    gone_grace_s = 2.0  # a producer whose token went without service.end (it crashed):
+    #                     its stream counts as ended this long afterwards [s]
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
         super().__init__(cfg, bus, clock)
         self.done_seq = -1  # seq of the last tick handled
         self.gone: set[str] = set()  # services whose token went away
         self.ended_services: set[str] = set()  # services that published service.end
+        self._gone_at: dict[str, int] = {}  # token lost at (clock ns), per service
         self._event_sub: Subscription | None = None
         self._live_sub: Subscription | None = None
         self._stop_seen_ns: int | None = None
@@ -280,7 +283,10 @@ class StreamService(Service):
 
     def watch(self) -> set[str]:
         """Drain events (``replay.end``, ``service.end``) and liveliness; returns the
-        services that ended or went away since the last call."""
+        services that have ended: published ``service.end`` (ordered with their data, so
+        everything they sent before it has arrived), or lost their token without it at
+        least ``gone_grace_s`` ago (a crash; a token's loss may overtake data in flight,
+        so it is not taken at once)."""
         assert self._event_sub is not None and self._live_sub is not None
         out: set[str] = set()
         while (e := self._event_sub.try_recv()) is not None:
@@ -288,15 +294,20 @@ class StreamService(Service):
             if head is not None and head.kind == END_KIND and head.source:
                 self.ended_services.add(head.source)
                 out.add(head.source)
+        now = self.clock.monotonic_ns()
         while (lv := self._live_sub.try_recv()) is not None:
             name = keys.service_of_health(lv.key)
             if name is None:
                 continue
             if lv.kind == "delete":
                 self.gone.add(name)
-                out.add(name)
+                self._gone_at.setdefault(name, now)
             else:
                 self.gone.discard(name)
+                self._gone_at.pop(name, None)
+        for name, at in self._gone_at.items():
+            if name not in self.ended_services and now - at >= self.gone_grace_s * 1e9:
+                out.add(name)
         return out
 
     def poll(self, timeout_s: float) -> bool:

@@ -171,6 +171,29 @@ def test_producer_that_ends_early_does_not_hang_the_join() -> None:
     assert len(cmds) == 2 and cmds[1].frozen and svc.ended
 
 
+def test_a_lost_token_ends_a_stream_only_after_a_grace_period() -> None:
+    """A token's loss may overtake the producer's last messages (declarations travel apart
+    from data): data arriving just after it must still be joined."""
+    cfg = RunConfig(controller="proposed", services=("replay", "gains", "controller"))
+    bus = InMemoryBus()
+    tap = Tap(bus)
+    clock = ManualClock()
+    svc = ControllerService(cfg, bus, clock)
+    svc.start()
+    bus.declare_token(keys.health("u1", "gains")).close()  # gains vanished (no service.end)
+    put(bus, keys.sample(), sample(0))
+    put(bus, keys.sample(), sample(1))
+    pump([svc])
+    assert tap.commands() == []
+    put(bus, keys.gains(), _gains(0))  # its last message, late
+    pump([svc])
+    assert len(tap.commands()) == 1 and not tap.commands()[0].frozen
+    clock.advance(svc.gone_grace_s)
+    pump([svc])
+    cmds = tap.commands()
+    assert len(cmds) == 2 and cmds[1].reason == "gains bad or missing"
+
+
 def test_modes_twin_and_active_behind_config_and_flag(monkeypatch: pytest.MonkeyPatch) -> None:
     base = RunConfig(controller="ff", services=("replay", "controller"))
     svc, bus, tap = _service(replace(base, mode="twin"))
