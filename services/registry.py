@@ -68,6 +68,14 @@ def wants_plant(cfg: RunConfig) -> bool:  # services.plant: the closed-loop twin
     return cfg.mode == "twin" and _enabled(cfg, "plant")
 
 
+def wants_estimator(cfg: RunConfig) -> bool:  # services.estimator (issue 4)
+    return _enabled(cfg, "estimator")
+
+
+def wants_leakage(cfg: RunConfig) -> bool:  # services.leakage (issue 4)
+    return _enabled(cfg, "leakage")
+
+
 @dataclass(frozen=True)
 class ServiceEntry:
     name: str  # service name: key chunk of hrsg/<unit>/health/<name>, `hrsg serve NAME`
@@ -78,6 +86,8 @@ class ServiceEntry:
 
 REGISTRY: list[ServiceEntry] = [
     ServiceEntry("recorder", "services.recorder:build", has_record, order=0),
+    ServiceEntry("leakage", "services.leakage:build", wants_leakage, order=20),
+    ServiceEntry("estimator", "services.estimator:build", wants_estimator, order=25),
     ServiceEntry("controller", "services.controller:build", wants_controller, order=30),
     ServiceEntry("gains", "services.gains:build", wants_gains, order=35),
     ServiceEntry("plant", "services.plant:build", wants_plant, order=90),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from hrsg.options import (
     add_record_arguments,
@@ -13,6 +14,9 @@ from hrsg.options import (
     split_modes,
     zenoh_options,
 )
+
+if TYPE_CHECKING:
+    from services.config import RunConfig
 
 NAME = "replay"
 HELP = "replay a historian export (or an MCAP of an earlier run) through the pipeline"
@@ -51,6 +55,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="external plant model for --mode twin (DESIGN section 4)")
     p.add_argument("--processes", action="store_true",
                    help="one OS process per service (hrsg serve NAME), on loopback Zenoh")
+    p.add_argument("--model", metavar="model.toml",
+                   help="plant model for the estimator and leak detector (from hrsg fit); "
+                   "default: identified from the first hours of FILE (--fit-hours)")
+    p.add_argument("--fit-hours", metavar="H", type=positive_float, default=None,
+                   help="identification window: the first H hours of FILE from --start "
+                   "(default 6); with --model, where the valve's noise and lag are measured")
     add_zenoh_arguments(p, pipeline_modes=("shadow", "twin"))
 
 
@@ -75,6 +85,26 @@ def run(args: argparse.Namespace) -> int:
         zenoh=zenoh_options(args),
         command_line=tuple(sys.argv),
     )
+    cfg = _with_run_model(cfg, args, quiet)
     summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)))
     print(summary.format())
     return 130 if summary.interrupted else 0
+
+
+def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> RunConfig:
+    """The estimator's and leak detector's model, resolved once before the services start
+    (services.model_setup): --model, or identified from the first --fit-hours of FILE."""
+    from services.model_setup import prepare_run_model, with_model_options
+
+    cfg = with_model_options(cfg, path=args.model, fit_hours=args.fit_hours)
+
+    def say(text: str) -> None:
+        if not quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    cfg, rm, secs = prepare_run_model(cfg, progress=say)
+    if rm is not None:
+        say(f"{rm.describe()}, in {secs:.1f} s")
+        for w in rm.warnings:
+            say(f"  model warning: {w}")
+    return cfg
