@@ -7,6 +7,14 @@ Data: the ``leak-onset`` scenario (high-fidelity plant, 1 s ticks) when pipeline
 is there, else a paper-model run; ``--xinan`` adds the real 30 s export.
 
     .venv/bin/python benchmarks/estimator_leak.py [--hours 1] [--seed 0] [--xinan]
+    .venv/bin/python benchmarks/estimator_leak.py --services [--services-file FILE]
+
+``--services`` (the services' part of issue 4) times the whole shell instead: ``hrsg
+replay --afap --record`` of a bundled recording (default ``recordings/normal-day``, 6 h of
+1 s ticks) with replay + estimator + leakage + recorder (controller and gains left out),
+threads and ``--processes``, against replay + recorder alone: real-time factor, wall time per
+tick, what the two services add per tick, each service's CPU time per tick, and the time
+the run's model identification took before the services started.
 
 Prints figures only; asserts nothing about time.
 """
@@ -19,6 +27,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -156,13 +165,74 @@ def filterpy_reference(ticks: list[Tick], n: int) -> float:
     return total / n / 1000.0
 
 
+def _service_run(path: Path, tags: str | None, out: Path, processes: bool, with_ours: bool
+                 ) -> tuple[Any, float]:
+    from services import model_setup
+    from services.config import RecordOptions, ReplayOptions, RunConfig
+    from services.pipeline_run import run_replay
+
+    off = {"enabled": False}
+    sc: dict[str, dict[str, Any]] = {"gains": off, "controller": off}
+    if not with_ours:
+        sc.update(estimator=off, leakage=off)
+    cfg = RunConfig(replay=ReplayOptions(file=str(path), tags=tags, afap=True, progress=False),
+                    record=RecordOptions(out=str(out)), processes=processes, services_cfg=sc)
+    model_setup._cache.clear()  # time a real identification, not the in-process cache
+    cfg, _, fit_s = model_setup.prepare_run_model(cfg)
+    return run_replay(cfg, quiet=True), fit_s
+
+
+def bench_services(path: Path, tags: str | None, reps: int) -> None:
+    """Per-tick cost through the services (module docstring)."""
+    import tempfile
+
+    print(f"\nservices: hrsg replay --afap --record {path.name} "
+          f"(best of {reps}; controller and gains off)")
+    print(f"{'layout':<11}{'services':<36}{'RTF':>9}{'us/tick':>9}{'+ours us':>10}"
+          f"{'fit s':>7}  CPU us/tick per service")
+    with tempfile.TemporaryDirectory(prefix="hrsg-bench-") as tmp:
+        for processes in (False, True):
+            base_us: float | None = None
+            for with_ours in (False, True):
+                best: Any = None
+                fit_s = 0.0
+                for i in range(reps):
+                    out = Path(tmp) / f"run-{processes}-{with_ours}-{i}.mcap"
+                    summ, fit_s = _service_run(path, tags, out, processes, with_ours)
+                    if best is None or summ.stream_wall_s < best.stream_wall_s:
+                        best = summ
+                us = best.stream_wall_s / max(best.ticks, 1) * 1e6
+                cpu = "  ".join(
+                    f"{r['name']} {r.get('cpu_s', 0.0) / max(best.ticks, 1) * 1e6:.0f}"
+                    for r in best.results if r.get("cpu_s"))
+                names = "replay+estimator+leakage+recorder" if with_ours else \
+                    "replay+recorder"
+                extra = "" if base_us is None else f"{us - base_us:>10.0f}"
+                print(f"{'processes' if processes else 'threads':<11}{names:<36}"
+                      f"{best.realtime_factor:>9,.0f}{us:>9.0f}{extra:>10}"
+                      f"{fit_s if with_ours else 0.0:>7.2f}  {cpu}")
+                if not with_ours:
+                    base_us = us
+    print("RTF: plant seconds per wall second, first tick published to recording finished; "
+          "+ours: wall us per tick the estimator and leak detector add")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=1.0, help="scenario length [h]")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reps", type=int, default=3, help="repetitions (best is kept)")
     ap.add_argument("--xinan", action="store_true", help="also time the real 30 s export")
+    ap.add_argument("--services", action="store_true",
+                    help="time replay + estimator + leakage + recorder through the services")
+    ap.add_argument("--services-file", type=Path,
+                    default=REPO / "recordings" / "normal-day" / "normal-day-6h.csv",
+                    help="historian file for --services (its FILE.tags.toml beside it)")
+    ap.add_argument("--services-tags", default=None, help="tag map for --services-file")
     args = ap.parse_args()
+    if args.services:
+        bench_services(args.services_file, args.services_tags, max(1, args.reps - 1))
+        return 0
     ticks, label = scenario_ticks(args.hours, args.seed)
     bench(ticks, 1.0, label, args.reps)
     ref = filterpy_reference(ticks, min(2000, len(ticks) - 1))
