@@ -33,6 +33,7 @@ used) is counted in ``dropped``, reported as ``message.rejected`` and skipped.
 
 from __future__ import annotations
 
+import bisect
 import importlib
 import math
 from collections import deque
@@ -137,8 +138,22 @@ class LeakTruth:
     t_ns: np.ndarray  # (n,) int64, increasing [UTC ns]
     leak_kg_s: np.ndarray  # (n,) float64 [kg/s]
 
+    def __post_init__(self) -> None:
+        # Python lists for the per-tick lookup (bisect: ~1 us; np.interp on scalars
+        # converts the whole time array each call).
+        object.__setattr__(self, "_t", [int(x) for x in self.t_ns])
+        object.__setattr__(self, "_f", [float(x) for x in self.leak_kg_s])
+
     def at(self, t_ns: int) -> float:
-        return float(np.interp(float(t_ns), self.t_ns, self.leak_kg_s))
+        t: list[int] = self._t  # type: ignore[attr-defined]
+        f: list[float] = self._f  # type: ignore[attr-defined]
+        i = bisect.bisect_right(t, t_ns)
+        if i == 0:
+            return f[0]
+        if i == len(t):
+            return f[-1]
+        t0, t1 = t[i - 1], t[i]
+        return f[i - 1] + (f[i] - f[i - 1]) * ((t_ns - t0) / (t1 - t0))
 
     @classmethod
     def read(cls, path: str | Path) -> LeakTruth:

@@ -52,7 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=("proposed", "baseline", "ff"), default="proposed",
                    help="control law of the controller service (default proposed)")
     p.add_argument("--plant", metavar="module:Class",
-                   help="external plant model for --mode twin (DESIGN section 4)")
+                   help="plant of --mode twin: a user's class built with no arguments "
+                   "(DESIGN section 4), or a model file from hrsg fit; default: the "
+                   "high-fidelity plant")
+    p.add_argument("--pinn-model", metavar="MODEL.pt",
+                   help="PINN checkpoint of the gains service (hrsg train; default "
+                   "recordings/models/pinn-small.pt)")
     p.add_argument("--processes", action="store_true",
                    help="one OS process per service (hrsg serve NAME), on loopback Zenoh")
     p.add_argument("--model", metavar="model.toml",
@@ -85,6 +90,13 @@ def run(args: argparse.Namespace) -> int:
         zenoh=zenoh_options(args),
         command_line=tuple(sys.argv),
     )
+    if args.pinn_model:  # [services.gains] checkpoint
+        from dataclasses import replace
+        from pathlib import Path
+
+        gains = {**cfg.services_cfg.get("gains", {}),
+                 "checkpoint": str(Path(args.pinn_model).resolve())}
+        cfg = replace(cfg, services_cfg={**cfg.services_cfg, "gains": gains})
     cfg = _with_run_model(cfg, args, quiet)
     summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)))
     print(summary.format())
