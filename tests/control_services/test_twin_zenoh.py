@@ -128,3 +128,28 @@ def test_user_plant_in_the_twin(leak_export: Path, tmp_path: Path,
     assert _replay(str(leak_export), "--afap", "--mode", "twin", "--plant", "nowhere:Plant") == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nowhere:Plant" in err[0] and "Traceback" not in err[0]
+
+
+def test_pinn_model_option(ramp_export: Path, tmp_path: Path,
+                           capsys: pytest.CaptureFixture[str]) -> None:
+    """--pinn-model picks the gains service's checkpoint; a missing one is one line, exit 2."""
+    from pipeline.pinn import checkpoint
+    from pipeline.pinn.config import PinnConfig
+    from pipeline.pinn.network import GainNet
+
+    cfg = PinnConfig(seed=7)
+    ck = tmp_path / "untrained.pt"
+    checkpoint.save(ck, GainNet(cfg), cfg)
+    runs = {}
+    for name, extra in (("shipped", []), ("untrained", ["--pinn-model", str(ck)])):
+        out = tmp_path / f"{name}.mcap"
+        assert _replay(str(ramp_export), "--afap", "--no-raw", "--end", "+5m",
+                       "--record", str(out), *extra) == 0
+        runs[name] = _read(out, keys.gains(), Gains)
+    assert len(runs["shipped"]) == len(runs["untrained"]) == 301
+    assert runs["shipped"][-1].kp != runs["untrained"][-1].kp
+    capsys.readouterr()
+    assert _replay(str(ramp_export), "--afap", "--end", "+1m",
+                   "--pinn-model", str(tmp_path / "missing.pt")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing.pt" in err[0] and "Traceback" not in err[0]
