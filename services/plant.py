@@ -14,6 +14,10 @@ so sample k is the plant's state after the spray commanded at k-1 was applied ov
 ``[t_{k-1}, t_k)``. Nothing depends on timing: the same file, config and plant give the
 same streams at any speed and in any process layout.
 
+A plant that does not report ``u_cmd`` gets the command it was given as the sample's
+``u_cmd`` (the historian's is the old DCS's, meaningless in the twin; the PINN and the
+controller's bumpless start read it).
+
 Disturbances handed to the plant: every historian value of the tick that is a finite
 number of usable quality (good, substituted; others are left out, and a plant holds its
 last value for a missing key: DESIGN section 4), plus ``leak_kg_s``, the true leak, from
@@ -254,6 +258,8 @@ class TwinCore:
         assert self.t_ns is not None, "first() comes first"
         dt_s = (d.t_ns - self.t_ns) / 1e9
         measured = self._call(d.t_ns, "step", float(u_kg_s), self._inputs(d), dt_s)
+        if "u_cmd" not in measured:  # the demand the plant got is known here: the command
+            measured["u_cmd"] = float(u_kg_s)
         self.t_ns = d.t_ns
         return self._sample(d, measured)
 

@@ -103,6 +103,19 @@ def test_default_plant_is_the_high_fidelity_one_driven_exactly() -> None:
             assert s.values[name] == v, name
 
 
+def test_a_plant_without_u_cmd_gets_the_applied_command_reported() -> None:
+    svc, bus, tap = _service(_twin_cfg("tests.control_services.user_plant:TemperatureOnlyPlant"))
+    put(bus, keys.disturbance(), sample(0, u_cmd=2.5, m_spray=2.6))
+    pump([svc])
+    put(bus, keys.disturbance(), sample(1, u_cmd=9.0, m_spray=9.1))  # the old DCS's values
+    put(bus, keys.command(), _cmd(T0_NS, 1.25))
+    pump([svc])
+    s0, s1 = tap.samples()
+    assert s0.values["u_cmd"] == 2.5  # at reset: what the plant was started at
+    assert s1.values["u_cmd"] == 1.25  # then: the command the plant was given
+    assert s1.values["m_spray"] == 9.1  # not reported by this plant: the historian's
+
+
 def test_gaps_give_the_plant_the_real_interval() -> None:
     svc, bus, _ = _service(_twin_cfg(USER))
     ts = [T0_NS, T0_NS + S_NS, T0_NS + 31 * S_NS]  # a 30 s gap in the historian

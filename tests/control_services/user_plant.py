@@ -57,6 +57,13 @@ class FirstOrderPlant:
         return self._measured()
 
 
+class TemperatureOnlyPlant(FirstOrderPlant):
+    """Reports the SH outlet temperature only (the twin fills in u_cmd)."""
+
+    def _measured(self) -> dict[str, float]:
+        return {"T_sh_out": self.T}
+
+
 class NotAPlant:
     """Returns a list from step (a broken user plant)."""
 
