@@ -571,11 +571,16 @@ _cache_lock = threading.Lock()
 
 def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None) -> RunModel | None:
     """The run's model: prepared, from ``--model``, or identified from the replay input;
-    None when neither a model nor an input file is given (live feed: :class:`WarmUp`)."""
+    None when neither a model nor a readable input file is given (a live feed, an injected
+    tick source: :class:`WarmUp`)."""
     t = cfg.services_cfg.get("model", {})
     if isinstance(t, Mapping) and t.get("prepared") is not None:
         return RunModel.from_table(t["prepared"])
     opts = ModelOptions.from_run(cfg)
+    if cfg.replay is not None and not os.path.isfile(cfg.replay.file):
+        # Nothing to read ahead (an injected tick source, or no such file: the replay
+        # itself reports that): the model comes from --model, or the stream (warm-up).
+        cfg = replace(cfg, replay=None)
     if opts.path is None and cfg.replay is None:
         return None
     key = (opts, None if cfg.replay is None else

@@ -149,6 +149,18 @@ def test_missing_model_file_is_one_line_exit_2(tmp_path: Path,
     assert rc == 2 and len(err) == 1 and "nope.toml" in err[0], err
 
 
+def test_no_readable_input_means_warm_up_or_the_model_file(rm: RunModel, tmp_path: Path
+                                                           ) -> None:
+    """An injected tick source (tests) or a live feed: nothing to read ahead."""
+    cfg = RunConfig(replay=ReplayOptions(file=str(tmp_path / "synth.csv")))
+    assert resolve(cfg) is None  # the services warm up on the stream
+    f = tmp_path / "m.toml"
+    save_model(rm.model, f)
+    got = resolve(with_model_options(cfg, path=str(f)))
+    assert got is not None and got.source == "file" and got.valve_fit is None
+    assert got.leak_config().valve == rm.model.valve
+
+
 def test_warm_up_identifies_from_the_first_window_of_samples() -> None:
     sim = with_sensor_noise(simulate(SimSpec(n=1500, seed=4, gt_amp_c=15.0)), 4)
     ss = samples(sim)
