@@ -96,6 +96,14 @@ def leak_of(source: str, got: Mapping[str, Any]) -> float | None:
     return None if msg is None else float(msg.leak_kg_s)
 
 
+def positive_int(table: Mapping[str, Any], service: str, key: str, default: int) -> int:
+    """An integer option >= 1 of ``[services.SERVICE]``; ConfigError otherwise."""
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ConfigError(f"[services.{service}] {key} must be an integer >= 1, not {v!r}")
+    return v
+
+
 def _table(cfg: RunConfig, name: str) -> dict[str, Any]:
     t = cfg.services_cfg.get(name, {})
     if not isinstance(t, Mapping):
@@ -124,7 +132,10 @@ class ControllerServiceOptions:
             raise ConfigError(f"controller must be one of {', '.join(CONTROLLER_KINDS)}, "
                               f"not {cfg.controller!r}")
         law_t = dict(t.get("law", {}))
-        law_t.setdefault("controller", cfg.controller)
+        if law_t.setdefault("controller", cfg.controller) != cfg.controller:
+            raise ConfigError(f"[services.controller.law] controller = "
+                              f"{law_t['controller']!r} disagrees with the run's controller "
+                              f"{cfg.controller!r} (set it once, top-level or --controller)")
         try:
             law = ControllerConfig.from_dict(law_t)
         except (TypeError, ValueError) as exc:
@@ -144,7 +155,8 @@ class ControllerServiceOptions:
                 raise ConfigError(f"[services.controller] wait_for: unknown stream(s) "
                                   f"{', '.join(bad)}; known: {', '.join(STREAMS)}")
         opts = cls(mode=mode, leak_source=str(t.get("leak_source", "auto")), wait_for=wait_t,
-                   max_pending_ticks=int(t.get("max_pending_ticks", 256)), law=law)
+                   max_pending_ticks=positive_int(t, "controller", "max_pending_ticks", 256),
+                   law=law)
         resolve_leak_source(cfg, opts.leak_source)  # validates
         return opts
 

@@ -40,7 +40,7 @@ from services import keys
 from services.bus import Bus, Publisher
 from services.clock import Clock
 from services.config import RunConfig
-from services.controller import JoinedService, leak_of, resolve_leak_source
+from services.controller import JoinedService, leak_of, positive_int, resolve_leak_source
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = REPO / "recordings" / "models" / "pinn-small.pt"
@@ -72,7 +72,7 @@ class GainsOptions:
             raise ConfigError("[services.gains.pinn] must be a table")
         opts = cls(checkpoint=None if ck is None else str(ck),
                    leak_source=str(t.get("leak_source", "auto")),
-                   max_pending_ticks=int(t.get("max_pending_ticks", 256)),
+                   max_pending_ticks=positive_int(t, "gains", "max_pending_ticks", 256),
                    pinn=None if pinn is None else dict(pinn))
         resolve_leak_source(cfg, opts.leak_source)  # validates
         return opts

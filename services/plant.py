@@ -56,7 +56,7 @@ from services import keys
 from services.bus import Bus, Publisher, Subscription
 from services.clock import Clock
 from services.config import RunConfig
-from services.controller import StreamService
+from services.controller import StreamService, positive_int
 
 _sample_dec = msgspec.json.Decoder(PlantSample)
 _command_dec = msgspec.json.Decoder(ControlCommand)
@@ -93,7 +93,7 @@ class PlantOptions:
             raise ConfigError(f"[services.plant]: unknown option(s) {', '.join(unknown)}")
         tf = t.get("truth_file")
         return cls(truth=bool(t.get("truth", True)), truth_file=None if tf is None else str(tf),
-                   max_pending_ticks=int(t.get("max_pending_ticks", 256)))
+                   max_pending_ticks=positive_int(t, "plant", "max_pending_ticks", 256))
 
 
 # ---------------------------------------------------------------------------------------

@@ -222,6 +222,8 @@ def test_config_errors_are_one_line_config_errors() -> None:
         ({"wait_for": []}, "needs the gains stream"),
         ({"law": {"kp": 1.0, "kd": 2.0}}, "unknown controller option"),
         ({"colour": "red"}, "unknown option"),
+        ({"law": {"controller": "ff"}}, "disagrees with the run's controller"),
+        ({"max_pending_ticks": 0}, "integer >= 1"),
     ):
         with pytest.raises(ConfigError, match=match):
             ControllerService(with_controller_options(base, **opts), InMemoryBus(),
