@@ -5,7 +5,11 @@
 2. ``hrsg replay --afap --record runs/demo.mcap``: the whole pipeline over Zenoh, every
    stream recorded;
 3. ``hrsg verify`` the recording (CRCs and audit manifest);
-4. ``hrsg analyze``: KPIs, ``runs/demo-kpis.json`` and the report ``runs/demo-report.html``.
+4. ``hrsg analyze``: KPIs, ``runs/demo-kpis.json`` and the report ``runs/demo-report.html``;
+5. the same disturbances in closed loop on the digital twin (``--mode twin``), once with the
+   plant's fixed-gain cascade PI (``--controller baseline``) and once with the PINN-adapted
+   PI + feedforward with leak compensation (``--controller proposed``);
+6. ``hrsg compare`` of the two: ``runs/demo-compare.html``.
 
 Each step is the ``hrsg`` command itself (:func:`hrsg.cli.main`); the demo stops at the first
 step that fails, with that step's exit status.
@@ -33,6 +37,15 @@ def steps() -> list[tuple[str, list[str]]]:
         ("post-event analysis",
          ["analyze", str(run), "--report", str(RUNS / "demo-report.html"),
           "--json", str(RUNS / "demo-kpis.json")]),
+        ("closed loop on the twin with the plant's present controller",
+         ["replay", str(DEMO), "--mode", "twin", "--controller", "baseline", "--afap",
+          "--record", str(RUNS / "demo-twin-baseline.mcap")]),
+        ("closed loop on the twin with the proposed controller",
+         ["replay", str(DEMO), "--mode", "twin", "--controller", "proposed", "--afap",
+          "--record", str(RUNS / "demo-twin-proposed.mcap")]),
+        ("compare the two",
+         ["compare", str(RUNS / "demo-twin-baseline.mcap"),
+          str(RUNS / "demo-twin-proposed.mcap"), "--report", str(RUNS / "demo-compare.html")]),
     ]
 
 
@@ -44,8 +57,9 @@ def main() -> int:
         if rc != 0:
             print(f"demo: step {i} failed with exit status {rc}", file=sys.stderr)
             return rc
-    print(f"\ndemo done: recording {RUNS / 'demo.mcap'}, report {RUNS / 'demo-report.html'}, "
-          f"KPIs {RUNS / 'demo-kpis.json'}")
+    print(f"\ndemo done. In {RUNS}/: demo.mcap (shadow-mode recording), demo-report.html "
+          f"(its analysis), demo-kpis.json, demo-twin-baseline.mcap and demo-twin-proposed.mcap "
+          f"(closed loop on the twin), demo-compare.html (baseline vs proposed).")
     return 0
 
 
