@@ -40,6 +40,12 @@ class ReplayOptions:
     progress: bool = True  # progress bar on stderr (off with -q)
     max_events_per_pass: int = 200  # gap/stale events per pass before one summary event
     paused: bool = False  # start paused: wait for resume/step on replay/control
+    first_seq: int = 0  # seq of the first sample published (a restarted replay continues)
+    first_raw_seq: int = 0  # seq of the first raw row published (likewise) [-]
+
+    def __post_init__(self) -> None:
+        if self.first_seq < 0 or self.first_raw_seq < 0:
+            raise ConfigError("[replay] first_seq and first_raw_seq must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -108,7 +114,8 @@ def with_services(cfg: RunConfig, names: tuple[str, ...]) -> RunConfig:
 
 _SITE_EXAMPLE = """
 unit = "u1"
-[zenoh]            # connect = ["tcp/10.0.0.5:7447"], listen = [...], mode = "peer"
+[zenoh]            # connect = ["tcp/10.0.0.5:7447"], listen = [...], mode = "peer",
+                   # config_file = "zenoh/host.json5" (relative to this file's folder)
 [replay]           # file = "...", tags = "...", speed = 1.0, afap, start, end, loop
 [record]           # out = "runs/site.mcap", split_size_mb, split_duration_s, flush_period_s
 [services.NAME]    # options of a later service
@@ -144,13 +151,15 @@ def load_site_config(path: str) -> RunConfig:
     if unknown:
         raise ConfigError(f"unknown keys {unknown}; expected a layout like:{_SITE_EXAMPLE}",
                           file=path)
+    base = Path(path).parent  # relative paths of the site file are relative to its folder
     z = _table(data, "zenoh", path) or {}
     z = {k: (tuple(v) if isinstance(v, list) else v) for k, v in z.items()}
+    if isinstance(z.get("config_file"), str) and z["config_file"]:
+        z["config_file"] = str(base / z["config_file"])
     zenoh_opts = _build(ZenohOptions, z, "zenoh", path)
     rp = _table(data, "replay", path)
     rc = _table(data, "record", path)
     sv = _table(data, "services", path) or {}
-    base = Path(path).parent
     if rp is not None and "file" in rp:
         rp = dict(rp, file=str(base / rp["file"]))
         if rp.get("tags"):

@@ -217,8 +217,12 @@ class ReplayService(Service):
         self._finished = False
         self._window: tuple[int | None, int | None] = (None, None)  # file-time window
         self._window_first_file_t: int | None = None  # first played tick (file time)
-        self._seq = 0  # next sample seq
-        self._raw_seq = 0  # next raw seq
+        # seq numbering: from ReplayOptions.first_seq / first_raw_seq (0 for a fresh run;
+        # a restarted replay continues the stream's numbering, services/supervisor.py)
+        self._seq0 = self.opts.first_seq
+        self._raw_seq0 = self.opts.first_raw_seq
+        self._seq = self._seq0  # next sample seq
+        self._raw_seq = self._raw_seq0  # next raw seq
         self._last_t_ns: int | None = None  # last published sample t_ns
         self._first_t_ns: int | None = None
         self._prev_file_t: int | None = None
@@ -264,7 +268,8 @@ class ReplayService(Service):
         if self._first_t_ns is not None and self._last_t_ns is not None:
             sim_s = (self._last_t_ns - self._first_t_ns) / 1e9 + (self._period_ns or 0) / 1e9
         late_ms = array("d", (x * 1e3 for x in self.lateness_s))
-        r.update(ticks=self._seq, raw_rows=self._raw_seq, passes=self._pass_no + 1,
+        r.update(ticks=self._ticks(), raw_rows=self._raw_rows(), passes=self._pass_no + 1,
+                 first_seq=self._seq0, first_raw_seq=self._raw_seq0,
                  first_t_ns=self._first_t_ns, last_t_ns=self._last_t_ns,
                  publish_wall_s=wall_s, sim_s=sim_s, published=dict(self.published),
                  jitter_p50_ms=_percentile(late_ms, 50), jitter_p99_ms=_percentile(late_ms, 99),
@@ -383,13 +388,13 @@ class ReplayService(Service):
                     line=p.raw_line[j], raw_value=p.raw_rv[j], text=p.raw_text[j])))
                 seq += 1
             self._raw_seq = seq
-            self.published["raw"] = self._raw_seq
+            self.published["raw"] = self._raw_rows()
         self._sample_pub.put(encode(PlantSample(
             t_ns=t, seq=self._seq, values=dict(zip(tick.signals, tick.values, strict=True)),
             quality=dict(zip(tick.signals, tick.qnames, strict=True)))))  # type: ignore[arg-type]
         self._seq += 1
-        self.published["disturbance" if self.cfg.mode == "twin" else "sample"] = self._seq
-        self.processed = self._seq
+        self.published["disturbance" if self.cfg.mode == "twin" else "sample"] = self._ticks()
+        self.processed = self._ticks()
         self.last_t_ns = t
         self._last_t_ns = t
         p.published += 1
@@ -498,13 +503,23 @@ class ReplayService(Service):
         t = self._last_t_ns if self._last_t_ns is not None else 0
         if self._stale_since:
             self._stale_events(sorted(self._stale_since), t)
-        data = {"last_seq": self._seq - 1, "last_t_ns": t, "ticks": self._seq,
-                "raw_rows": self._raw_seq, "passes": self._pass_no + 1,
-                "interrupted": interrupted}
-        self.publish_event(REPLAY_END_KIND, f"replay ended after {self._seq} ticks"
+        data: dict[str, Any] = {"last_seq": self._seq - 1, "last_t_ns": t,
+                                "ticks": self._ticks(), "raw_rows": self._raw_rows(),
+                                "passes": self._pass_no + 1, "interrupted": interrupted}
+        if self._seq0 or self._raw_seq0:  # a resumed stream: where this replay took over
+            data.update(first_seq=self._seq0, first_raw_seq=self._raw_seq0)
+        self.publish_event(REPLAY_END_KIND, f"replay ended after {self._ticks()} ticks"
                            + (" (interrupted)" if interrupted else ""), t, "info", data)
         self.progress.close(self._last_t_ns)
-        self.finish(t, {"ticks": self._seq, "raw_rows": self._raw_seq})
+        self.finish(t, {"ticks": self._ticks(), "raw_rows": self._raw_rows()})
+
+    def _ticks(self) -> int:
+        """Samples this replay published (seq runs from first_seq)."""
+        return self._seq - self._seq0
+
+    def _raw_rows(self) -> int:
+        """Raw rows this replay published (seq runs from first_raw_seq)."""
+        return self._raw_seq - self._raw_seq0
 
     # --- control --------------------------------------------------------------------
     def _serve_control(self) -> None:

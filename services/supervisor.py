@@ -27,11 +27,12 @@ own Zenoh session. The supervisor
   recorder closes a complete file.
 
 A restarted source resumes after the last sample the supervisor saw: the replay with
-``start`` just after that tick and its ``seq`` continued (:func:`resumed_replay`), the live
-tail likewise (``services_cfg["_resume"]``). A restarted recorder writes a new file
-``OUT.rN.mcap`` (the killed one keeps what it had flushed). Once the source has announced
-its end, a failed service is not restarted (it could never see the end again); the
-recorder then counts it as lost.
+``start`` just after that tick and its ``seq`` continued (``ReplayOptions.first_seq``, and
+``first_raw_seq`` for the raw stream: one past the last raw row at or before that tick, see
+:class:`RawCursor`), the live tail likewise (``services_cfg["_resume"]``). A restarted
+recorder writes a new file ``OUT.rN.mcap`` (the killed one keeps what it had flushed).
+Once the source has announced its end, a failed service is not restarted (it could never
+see the end again); the recorder then counts it as lost.
 
 Pure parts (backoff, loss accounting) are plain functions and classes, tested without
 processes; :class:`Supervisor` is the shell.
@@ -47,6 +48,7 @@ import signal
 import subprocess
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
@@ -204,6 +206,38 @@ class LossCounter:
         return loss
 
 
+class RawCursor:
+    """Where a restarted source's raw stream continues: :meth:`next_seq` is one past the
+    last raw row at or before the last sample seen.
+
+    The raw rows of tick k carry ``t_ns`` in ``(t_{k-1}, t_k]`` and are published before
+    sample k (docs/internals.md, replay internals); rows of a tick whose sample was not
+    seen may have come already (they are re-sent by the restarted source, with the same
+    ``seq``). Arrival order between the two streams does not matter: a raw row later than
+    the last sample waits (``ahead``, bounded) until a sample at or after it is seen.
+    """
+
+    def __init__(self, max_ahead: int = 65536) -> None:
+        self.last_seq = -1  # seq of the last raw row at or before the last sample seen
+        self.sample_t_ns: int | None = None  # t_ns of the last sample seen
+        self._ahead: deque[tuple[int, int]] = deque(maxlen=max_ahead)  # (t_ns, seq)
+
+    def raw(self, t_ns: int, seq: int) -> None:
+        if self.sample_t_ns is not None and t_ns <= self.sample_t_ns:
+            self.last_seq = max(self.last_seq, seq)
+        else:
+            self._ahead.append((t_ns, seq))
+
+    def sample(self, t_ns: int) -> None:
+        self.sample_t_ns = t_ns if self.sample_t_ns is None else max(self.sample_t_ns, t_ns)
+        ahead = self._ahead
+        while ahead and ahead[0][0] <= self.sample_t_ns:
+            self.last_seq = max(self.last_seq, ahead.popleft()[1])
+
+    def next_seq(self) -> int:
+        return self.last_seq + 1
+
+
 class _SeqHead(msgspec.Struct, forbid_unknown_fields=False):
     t_ns: int = 0
     seq: int = -1
@@ -231,12 +265,12 @@ def iso_after(t_ns: int) -> str:
     return dt.isoformat()
 
 
-def restart_config(cfg: RunConfig, name: str, attempt: int, last_sample: tuple[int, int] | None
-                   ) -> RunConfig:
+def restart_config(cfg: RunConfig, name: str, attempt: int, last_sample: tuple[int, int] | None,
+                   next_raw_seq: int = 0) -> RunConfig:
     """The run configuration of restart number ``attempt`` of service ``name``.
 
-    - replay: starts just after the last sample seen, ``seq`` continued
-      (through :func:`resumed_replay`, registered as the ``replay`` factory of this child);
+    - replay: starts just after the last sample seen ``(t_ns, seq)``, ``seq`` continued
+      (``ReplayOptions.first_seq = seq + 1``, ``first_raw_seq = next_raw_seq``);
     - tail: ``services_cfg["_resume"]`` holds the same; the tail skips ticks up to it;
     - recorder: a new file ``OUT.rN.mcap`` beside ``OUT.mcap``;
     - every other service: unchanged (it picks up the streams where they are).
@@ -244,12 +278,11 @@ def restart_config(cfg: RunConfig, name: str, attempt: int, last_sample: tuple[i
     sc = {k: dict(v) for k, v in cfg.services_cfg.items()}
     if name in ("replay", "tail") and last_sample is not None:
         t_ns, seq = last_sample
-        sc[RESUME_KEY] = {"service": name, "after_t_ns": t_ns, "next_seq": seq + 1}
+        sc[RESUME_KEY] = {"service": name, "after_t_ns": t_ns, "next_seq": seq + 1,
+                          "next_raw_seq": next_raw_seq}
         if name == "replay" and cfg.replay is not None:
-            extra = dict(sc.get("extra", {}))
-            extra["replay"] = "services.supervisor:resumed_replay"
-            sc["extra"] = extra
-            cfg = replace(cfg, replay=replace(cfg.replay, start=iso_after(t_ns), paused=False))
+            cfg = replace(cfg, replay=replace(cfg.replay, start=iso_after(t_ns), paused=False,
+                                              first_seq=seq + 1, first_raw_seq=next_raw_seq))
     if name == "recorder" and cfg.record is not None:
         out = Path(cfg.record.out)
         new = out.with_name(f"{out.stem}.r{attempt}{out.suffix or '.mcap'}")
@@ -258,19 +291,19 @@ def restart_config(cfg: RunConfig, name: str, attempt: int, last_sample: tuple[i
 
 
 def resumed_replay(cfg: RunConfig, bus: Bus, clock: Clock) -> Any:
-    """Registry factory of a restarted replay: ``seq`` continues where the killed one was.
-
-    ReplayOptions has no first-seq option, so this sets the service's counter after
-    construction (checked: a replay without that attribute starts at 0, as documented).
-    """
+    """Registry factory of a restarted replay (run specs written before
+    ``ReplayOptions.first_seq`` existed name it): the replay with ``first_seq`` and
+    ``first_raw_seq`` taken from ``services_cfg["_resume"]`` where the options leave them 0.
+    :func:`restart_config` now sets the options themselves and registers no factory."""
     from services.replay import ReplayService
 
-    svc = ReplayService(cfg, bus, clock)
     resume = cfg.services_cfg.get(RESUME_KEY, {})
-    nxt = int(resume.get("next_seq", 0))
-    if nxt > 0 and isinstance(getattr(svc, "_seq", None), int):
-        svc._seq = nxt
-    return svc
+    rp = cfg.replay
+    if rp is not None and resume:
+        rp = replace(rp, first_seq=rp.first_seq or int(resume.get("next_seq", 0)),
+                     first_raw_seq=rp.first_raw_seq or int(resume.get("next_raw_seq", 0)))
+        cfg = replace(cfg, replay=rp)
+    return ReplayService(cfg, bus, clock)
 
 
 def supervised_recorder(cfg: RunConfig, bus: Bus, clock: Clock) -> Any:
@@ -380,6 +413,7 @@ class Supervisor:
             name, spec, result, quiet, verbose))
         self.source_ended = False
         self.last_sample: tuple[int, int] | None = None  # (t_ns, seq) of the last sample seen
+        self.raw_cursor = RawCursor()  # where a restarted source's raw seq continues
         self.gave_up: str | None = None
         self.fatal: str | None = None
         self._event_seq = 0
@@ -427,11 +461,16 @@ class Supervisor:
         self._live = b.subscribe_liveliness(keys.health_all(self.unit))
         self._hb = b.subscribe(keys.health_all(self.unit), capacity=8192)
         self._ev = b.subscribe(keys.event(self.unit), capacity=65536)
-        self._watched: list[tuple[Subscription, bool]] = []
-        for stream in self.opts.watch:
+        # (subscription, stream, count its losses): the watched streams, and the raw stream
+        # of a source this supervisor may restart (its seq continues, RawCursor)
+        self._watched: list[tuple[Subscription, str, bool]] = []
+        streams = [(s, True) for s in self.opts.watch]
+        if "raw" not in self.opts.watch and ("replay" in self.names or "tail" in self.names):
+            streams.append(("raw", False))
+        for stream, count in streams:
             key = f"{keys.prefix(self.unit)}/{keys.check_service(stream)}"
-            self._watched.append((b.subscribe(key, capacity=65536), stream == "sample"))
-        self._subs = [self._live, self._hb, self._ev, *(s for s, _ in self._watched)]
+            self._watched.append((b.subscribe(key, capacity=65536), stream, count))
+        self._subs = [self._live, self._hb, self._ev, *(s for s, _, _ in self._watched)]
         self._token = b.declare_token(keys.health(self.unit, SUPERVISOR))
         self._tmp = tempfile.TemporaryDirectory(prefix="hrsg-up-")
 
@@ -488,7 +527,8 @@ class Supervisor:
                            "recorder": "services.supervisor:supervised_recorder"}
             cfg = replace(cfg, services_cfg=sc)
         if c.attempt > 0:
-            cfg = restart_config(cfg, c.name, c.attempt, self.last_sample)
+            cfg = restart_config(cfg, c.name, c.attempt, self.last_sample,
+                                 self.raw_cursor.next_seq())
         spec = Path(self._tmp.name) / f"{c.name}.{c.attempt}.json"
         spec.write_bytes(to_json(cfg))
         result = Path(self._tmp.name) / f"{c.name}.{c.attempt}.result.json"
@@ -581,7 +621,8 @@ class Supervisor:
         now = time.monotonic()
         # Streams first, liveliness after: a sample routed before the recorder's token came
         # back is counted as unrecorded (never the other way round).
-        for sub, is_sample in self._watched:
+        for sub, stream, count in self._watched:
+            is_sample = stream == "sample"
             n = 0
             while n < 50_000 and (r := sub.try_recv()) is not None:
                 n += 1
@@ -591,8 +632,13 @@ class Supervisor:
                     continue
                 if h.seq < 0:
                     continue
+                if stream == "raw":
+                    self.raw_cursor.raw(h.t_ns, h.seq)
+                    if not count:
+                        continue
                 if is_sample:
                     self.last_sample = (h.t_ns, h.seq)
+                    self.raw_cursor.sample(h.t_ns)
                     self._last_sample_mono = now
                     if self.recorder_expected and self._recorder_seen and not self.recorder_up:
                         self.unrecorded_samples += 1
@@ -814,6 +860,7 @@ __all__ = [
     "Child",
     "Loss",
     "LossCounter",
+    "RawCursor",
     "Supervisor",
     "SupervisorOptions",
     "SupervisorOutcome",

@@ -12,6 +12,7 @@ from pipeline.errors import ConfigError
 from services.config import RecordOptions, ReplayOptions, RunConfig
 from services.supervisor import (
     LossCounter,
+    RawCursor,
     SupervisorOptions,
     backoff_s,
     iso_after,
@@ -54,11 +55,12 @@ def test_restart_plans() -> None:
     cfg = RunConfig(replay=ReplayOptions(file="x.csv", start="+1h"),
                     record=RecordOptions(out="/r/run.mcap"), services=("recorder", "replay"))
     t = 1_714_521_600_000_000_000 + 42 * SEC
-    rp = restart_config(cfg, "replay", 1, (t, 41))
+    rp = restart_config(cfg, "replay", 1, (t, 41), next_raw_seq=97)
     assert rp.replay is not None and rp.replay.start == iso_after(t)
     assert datetime.fromisoformat(rp.replay.start).timestamp() * 1e9 == pytest.approx(t + 1000)
+    assert (rp.replay.first_seq, rp.replay.first_raw_seq) == (42, 97)  # numbering continues
     assert rp.services_cfg["_resume"]["next_seq"] == 42
-    assert rp.services_cfg["extra"]["replay"] == "services.supervisor:resumed_replay"
+    assert "replay" not in rp.services_cfg.get("extra", {})  # the plain replay factory
     rc = restart_config(cfg, "recorder", 2, (t, 41))
     assert rc.record is not None and rc.record.out == "/r/run.r2.mcap"
     assert restart_config(cfg, "controller", 1, (t, 41)).replay == cfg.replay
@@ -73,3 +75,44 @@ def test_options_are_checked() -> None:
         supervisor_options(cfg, only=("estimator",))
     with pytest.raises(ConfigError):
         SupervisorOptions(backoff_factor=0.5)
+
+
+@given(st.lists(st.integers(0, 4), min_size=1, max_size=60), st.integers(0, 59),
+       st.randoms(use_true_random=False))
+def test_raw_cursor_continues_after_the_last_sample_whatever_the_arrival_order(
+        rows_per_tick: list[int], cut: int, rnd: object) -> None:
+    """Raw rows of tick k lie in (t_{k-1}, t_k] and come before sample k; the supervisor
+    drains the two streams separately, in any interleaving. After the last sample seen,
+    next_seq is the number of raw rows of the ticks up to it (their seqs 0..n-1)."""
+    import random
+
+    assert isinstance(rnd, random.Random)
+    cut = min(cut, len(rows_per_tick) - 1)
+    raw: list[tuple[int, int]] = []  # (t_ns, seq), in publishing order
+    samples: list[int] = []
+    seq = 0
+    for k, n in enumerate(rows_per_tick[: cut + 2]):  # one tick past the cut: rows, no sample
+        for j in range(n):
+            raw.append((k * SEC - (n - j) * 1000, seq))  # within (t_{k-1}, t_k]
+            seq += 1
+        if k <= cut:
+            samples.append(k * SEC)
+    # one arrival order per stream preserved, the interleaving of the two random
+    merged: list[tuple[str, tuple[int, int] | int]] = []
+    ri, si = 0, 0
+    while ri < len(raw) or si < len(samples):
+        if si >= len(samples) or (ri < len(raw) and rnd.random() < 0.5):
+            merged.append(("raw", raw[ri]))
+            ri += 1
+        else:
+            merged.append(("sample", samples[si]))
+            si += 1
+    rc = RawCursor()
+    for kind, item in merged:
+        if kind == "raw":
+            assert isinstance(item, tuple)
+            rc.raw(*item)
+        else:
+            assert isinstance(item, int)
+            rc.sample(item)
+    assert rc.next_seq() == sum(rows_per_tick[: cut + 1])

@@ -120,6 +120,28 @@ def test_start_end_window() -> None:
     assert raws and all(T0_NS + 599 * S < r.t_ns <= T0_NS + 1200 * S for r in raws)
 
 
+def test_resumed_replay_continues_both_seq_streams() -> None:
+    """A replay restarted after tick k (start just after it, first_seq = k + 1,
+    first_raw_seq = the raw rows of ticks 0..k, as the supervisor plans it) gives the rest
+    of the uninterrupted stream, message for message."""
+    from services.supervisor import iso_after
+
+    spec = SynthSpec(ticks=600, raw_per_tick=1.7)
+    reader = SynthReader(spec)
+    _, full = _run(spec)
+    k = 299
+    t_k = int(reader.t[k])
+    n_raw = int(np.searchsorted(reader.raw.t_ns, t_k, side="right"))  # rows of ticks 0..k
+    svc, rest = _run(spec, start=iso_after(t_k), first_seq=k + 1, first_raw_seq=n_raw)
+    assert rest[keys.sample()] == full[keys.sample()][k + 1:]
+    assert rest[keys.raw()] == full[keys.raw()][n_raw:]
+    assert [r.seq for r in _raws(rest)] == list(range(n_raw, len(reader.raw)))
+    end = next(e for e in _events(rest) if e.kind == "replay.end")
+    assert end.data["last_seq"] == 599 and end.data["ticks"] == 600 - (k + 1)
+    assert end.data["first_seq"] == k + 1 and end.data["raw_rows"] == len(reader.raw) - n_raw
+    assert svc.result()["first_raw_seq"] == n_raw
+
+
 def test_loop_keeps_seq_counting_and_time_increasing() -> None:
     spec = SynthSpec(ticks=100)
     bus = InMemoryBus()
