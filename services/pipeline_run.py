@@ -1,7 +1,8 @@
 """``hrsg replay`` as a function: :func:`run_replay(cfg) -> RunSummary`.
 
 Resolves which services take part (:mod:`services.registry`), opens the input once to
-fail early and to fingerprint it (SHA-256, tag map) for the audit record, then runs the
+fail early and to fingerprint it (SHA-256, tag map) for the audit record, resolves the
+run's model once (estimator and leak detector, :mod:`services.model_setup`), then runs the
 services in threads on one Zenoh session (default) or one process each (``--processes``).
 SIGINT/SIGTERM end the run cleanly (the MCAP is finished, with its manifest); a second one
 stops at once. The demo and the benchmarks call this directly.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -90,9 +92,16 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
-def prepare(cfg: RunConfig, source: OpenedSource | None = None
+def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool = True,
+            progress: Callable[[str], None] | None = None
             ) -> tuple[RunConfig, OpenedSource | None]:
-    """Resolve services, open the input (fail early), fill the audit fields."""
+    """Resolve services, open the input (fail early), fill the audit fields, and (with
+    ``model``) resolve the run's model once (:func:`services.model_setup.prepare_run_model`:
+    ``--model`` or identified from the input) unless ``cfg`` carries a prepared one, so
+    the services of the run, threads or ``--processes`` children, share it as with
+    ``hrsg replay``; ``progress`` gets its lines. ``model=False`` leaves it to the
+    services (``hrsg serve NAME``: one service per process, which resolves it itself
+    only when it needs it)."""
     names = registry.selected(cfg)
     if not names:
         raise InputError("nothing to run: no replay file and no recording")
@@ -106,7 +115,18 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None
                       else cfg.input_sha256,
                       tagmap_text=None if tm is None else tm.text,
                       tagmap_path=None if tm is None else tm.path)
+    if model and not _model_prepared(cfg):
+        from services.model_setup import prepare_run_model  # numpy, scipy: only when run
+
+        cfg, rm, secs = prepare_run_model(cfg, progress)
+        if rm is not None and progress is not None:
+            progress(f"{rm.describe()}, in {secs:.1f} s")
     return cfg, source
+
+
+def _model_prepared(cfg: RunConfig) -> bool:
+    t = cfg.services_cfg.get("model")
+    return isinstance(t, dict) and t.get("prepared") is not None
 
 
 def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus | None = None,

@@ -9,9 +9,13 @@ import os
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hrsg.options import add_zenoh_arguments, split_modes, zenoh_options
 from pipeline.errors import HrsgError, InputError, UsageError
+
+if TYPE_CHECKING:
+    from services.zenoh_bus import ZenohOptions
 
 log = logging.getLogger(__name__)
 
@@ -44,10 +48,14 @@ def _router(args: argparse.Namespace) -> int:
     from services.zenoh_bus import ZenohBus
 
     opts = zenoh_options(args)
-    opts = replace(opts, mode="router", listen=opts.listen or ROUTER_DEFAULT_LISTEN)
+    # --listen wins; else a --zenoh-config file's endpoints stand as written; else the
+    # default router port on loopback.
+    if opts.listen is None and opts.config_file is None:
+        opts = replace(opts, listen=ROUTER_DEFAULT_LISTEN)
+    opts = replace(opts, mode="router")
     bus = ZenohBus.open(opts)
     stop = StopControl()
-    where = ", ".join(opts.listen or ())
+    where = ", ".join(opts.listen) if opts.listen is not None else _listen_of(opts)
     print(f"hrsg router {bus.session.zid()} listening on {where}; Ctrl-C to stop",
           file=sys.stderr, flush=True)
     with stop_on_signals(stop.signal):
@@ -55,6 +63,21 @@ def _router(args: argparse.Namespace) -> int:
             pass
     bus.close()
     return 0
+
+
+def _listen_of(opts: ZenohOptions) -> str:
+    """The listen endpoints a Zenoh configuration file sets (for the start-up line)."""
+    from services.zenoh_bus import make_config
+
+    try:
+        value = json.loads(make_config(opts).get_json("listen/endpoints"))
+    except Exception:  # an odd layout: say where it comes from instead
+        return f"the endpoints of {opts.config_file}"
+    if isinstance(value, dict):  # per-mode endpoints: {router: [...], peer: [...]}
+        value = value.get("router", [])
+    if not isinstance(value, list) or not value:
+        return f"no endpoint ({opts.config_file} sets none)"
+    return ", ".join(str(v) for v in value)
 
 
 def _write_result(path: str | None, result: dict[str, object], error: BaseException | None
@@ -87,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
             given = zenoh_options(args)
             if given.connect or given.listen or given.mode or given.config_file:
                 cfg = replace(cfg, zenoh=given)
-            cfg, _ = prepare(replace(cfg, command_line=tuple(sys.argv)))
+            # one service here: it resolves the run's model itself if it needs one
+            cfg, _ = prepare(replace(cfg, command_line=tuple(sys.argv)), model=False)
             if name not in cfg.services:
                 raise UsageError(f"service {name!r} is not part of this configuration "
                                  f"(it runs: {', '.join(cfg.services) or 'nothing'})")

@@ -40,10 +40,15 @@ def _only(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
+def _say(text: str) -> None:
+    print(f"hrsg up: {text}", file=sys.stderr, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     from services import registry
     from services.clock import WallClock
     from services.config import load_site_config, new_run_id
+    from services.model_setup import wants_model
     from services.pipeline_run import prepare
     from services.runtime import StopControl, stop_on_signals
     from services.supervisor import run_supervised, supervisor_options
@@ -57,9 +62,14 @@ def run(args: argparse.Namespace) -> int:
     if args.unit != "u1" or not cfg.unit:
         cfg = replace(cfg, unit=args.unit)
     only = _only(args)
+    quiet = bool(getattr(args, "quiet", False))
     names = registry.selected(cfg)
     if "replay" in names and (not only or "replay" in only):
-        cfg, source = prepare(replace(cfg, command_line=tuple(sys.argv)))
+        # The run's model once, for every child (and every restart) of this supervisor,
+        # when one of its services needs it (services.model_setup).
+        model = wants_model(replace(cfg, services=only or names))
+        cfg, source = prepare(replace(cfg, command_line=tuple(sys.argv)), model=model,
+                              progress=None if quiet else _say)
         if source is not None:
             source.close()  # fail early; the replay child opens its own
     else:
@@ -70,7 +80,6 @@ def run(args: argparse.Namespace) -> int:
                          "or [services.tail]) and no recording ([record])")
     opts = supervisor_options(cfg, only)
     stop = StopControl()
-    quiet = bool(getattr(args, "quiet", False))
     verbose = int(getattr(args, "verbose", 0))
     ran = opts.only or cfg.services
     print(f"hrsg up: {', '.join(ran)} (run {cfg.run_id[:8]}, unit {cfg.unit}); "

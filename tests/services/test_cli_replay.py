@@ -16,6 +16,7 @@ from pipeline.messages import Event, PlantSample, RawPoint
 from services import keys
 from services.mcap_store import iter_messages, manifest_path, topic_digests, verify
 from tests.services.export import Export, write_export
+from tests.services.fakes import pipeline_off
 
 pytestmark = pytest.mark.zenoh
 
@@ -57,7 +58,8 @@ def test_every_tick_once_and_every_used_row(export_2h: Export, tmp_path: Path,
     assert [r.seq for r in raw] == list(range(len(raw)))
     assert sorted(r.line for r in raw) == list(range(2, export_2h.rows + 2))  # every line once
     assert sum(r.value is None for r in raw) == 5  # the digital states: null values
-    assert [e.kind for e in ev][-2:] == ["replay.end", "service.end"]
+    # the replay's own last events (the other services end after it, in any order)
+    assert [e.kind for e in ev if e.source == "replay"][-2:] == ["replay.end", "service.end"]
     assert verify(out).ok
 
 
@@ -145,10 +147,11 @@ def test_processes_slow_service_loses_nothing(export_2h: Export, tmp_path: Path)
         replay=ReplayOptions(file=str(export_2h.csv), afap=True, end="+20m", progress=False),
         record=RecordOptions(out=str(out)), processes=True,
         services_cfg={"extra": {"echo": "tests.services.fakes:build"},
-                      "echo": {"delay_s": 0.0005, "capacity": 4}},
+                      "echo": {"delay_s": 0.0005, "capacity": 4}, **pipeline_off()},
     )
     summary = run_replay(cfg)
     assert summary.processes and summary.ticks == 1201
+    assert {r["name"] for r in summary.results} == {"recorder", "echo", "replay"}
     assert summary.topics[keys.sample()] == summary.topics[keys.estimate()] == 1201
     echo = next(r for r in summary.results if r["name"] == "echo")
     assert echo["dropped"] == 0 and echo["expect_seq"] == 1201
@@ -186,3 +189,50 @@ def test_split_by_recorded_duration(export_2h: Export, tmp_path: Path) -> None:
             assert s[-1].t_ns - s[0].t_ns < 30 * 60 * 10**9
         seqs += [x.seq for x in s]
     assert seqs == list(range(export_2h.ticks))
+
+
+def test_run_replay_resolves_the_model_once_before_the_services(export_2h: Export,
+                                                                tmp_path: Path) -> None:
+    """`run_replay` called directly (demo, benchmarks) prepares the run's model like
+    `hrsg replay`: it travels in the configuration to every service, and the estimator and
+    the leak detector run on that one model."""
+    from dataclasses import replace
+
+    from services.config import RecordOptions, ReplayOptions, RunConfig
+    from services.model_setup import RunModel, resolve, with_model_options
+    from services.pipeline_run import prepare, run_replay
+
+    cfg = with_model_options(RunConfig(
+        replay=ReplayOptions(file=str(export_2h.csv), afap=True, end="+5m", progress=False),
+        record=RecordOptions(out=str(tmp_path / "m.mcap"))), fit_hours=0.25)
+    ready, src = prepare(cfg)
+    assert src is not None
+    src.close()
+    table = ready.services_cfg["model"]["prepared"]
+    rm = RunModel.from_table(table)
+    assert rm.window is not None and rm.window[2] == 0.25 * 3600 + 1  # first 0.25 h, 1 s
+    assert (tmp_path / "m.model.toml").read_text() == rm.toml  # beside the recording
+    again, src = prepare(ready)  # prepared once: kept as it is
+    assert src is not None
+    src.close()
+    assert again.services_cfg["model"]["prepared"] is table
+    off, src = prepare(cfg, model=False)  # hrsg serve NAME: the service resolves it
+    assert src is not None
+    src.close()
+    assert "prepared" not in off.services_cfg.get("model", {})
+    assert resolve(replace(off, services=ready.services)).sha256 == rm.sha256  # same model
+    summary = run_replay(cfg, quiet=True)
+    by = {r["name"]: r for r in summary.results}
+    assert by["estimator"]["model_sha256"] == rm.sha256
+    run_cfg = json.loads(_run_metadata(tmp_path / "m.mcap")["config"])
+    assert run_cfg["services_cfg"]["model"]["prepared"]["toml"] == rm.toml  # recorded
+
+
+def _run_metadata(path: Path) -> dict[str, str]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "hrsg.run":
+                return dict(m.metadata)
+    raise AssertionError("no hrsg.run metadata")

@@ -13,10 +13,12 @@ import msgspec
 import pytest
 
 from pipeline.messages import Event, PlantSample
-from services import keys
+from services import keys, registry
+from services.config import load_site_config
 from services.mcap_store import iter_messages, manifest_path, verify
 from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 from tests.services.export import Export, write_export
+from tests.services.fakes import pipeline_off_toml
 
 pytestmark = pytest.mark.zenoh
 REPO = Path(__file__).resolve().parents[2]
@@ -160,14 +162,23 @@ def test_independent_zenoh_client_sees_live_samples(export_2h: Export, tmp_path:
     assert any('"replay.end"' in e for e in events)
 
 
-def test_serve_router_routes_between_clients(tmp_path: Path) -> None:
+@pytest.mark.parametrize("where", ["listen", "config_file"])
+def test_serve_router_routes_between_clients(tmp_path: Path, where: str) -> None:
+    """`hrsg serve router --listen EP`, or `--zenoh-config F` whose listen endpoints stand
+    as written (not replaced by the default port)."""
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = _spawn(["serve", "router", "--listen", ep])
+    if where == "listen":
+        router = _spawn(["serve", "router", "--listen", ep])
+    else:
+        conf = tmp_path / "router.json5"
+        conf.write_text('{mode: "router", listen: {endpoints: ["' + ep + '"]}, '
+                        'scouting: {multicast: {enabled: false}}}')
+        router = _spawn(["serve", "router", "--zenoh-config", str(conf)])
     try:
         assert router.stderr is not None
         line = router.stderr.readline()
-        assert "listening on" in line, line
+        assert f"listening on {ep};" in line, line
         a = ZenohBus.open(ZenohOptions(mode="client", connect=(ep,)))
         b = ZenohBus.open(ZenohOptions(mode="client", connect=(ep,)))
         sub = b.subscribe("hrsg/**")
@@ -193,12 +204,15 @@ def test_serve_router_routes_between_clients(tmp_path: Path) -> None:
 
 def test_serve_services_from_a_site_config(export_2h: Export, tmp_path: Path) -> None:
     """`hrsg serve replay` and `hrsg serve recorder` as separate processes from one site
-    TOML: each waits for the other (liveliness), the recording is complete."""
+    TOML: each waits for the other (liveliness), the recording is complete. The site runs
+    only these two (the pipeline services disabled), so the barrier waits for no one else."""
     port = free_tcp_port()
     out = tmp_path / "site.mcap"
     site = tmp_path / "site.toml"
     site.write_text(f'unit = "u1"\n[replay]\nfile = "{export_2h.csv}"\nafap = true\n'
-                    f'end = "+15m"\nprogress = false\n[record]\nout = "{out}"\n')
+                    f'end = "+15m"\nprogress = false\n[record]\nout = "{out}"\n'
+                    + pipeline_off_toml())
+    assert registry.selected(load_site_config(str(site))) == ("recorder", "replay")
     rec = _spawn(["serve", "recorder", "--config", str(site), "--connect",
                   f"tcp/127.0.0.1:{port}"])
     rp = _spawn(["serve", "replay", "--config", str(site), "--listen",
