@@ -19,6 +19,7 @@ from services.mcap_store import verify
 from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 from tests.reliability.helpers import REPO, Recorded, finish, site_services, write_site
 from tests.services.export import write_export
+from tests.services.fakes import pipeline_off_toml
 
 pytestmark = pytest.mark.zenoh
 HRSG = [sys.executable, "-m", "hrsg.cli"]
@@ -39,7 +40,8 @@ echo = "tests.services.fakes:build"
 [services.echo]
 delay_s = {delay_s}
 capacity = 16
-""")
+{pipeline_off_toml()}""")
+    assert set(site_services(site)) == {"recorder", "echo", "replay"}  # echo: the estimate
     t0 = time.monotonic()
     up = subprocess.Popen([*HRSG, "-q", "up", "--config", str(site)], cwd=REPO,
                           stderr=subprocess.PIPE, text=True)

@@ -1,6 +1,11 @@
 """A stand-in downstream service for runtime tests: a slow consumer that follows the end
 protocol (subscribes to sample and event, publishes one StateEstimate-shaped message per
-tick, ends after the last tick). Registered per run through ``services_cfg["extra"]``."""
+tick on ``hrsg/<unit>/estimate``, ends after the last tick). Registered per run through
+``services_cfg["extra"]``.
+
+It publishes where the real estimator does, so a run with the echo leaves the registered
+pipeline services out (:func:`pipeline_off`, :func:`pipeline_off_toml`): the run then holds
+the sources, the recorder and the echo only, whatever services are registered later."""
 
 from __future__ import annotations
 
@@ -10,13 +15,25 @@ from typing import Any
 import msgspec
 
 from pipeline.messages import PlantSample, StateEstimate, encode
-from services import keys
+from services import keys, registry
 from services.bus import Bus, Publisher, Subscription
 from services.clock import Clock
 from services.config import RunConfig
 from services.runtime import Service
 
 _sample = msgspec.json.Decoder(PlantSample)
+RUNTIME = ("recorder", "replay", "tail")  # what a runtime test keeps: sources and recorder
+
+
+def pipeline_off() -> dict[str, dict[str, Any]]:
+    """``services_cfg`` tables that leave every registered pipeline service out of a run
+    (``[services.NAME] enabled = false``; see services/registry.py)."""
+    return {n: {"enabled": False} for n in registry.names() if n not in RUNTIME}
+
+
+def pipeline_off_toml() -> str:
+    """The same as site TOML tables."""
+    return "".join(f"[services.{n}]\nenabled = false\n" for n in pipeline_off())
 
 
 class SlowEcho(Service):

@@ -20,6 +20,7 @@ from services.config import RecordOptions, ReplayOptions, RunConfig
 from services.mcap_store import iter_messages, manifest_path, verify
 from services.pipeline_run import run_replay
 from services.recorder import RecorderService
+from tests.services.fakes import pipeline_off
 from tests.services.synth import SynthReader, SynthSpec, source
 
 WALL0 = 1_800_000_000_000_000_000
@@ -121,9 +122,11 @@ def test_slow_service_means_backpressure_not_loss(tmp_path: Path, delay_s: float
         replay=ReplayOptions(file="synth.csv", afap=True, progress=False),
         record=RecordOptions(out=str(tmp_path / "bp.mcap")),
         services_cfg={"extra": {"echo": "tests.services.fakes:build"},
-                      "echo": {"delay_s": delay_s, "capacity": 4}},
+                      "echo": {"delay_s": delay_s, "capacity": 4}, **pipeline_off()},
     )
     summary = run_replay(cfg, source=source(spec), bus=InMemoryBus(), clock=WallClock())
+    assert summary.results and {r["name"] for r in summary.results} == {
+        "recorder", "echo", "replay"}  # the echo is the only estimate publisher
     reader = SynthReader(spec)
     assert summary.topics[keys.sample()] == 1500
     assert summary.topics[keys.estimate()] == 1500
