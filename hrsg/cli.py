@@ -14,12 +14,24 @@ import pkgutil
 import sys
 from collections.abc import Sequence
 from types import ModuleType
+from typing import NoReturn
 
 import hrsg.commands
 from pipeline import __version__
 from pipeline.errors import HrsgError
 
 log = logging.getLogger(__name__)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with DESIGN's error contract: a usage error is one line on stderr, exit 2.
+
+    Subparsers inherit the class (``add_subparsers`` uses ``type(self)``), so every command's
+    errors read ``hrsg COMMAND: error: MESSAGE (see hrsg COMMAND --help)``.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _command_names() -> list[str]:
@@ -49,7 +61,7 @@ def _chosen(argv: Sequence[str], names: list[str]) -> str | None:
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The parser. Only the chosen command's module is imported (heavy libraries such as
     torch or scipy load only for the commands that use them); ``--help`` imports all."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="hrsg",
         description="HRSG steam-temperature pipeline: replay historian logs over Zenoh through "
         "estimator, leak detector, PINN gain service and controller; record to MCAP.",
