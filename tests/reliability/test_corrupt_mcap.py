@@ -26,10 +26,13 @@ pytestmark = pytest.mark.zenoh
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("rec")
-    ex = write_export(d / "unit1.csv", hours=0.3, seed=51)
+    # 6 min of every stream in small chunks (about 200): damage lands in chunks, their
+    # indexes, the summary and the footer alike, and each of the 120 damaged copies is
+    # read five ways quickly.
+    ex = write_export(d / "unit1.csv", hours=0.1, seed=51)
     out = d / "run.mcap"
     cfg = RunConfig(replay=ReplayOptions(file=str(ex.csv), afap=True, progress=False),
-                    record=RecordOptions(out=str(out), chunk_size_bytes=16 << 10))
+                    record=RecordOptions(out=str(out), chunk_size_bytes=4 << 10))
     run_replay(cfg, quiet=True)
     assert verify(out).ok
     return out

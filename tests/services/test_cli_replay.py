@@ -22,8 +22,10 @@ pytestmark = pytest.mark.zenoh
 
 
 @pytest.fixture(scope="module")
-def export_2h(tmp_path_factory: pytest.TempPathFactory) -> Export:
-    return write_export(tmp_path_factory.mktemp("exp") / "unit1.csv", hours=2.0, seed=3)
+def export_1h(tmp_path_factory: pytest.TempPathFactory) -> Export:
+    # 1 h is enough for every test here (the split test cuts it into >= 4 parts) and keeps
+    # the full pipeline's identification and per-tick work small.
+    return write_export(tmp_path_factory.mktemp("exp") / "unit1.csv", hours=1.0, seed=3)
 
 
 def _replay(args: list[str], capsys: pytest.CaptureFixture[str] | None = None) -> int:
@@ -42,28 +44,28 @@ def _streams(path: Path) -> tuple[list[PlantSample], list[RawPoint], list[Event]
     return s, r, e
 
 
-def test_every_tick_once_and_every_used_row(export_2h: Export, tmp_path: Path,
+def test_every_tick_once_and_every_used_row(export_1h: Export, tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run.mcap"
-    assert _replay([str(export_2h.csv), "--afap", "--record", str(out)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--record", str(out)]) == 0
     summary = capsys.readouterr().out
-    assert "7,201 ticks" in summary and str(out) in summary
-    acc = inspect_file(export_2h.csv, load_tagmap(export_2h.tags))  # the reader's own count
+    assert f"{export_1h.ticks:,} ticks" in summary and str(out) in summary
+    acc = inspect_file(export_1h.csv, load_tagmap(export_1h.tags))  # the reader's own count
     s, raw, ev = _streams(out)
-    assert len(s) == export_2h.ticks == acc.ticks
+    assert len(s) == export_1h.ticks == acc.ticks
     assert [x.seq for x in s] == list(range(len(s)))
     t = np.array([x.t_ns for x in s])
-    assert t[0] == export_2h.first_ns and t[-1] == export_2h.last_ns and np.all(np.diff(t) > 0)
-    assert len(raw) == acc.rows_used == export_2h.rows
+    assert t[0] == export_1h.first_ns and t[-1] == export_1h.last_ns and np.all(np.diff(t) > 0)
+    assert len(raw) == acc.rows_used == export_1h.rows
     assert [r.seq for r in raw] == list(range(len(raw)))
-    assert sorted(r.line for r in raw) == list(range(2, export_2h.rows + 2))  # every line once
+    assert sorted(r.line for r in raw) == list(range(2, export_1h.rows + 2))  # every line once
     assert sum(r.value is None for r in raw) == 5  # the digital states: null values
     # the replay's own last events (the other services end after it, in any order)
     assert [e.kind for e in ev if e.source == "replay"][-2:] == ["replay.end", "service.end"]
     assert verify(out).ok
 
 
-def test_same_file_same_payloads_whatever_speed_or_layout(export_2h: Export,
+def test_same_file_same_payloads_whatever_speed_or_layout(export_1h: Export,
                                                           tmp_path: Path) -> None:
     runs = {
         "threads-afap": ["--afap"],
@@ -73,7 +75,7 @@ def test_same_file_same_payloads_whatever_speed_or_layout(export_2h: Export,
     digests = {}
     for name, extra in runs.items():
         out = tmp_path / f"{name}.mcap"
-        assert _replay([str(export_2h.csv), "--end", "+1h", "--record", str(out), *extra]) == 0
+        assert _replay([str(export_1h.csv), "--end", "+30m", "--record", str(out), *extra]) == 0
         digests[name] = topic_digests(out)  # health topics excluded (wall time inside)
     base = digests["threads-afap"]
     assert set(base) >= {keys.sample(), keys.raw(), keys.event()}
@@ -81,10 +83,10 @@ def test_same_file_same_payloads_whatever_speed_or_layout(export_2h: Export,
         assert d == base, name
 
 
-def test_corrupt_and_truncated_mcap_one_line_exit_2(export_2h: Export, tmp_path: Path,
+def test_corrupt_and_truncated_mcap_one_line_exit_2(export_1h: Export, tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     good = tmp_path / "good.mcap"
-    assert _replay([str(export_2h.csv), "--afap", "--end", "+20m", "--record", str(good)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--end", "+20m", "--record", str(good)]) == 0
     capsys.readouterr()
     data = good.read_bytes()
     trunc = tmp_path / "trunc.mcap"
@@ -108,35 +110,35 @@ def test_corrupt_and_truncated_mcap_one_line_exit_2(export_2h: Export, tmp_path:
     assert "OK" in capsys.readouterr().out
 
 
-def test_mcap_info_summarises(export_2h: Export, tmp_path: Path,
+def test_mcap_info_summarises(export_1h: Export, tmp_path: Path,
                               capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "i.mcap"
-    assert _replay([str(export_2h.csv), "--afap", "--end", "+10m", "--record", str(out)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--end", "+10m", "--record", str(out)]) == 0
     capsys.readouterr()
     assert main(["mcap", "info", str(out), "--json", "--digests"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["complete"] and info["manifest"]
     assert info["topics"][keys.sample()]["count"] == 601
     assert info["topics"][keys.sample()]["schema"] == "PlantSample"
-    assert info["metadata"]["hrsg.run"]["input_file"] == str(export_2h.csv)
+    assert info["metadata"]["hrsg.run"]["input_file"] == str(export_1h.csv)
     assert info["digests"][keys.sample()] == topic_digests(out)[keys.sample()]
     assert main(["mcap", "info", str(out)]) == 0
     text = capsys.readouterr().out
     assert keys.sample() in text and "PlantSample" in text and "manifest: present" in text
 
 
-def test_replay_of_an_mcap_recording_gives_the_same_samples(export_2h: Export,
+def test_replay_of_an_mcap_recording_gives_the_same_samples(export_1h: Export,
                                                             tmp_path: Path) -> None:
     first = tmp_path / "first.mcap"
     again = tmp_path / "again.mcap"
-    assert _replay([str(export_2h.csv), "--afap", "--end", "+30m", "--record", str(first)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--end", "+30m", "--record", str(first)]) == 0
     assert _replay([str(first), "--afap", "--record", str(again)]) == 0
     d1, d2 = topic_digests(first), topic_digests(again)
     assert d1[keys.sample()] == d2[keys.sample()] and d1[keys.raw()] == d2[keys.raw()]
     assert manifest_path(again).exists()
 
 
-def test_processes_slow_service_loses_nothing(export_2h: Export, tmp_path: Path) -> None:
+def test_processes_slow_service_loses_nothing(export_1h: Export, tmp_path: Path) -> None:
     """One process per service, a slow consumer with a tiny queue: backpressure across
     processes, every tick processed once, everything recorded."""
     from services.config import RecordOptions, ReplayOptions, RunConfig
@@ -144,7 +146,7 @@ def test_processes_slow_service_loses_nothing(export_2h: Export, tmp_path: Path)
 
     out = tmp_path / "slow.mcap"
     cfg = RunConfig(
-        replay=ReplayOptions(file=str(export_2h.csv), afap=True, end="+20m", progress=False),
+        replay=ReplayOptions(file=str(export_1h.csv), afap=True, end="+20m", progress=False),
         record=RecordOptions(out=str(out)), processes=True,
         services_cfg={"extra": {"echo": "tests.services.fakes:build"},
                       "echo": {"delay_s": 0.0005, "capacity": 4}, **pipeline_off()},
@@ -174,10 +176,10 @@ def test_real_plant_data_replays_every_tick(xinan_csv: Path, tmp_path: Path) -> 
     assert verify(out).ok
 
 
-def test_split_by_recorded_duration(export_2h: Export, tmp_path: Path) -> None:
+def test_split_by_recorded_duration(export_1h: Export, tmp_path: Path) -> None:
     out = tmp_path / "split.mcap"
-    assert _replay([str(export_2h.csv), "--afap", "--record", str(out),
-                    "--split-duration", "30m"]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--record", str(out),
+                    "--split-duration", "15m"]) == 0
     files = sorted(tmp_path.glob("split-*.mcap"))
     assert len(files) >= 4
     seqs: list[int] = []
@@ -186,12 +188,12 @@ def test_split_by_recorded_duration(export_2h: Export, tmp_path: Path) -> None:
         s = [msgspec.json.decode(m.payload, type=PlantSample)
              for m in iter_messages(f, [keys.sample()])]
         if s:
-            assert s[-1].t_ns - s[0].t_ns < 30 * 60 * 10**9
+            assert s[-1].t_ns - s[0].t_ns < 15 * 60 * 10**9
         seqs += [x.seq for x in s]
-    assert seqs == list(range(export_2h.ticks))
+    assert seqs == list(range(export_1h.ticks))
 
 
-def test_run_replay_resolves_the_model_once_before_the_services(export_2h: Export,
+def test_run_replay_resolves_the_model_once_before_the_services(export_1h: Export,
                                                                 tmp_path: Path) -> None:
     """`run_replay` called directly (demo, benchmarks) prepares the run's model like
     `hrsg replay`: it travels in the configuration to every service, and the estimator and
@@ -203,7 +205,7 @@ def test_run_replay_resolves_the_model_once_before_the_services(export_2h: Expor
     from services.pipeline_run import prepare, run_replay
 
     cfg = with_model_options(RunConfig(
-        replay=ReplayOptions(file=str(export_2h.csv), afap=True, end="+5m", progress=False),
+        replay=ReplayOptions(file=str(export_1h.csv), afap=True, end="+5m", progress=False),
         record=RecordOptions(out=str(tmp_path / "m.mcap"))), fit_hours=0.25)
     ready, src = prepare(cfg)
     assert src is not None

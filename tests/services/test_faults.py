@@ -3,6 +3,7 @@ an independent Zenoh client (zenoh-cli) watching a live replay, the router."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -27,8 +28,10 @@ ZENOH_CLI = Path(sys.executable).with_name("zenoh")
 
 
 @pytest.fixture(scope="module")
-def export_2h(tmp_path_factory: pytest.TempPathFactory) -> Export:
-    return write_export(tmp_path_factory.mktemp("exp") / "unit1.csv", hours=2.0, seed=5)
+def export_30m(tmp_path_factory: pytest.TempPathFactory) -> Export:
+    # Half an hour outlasts every paced run here (the slowest, 20x, plays it in 90 s; the
+    # tests stop theirs after a few seconds) and keeps each run's model identification short.
+    return write_export(tmp_path_factory.mktemp("exp") / "unit1.csv", hours=0.5, seed=5)
 
 
 def _spawn(args: list[str], **kw: object) -> subprocess.Popen[str]:
@@ -52,12 +55,25 @@ def _last_seq_seen(sub: object, until_s: float) -> int:
     return last
 
 
-def test_sigkill_loses_at_most_about_2_s(export_2h: Export, tmp_path: Path) -> None:
+def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[str], timeout_s: float
+                   ) -> None:
+    """Until a line of ``path`` contains ``text`` (the process still running)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(text in line for line in path.read_text().splitlines()):
+            return
+        assert proc.poll() is None, f"exited ({proc.returncode}) before printing {text!r}"
+        time.sleep(0.05)
+    raise AssertionError(f"no line with {text!r} within {timeout_s} s: "
+                         f"{path.read_text()[-1000:]}")
+
+
+def test_sigkill_loses_at_most_about_2_s(export_30m: Export, tmp_path: Path) -> None:
     out = tmp_path / "killed.mcap"
     port = free_tcp_port()
     speed = 20.0  # ticks (plant seconds) per wall second
     bus, sub = _observer(port)
-    p = _spawn(["replay", str(export_2h.csv), "--speed", str(speed), "--record", str(out),
+    p = _spawn(["replay", str(export_30m.csv), "--speed", str(speed), "--record", str(out),
                 "--listen", f"tcp/127.0.0.1:{port}"])
     try:
         # wait for the stream, let it run 3 s, then kill it without warning
@@ -84,13 +100,13 @@ def test_sigkill_loses_at_most_about_2_s(export_2h: Export, tmp_path: Path) -> N
 
 @pytest.mark.parametrize("layout,sig", [("threads", signal.SIGTERM),
                                         ("processes", signal.SIGINT)])
-def test_stop_signal_finishes_the_recording(export_2h: Export, tmp_path: Path, layout: str,
+def test_stop_signal_finishes_the_recording(export_30m: Export, tmp_path: Path, layout: str,
                                             sig: int) -> None:
     out = tmp_path / "stopped.mcap"
     port = free_tcp_port()
     bus, sub = _observer(port)
     extra = ["--processes"] if layout == "processes" else []
-    p = _spawn(["replay", str(export_2h.csv), "--speed", "50", "--record", str(out),
+    p = _spawn(["replay", str(export_30m.csv), "--speed", "50", "--record", str(out),
                 "--listen", f"tcp/127.0.0.1:{port}", *extra])
     try:
         seen = -1
@@ -114,11 +130,11 @@ def test_stop_signal_finishes_the_recording(export_2h: Export, tmp_path: Path, l
     assert n == end.data["ticks"] >= seen + 1  # everything published was recorded
 
 
-def test_independent_zenoh_client_sees_live_samples(export_2h: Export, tmp_path: Path) -> None:
+def test_independent_zenoh_client_sees_live_samples(export_30m: Export, tmp_path: Path) -> None:
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     # The replay starts paused, so the outside client can join before the first tick.
-    rp = _spawn(["replay", str(export_2h.csv), "--speed", "200", "--end", "+5m", "--paused",
+    rp = _spawn(["replay", str(export_30m.csv), "--speed", "200", "--end", "+5m", "--paused",
                  "--listen", ep])
     out_file = tmp_path / "zenoh-cli.txt"
     cli = None
@@ -133,13 +149,18 @@ def test_independent_zenoh_client_sees_live_samples(export_2h: Export, tmp_path:
             [str(ZENOH_CLI), "--connect", ep, "--cfg", "scouting/multicast/enabled:false",
              "--cfg", "listen/endpoints:[]", "subscribe", "-k", "hrsg/**", "--decoder", "text",
              "--line", "{key} {value}"],
-            stdout=out_file.open("w"), stderr=subprocess.DEVNULL, text=True)
-        time.sleep(2.0)  # the client connects and declares its subscriber
+            stdout=out_file.open("w"), stderr=subprocess.DEVNULL, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # each line as it is printed
+        # The client's subscriber is in place once the paused replay's heartbeats (every
+        # second, on hrsg/u1/health/*) reach it; only then is the first tick published.
+        _wait_for_line(out_file, keys.prefix() + "/health/", cli, 60.0)
         replies = ctl.get(keys.replay_control(), payload=b'{"op": "resume"}')
         assert len(replies) == 1 and replies[0].ok
         rp.communicate(timeout=60)
         assert rp.returncode == 0
-        time.sleep(1.0)  # the client prints each sample from a Python callback: let it finish
+        # The client prints each message from a Python callback, in arrival order: the
+        # replay's end event comes after its last sample.
+        _wait_for_line(out_file, '"replay.end"', cli, 30.0)
     finally:
         ctl.close()
         if rp.poll() is None:
@@ -202,14 +223,14 @@ def test_serve_router_routes_between_clients(tmp_path: Path, where: str) -> None
 
 
 
-def test_serve_services_from_a_site_config(export_2h: Export, tmp_path: Path) -> None:
+def test_serve_services_from_a_site_config(export_30m: Export, tmp_path: Path) -> None:
     """`hrsg serve replay` and `hrsg serve recorder` as separate processes from one site
     TOML: each waits for the other (liveliness), the recording is complete. The site runs
     only these two (the pipeline services disabled), so the barrier waits for no one else."""
     port = free_tcp_port()
     out = tmp_path / "site.mcap"
     site = tmp_path / "site.toml"
-    site.write_text(f'unit = "u1"\n[replay]\nfile = "{export_2h.csv}"\nafap = true\n'
+    site.write_text(f'unit = "u1"\n[replay]\nfile = "{export_30m.csv}"\nafap = true\n'
                     f'end = "+15m"\nprogress = false\n[record]\nout = "{out}"\n'
                     + pipeline_off_toml())
     assert registry.selected(load_site_config(str(site))) == ("recorder", "replay")
