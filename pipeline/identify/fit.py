@@ -412,6 +412,19 @@ def _fit_valve(data: FitData) -> tuple[ValveCurve | None, str]:
     return curve, note
 
 
+def _status(name: str, phys: PhysicsFit) -> str:
+    """A parameter's status in the report: ``identified``, ``poorly identified``, ``not
+    assessed`` (free, but too few clusters for an interval), ``regressed`` or ``held``."""
+    ok = phys.identifiable.get(name)
+    if name in phys.free:
+        if ok is None:
+            return "not assessed"
+        return "identified" if ok else "poorly identified"
+    if name in phys.regressed:
+        return "regressed" if ok else "poorly identified"
+    return "held"
+
+
 def fit_ticks(
     signals: tuple[str, ...],
     t_ns: NDArray[np.int64],
@@ -499,7 +512,7 @@ def fit_ticks(
     if not has_T_gt:
         warnings.append(f"T_gt not measured: held at T_gt0 = {prior.T_gt0:g} degC")
 
-    identified = {n: phys.identifiable.get(n, False) for n in (*phys.free, *phys.regressed)}
+    identified = {n: bool(phys.identifiable.get(n)) for n in (*phys.free, *phys.regressed)}
     fixed = dict(phys.fixed)
     for n in ("T_gt0", "t_ref", "u_max"):
         fixed.setdefault(n, "reference value, not a fitted parameter")
@@ -515,6 +528,7 @@ def fit_ticks(
         "narx": narx_note,
         "valve": valve_note,
         "excluded_ticks": {k: v for k, v in data.exclusions.ticks.items()},
+        "ci_method": None if phys.covariance is None else phys.covariance.method,
     }
     model = FittedModel(
         params=p,
@@ -547,15 +561,7 @@ def fit_ticks(
             n: {
                 "value": v,
                 "ci95": phys.ci95.get(n),
-                "status": (
-                    ("identified" if phys.identifiable.get(n) else "poorly identified")
-                    if n in phys.free
-                    else (
-                        ("regressed" if phys.identifiable.get(n) else "poorly identified")
-                        if n in phys.regressed
-                        else "held"
-                    )
-                ),
+                "status": _status(n, phys),
                 "reason": fixed.get(n),
             }
             for n, v in p.as_dict().items()
@@ -567,6 +573,7 @@ def fit_ticks(
             "equation_error_rms": phys.cost_eq,
             "output_error_rms": phys.rmse_chunks,
             "chunks": phys.n_chunks,
+            "confidence": None if phys.covariance is None else phys.covariance.as_dict(),
         },
         "held_out": {"physics": held_phys, "narx": held_narx},
         "narx": {

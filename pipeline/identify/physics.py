@@ -23,10 +23,23 @@ Then two stages, both ``scipy.optimize.least_squares`` (trf, bounds) over scaled
    ``x2_sim - x2`` when measured). This is what the free-run error measures.
 
 95 % confidence half-widths come from the output-error Jacobian with a cluster-robust
-(sandwich) covariance, each chunk one cluster: the simulation errors inside a chunk are
-strongly correlated, so the textbook ``s^2 (J^T J)^-1`` would be far too optimistic::
+(sandwich) covariance (:func:`cluster_covariance`): the simulation errors inside a chunk are
+strongly correlated (each chunk starts from a noisy measured state, and the model's memory
+carries every error forward), so the textbook ``s^2 (J^T J)^-1`` would be far too optimistic::
 
-    cov = (J^T J)^-1 (sum_c J_c^T r_c r_c^T J_c) (J^T J)^-1 * C / (C - 1)
+    cov = (J^T J)^-1 (sum_g S_g S_g^T) (J^T J)^-1,   S_g = J_g^T r_g   (clusters g = 1..G)
+
+in its small-sample form (CR3, the delete-one-cluster jackknife, see
+:func:`cluster_covariance`), and ``ci95 = t_{0.975, G-1} sqrt(diag(cov))``. The middle
+term has rank <= G, so it needs many more clusters than free parameters ``k``: with
+``G >= 2 k`` chunks (``clusters_per_param``) each chunk is a cluster; otherwise the chunks
+are cut into blocks of at least ``block_memory_factor`` times the model's memory (its
+slowest time constant, or the integrated autocorrelation time of the per-tick score if
+longer) and each block is a cluster. When even that gives fewer than ``2 k`` clusters, the
+window is too short to tell what it determines: no intervals (NaN), every free parameter's
+status "not assessed", no confounding reported. Bounds keep ``ua`` and ``h_evap_c``
+physical (>= 0: the heat picked up falls as the steam gets hotter; the latent heat is
+positive).
 """
 
 from __future__ import annotations
@@ -64,7 +77,9 @@ FLOOR: dict[str, float] = {
 }
 BOUNDS: dict[str, tuple[float, float]] = {
     "K2": (1e-8, 1e-1), "d1_0": (-np.inf, np.inf), "g1": (-np.inf, np.inf),
-    "ua": (-50.0, 5000.0), "K3": (1e-7, 1.0), "h_evap_c": (-2000.0, 10000.0),
+    # ua >= 0: the heat picked up can only fall as the steam gets hotter; h_evap_c >= 0: the
+    # latent heat of the spray water is positive (DESIGN section 5, pipeline.plant.model).
+    "ua": (0.0, 5000.0), "K3": (1e-7, 1.0), "h_evap_c": (0.0, 10000.0),
     "d4_0": (-np.inf, np.inf), "g4": (-10.0, 10.0), "m_in": (-1e4, 1e4),
 }
 
@@ -84,6 +99,27 @@ class PhysicsOptions:
     fit_m_in: bool = False  # fit m_in (weight of dT_dsh_in/dt) when T_dsh_in is measured
     rel_ci_limit: float = 0.5  # CI half-width / max(|value|, FLOOR) above which: not identified
     corr_limit: float = 0.98  # |correlation| above which a pair is reported as confounded
+    clusters_per_param: float = 2.0  # clusters needed per free parameter for the CIs [-]
+    block_memory_factor: float = 2.0  # fallback blocks: at least this many model memories [-]
+    min_block_s: float = 60.0  # fallback blocks: at least this long [s]
+
+
+@dataclass(frozen=True)
+class CovarianceInfo:
+    """How the confidence intervals were obtained (module docstring)."""
+
+    method: str  # "chunks" (one cluster per chunk), "blocks" (chunks cut), "none" (too few)
+    clusters: int  # clusters G the covariance was estimated from (that were available) [-]
+    needed: int  # clusters required: ceil(clusters_per_param * free parameters) [-]
+    block_s: float  # shortest block allowed (method "blocks" and "none") [s]; NaN for chunks
+    memory_s: float  # the model's slowest time constant at the median flow [s]
+    tau_int_s: float  # integrated autocorrelation time of the per-tick score [s]
+    t95: float  # the 0.975 quantile of Student's t with G - 1 dof used for ci95 [-]
+
+    def as_dict(self) -> dict[str, float | int | str]:
+        return {"method": self.method, "clusters": self.clusters, "needed": self.needed,
+                "block_s": self.block_s, "memory_s": self.memory_s,
+                "tau_int_s": self.tau_int_s, "t95": self.t95}
 
 
 @dataclass
@@ -94,13 +130,125 @@ class PhysicsFit:
     free: tuple[str, ...]  # parameters fitted by output error
     fixed: dict[str, str]  # parameter -> why it was held
     regressed: dict[str, float]  # parameters fitted by a side regression -> CI half-width
-    ci95: dict[str, float]  # 95 % half-widths [parameter units]
-    identifiable: dict[str, bool]  # free or regressed parameter -> CI small enough
+    ci95: dict[str, float]  # 95 % half-widths [parameter units]; NaN when not assessed
+    identifiable: dict[str, bool | None]  # free or regressed parameter -> CI small enough;
+    #                                       None: not assessed (too few clusters)
     correlated: list[tuple[str, str, float]]  # pairs above corr_limit
     warnings: list[str] = field(default_factory=list)
     cost_eq: float = float("nan")  # equation-error RMS after stage 1 [degC]
     rmse_chunks: float = float("nan")  # output-error RMS after stage 2 [degC]
     n_chunks: int = 0
+    covariance: CovarianceInfo | None = None  # how the intervals were obtained
+
+
+def model_memory_s(p: PaperParams, m_steam_kg_s: float, w_kg_s: float) -> float:
+    """The model's slowest time constant [s] at a flow: max(1 / (K2 (d7 + ua/2)), 1 / (K3 d7)),
+    ``d7 = m_steam + w`` (the eigenvalues of the linearised SH and DSH equations)."""
+    d7 = max(m_steam_kg_s + w_kg_s, 1e-9)
+    rate_sh = abs(p.K2) * (d7 + 0.5 * abs(p.ua))
+    rate_dsh = abs(p.K3) * d7
+    return float(1.0 / max(min(rate_sh, rate_dsh), 1e-300))
+
+
+def integrated_autocorrelation(G: FloatArray, window_c: float = 5.0) -> float:
+    """Largest integrated autocorrelation time [ticks] over the components of a per-tick
+    score ``G`` (c, L, k) (zero at padding), pooled over the c chunks and taken about zero
+    (the score sums to zero at the optimum): ``tau = 1 + 2 sum_{l=1..M} rho_l`` with Sokal's
+    window, the smallest ``M >= window_c tau(M)`` (all of the chunk when none is)."""
+    _, L, k = G.shape
+    nfft = 1 << int(np.ceil(np.log2(2 * L)))
+    F = np.fft.rfft(G, n=nfft, axis=1)
+    acov = np.fft.irfft(np.abs(F) ** 2, n=nfft, axis=1)[:, :L, :].sum(axis=0)  # (L, k)
+    worst = 1.0
+    for i in range(k):
+        if not acov[0, i] > 0:
+            continue
+        tau = 1.0 + 2.0 * np.cumsum(acov[1:, i] / acov[0, i])  # tau(M) for M = 1 .. L-1
+        ok = np.nonzero(np.arange(1, L) >= window_c * tau)[0]
+        t_i = float(tau[ok[0]]) if len(ok) else float(tau[-1]) if len(tau) else 1.0
+        worst = max(worst, t_i)
+    return worst
+
+
+def _cluster_labels(
+    chunk: NDArray[np.int64], tick: NDArray[np.int64], lengths: NDArray[np.int64],
+    block_ticks: int | None,
+) -> tuple[NDArray[np.int64], int]:
+    """Cluster of each residual: its chunk (``block_ticks`` None), or its block when each
+    chunk is cut into ``max(1, length // block_ticks)`` blocks of equal length (a chunk
+    shorter than a block is one short cluster). Returns the labels and the cluster count."""
+    if block_ticks is None:
+        return chunk, len(lengths)
+    nb = np.maximum(1, lengths // block_ticks)
+    first = np.concatenate([[0], np.cumsum(nb)[:-1]])
+    # block of tick l in a chunk of n ticks cut into k equal blocks: floor(l k / n)
+    within = (tick * nb[chunk]) // np.maximum(lengths[chunk], 1)
+    return (first[chunk] + within).astype(np.int64), int(nb.sum())
+
+
+def cluster_covariance(
+    J: FloatArray,
+    r: FloatArray,
+    chunk: NDArray[np.int64],
+    tick: NDArray[np.int64],
+    lengths: NDArray[np.int64],
+    period_s: float,
+    memory_s: float,
+    opt: PhysicsOptions,
+) -> tuple[FloatArray | None, CovarianceInfo]:
+    """Cluster-robust covariance of the scaled parameters (module docstring).
+
+    J: (n, k) output-error Jacobian; r: (n,) residuals; chunk, tick: (n,) chunk and tick
+    (within the chunk) of each residual; lengths: (c,) ticks per chunk. The clusters are the
+    chunks when there are ``clusters_per_param * k`` of them, else blocks of the chunks at
+    least ``block_memory_factor`` model memories long; None (and method "none") when even
+    those are too few.
+
+    Small-sample form (CR3, the delete-one-cluster jackknife): with ``M = J^T J``,
+    ``M_g = J_g^T J_g`` and ``S_g = J_g^T r_g``, the Gauss-Newton step of leaving cluster g
+    out is ``d_g = (M - M_g)^-1 S_g`` and ``cov = (G - 1) / G sum_g d_g d_g^T``. Unlike
+    ``M^-1 (sum_g S_g S_g^T) M^-1`` it does not shrink when a few clusters carry much of the
+    information (the fit absorbs part of their errors); infinite when a single cluster carries
+    all the information on some direction.
+    """
+    n_free = J.shape[1]
+    n_chunks = len(lengths)
+    need = int(np.ceil(opt.clusters_per_param * n_free))
+    G = np.zeros((n_chunks, int(lengths.max()), n_free))
+    np.add.at(G, (chunk, tick), J * r[:, None])  # per-tick score: sum of J_row r_row
+    tau_ticks = integrated_autocorrelation(G)
+    tau_s = tau_ticks * period_s
+    if n_chunks >= need:
+        method, block_s, block = "chunks", float("nan"), None
+    else:
+        method = "blocks"
+        block_s = max(opt.min_block_s, opt.block_memory_factor * max(memory_s, tau_s))
+        block = max(1, int(np.ceil(block_s / period_s - 1e-9))) if np.isfinite(block_s) \
+            else int(lengths.max()) + 1
+    labels, n_cl = _cluster_labels(chunk, tick, lengths, block)
+    if n_cl < need:
+        return None, CovarianceInfo("none", n_cl, need, block_s, memory_s, tau_s, float("nan"))
+    from scipy.special import stdtrit  # lazily: scipy is heavy to import
+
+    t95 = float(stdtrit(n_cl - 1, 0.975))
+    info = CovarianceInfo(method, n_cl, need, block_s, memory_s, tau_s, t95)
+    M = J.T @ J
+    D = 1.0 / np.sqrt(np.maximum(np.diag(M), 1e-300))  # normalise before factorising
+    order = np.argsort(labels, kind="stable")
+    cuts = np.searchsorted(labels[order], np.arange(1, n_cl))
+    steps = []
+    for rows in np.split(order, cuts):
+        Jg = J[rows]
+        A = (M - Jg.T @ Jg) * np.outer(D, D)
+        try:
+            L = np.linalg.cholesky(A)
+        except np.linalg.LinAlgError:  # one cluster holds all the information somewhere
+            return np.full((n_free, n_free), np.inf), info
+        y = np.linalg.solve(L, D * (Jg.T @ r[rows]))
+        steps.append(D * np.linalg.solve(L.T, y))  # d_g = (M - M_g)^-1 S_g
+    d = np.array(steps)
+    cov: FloatArray = d.T @ d * ((n_cl - 1) / n_cl)
+    return cov, info
 
 
 def _p5_p95(v: FloatArray) -> float:
@@ -333,48 +481,70 @@ def fit_physics(
     res = least_squares(resid, theta0, jac=jac, bounds=(lo, hi), method="trf",
                         x_scale="jac", max_nfev=opt.max_nfev)
     p = _params(p1, free, res.x)
-    n_res = len(res.fun)
     rmse = float(np.sqrt(np.mean(res.fun**2)))
 
-    # Cluster-robust covariance: sum over chunks of J_c^T r_c r_c^T J_c.
+    # Cluster-robust covariance (module docstring): one score row per residual.
     J = np.asarray(res.jac)
-    cluster = np.concatenate(
-        [np.nonzero(m1)[0]] + ([np.nonzero(m2)[0]] if m2 is not None else [])
-    )
+    c1, l1 = np.nonzero(m1)
+    parts_c, parts_l = [c1], [l1]
+    if m2 is not None:
+        c2, l2 = np.nonzero(m2)
+        parts_c.append(c2)
+        parts_l.append(l2)
+    lengths = ch.mask.sum(axis=1).astype(np.int64)
+    memory = model_memory_s(p, float(np.nanmedian(inp.m_steam[idx])),
+                            float(np.nanmedian(inp.w[idx])))
+    cov, cinfo = cluster_covariance(J, np.asarray(res.fun), np.concatenate(parts_c),
+                                    np.concatenate(parts_l), lengths, T, memory, opt)
     C = ch.shape[0]
-    meat = np.zeros((len(free), len(free)))
-    for c in range(C):
-        sel = cluster == c
-        g = J[sel].T @ res.fun[sel]
-        meat += np.outer(g, g)
-    bread = np.linalg.pinv(J.T @ J)
-    cov = bread @ meat @ bread * (C / max(1, C - 1))
-    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    ci95 = {n: 1.96 * float(sd[i]) * SCALE[n] for i, n in enumerate(free)}
+    ci95: dict[str, float] = {}
+    identifiable: dict[str, bool | None] = {}
+    correlated: list[tuple[str, str, float]] = []
+    if cov is None:
+        for n in free:
+            ci95[n] = float("nan")
+            identifiable[n] = None
+        warnings.append(
+            f"confidence intervals not assessed: {cinfo.clusters} independent stretches of at "
+            f"least {cinfo.block_s:.0f} s in the training part (the model's memory is "
+            f"{cinfo.memory_s:.0f} s), {cinfo.needed} needed for {len(free)} free parameters; "
+            "fit a longer window before trusting these parameters"
+        )
+    else:
+        sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        ci95.update({n: cinfo.t95 * float(sd[i]) * SCALE[n] for i, n in enumerate(free)})
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / np.outer(sd, sd)
+        for i in range(len(free)):
+            for j in range(i + 1, len(free)):
+                cij = float(corr[i, j])
+                if np.isfinite(cij) and abs(cij) >= opt.corr_limit:
+                    correlated.append((free[i], free[j], cij))
     ci95.update(regressed)
-    identifiable: dict[str, bool] = {}
     for n, half in ci95.items():
+        if n in identifiable:  # not assessed
+            continue
         size = max(abs(float(getattr(p, n))), FLOOR.get(n, 1.0))
         identifiable[n] = bool(np.isfinite(half) and half <= opt.rel_ci_limit * size)
-    for n, ok in identifiable.items():
-        if not ok:
+        if not identifiable[n]:
             warnings.append(
                 f"{n} poorly identified: 95 % interval +/- {ci95[n]:.3g} around "
                 f"{float(getattr(p, n)):.4g}; the data do not excite it enough"
             )
-    correlated: list[tuple[str, str, float]] = []
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(sd, sd)
-    for i in range(len(free)):
-        for j in range(i + 1, len(free)):
-            cij = float(corr[i, j])
-            if np.isfinite(cij) and abs(cij) >= opt.corr_limit:
-                correlated.append((free[i], free[j], cij))
-                warnings.append(
-                    f"{free[i]} and {free[j]} are confounded (correlation {cij:+.3f}): the data "
-                    "determine a combination of them better than either"
-                )
-    del n_res
+    for a, b, cij in correlated:
+        warnings.append(
+            f"{a} and {b} are confounded (correlation {cij:+.3f}): the data "
+            "determine a combination of them better than either"
+        )
+    for n in free:
+        lo_n, hi_n = BOUNDS[n]
+        v = float(getattr(p, n))
+        tol = 1e-6 * max(SCALE[n], abs(v))
+        if (np.isfinite(lo_n) and v - lo_n <= tol) or (np.isfinite(hi_n) and hi_n - v <= tol):
+            edge = lo_n if v - lo_n <= tol else hi_n
+            warnings.append(
+                f"{n} ended at its bound {edge:g}: the data pull it outside its physical range"
+            )
     return PhysicsFit(
         params=p,
         free=tuple(free),
@@ -387,6 +557,7 @@ def fit_physics(
         cost_eq=cost_eq,
         rmse_chunks=rmse,
         n_chunks=C,
+        covariance=cinfo,
     )
 
 

@@ -86,9 +86,11 @@ PAPER_TRUE = PaperParams(K2=1.0 / 6500.0, K3=1.0 / 380.0, d1_0=4100.0, g1=17.0,
 
 def paper_run(hours: float = 6.0, seed: int = 1, dt_s: float = 1.0,
               params: PaperParams = PAPER_TRUE, noise: float = 1.0,
-              spray_kg_s: float | None = None):
+              spray_kg_s: float | None = None, noise_seed: int | None = None):
     """Ticks of the paper model with known ``params`` (module docstring); ``spray_kg_s``
-    holds the spray constant instead of the random steps. Also returns the true states."""
+    holds the spray constant instead of the random steps. ``noise_seed`` draws the
+    measurement noise from its own stream (the same plant trajectory, independent noise);
+    by default ``seed`` draws both. Also returns the true states."""
     rng = np.random.default_rng(seed)
     n = int(hours * 3600 / dt_s)
     P = load_profile(n, dt_s, rng)
@@ -103,6 +105,8 @@ def paper_run(hours: float = 6.0, seed: int = 1, dt_s: float = 1.0,
     x0 = steady_state(params, float(w[0]), 0.0, d0)
     x1, x2 = simulate(params, x0, w, np.zeros(n), d, dt_s)
     nz = noise
+    if noise_seed is not None:
+        rng = np.random.default_rng([seed, noise_seed])
     cols = {
         "T_sh_out": x1 + nz * 0.1 * rng.standard_normal(n),
         "T_dsh_out": x2 + nz * 0.2 * rng.standard_normal(n),

@@ -101,7 +101,9 @@ def test_unmeasured_dsh_outlet_holds_dsh_parameters() -> None:
     res = fit_ticks(sig2, t_ns, v[:, keep], q[:, keep], FitOptions())
     st = {n: d["status"] for n, d in res.report["params"].items()}
     assert st["K3"] == "held" and st["ua"] == "held"
-    assert st["K2"] in ("identified", "poorly identified")
+    # The SH outlet alone still determines the SH inertia over 3 h of load moves (with ua
+    # held at 0 it absorbs the missing fall-off: a pseudo-true value, not PAPER_TRUE's).
+    assert st["K2"] == "identified"
     assert res.model.narx is None
     assert "cannot be trained" in res.report["narx"]["status"]
     # Free-run still reported (x2 comes from the model's own DSH equation).
