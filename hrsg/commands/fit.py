@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.historian import default_tagmap_for, load_tagmap, open_historian
+from pipeline.historian import open_historian, tagmap_for
 from pipeline.identify import (
     FitOptions,
     NarxOptions,
@@ -161,15 +161,28 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def _output_path(path: Path) -> Path:
+    """An output file whose folder exists (checked before the work, never created): a
+    missing or non-folder parent, or a path that is a folder, is an InputError (exit 2)."""
+    if path.is_dir():
+        raise InputError("is a directory", file=str(path))
+    parent = path.parent
+    if not parent.exists():
+        raise InputError(f"no such folder: {parent}", file=str(path))
+    if not parent.is_dir():
+        raise InputError(f"not a folder: {parent}", file=str(path))
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     if args.hours is not None and not args.hours > 0:
         raise InputError(f"--hours must be > 0, got {args.hours}")
     if args.skip_hours < 0:
         raise InputError(f"--skip-hours must be >= 0, got {args.skip_hours}")
-    out: Path = args.out
-    if out.exists() and out.is_dir():
-        raise InputError("is a directory", file=str(out))
-    tagmap = load_tagmap(args.tags) if args.tags else default_tagmap_for(args.file)
+    out: Path = _output_path(args.out)
+    if args.report is not None:
+        _output_path(args.report)
+    tagmap = tagmap_for(args.file, args.tags)  # "FILE: no such file" before any tag map
     prior = PaperParams()
     if args.prior is not None:
         prior = load_model(args.prior).params
@@ -195,7 +208,6 @@ def run(args: argparse.Namespace) -> int:
         if bar is not None and bar.live.is_started:
             bar.stop()
     elapsed = time.perf_counter() - t0
-    out.parent.mkdir(parents=True, exist_ok=True)
     save_model(result.model, out)
     report = dict(result.report)
     report["reader"] = read_info
@@ -203,7 +215,6 @@ def run(args: argparse.Namespace) -> int:
     report["elapsed_s"] = {"read": round(t_read, 3), "total": round(elapsed, 3)}
     doc = _jsonable(report)
     if args.report is not None:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     if args.json:
         json.dump(doc, sys.stdout, indent=2)

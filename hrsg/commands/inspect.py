@@ -18,9 +18,8 @@ from pipeline.errors import UsageError
 from pipeline.historian import (
     Progress,
     accounting_to_json,
-    default_tagmap_for,
     inspect_file,
-    load_tagmap,
+    tagmap_for,
 )
 from pipeline.signals import REQUIRED_SIGNALS, SIGNALS
 
@@ -93,7 +92,7 @@ def _required(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    tagmap = load_tagmap(args.tags) if args.tags else default_tagmap_for(args.file)
+    tagmap = tagmap_for(args.file, args.tags)  # "FILE: no such file" before any tag map
     required = _required(args.require)
     cb, bar = _progress(bool(getattr(args, "quiet", False)))
     t0 = time.perf_counter()

@@ -3,6 +3,7 @@ resampling onto the tick grid, and complete row accounting (DESIGN section 6).
 
 ```python
 tagmap = load_tagmap(path) | parse_tagmap(text, path=...) | default_tagmap_for(file)
+tagmap = tagmap_for(file, tags=None)   # FILE checked first ("no such file"), then the map
 reader = open_historian(path, tagmap, required=(...))
 for batch in reader.iter_batches(max_ticks=4096): ...   # TickBatch
 reader.accounting                                       # complete after iteration
@@ -23,6 +24,7 @@ from pipeline.historian.tagmap import (
     default_tagmap_path,
     load_tagmap,
     parse_tagmap,
+    tagmap_for,
 )
 from pipeline.historian.types import (
     Q_BAD,
@@ -62,4 +64,5 @@ __all__ = [
     "load_tagmap",
     "open_historian",
     "parse_tagmap",
+    "tagmap_for",
 ]

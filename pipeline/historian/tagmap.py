@@ -271,10 +271,32 @@ def default_tagmap_path(data_path: str | Path) -> Path | None:
 
 
 def default_tagmap_for(data_path: str | Path) -> TagMap:
-    """The tag map beside a historian file, for when no ``--tags`` is given."""
+    """The tag map beside a historian file, for when no ``--tags`` is given.
+
+    Raises InputError "no such file" when neither the file nor a tag map beside it exists
+    (the file is what is missing, not the tag map), "is a directory" for a folder, and
+    "no tag map" when the file exists without one. A tag map beside a file that does not
+    exist yet is returned (a live export the tail waits for).
+    """
+    p = Path(data_path)
+    if p.is_dir():
+        raise InputError("is a directory", file=str(p))
     cand = default_tagmap_path(data_path)
     if cand is None:
-        p = Path(data_path)
+        if not p.exists():
+            raise InputError("no such file", file=str(p))
         raise InputError(f"no tag map: give --tags MAP.toml or put {p.name}.tags.toml beside it",
                          file=str(p))
     return load_tagmap(cand)
+
+
+def tagmap_for(data_path: str | Path, tags: str | Path | None = None) -> TagMap:
+    """The tag map for reading ``data_path`` now (``hrsg inspect FILE [--tags MAP]``): the
+    file is checked first, so a missing FILE is reported as "FILE: no such file" (and a
+    folder as "is a directory") whatever the tag map; then ``tags``, or the one beside it."""
+    p = Path(data_path)
+    if not p.exists():
+        raise InputError("no such file", file=str(p))
+    if p.is_dir():
+        raise InputError("is a directory", file=str(p))
+    return load_tagmap(tags) if tags else default_tagmap_for(p)

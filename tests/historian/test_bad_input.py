@@ -14,7 +14,7 @@ import pytest
 import hrsg.cli
 import hrsg.commands.inspect
 from pipeline.errors import InputError
-from pipeline.historian import open_historian
+from pipeline.historian import default_tagmap_for, open_historian, tagmap_for
 
 from .helpers import tagmap
 
@@ -144,12 +144,39 @@ def test_unknown_extra_columns_ignored(tmp_path: Path, capsys: pytest.CaptureFix
 
 
 def test_missing_file_and_tagmap(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    rc = main(["inspect", str(tmp_path / "nope.csv"), "--tags", str(tmp_path / "nope.toml")])
-    fatal(rc, capsys.readouterr().err, "nope.toml")
+    # A missing FILE is named as such, whatever the tag map: without --tags, with a tag map
+    # that exists, with one that does not.
+    nope = tmp_path / "nope.csv"
+    (tmp_path / "good.toml").write_text(TAGS)
+    for tags in ((), ("--tags", str(tmp_path / "good.toml")),
+                 ("--tags", str(tmp_path / "nope.toml"))):
+        rc = main(["inspect", str(nope), *tags])
+        fatal(rc, capsys.readouterr().err, f"{nope}: no such file")
+    rc = main(["inspect", str(tmp_path)])
+    fatal(rc, capsys.readouterr().err, f"{tmp_path}: is a directory")
+    # The file exists, the tag map does not.
     data = tmp_path / "a.csv"
     data.write_text(LONG_OK)
     rc = main(["inspect", str(data)])
     fatal(rc, capsys.readouterr().err, "no tag map", "--tags")
+    rc = main(["inspect", str(data), "--tags", str(tmp_path / "nope.toml")])
+    fatal(rc, capsys.readouterr().err, "nope.toml")
+
+
+def test_default_tagmap_for_a_missing_file(tmp_path: Path) -> None:
+    nope = tmp_path / "nope.csv"
+    with pytest.raises(InputError) as exc:
+        default_tagmap_for(nope)
+    assert exc.value.reason == "no such file" and exc.value.file == str(nope)
+    with pytest.raises(InputError) as exc:
+        tagmap_for(nope, tmp_path / "nope.toml")
+    assert exc.value.reason == "no such file" and exc.value.file == str(nope)
+    # A tag map beside a file that is not there yet (a live export): returned, so that the
+    # tail can wait for the file.
+    (tmp_path / "nope.csv.tags.toml").write_text(TAGS)
+    assert default_tagmap_for(nope).path == str(tmp_path / "nope.csv.tags.toml")
+    with pytest.raises(InputError, match="no such file"):
+        tagmap_for(nope)
 
 
 def test_real_process_exit_status_and_one_line(tmp_path: Path) -> None:
