@@ -1,5 +1,6 @@
 """End to end on a real recording: hrsg simulate -> hrsg replay --record -> hrsg analyze,
-with the KPIs checked against the exported samples and the simulation's truth file."""
+with the KPIs checked against the exported samples, the recorded leak stream (read with the
+mcap library itself) and the simulation's truth file."""
 
 from __future__ import annotations
 
@@ -9,8 +10,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from mcap.reader import make_reader
 
 from hrsg.cli import main
+
+
+def _recorded(path: Path, topic: str) -> list[dict]:
+    """Every message of a topic, decoded JSON, in t_ns order (mcap's own reader)."""
+    with path.open("rb") as f:
+        msgs = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+    return sorted(msgs, key=lambda d: d["t_ns"])
 
 
 @pytest.mark.zenoh
@@ -39,13 +48,29 @@ def test_simulate_replay_record_analyze(tmp_path: Path) -> None:
     assert k["rmse_c"] == pytest.approx(float(np.sqrt(np.mean(e**2))), rel=1e-9)
     assert k["peak_temp_c"] == pytest.approx(float(temp.max()))
     assert k["peak_overshoot_c"] == pytest.approx(max(0.0, float(e.max())))
-    truth = pd.read_csv(str(csv) + ".truth.csv")
-    assert truth["leak_kg_s"].max() > 0  # the scenario does leak
-    # Streams the run did not have are null, never an error.
+
+    # hrsg replay always runs the estimator, the leak detector and the controller: one
+    # message per tick on each stream, and the advisory command is what is scored.
     streams = k["context"]["streams"]
-    if "leak" not in streams:
-        assert k["leak_detection_delay_s"] is None
-    else:
-        assert k["leak_detection_delay_s"] is None or k["leak_detection_delay_s"] >= 0
-    if "command" not in streams:
-        assert k["command_source"] == "dcs"
+    for s in ("estimate", "leak", "command"):
+        assert streams.get(s) == 1800, (s, streams)
+    assert k["command_source"] == "advisory"
+
+    # Leak detection delay: the first tick in the alarm state ("confirmed") at or after the
+    # true onset, minus the onset; the onset is the first tick with a true leak (truth file).
+    truth = pd.read_csv(str(csv) + ".truth.csv")
+    leaking = truth["leak_kg_s"].to_numpy() > 0
+    assert leaking.any() and leaking[np.argmax(leaking):].all()  # the scenario does leak
+    leak = _recorded(rec, "hrsg/u1/leak")
+    t = np.array([m["t_ns"] for m in leak], dtype=np.int64)
+    alarm = np.array([m["state"] == "confirmed" for m in leak])
+    np.testing.assert_array_equal(t, df["t_ns"].to_numpy(dtype=np.int64))  # one per sample
+    onset_ns = int(truth["t_ns"].to_numpy(dtype=np.int64)[np.argmax(leaking)])
+    assert onset_ns in set(t.tolist())  # truth and detector share the tick grid
+    hits = t[alarm & (t >= onset_ns)]
+    assert len(hits) > 0 and k["leak_detected"] is True
+    assert k["leak_detection_delay_s"] == pytest.approx((int(hits[0]) - onset_ns) / 1e9,
+                                                        abs=1e-9)
+    # False alarms: alarm rising edges while no leak is present (before the onset here).
+    rising = alarm & ~np.concatenate(([False], alarm[:-1]))
+    assert k["false_alarms"] == int(np.count_nonzero(rising & (t < onset_ns)))

@@ -73,13 +73,25 @@ def test_sensible_plant_values(read: dict) -> None:
     assert t_sh.min() > 510 and t_sh.max() < 560  # a subcritical boiler's final steam temperature
     m_steam = v[:, s.index("m_steam")]
     assert 14 < m_steam.mean() < 19  # ~60 t/h boiler
-    # Spray flow against valve opening: the intercept at a shut valve is the ~1.8 t/h that a
-    # leak detector must explain, ~0.5 kg/s; the slope is 1 by the choice of full_scale_kg_s.
-    slope, intercept = np.polyfit(v[:, s.index("u_cmd")], v[:, s.index("m_spray")], 1)
-    assert intercept == pytest.approx(1.74 / 3.6, abs=0.02)
-    assert slope == pytest.approx(1.0, abs=0.02)
     # drum pressure ~9.8 MPa
     assert 94 < v[:, s.index("p_steam")].mean() < 101
+
+
+def test_valve_line_is_the_raw_line_in_canonical_units(read: dict) -> None:
+    # Spray flow against valve position, fitted by numpy on pandas' raw columns (t/h on %)
+    # and on the reader's canonical ones (kg/s on kg/s): the same line, converted by the tag
+    # map's factors (1/3.6 for t/h, full_scale_kg_s / 100 per %).
+    df = read["pandas"]
+    raw_slope, raw_icpt = np.polyfit(df["TV_8329ZC.AV_0#"], df["YJJWSLL.AV_0#"], 1)
+    fs = load_tagmap(TAGMAP).signals["u_cmd"].full_scale_kg_s
+    assert fs is not None
+    s = read["signals"]
+    slope, icpt = np.polyfit(read["values"][:, s.index("u_cmd")],
+                             read["values"][:, s.index("m_spray")], 1)
+    assert slope == pytest.approx(raw_slope / 3.6 / (fs / 100.0), rel=1e-9)
+    assert icpt == pytest.approx(raw_icpt / 3.6, rel=1e-9)
+    # docs/historian.md: full_scale_kg_s is that raw line's flow at 100 % (rounded to 0.01).
+    assert fs == pytest.approx(raw_slope * 100.0 / 3.6, abs=0.005)
 
 
 def test_inspect_json_on_real_data(capsys: pytest.CaptureFixture[str]) -> None:

@@ -168,7 +168,14 @@ def test_lyapunov_v_is_reported_and_matches_its_definition(paper_series: Series,
     r = paper_series.values[599]
     drift = float(((flat_parameters(state.net) - state.theta0) ** 2).sum())
     assert o.lyapunov_v == pytest.approx(0.5 * (r[X1] - r[SP]) ** 2 + 0.5 * drift, rel=1e-9)
-    assert o.steps > 0 and o.adapting is not None
+    # The adaptation schedule: every tick valid, so one Adam step on every adapt_every-th
+    # tick once the history holds a rollout window (min_window_ticks rows). The last tick,
+    # the 600th, is one of them.
+    assert not any(x.frozen for x in outs)
+    due = [k for k in range(600)
+           if (k + 1) % cfg.adapt_every == 0 and k + 1 >= cfg.min_window_ticks]
+    assert [k for k, x in enumerate(outs) if x.adapting] == due
+    assert o.adapting is True and o.steps == len(due) == state.steps
 
 
 def test_deterministic_under_a_seed(paper_series: Series, cfg: PinnConfig) -> None:
