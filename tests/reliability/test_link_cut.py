@@ -6,6 +6,7 @@ services) connects through a TCP proxy that drops every connection for a while."
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -24,8 +25,26 @@ pytestmark = pytest.mark.zenoh
 HRSG = [sys.executable, "-m", "hrsg.cli"]
 
 
+def _client_file(path: Path, port: int) -> Path:
+    """A host's Zenoh file: a client of the router at ``port``, retrying a lost link every
+    20 ms. Every session of a host (its supervisor, each service) reconnects on its own;
+    with Zenoh's default back-off (1 s doubling to 4 s) they may come back seconds apart,
+    and the supervisor's count of the samples *it* missed would then not be what its
+    services missed. With a short retry they share the link's fate to about 20 ms."""
+    conf = {"mode": "client",
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"],
+                        "retry": {"period_init_ms": 20, "period_max_ms": 20,
+                                  "period_increase_factor": 1.0}},
+            "listen": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    path.write_text(json.dumps(conf))  # JSON is JSON5
+    return path
+
+
 def test_link_cut_and_restored_loss_is_counted(tmp_path: Path) -> None:
-    write_export(tmp_path / "unit1.csv", hours=0.3, seed=41)
+    # 12 min at 100x: the cut starts 2 s after the first tick, lasts 2 s, and host B has
+    # about 3 s of ticks after it has reconnected.
+    ex = write_export(tmp_path / "unit1.csv", hours=0.2, seed=41)
     site = write_site(tmp_path / "site.toml", """
 unit = "u1"
 startup_timeout_s = 60.0
@@ -48,9 +67,9 @@ heartbeat_timeout_s = 20.0
     try:
         for only, port in (("replay,recorder", hub_port), (",".join(pipeline), proxy_port)):
             procs.append(subprocess.Popen(
-                [*HRSG, "-q", "up", "--config", str(site), "--only", only, "--mode", "client",
-                 "--connect", f"tcp/127.0.0.1:{port}"], cwd=REPO, stderr=subprocess.PIPE,
-                text=True))
+                [*HRSG, "-q", "up", "--config", str(site), "--only", only, "--zenoh-config",
+                 str(_client_file(tmp_path / f"host-{port}.json5", port))], cwd=REPO,
+                stderr=subprocess.PIPE, text=True))
         assert samples.recv(90.0) is not None
         time.sleep(2.0)
         proxy.cut()  # host B loses the router
@@ -70,7 +89,7 @@ heartbeat_timeout_s = 20.0
     assert verify(out).ok
     rec = Recorded.read([out])
     ticks = [t for t, _ in rec.heads("sample")]
-    assert len(ticks) == 1081  # host A saw everything
+    assert len(ticks) == ex.ticks  # host A saw everything
     gaps = rec.events_of("supervisor.gap")  # host B's supervisor: samples it never got
     sample_gaps = [e for e in gaps if e.data["key"] == keys.sample()]
     assert sample_gaps, "the loss on host B was not reported"
