@@ -112,6 +112,19 @@ def test_each_service_killed_in_turn_is_restarted_and_the_gap_reported(tmp_path:
     assert unrec[0].data["from_seq"] >= missing[0] and missing[-1] <= unrec[0].data["to_seq"]
     ts = [msgspec.json.decode(seqs[s])["t_ns"] for s in sorted(seqs)]
     assert ts == sorted(ts)  # the restarted replay went on after the last tick
+    # the raw stream's numbering continued too: a raw row sent again by the restarted
+    # replay is the same row with the same seq, seq order is time order, and the last
+    # seq is where the resumed replay says its rows end
+    raws: dict[int, bytes] = {}
+    for payload in rec.by_topic[keys.raw()]:
+        s = msgspec.json.decode(payload)["seq"]
+        assert raws.setdefault(s, payload) == payload
+    rt = [msgspec.json.decode(raws[s])["t_ns"] for s in sorted(raws)]
+    assert rt == sorted(rt)
+    end = ends[0].data
+    assert end["first_seq"] > 0 and end["first_seq"] + end["ticks"] - 1 == last_seq
+    assert end["first_raw_seq"] > 0
+    assert end["first_raw_seq"] + end["raw_rows"] - 1 == max(raws)
 
     # each restarted pipeline service: its output stream resumed later, the skipped ticks
     # counted exactly (checked against the samples recorded in between)
