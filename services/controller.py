@@ -57,6 +57,8 @@ LEAK_SOURCES = ("auto", "estimate", "leak", "none")
 MIN_SLEEP_S = 20e-6  # first sleep when nothing has arrived [s]
 MAX_SLEEP_S = 1e-3  # longest sleep between looks at the subscriptions [s]
 POLL_SLICE_S = 0.05  # longest time inside one poll() [s]
+INPUT_GAP_KIND = "input.gap"  # Event.kind: a joined service missed samples (seq gap)
+INPUT_GAP_EVENTS_IN_FULL = 10  # gaps reported one by one, then every 100th
 
 # Secondary streams a service may join with a sample: key, message type, producing service.
 STREAMS: dict[str, tuple[Any, type[Any], str]] = {
@@ -363,6 +365,8 @@ class JoinedService(StreamService):
         self._subs: dict[str, Subscription] = {}
         self._last_seq = -1  # seq of the last sample accepted
         self._last_t: int | None = None  # its t_ns
+        self.input_missing = 0  # samples this service never got (seq gaps) [ticks]
+        self.input_gaps = 0  # seq gaps seen on the sample stream
         self._last_sec_t: dict[str, int] = {}
         self._producers: dict[str, str] = {}  # producing service -> stream
 
@@ -394,8 +398,30 @@ class JoinedService(StreamService):
 
     def result(self) -> dict[str, Any]:
         r = super().result()
-        r.update(waits_for=list(self.streams), missing=dict(self.missing))
+        r.update(waits_for=list(self.streams), missing=dict(self.missing),
+                 input_missing=self.input_missing)
         return r
+
+    def finish(self, t_ns: int | None = None, data: dict[str, Any] | None = None) -> None:
+        super().finish(t_ns, {"input_missing": self.input_missing, **(data or {})})
+
+    def input_gap(self, key: str, last_seq: int, seq: int, before_t_ns: int | None,
+                  t_ns: int) -> None:
+        """Samples ``last_seq+1 .. seq-1`` never reached this service (a lost link, a
+        restarted replay that skipped): count them and report ``input.gap`` (the first
+        INPUT_GAP_EVENTS_IN_FULL one by one, then every 100th), so the service's own output
+        gap is accounted for by the service itself, whatever another session saw."""
+        missing = seq - last_seq - 1
+        self.input_missing += missing
+        self.input_gaps += 1
+        n = self.input_gaps
+        if n <= INPUT_GAP_EVENTS_IN_FULL or n % 100 == 0:
+            self.publish_event(
+                INPUT_GAP_KIND, f"{self.name}: {missing} samples never arrived on {key} "
+                f"(seq {last_seq} -> {seq})", t_ns, "warning",
+                {"key": key, "missing": missing, "from_seq": last_seq, "to_seq": seq,
+                 "before_t_ns": before_t_ns, "after_t_ns": t_ns,
+                 "total_missing": self.input_missing})
 
     # --- the loop -------------------------------------------------------------------
     def pump(self) -> bool:
@@ -435,6 +461,8 @@ class JoinedService(StreamService):
                 self.reject(r.key, f"out of order: seq {smp.seq}, t_ns {smp.t_ns} after seq "
                             f"{self._last_seq}, t_ns {self._last_t}", smp.t_ns)
                 continue
+            if self._last_seq >= 0 and smp.seq > self._last_seq + 1:
+                self.input_gap(r.key, self._last_seq, smp.seq, self._last_t, smp.t_ns)
             self._last_seq, self._last_t = smp.seq, smp.t_ns
             self.join.push_primary(smp.t_ns, smp)
         while (j := self.join.pop()) is not None:

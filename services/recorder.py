@@ -2,7 +2,9 @@
 
 - One channel per key expression (topic = the key), its JSON Schema registered
   (``jsonschema``; messages ``json``); a key with no known schema is recorded schemaless.
-- Payload bytes are written as received, never re-encoded.
+- Payload bytes are written as received, never re-encoded. An event received again byte
+  for byte (the supervisor re-publishes, at least once, what it sent while it could not
+  see the recorder) is recorded once and counted (``duplicate_events``).
 - ``log_time = publish_time = t_ns`` of the message (event time). A Heartbeat whose
   ``t_ns`` is 0 (sent before its service saw any tick) gets the wall clock instead; a
   payload without a readable ``t_ns`` gets the last log time written (or the wall clock if
@@ -13,7 +15,8 @@
   SIGKILL loses at most about that much. Split by size or recorded duration on request.
 - Finishes when every other service of the run has published ``service.end`` (or lost its
   liveliness token), or after a stop request once that is done or ``drain_timeout_s``
-  passed; then writes the summary and the audit manifest beside each file.
+  passed; then writes the summary and the audit manifest beside each file. A service whose
+  token comes back (restarted under ``hrsg up``) is no longer counted as lost.
 """
 
 from __future__ import annotations
@@ -82,6 +85,8 @@ class RecorderService(Service):
         self._drain_deadline_ns: int | None = None
         self._quiet_until_ns: int | None = None
         self.unparsed = 0  # payloads without a readable t_ns (recorded anyway)
+        self.duplicate_events = 0  # events received again byte for byte (not recorded twice)
+        self._events_seen: set[bytes] = set()  # every event payload recorded so far
         self._finished_mono_ns: int | None = None
 
     def setup(self) -> None:
@@ -120,6 +125,9 @@ class RecorderService(Service):
                 kind = kinds.get(key)
                 if kind is None:
                     kind = self._kind_of(key)
+                if kind == 1 and self._seen_before(payload):
+                    r = sub.try_recv()
+                    continue
                 try:
                     t = decode(payload).t_ns
                 except (msgspec.DecodeError, msgspec.ValidationError):
@@ -146,6 +154,16 @@ class RecorderService(Service):
         self._maybe_flush()
         return not self._should_finish()
 
+    def _seen_before(self, payload: bytes) -> bool:
+        """An event payload already recorded: a publisher sent it again (the supervisor
+        re-publishes what it sent while it could not see the recorder; at least once).
+        Events carry their source's ``seq`` and ``t_ns``, so equal bytes are one event."""
+        if payload in self._events_seen:
+            self.duplicate_events += 1
+            return True
+        self._events_seen.add(payload)
+        return False
+
     def _kind_of(self, key: str) -> int:
         stream = keys.stream_name(key)
         kind = self._kinds[key] = 1 if stream == "event" else 2 if stream == "health" else 0
@@ -162,6 +180,8 @@ class RecorderService(Service):
         kind = self._kinds.get(key)
         if kind is None:
             kind = self._kind_of(key)
+        if kind == 1 and self._seen_before(payload):
+            return
         try:
             t = _stamp.decode(payload).t_ns
         except (msgspec.DecodeError, msgspec.ValidationError):
@@ -191,6 +211,7 @@ class RecorderService(Service):
             if name is not None:
                 if r.kind == "put":
                     self._alive.add(name)
+                    self.lost_services.discard(name)  # it came back (restarted)
                 elif name in self._alive:
                     self._alive.discard(name)
                     if name in self.expected and name not in self.ended_services:
@@ -247,7 +268,8 @@ class RecorderService(Service):
         topics = {} if rec is None else {t: s.count for t, s in rec.totals.items()}
         r.update(files=[] if rec is None else list(rec.files), topics=topics,
                  ended=sorted(self.ended_services), lost=sorted(self.lost_services),
-                 unparsed=self.unparsed, finished_mono_ns=self._finished_mono_ns)
+                 unparsed=self.unparsed, duplicate_events=self.duplicate_events,
+                 finished_mono_ns=self._finished_mono_ns)
         return r
 
 

@@ -132,6 +132,29 @@ def test_bad_messages_are_counted_reported_and_skipped() -> None:
     assert {e.data["key"] for e in rej} == {keys.sample()}
 
 
+def test_samples_that_never_arrived_are_counted_by_the_service_itself() -> None:
+    # A lost link: seq 3, 4 and 7 never reach the controller. It says so itself (input.gap,
+    # with the seq on both sides), whatever another session saw, and commands every tick it
+    # did get.
+    cfg = RunConfig(controller="ff", services=("replay", "controller"))
+    svc, bus, tap = _service(cfg)
+    smp = _samples(10)
+    lost = {3, 4, 7}
+    for s in smp:
+        if s.seq not in lost:
+            put(bus, keys.sample(), s)
+    put(bus, keys.event(), replay_end(9))
+    pump([svc])
+    assert [c.t_ns for c in tap.commands()] == [s.t_ns for s in smp if s.seq not in lost]
+    gaps = tap.events("input.gap")
+    assert [(e.data["from_seq"], e.data["to_seq"], e.data["missing"]) for e in gaps] == [
+        (2, 5, 2), (6, 8, 1)]
+    assert gaps[-1].data["total_missing"] == svc.input_missing == len(lost)
+    assert svc.dropped == 0  # a gap is not a bad message
+    end = tap.events("service.end")
+    assert end[0].data["input_missing"] == len(lost)
+
+
 def test_secondary_stream_garbage_and_orphans_are_rejected() -> None:
     cfg = RunConfig(controller="proposed", services=("replay", "gains", "controller"))
     svc, bus, tap = _service(cfg)

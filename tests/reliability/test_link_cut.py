@@ -96,14 +96,25 @@ heartbeat_timeout_s = 20.0
     lost = sum(e.data["missing"] for e in sample_gaps)
     # 2 s cut at 100x, plus the client's reconnection delay (retry period about 1 s)
     assert 100 <= lost <= 700
-    # Every tick without a command is accounted for: host B never got its sample (B's
-    # supervisor counted it), or B's command was lost on the way back (host A's supervisor
-    # counted the command seq gap).
+    # Every tick without a command is accounted for: the controller never got its sample
+    # (the controller itself counted the seq gap: input.gap), or its command was lost on the
+    # way back (host A's supervisor counted the command seq gap). Host B's supervisor is a
+    # session of its own: it reconnects on its own schedule, so its count is a report of
+    # the cut, not the controller's loss.
     if "controller" in pipeline:
         have = {t for t, _ in rec.heads("command")}
         no_cmd = sum(t not in have for t in ticks)
-        cmd_lost = sum(e.data["missing"] for e in gaps if e.data["key"] == keys.command())
-        counted = lost + cmd_lost
-        # never silent: no tick lacks a command without a count; the counts may include a
-        # few ticks at the edges of the cut that made it after all
-        assert counted - 0.05 * counted <= no_cmd <= counted, (no_cmd, lost, cmd_lost)
+        ctrl_gaps = [e for e in rec.events_of("input.gap") if e.source == "controller"]
+        assert ctrl_gaps, "the controller did not report the samples it missed"
+        ctrl_lost = sum(e.data["missing"] for e in ctrl_gaps)
+        # Commands lost on the way to the recorder: the seqs missing from the recording.
+        # Each is in a supervisor's report (host A's sees what the recorder sees; host B's
+        # may name more: its own session lost the link at a slightly different moment).
+        seqs = sorted(q for _, q in rec.heads("command"))
+        missing_cmds = set(range(seqs[0], seqs[-1] + 1)) - set(seqs)
+        reported = {q for e in gaps if e.data["key"] == keys.command()
+                    for q in range(e.data["from_seq"] + 1, e.data["to_seq"])}
+        assert missing_cmds <= reported, sorted(missing_cmds - reported)
+        cmd_lost = len(missing_cmds)
+        assert no_cmd > 0
+        assert no_cmd == ctrl_lost + cmd_lost, (no_cmd, ctrl_lost, cmd_lost, lost)

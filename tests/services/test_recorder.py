@@ -136,3 +136,24 @@ def test_slow_service_means_backpressure_not_loss(tmp_path: Path, delay_s: float
     est = [msgspec.json.decode(m.payload)["seq"]
            for m in iter_messages(tmp_path / "bp.mcap", [keys.estimate()])]
     assert est == list(range(1500))
+
+
+def test_an_event_received_twice_is_recorded_once(tmp_path: Path) -> None:
+    # The supervisor re-publishes (at least once) what it sent while it could not see the
+    # recorder; the same bytes again are one event. A distinct event with equal text but
+    # its own seq is a second event and is kept.
+    bus, rec, _ = _recorder(tmp_path)
+    ev = [encode(Event(t_ns=10**18 + k, source="supervisor", kind="supervisor.gap",
+                       severity="warning", text="supervisor: 5 messages lost", seq=k))
+          for k in range(2)]
+    pub = bus.publisher(keys.event())
+    for p in (ev[0], ev[0], ev[1], ev[0]):
+        pub.put(p)
+    pub.put(encode(Event(t_ns=10**18 + 9, source="a", kind="service.end", severity="info",
+                         text="a finished")))
+    while rec.poll(0.01):
+        pass
+    rec.stop()
+    got = [m.payload for m in iter_messages(tmp_path / "r.mcap") if m.topic == keys.event()]
+    assert got[:2] == ev and len(got) == 3
+    assert rec.duplicate_events == 2 and rec.result()["duplicate_events"] == 2
