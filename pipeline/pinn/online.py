@@ -21,7 +21,9 @@ entry and ``gains.resumed`` on exit). Reported every tick: the loss terms of the
 
 with theta0 the parameters at the start. ``PinnState`` holds the torch module and optimiser
 and is updated in place (and returned). Deterministic: same config, weights and inputs give
-the same outputs (call ``torch.set_num_threads(1)`` in the service).
+the same outputs (call ``torch.set_num_threads(1)`` in the service). The optimiser is
+:class:`pipeline.pinn.adam.Adam` (torch's Adam, bit for bit, without importing
+``torch._dynamo``, which ``torch.optim`` does: 1-3 s of the service's start-up).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from torch import Tensor
 from pipeline.control.controller import ControlEvent
 from pipeline.control.law import PiffGains
 from pipeline.messages import Gains
+from pipeline.pinn.adam import Adam, Stepper
 from pipeline.pinn.config import PinnConfig
 from pipeline.pinn.loss import LossParts, WindowBatch, loss, make_batch, valid_starts
 from pipeline.pinn.network import GainNet, NumpyMirror, flat_parameters, project
@@ -169,7 +172,7 @@ class PinnState:
 
     net: GainNet
     mirror: NumpyMirror  # numpy copy of net's forward pass, refreshed after each step
-    opt: torch.optim.Optimizer
+    opt: Stepper  # pipeline.pinn.adam.Adam (or a torch.optim.Optimizer)
     theta0: Tensor  # parameters at the start (flat)
     hist: History
     gains: Array  # published (low-passed) gains (3,)
@@ -190,7 +193,7 @@ def initial_state(cfg: PinnConfig, net: GainNet | None = None) -> PinnState:
     """Fresh state around ``net`` (a new seeded network when None); theta0 = its weights."""
     net = net if net is not None else GainNet(cfg)
     project(net, cfg.weight_bound)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, foreach=True)
+    opt = Adam(net.parameters(), lr=cfg.lr)
     theta = flat_parameters(net)
     g0 = np.array([cfg.kp0, cfg.ki0, cfg.kff0])
     return PinnState(
@@ -223,7 +226,7 @@ def adapt(cfg: PinnConfig, state: PinnState) -> LossParts | None:
     return adam_step(cfg, state.net, state.opt, batch)
 
 
-def adam_step(cfg: PinnConfig, net: GainNet, opt: torch.optim.Optimizer, batch: WindowBatch,
+def adam_step(cfg: PinnConfig, net: GainNet, opt: Stepper, batch: WindowBatch,
               grad_clip: float | None = None) -> LossParts:
     """One optimiser step on ``batch``: loss, backward, gradient-norm clip, step, then the
     projection |theta| <= weight_bound. Returns the loss before the step."""
