@@ -287,8 +287,11 @@ class LeakageService(ModelService):
         vf = rm.valve_fit
         text = (f"leak detector: CUSUM threshold {st.h:.3f} kg/s, drift {st.nu:.3f} kg/s, "
                 f"residual sigma {c.sigma_kg_s:.3f} (long-run {c.sigma_lr:.3f}) kg/s")
-        if vf is not None and rm.standing_flow_is_fault:
+        if vf is not None and rm.judges_standing_flow:
             text += f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is judged as a leak"
+        elif vf is not None and rm.standing_flow_is_fault:
+            text += (f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is an extrapolation "
+                     f"(demand {vf.demand_min:.3g}-{vf.demand_max:.3g}), not judged")
         self.publish_event("leak.setup", text, t_ns, "info", {
             "threshold_kg_s": st.h, "drift_kg_s": st.nu, "sigma_kg_s": c.sigma_kg_s,
             "sigma_lr_kg_s": c.sigma_lr, "period_s": c.period_s,
@@ -297,6 +300,7 @@ class LeakageService(ModelService):
             "valve_flow": list(c.valve.flow),
             "standing_flow_kg_s": None if vf is None else vf.zero_flow_kg_s,
             "standing_flow_is_fault": rm.standing_flow_is_fault,
+            "judges_standing_flow": rm.judges_standing_flow,
             "uses_estimate": bool(self.streams), "model_sha256": rm.sha256})
 
     def result(self) -> dict[str, Any]:

@@ -43,7 +43,6 @@ import hashlib
 import logging
 import math
 import os
-import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
@@ -56,7 +55,7 @@ from numpy.typing import NDArray
 from pipeline import estimator as est
 from pipeline import leakage
 from pipeline.errors import ConfigError, InputError
-from pipeline.historian.types import Q_GOOD, Q_SUBSTITUTED, TagMap
+from pipeline.historian.types import TagMap
 from pipeline.identify import FitOptions, FittedModel, NarxOptions, fit_ticks
 from pipeline.identify.modelfile import load_model, model_from_toml, model_to_toml
 from pipeline.leakage import AlarmConfig, LeakConfig, ValveFit
@@ -64,7 +63,7 @@ from pipeline.leakage.valvefit import DEFAULT_LAGS_S, lagged_demand, long_run_st
 from pipeline.messages import PlantSample
 from pipeline.plant.model import PaperParams
 from pipeline.plant.valve import ValveCurve
-from pipeline.signals import QUALITIES
+from pipeline.signals import QUALITIES, usable_codes
 from services import keys
 from services.bus import Bus, Subscription
 from services.clock import Clock
@@ -180,11 +179,19 @@ class RunModel:
     def sha256(self) -> str:
         return hashlib.sha256(self.toml.encode()).hexdigest()
 
+    @property
+    def judges_standing_flow(self) -> bool:
+        """The flow at a shut valve is reported as a leak or offset: asked for
+        (``standing_flow_is_fault``) and measured near enough to a shut valve
+        (``ValveFit.zero_flow_credible``)."""
+        vf = self.valve_fit
+        return self.standing_flow_is_fault and vf is not None and vf.zero_flow_credible
+
     def valve_curve(self) -> ValveCurve:
         """The curve both components use (ValveFit semantics, docs/estimator-leak.md)."""
         if self.valve_fit is not None:
             vf = self.valve_fit
-            return vf.curve if self.standing_flow_is_fault else vf.observed_curve()
+            return vf.curve if self.judges_standing_flow else vf.observed_curve()
         return self.model.valve if self.model.valve is not None else ValveCurve()
 
     def estimator_config(self, overrides: Mapping[str, Any] | None = None
@@ -251,8 +258,9 @@ class RunModel:
                 "residual_std_kg_s": vf.residual_std_kg_s,
                 "residual_lr_std_kg_s": vf.residual_lr_std_kg_s,
                 "demand_min": vf.demand_min, "demand_max": vf.demand_max,
-                "extrapolated": vf.extrapolated},
+                "extrapolated": vf.extrapolated, "zero_flow_credible": vf.zero_flow_credible},
             "standing_flow_is_fault": self.standing_flow_is_fault,
+            "judges_standing_flow": self.judges_standing_flow,
             "warnings": list(self.warnings),
         }
 
@@ -325,8 +333,7 @@ def _float(x: Any) -> float:
 
 
 def _usable(quality: NDArray[np.int8], values: NDArray[np.float64]) -> NDArray[np.bool_]:
-    ok: NDArray[np.bool_] = ((quality == Q_GOOD) | (quality == Q_SUBSTITUTED)) \
-        & np.isfinite(values)
+    ok: NDArray[np.bool_] = usable_codes(quality) & np.isfinite(values)
     return ok
 
 
@@ -440,6 +447,11 @@ def identify_window(
                 model = replace(model, valve=vf.curve)  # one curve: file, estimator, detector
         except InputError as exc:
             warnings.append(f"valve: {exc}; the detector's defaults apply")
+    if vf is not None and opts.standing_flow_is_fault and not vf.zero_flow_credible:
+        warnings.append(
+            f"valve: demand seen only from {vf.demand_min:.3g} to {vf.demand_max:.3g}: the "
+            f"flow at a shut valve ({vf.zero_flow_kg_s:.3f} kg/s) is an extrapolation, not "
+            "judged as a leak; the detector watches for change from the observed curve")
     else:
         warnings.append("valve: u_cmd or m_spray not measured; no valve statistics")
     noise = noise_levels(sig, values, quality, deadbands)
@@ -565,9 +577,6 @@ def _align(signals: tuple[str, ...], values: NDArray[np.float64], quality: NDArr
 # Resolving the model of a run
 
 
-_cache: dict[tuple[Any, ...], RunModel] = {}
-_cache_lock = threading.Lock()
-
 
 def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None) -> RunModel | None:
     """The run's model: prepared, from ``--model``, or identified from the replay input;
@@ -583,27 +592,7 @@ def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None) -> Ru
         cfg = replace(cfg, replay=None)
     if opts.path is None and cfg.replay is None:
         return None
-    key = (opts, None if cfg.replay is None else
-           (cfg.replay.file, cfg.replay.tags, cfg.replay.start, cfg.unit,
-            _stamp(cfg.replay.file), _stamp(cfg.replay.tags)))
-    with _cache_lock:
-        hit = _cache.get(key)
-        if hit is not None:
-            return hit
-        rm = _resolve(cfg, opts, progress)
-        _cache[key] = rm
-        return rm
-
-
-def _stamp(path: str | None) -> tuple[int, int] | None:
-    """(size, mtime_ns) of a file, so the cache never serves a model of an older file."""
-    if path is None:
-        return None
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return st.st_size, st.st_mtime_ns
+    return _resolve(cfg, opts, progress)
 
 
 def _resolve(cfg: RunConfig, opts: ModelOptions,

@@ -82,6 +82,7 @@ from pipeline.leakage.valvefit import ValveFit
 from pipeline.messages import Event, LeakCause, LeakState, LeakStatus, Severity
 from pipeline.plant.model import PaperParams
 from pipeline.plant.valve import ValveCurve
+from pipeline.signals import usable_value
 
 NS = 1_000_000_000
 SOURCE = "leakage"
@@ -144,8 +145,11 @@ class LeakConfig:
                  period_s: float = 1.0, **overrides: object) -> LeakConfig:
         """Config from an identified valve. ``standing_flow_is_fault``: the flow extrapolated
         to a shut valve counts as a leak/offset (use ``fit.curve``); False when the fitting
-        window is declared leak-free (use ``fit.observed_curve()``)."""
-        valve = fit.curve if standing_flow_is_fault else fit.observed_curve()
+        window is declared leak-free (use ``fit.observed_curve()``). A standing flow that
+        is only a long extrapolation (``fit.zero_flow_credible`` False) is never judged a
+        fault: the observed curve is used."""
+        judge = standing_flow_is_fault and fit.zero_flow_credible
+        valve = fit.curve if judge else fit.observed_curve()
         kw: dict[str, object] = {
             "valve": valve,
             "valve_lag_s": fit.lag_s,
@@ -269,34 +273,22 @@ def init(cfg: LeakConfig) -> DetectorState:
     )
 
 
-def _usable(values: Mapping[str, float | None], quality: Mapping[str, str], name: str
-            ) -> float | None:
-    v = values.get(name)
-    if v is None:
-        return None
-    q = quality.get(name, "good")
-    if q != "good" and q != "substituted":
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
 def thermal_water(cfg: LeakConfig, values: Mapping[str, float | None],
                   quality: Mapping[str, str]) -> float | None:
     """Water flow implied by the DSH mixing balance, ``d2 (d4 - x2) / (x2 - d5 + h_evap_c)``
     [kg/s], or None when T_dsh_out, m_steam or the DSH inlet temperature is unusable."""
-    x2 = _usable(values, quality, "T_dsh_out")
-    d2 = _usable(values, quality, "m_steam")
+    x2 = usable_value(values, quality, "T_dsh_out")
+    d2 = usable_value(values, quality, "m_steam")
     if x2 is None or d2 is None:
         return None
-    d4 = _usable(values, quality, "T_dsh_in")
+    d4 = usable_value(values, quality, "T_dsh_in")
     if d4 is None:
-        T_gt = _usable(values, quality, "T_gt")
+        T_gt = usable_value(values, quality, "T_gt")
         if T_gt is None or not cfg.thermal_use_d4_model:
             return None
         p = cfg.params
         d4 = p.d4_0 + p.g4 * (T_gt - p.T_gt0)
-    d5 = _usable(values, quality, "T_spray")
+    d5 = usable_value(values, quality, "T_spray")
     if d5 is None:
         d5 = cfg.T_spray_default_c
     den = x2 - d5 + cfg.params.h_evap_c
@@ -396,7 +388,7 @@ def step(
     shelved = st.alarm.shelved(t_ns)
 
     # Demand and valve flow.
-    u = _usable(values, quality, "u_cmd")
+    u = usable_value(values, quality, "u_cmd")
     if u is not None:
         st.v_lag = u if st.u is None else lag_step(st.v_lag, u, dt_s, cfg.valve_lag_s)
         st.u = u
@@ -406,7 +398,7 @@ def step(
 
     # Meter health: bad/stale/missing quality, frozen reading.
     raw_m = values.get("m_spray")
-    m = _usable(values, quality, "m_spray")
+    m = usable_value(values, quality, "m_spray")
     fault_now: str | None = None
     if m is None:
         qm = quality.get("m_spray", "good")

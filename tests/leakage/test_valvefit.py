@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.errors import InputError
-from pipeline.leakage import fit_valve_curve, lagged_demand, long_run_std
+from pipeline.leakage import LeakConfig, fit_valve_curve, lagged_demand, long_run_std
 from pipeline.plant.valve import ValveCurve
 
 RNG = np.random.default_rng(11)
@@ -53,6 +53,31 @@ def test_linear_valve_without_leak_has_no_standing_flow() -> None:
     assert fit.zero_flow_kg_s == pytest.approx(0.0, abs=3 * fit.zero_flow_se_kg_s + 0.02)
     assert fit.curve.flow_of(5.0) == pytest.approx(5.5, abs=0.03)
     assert fit.extrapolated  # the data never reach zero demand
+
+
+def test_a_flow_at_zero_extrapolated_far_beyond_the_data_is_not_judged() -> None:
+    # A healthy concave valve seen only between 1.7 and 2.5 kg/s demand (a steady load):
+    # its chord through the data does not pass through the origin, so the flow it
+    # extrapolates to a shut valve is not a leak. The fit flags it; the detector then judges
+    # change from the observed curve, not the extrapolated standing flow.
+    u = _demand(6000, 1.7, 2.5)
+    m = _quick_opening(u) + 0.03 * RNG.standard_normal(len(u))
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool))
+    assert fit.demand_min / (fit.demand_max - fit.demand_min) > 1.0
+    assert not fit.zero_flow_credible
+    cfg = LeakConfig.from_fit(fit)
+    np.testing.assert_allclose(cfg.valve.flow_at(u), fit.observed_curve().flow_at(u))
+    # the observed curve reproduces the healthy valve where it was seen
+    grid = np.linspace(1.8, 2.4, 13)
+    np.testing.assert_allclose(cfg.valve.flow_at(grid), _quick_opening(grid), atol=0.03)
+    # A linear valve seen down to 0.5 kg/s, with a real 0.35 kg/s leak: judged.
+    u2 = _demand(6000, 0.5, 6.0)
+    fit2 = fit_valve_curve(u2, 1.1 * u2 + 0.35 + 0.03 * RNG.standard_normal(len(u2)),
+                           np.ones(len(u2), bool))
+    assert fit2.zero_flow_credible and fit2.zero_flow_kg_s == pytest.approx(0.35, abs=0.1)
+    cfg2 = LeakConfig.from_fit(fit2)
+    np.testing.assert_allclose(cfg2.valve.flow_at(u2), fit2.curve.flow_at(u2))
+    assert LeakConfig.from_fit(fit2, standing_flow_is_fault=False).valve.flow_of(0.0) > 0.2
 
 
 def test_dead_band_valve_passes_nothing_below_its_opening() -> None:
@@ -129,6 +154,7 @@ def test_real_xinan_valve_shows_flow_at_a_nearly_shut_valve(xinan_csv: Path) -> 
     m = df["YJJWSLL.AV_0#"].to_numpy(float) / 3.6  # t/h -> kg/s
     fit = fit_valve_curve(u, m, np.isfinite(u) & np.isfinite(m), period_s=30.0)
     assert fit.extrapolated and fit.demand_min > 2.0
+    assert fit.zero_flow_credible  # 3 % open against a span of tens of %
     assert 0.3 <= fit.zero_flow_kg_s <= 0.7
     assert fit.zero_flow_kg_s > 5 * fit.zero_flow_se_kg_s
     # The observed curve reproduces the meter at the lowest openings seen.
