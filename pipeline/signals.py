@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import StrEnum
+
+import numpy as np
+from numpy.typing import NDArray
 
 
 class Resample(StrEnum):
@@ -58,6 +63,26 @@ QUALITIES: tuple[str, ...] = ("good", "bad", "questionable", "substituted", "sta
 GOOD_QUALITIES: frozenset[str] = frozenset({"good", "substituted"})
 
 
+# The same rule on quality codes (the historian reader's Q_* = index in QUALITIES).
+USABLE_CODES: tuple[int, ...] = tuple(i for i, q in enumerate(QUALITIES) if q in GOOD_QUALITIES)
+
+
 def is_usable(quality: str | None) -> bool:
     """True when a value of this quality may feed a measurement update or a control law."""
     return quality in GOOD_QUALITIES
+
+
+def usable_value(values: Mapping[str, float | None], quality: Mapping[str, str], name: str
+                 ) -> float | None:
+    """The value of ``name`` in a sample if present, finite and of usable quality (a
+    signal without a quality entry counts as good), else None."""
+    v = values.get(name)
+    if v is None or not is_usable(quality.get(name, "good")):
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def usable_codes(codes: NDArray[np.int8]) -> NDArray[np.bool_]:
+    """Element-wise :func:`is_usable` of quality codes (array of ``Q_*``)."""
+    return np.isin(codes, USABLE_CODES)

@@ -54,6 +54,7 @@ from pipeline.estimator.model import (
 from pipeline.messages import StateEstimate
 from pipeline.plant.model import Disturbances, PaperParams, steady_state
 from pipeline.plant.valve import ValveCurve
+from pipeline.signals import usable_value
 
 Vec = NDArray[np.float64]
 
@@ -229,19 +230,6 @@ def init(
     return EstimatorState(True, int(t_ns), np.array(x0, dtype=float), P, L, held)
 
 
-def _usable(values: Mapping[str, float | None], quality: Mapping[str, str], name: str
-            ) -> float | None:
-    """The value of ``name`` if present, finite and of usable quality (absent quality = good)."""
-    v = values.get(name)
-    if v is None:
-        return None
-    q = quality.get(name, "good")
-    if q != "good" and q != "substituted":
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
 def held_inputs(
     cfg: EstimatorConfig,
     prev: Held | None,
@@ -255,11 +243,11 @@ def held_inputs(
     T_spray and m_steam from the config. The demand passes the valve lag.
     """
     p = cfg.params
-    u = _usable(values, quality, "u_cmd")
-    T_gt = _usable(values, quality, "T_gt")
-    m = _usable(values, quality, "m_steam")
-    T_in = _usable(values, quality, "T_dsh_in")
-    T_sp = _usable(values, quality, "T_spray")
+    u = usable_value(values, quality, "u_cmd")
+    T_gt = usable_value(values, quality, "T_gt")
+    m = usable_value(values, quality, "m_steam")
+    T_in = usable_value(values, quality, "T_dsh_in")
+    T_sp = usable_value(values, quality, "T_spray")
     if prev is None:
         u = 0.0 if u is None else u
         T_gt = p.T_gt0 if T_gt is None else T_gt
@@ -314,7 +302,7 @@ def _start(
 ) -> tuple[EstimatorState, EstimateOut]:
     """Initialise from this tick's measurements (steady state of the model where missing)."""
     held = held_inputs(cfg, prev, values, quality, 0.0)
-    z = [_usable(values, quality, n) for n in MEASUREMENTS]
+    z = [usable_value(values, quality, n) for n in MEASUREMENTS]
     f0 = 0.0 if z[2] is None else max(z[2] - held.q_valve, 0.0)
     d = Disturbances(T_gt=held.T_gt, m_steam=held.m_steam, T_spray=held.T_spray,
                      T_dsh_in=held.T_dsh_in)
@@ -515,7 +503,7 @@ def step(
     xp, Pp = _predict_py(cfg, state.x.tolist(), state.L.tolist(), state.held, dt_s)
     held = held_inputs(cfg, state.held, values, quality, dt_s)
 
-    zs = [_usable(values, quality, n) for n in MEASUREMENTS]
+    zs = [usable_value(values, quality, n) for n in MEASUREMENTS]
     avail = tuple(i for i in range(3) if zs[i] is not None)
     skipped = tuple(MEASUREMENTS[i] for i in range(3) if zs[i] is None)
     z = [0.0 if v is None else v for v in zs]

@@ -23,6 +23,7 @@ from pipeline.plant import dcs
 from pipeline.plant.model import Disturbances, PaperParams, dsh_inlet, rk4_step, steady_state
 from pipeline.plant.valve import ValveCurve
 from pipeline.scenarios.spec import SimResult
+from pipeline.signals import usable_codes
 
 T_GT_PER_MW = 0.5  # GT exhaust rise per MW of load [degC/MW] (as pipeline.plant.gt)
 STEAM_PER_MW = 0.22  # HP steam flow per MW [kg/s/MW]
@@ -100,9 +101,6 @@ def paper_model_series(
 
 
 
-USABLE_QUALITY = (0, 3)  # pipeline.historian.types Q_GOOD, Q_SUBSTITUTED
-
-
 def series_from_ticks(
     signals: Sequence[str],
     values: NDArray[np.float64],
@@ -124,8 +122,7 @@ def series_from_ticks(
     """
     idx = {s: i for i, s in enumerate(signals)}
     n = len(values)
-    ok = np.ones(values.shape, dtype=bool) if quality is None else np.isin(quality,
-                                                                          USABLE_QUALITY)
+    ok = np.ones(values.shape, dtype=bool) if quality is None else usable_codes(quality)
 
     def col(name: str) -> NDArray[np.float64] | None:
         if name not in idx:
