@@ -98,6 +98,7 @@ class _Pass:
         self.raw_text: list[str | None] = []
         self.first_file_t_ns: int | None = None  # first tick of the file
         self.published = 0  # ticks published in this pass
+        self.last_file_t_ns: int | None = None  # file time of the last tick read
         self.done = False
 
     def _load(self, b: TickBatch) -> None:
@@ -159,6 +160,7 @@ class _Pass:
             i = self._i
             self._i = i + 1
             t = self._ts[i]
+            self.last_file_t_ns = t
             lo, hi = self._raw_pos, self._raw_end[i]
             self._raw_pos = hi
             if self.lo_ns is not None and t < self.lo_ns:
@@ -332,6 +334,7 @@ class ReplayService(Service):
             # End of a pass.
             self._report_rejected(p)
             p.close()
+            self._check_window_not_empty(p)
             if not (self.opts.loop and p.published and self._last_t_ns is not None
                     and self._window_first_file_t is not None):
                 return None
@@ -345,6 +348,24 @@ class ReplayService(Service):
                                f"(t_ns shifted by {shift / 1e9:.0f} s)", self._last_t_ns
                                + self._period(), "info",
                                {"pass": self._pass_no, "shift_ns": shift})
+
+    def _check_window_not_empty(self, p: _Pass) -> None:
+        """A --start/--end window that holds no tick of the file is a usage error (exit 2,
+        with the file's span), not an empty run."""
+        if (p.published or self._pass_no or self._window_first_file_t is not None
+                or (self._start_spec is None and self._end_spec is None)
+                or p.first_file_t_ns is None):
+            return
+        last = p.last_file_t_ns if p.last_file_t_ns is not None else p.first_file_t_ns
+        lo, hi = self._window
+        want = " to ".join(x for x in (
+            f"--start {self.opts.start}" if self.opts.start is not None else "",
+            f"--end {self.opts.end}" if self.opts.end is not None else "") if x)
+        raise UsageError(
+            f"{self.opts.file}: {want} holds no tick: the file spans "
+            f"{format_t_ns(p.first_file_t_ns)} to {format_t_ns(last)}"
+            + (f" (window {'-' if lo is None else format_t_ns(lo)} to "
+               f"{'-' if hi is None else format_t_ns(hi)})"))
 
     def _new_pass(self, shift_ns: int, lo_ns: int | None = None) -> _Pass:
         src = self.source.open()

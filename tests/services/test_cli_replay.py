@@ -238,3 +238,17 @@ def _run_metadata(path: Path) -> dict[str, str]:
             if m.name == "hrsg.run":
                 return dict(m.metadata)
     raise AssertionError("no hrsg.run metadata")
+
+
+def test_a_window_outside_the_file_is_a_one_line_error(export_1h: Export, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    # --start after the last tick (or --end before the first) holds no tick: exit 2 with
+    # the file's span, not an empty run that looks like a success.
+    out = tmp_path / "none.mcap"
+    for window in (["--start", "+2h"], ["--end", "2000-01-01T00:00:00Z"]):
+        rc = _replay([str(export_1h.csv), "--afap", *window, "--record", str(out)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2, (window, err)
+        assert len(err) == 1 and "holds no tick" in err[0] and "spans" in err[0], err
+        assert str(export_1h.csv) in err[0] and "Traceback" not in err[0]
