@@ -42,7 +42,7 @@ from pipeline.plant.valve import ValveCurve
 
 Vec = NDArray[np.float64]
 MIN_SAMPLES = 20  # fewer usable samples than this cannot identify a curve
-MAX_EXTRAPOLATION = 0.5  # zero demand at most this many demand spans below the data [-]
+MAX_EXTRAPOLATION = 0.25  # smallest demand at most this share of the largest (q0 credible)
 DEFAULT_LAGS_S: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 30.0, 60.0)
 
 
@@ -65,13 +65,14 @@ class ValveFit:
     @property
     def zero_flow_credible(self) -> bool:
         """The data reach near enough to a shut valve for :attr:`zero_flow_kg_s` to be a
-        measurement, not a guess: zero demand lies at most :data:`MAX_EXTRAPOLATION` of
-        the observed demand span below the smallest demand. A valve seen only between, say,
-        1.7 and 2.5 kg/s says little about the flow at 0 (extrapolating 2x its span), so a
+        measurement, not a guess: they cover at least ``1 - MAX_EXTRAPOLATION`` of the way
+        from zero demand to their largest demand (smallest demand <= MAX_EXTRAPOLATION x
+        largest). A valve seen only between, say, 1.7 and 2.5 kg/s says little about the
+        flow at 0 (a concave characteristic's chord does not pass through the origin), so a
         standing flow inferred from it is not reported as a leak (the detector then judges
-        change from the observed curve instead)."""
-        span = self.demand_max - self.demand_min
-        return span > 0 and self.demand_min <= MAX_EXTRAPOLATION * span
+        change from the observed curve instead). A valve held shut (demand 0 throughout) or seen
+        from 3 % open (Xin'an, over days) is."""
+        return self.demand_min <= MAX_EXTRAPOLATION * max(self.demand_max, 0.0)
 
     def observed_curve(self) -> ValveCurve:
         """What the meter reads in normal operation: ``curve(v) + zero_flow_kg_s``.

@@ -28,7 +28,10 @@ def test_simulate_replay_record_analyze(tmp_path: Path) -> None:
     assert main(["-q", "simulate", "--scenario", "leak-onset", "--hours", "0.5",
                  "--out", str(csv)]) == 0
     rec = tmp_path / "run.mcap"
-    assert main(["-q", "replay", str(csv), "--afap", "--record", str(rec)]) == 0
+    # Identified on the healthy first 12 min (the leak starts at about 14 min): a model
+    # fitted across the fault would have learnt the leak into the valve curve.
+    assert main(["-q", "replay", str(csv), "--afap", "--fit-hours", "0.2",
+                 "--record", str(rec)]) == 0
     assert Path(str(rec) + ".manifest.json").exists()
     out = tmp_path / "kpis.json"
     assert main(["-q", "analyze", str(rec), "--json", str(out), "--report",

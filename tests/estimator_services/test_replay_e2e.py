@@ -109,8 +109,10 @@ def test_real_xinan_data_standing_flow_reported_as_a_suspected_leak(xinan_csv: P
     temperatures the cause cannot be told."""
     tags = RECORDINGS / "tagmaps" / "xinan-cfb.toml"
     out = tmp_path / "xinan.mcap"
+    # Identified on the first day: the valve is seen from ~3 % open, so the flow at a shut
+    # valve is measured, not extrapolated (2 h at 13-19 % open would not tell it).
     assert main(["-q", "replay", str(xinan_csv), "--tags", str(tags), "--afap",
-                 "--record", str(out)]) == 0
+                 "--fit-hours", "24", "--record", str(out)]) == 0
     ests = _decode(out, keys.estimate(), StateEstimate)
     ls = _decode(out, keys.leak(), LeakStatus)
     assert len(ests) == len(ls) == 14401

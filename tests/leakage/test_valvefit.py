@@ -63,7 +63,7 @@ def test_a_flow_at_zero_extrapolated_far_beyond_the_data_is_not_judged() -> None
     u = _demand(6000, 1.7, 2.5)
     m = _quick_opening(u) + 0.03 * RNG.standard_normal(len(u))
     fit = fit_valve_curve(u, m, np.ones(len(u), bool))
-    assert fit.demand_min / (fit.demand_max - fit.demand_min) > 1.0
+    assert fit.demand_min / fit.demand_max > 0.5
     assert not fit.zero_flow_credible
     cfg = LeakConfig.from_fit(fit)
     np.testing.assert_allclose(cfg.valve.flow_at(u), fit.observed_curve().flow_at(u))
@@ -154,7 +154,7 @@ def test_real_xinan_valve_shows_flow_at_a_nearly_shut_valve(xinan_csv: Path) -> 
     m = df["YJJWSLL.AV_0#"].to_numpy(float) / 3.6  # t/h -> kg/s
     fit = fit_valve_curve(u, m, np.isfinite(u) & np.isfinite(m), period_s=30.0)
     assert fit.extrapolated and fit.demand_min > 2.0
-    assert fit.zero_flow_credible  # 3 % open against a span of tens of %
+    assert fit.zero_flow_credible  # from 3 % open
     assert 0.3 <= fit.zero_flow_kg_s <= 0.7
     assert fit.zero_flow_kg_s > 5 * fit.zero_flow_se_kg_s
     # The observed curve reproduces the meter at the lowest openings seen.
