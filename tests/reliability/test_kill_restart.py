@@ -109,7 +109,11 @@ def test_each_service_killed_in_turn_is_restarted_and_the_gap_reported(tmp_path:
                   Recorded.read(files[:1]).by_topic[keys.sample()])
     assert missing and missing[0] == r0_last + 1
     assert missing == list(range(missing[0], missing[-1] + 1))  # one run
-    assert unrec[0].data["from_seq"] >= missing[0] and missing[-1] <= unrec[0].data["to_seq"]
+    assert unrec[0].data["from_seq"] >= missing[0]
+    # The supervisor closes the range when it sees the recorder's token again; the replay's
+    # session learns of the new subscriber on its own path, so a few ticks after the token
+    # may still miss it: at most 0.25 s of wall time (45 ticks at 180x) beyond the report.
+    assert missing[-1] - unrec[0].data["to_seq"] <= 45, (missing[-1], unrec[0].data)
     ts = [msgspec.json.decode(seqs[s])["t_ns"] for s in sorted(seqs)]
     assert ts == sorted(ts)  # the restarted replay went on after the last tick
     # the raw stream's numbering continued too: a raw row sent again by the restarted
@@ -127,9 +131,14 @@ def test_each_service_killed_in_turn_is_restarted_and_the_gap_reported(tmp_path:
     assert end["first_raw_seq"] + end["raw_rows"] - 1 == max(raws)
 
     # each restarted pipeline service: its output stream resumed later, the skipped ticks
-    # counted exactly (checked against the samples recorded in between)
+    # counted exactly, against every tick of the run in between: the recorded samples, and
+    # the recorder's down time (a service's restart may overlap it). The ticks lie on a 1 s
+    # grid (checked), so an unrecorded seq's t_ns follows from its seq.
+    t_of = {q: msgspec.json.decode(p)["t_ns"] for q, p in seqs.items()}
+    q0 = min(t_of)
+    assert all(t == t_of[q0] + (q - q0) * 1_000_000_000 for q, t in t_of.items())
+    all_ticks = [t_of[q0] + (q - q0) * 1_000_000_000 for q in range(q0, last_seq + 1)]
     resumed = {e.data["key"]: e for e in r1.events_of("supervisor.resumed")}
-    samples_r1 = [t for t, _ in r1.heads("sample")]
     for n in pipeline:
         stream = OUTPUT.get(n)
         if stream is None:
@@ -138,4 +147,4 @@ def test_each_service_killed_in_turn_is_restarted_and_the_gap_reported(tmp_path:
         lo, hi = ev.data["before_t_ns"], ev.data["after_t_ns"]
         inside = [t for t, _ in r1.heads(stream) if lo < t < hi]
         assert inside == []
-        assert ev.data["missing"] == sum(lo < t < hi for t in samples_r1) > 0
+        assert ev.data["missing"] == sum(lo < t < hi for t in all_ticks) > 0
