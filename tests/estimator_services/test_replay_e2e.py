@@ -110,9 +110,15 @@ def test_real_xinan_data_standing_flow_reported_as_a_suspected_leak(xinan_csv: P
     tags = RECORDINGS / "tagmaps" / "xinan-cfb.toml"
     out = tmp_path / "xinan.mcap"
     # Identified on the first day: the valve is seen from ~3 % open, so the flow at a shut
-    # valve is measured, not extrapolated (2 h at 13-19 % open would not tell it).
-    assert main(["-q", "replay", str(xinan_csv), "--tags", str(tags), "--afap",
-                 "--fit-hours", "24", "--record", str(out)]) == 0
+    # valve is measured, not extrapolated (2 h at 13-19 % open would not tell it). The
+    # estimator and the detector only: no setpoint or DSH temperatures for a controller.
+    cfg = RunConfig(replay=ReplayOptions(file=str(xinan_csv), tags=str(tags), afap=True,
+                                         progress=False),
+                    record=RecordOptions(out=str(out)),
+                    services_cfg={"gains": {"enabled": False},
+                                  "controller": {"enabled": False},
+                                  "model": {"fit_hours": 24.0}})
+    assert run_replay(cfg, quiet=True).ticks == 14401
     ests = _decode(out, keys.estimate(), StateEstimate)
     ls = _decode(out, keys.leak(), LeakStatus)
     assert len(ests) == len(ls) == 14401

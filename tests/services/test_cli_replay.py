@@ -162,10 +162,19 @@ def test_processes_slow_service_loses_nothing(export_1h: Export, tmp_path: Path)
 
 
 def test_real_plant_data_replays_every_tick(xinan_csv: Path, tmp_path: Path) -> None:
-    """The Xin'an CFB boiler export (real DCS data, wide, 30 s) through the whole chain."""
+    """The Xin'an CFB boiler export (real DCS data, wide, 30 s): replay and recorder over
+    Zenoh account for every tick and every used cell (the pipeline services on this file:
+    tests/estimator_services/test_replay_e2e.py)."""
+    from services.config import RecordOptions, ReplayOptions, RunConfig
+    from services.pipeline_run import run_replay
+
     tags = Path(__file__).resolve().parents[2] / "recordings" / "tagmaps" / "xinan-cfb.toml"
     out = tmp_path / "xinan.mcap"
-    assert _replay([str(xinan_csv), "--tags", str(tags), "--afap", "--record", str(out)]) == 0
+    cfg = RunConfig(replay=ReplayOptions(file=str(xinan_csv), tags=str(tags), afap=True,
+                                         progress=False),
+                    record=RecordOptions(out=str(out)), services_cfg=pipeline_off())
+    summary = run_replay(cfg, quiet=True)
+    assert summary.ticks == 14401
     acc = inspect_file(xinan_csv, load_tagmap(tags))
     s, raw, _ = _streams(out)
     assert len(s) == acc.ticks and [x.seq for x in s] == list(range(acc.ticks))
