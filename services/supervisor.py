@@ -369,6 +369,7 @@ class SupervisorOutcome:
     gave_up: str | None  # the service that exhausted its restarts
     fatal: str | None  # the service that exited with status 2 (bad input), and its error
     wall_s: float
+    undecodable: int = 0  # watched-stream messages without a readable seq head
 
     @property
     def ok(self) -> bool:
@@ -408,6 +409,7 @@ class Supervisor:
         self.names = tuple(n for n in cfg.services if not opts.only or n in opts.only)
         self.children = {n: Child(n) for n in self.names}
         self.loss = LossCounter()
+        self.undecodable = 0  # watched-stream messages without a readable seq head
         self.losses: list[Loss] = []
         self._command = command or (lambda name, spec, result: child_command(
             name, spec, result, quiet, verbose))
@@ -628,7 +630,8 @@ class Supervisor:
                 n += 1
                 try:
                     h = _seq_head.decode(r.payload)
-                except (msgspec.DecodeError, msgspec.ValidationError):
+                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                    self._undecodable(r.key, str(exc))
                     continue
                 if h.seq < 0:
                     continue
@@ -676,6 +679,17 @@ class Supervisor:
             if head is not None and head.kind == REPLAY_END_KIND \
                     and not head.data.get("interrupted"):
                 self.source_ended = True
+
+    def _undecodable(self, key: str, reason: str) -> None:
+        """A message on a watched stream without a readable ``t_ns``/``seq``: it cannot be
+        checked for loss. Counted and reported (the first few, then every 1000th)."""
+        self.undecodable += 1
+        n = self.undecodable
+        if n <= 10 or n % 1000 == 0:
+            self.publish_event("supervisor.undecodable",
+                               f"supervisor: {key}: a message without a readable seq head "
+                               f"({reason}); {n} so far", "warning",
+                               {"key": key, "reason": reason, "undecodable": n})
 
     def _recorder_token(self, alive: bool) -> None:
         if alive == self.recorder_up:
@@ -831,7 +845,8 @@ class Supervisor:
             restarts=sum(c.restarts for c in self.children.values()),
             lost_messages=self.loss.missing, losses=losses,
             interrupted=stop.soft.is_set() and not (self.gave_up or self.fatal),
-            gave_up=self.gave_up, fatal=self.fatal, wall_s=wall_s)
+            gave_up=self.gave_up, fatal=self.fatal, wall_s=wall_s,
+            undecodable=self.undecodable)
 
 
 def loss_dict(loss: Loss) -> dict[str, Any]:

@@ -116,3 +116,37 @@ def test_raw_cursor_continues_after_the_last_sample_whatever_the_arrival_order(
             assert isinstance(item, int)
             rc.sample(item)
     assert rc.next_seq() == sum(rows_per_tick[: cut + 1])
+
+
+def test_undecodable_messages_on_a_watched_stream_are_counted_and_reported() -> None:
+    # A message without a readable seq head cannot be checked for loss: it is counted and
+    # reported, never skipped silently; good messages around it are still accounted.
+    import msgspec
+
+    from pipeline.messages import Event
+    from services import keys
+    from services.bus import InMemoryBus
+    from services.clock import ManualClock
+    from services.supervisor import Supervisor
+
+    cfg = RunConfig(replay=ReplayOptions(file="x.csv"), services=("replay", "controller"))
+    sup = Supervisor(cfg, supervisor_options(cfg), ManualClock())
+    bus = InMemoryBus()
+    events = bus.subscribe(keys.event(), capacity=100)
+    sup.open(bus)
+    try:
+        pub = bus.publisher(keys.sample())
+        for payload in (b'{"t_ns": 1, "seq": 0}', b"{garbage", b'{"t_ns": "x", "seq": 1}',
+                        b'{"t_ns": 4, "seq": 3}'):
+            pub.put(payload)
+        sup._drain()
+        assert sup.undecodable == 2
+        assert sup.loss.missing == 2  # seq 1 and 2 never arrived readable
+        got = []
+        while (r := events.try_recv()) is not None:
+            got.append(msgspec.json.decode(r.payload, type=Event))
+        bad = [e for e in got if e.kind == "supervisor.undecodable"]
+        assert [e.data["undecodable"] for e in bad] == [1, 2]
+        assert all(e.data["key"] == keys.sample() for e in bad)
+    finally:
+        sup.close()
