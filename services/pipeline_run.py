@@ -56,6 +56,9 @@ class RunSummary:
     jitter_p99_ms: float | None = None
     jitter_max_ms: float | None = None
     paced_ticks: int = 0
+    rows_read: int | None = None  # input rows read (historian accounting; None: no reader)
+    rows_used: int | None = None  # of which used
+    rows_rejected: dict[str, int] = field(default_factory=dict)  # reason -> rows
     results: list[dict[str, Any]] = field(default_factory=list)  # per service
 
     def format(self) -> str:
@@ -77,6 +80,12 @@ class RunSummary:
         width = max((len(t) for t in self.topics), default=0)
         for topic, n in sorted(self.topics.items()):
             lines.append(f"  {topic:<{width}}  {n:>10,}")
+        if self.rows_read is not None:
+            rej = sum(self.rows_rejected.values())
+            lines.append(f"input: {self.rows_read:,} rows read, {self.rows_used:,} used, "
+                         f"{rej:,} rejected" + (" (" + ", ".join(
+                             f"{k} {v:,}" for k, v in self.rows_rejected.items()) + ")"
+                             if rej else ""))
         if self.paced_ticks and self.jitter_p99_ms is not None:
             lines.append(f"tick jitter over {self.paced_ticks:,} paced ticks: "
                          f"p50 {self.jitter_p50_ms:.2f} ms, p99 {self.jitter_p99_ms:.2f} ms, "
@@ -201,4 +210,6 @@ def summarize(results: list[dict[str, Any]], wall_s: float, processes: bool,
         processes=processes, jitter_p50_ms=rp.get("jitter_p50_ms"),
         jitter_p99_ms=rp.get("jitter_p99_ms"), jitter_max_ms=rp.get("jitter_max_ms"),
         paced_ticks=int(rp.get("paced_ticks", 0)), results=results,
+        rows_read=rp.get("rows_read"), rows_used=rp.get("rows_used"),
+        rows_rejected=dict(rp.get("rows_rejected") or {}),
     )

@@ -194,6 +194,7 @@ class ReplayService(Service):
         if not self.opts.afap and not self.opts.speed > 0:
             raise UsageError(f"--speed must be > 0, not {self.opts.speed}")
         self.source = source or open_source(self.opts.file, self.opts.tags, cfg.unit)
+        self.input_rows: dict[str, Any] = {}  # the first pass's row accounting (result())
         tz = self.source.timezone
         self._start_spec: TimeSpec | None = (
             None if self.opts.start is None else parse_time_spec(self.opts.start, tz))
@@ -270,6 +271,7 @@ class ReplayService(Service):
         if self._first_t_ns is not None and self._last_t_ns is not None:
             sim_s = (self._last_t_ns - self._first_t_ns) / 1e9 + (self._period_ns or 0) / 1e9
         late_ms = array("d", (x * 1e3 for x in self.lateness_s))
+        r.update(self.input_rows)
         r.update(ticks=self._ticks(), raw_rows=self._raw_rows(), passes=self._pass_no + 1,
                  first_seq=self._seq0, first_raw_seq=self._raw_seq0,
                  first_t_ns=self._first_t_ns, last_t_ns=self._last_t_ns,
@@ -504,6 +506,9 @@ class ReplayService(Service):
         self._rejected_reported = True
         acc = getattr(p.source, "accounting", None)
         rejected = dict(getattr(acc, "rows_rejected", {}) or {})
+        if acc is not None:
+            self.input_rows = {"rows_read": int(acc.rows_read), "rows_used": int(acc.rows_used),
+                               "rows_rejected": dict(sorted(rejected.items()))}
         if not rejected or acc is None:
             return
         total = sum(rejected.values())

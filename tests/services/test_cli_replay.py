@@ -176,6 +176,11 @@ def test_real_plant_data_replays_every_tick(xinan_csv: Path, tmp_path: Path) -> 
     summary = run_replay(cfg, quiet=True)
     assert summary.ticks == 14401
     acc = inspect_file(xinan_csv, load_tagmap(tags))
+    # the summary accounts for every input row, as the reader does
+    assert (summary.rows_read, summary.rows_used, summary.rows_rejected) == (
+        acc.rows_read, acc.rows_used, dict(sorted(acc.rows_rejected.items())))
+    assert summary.rows_read == summary.rows_used + sum(summary.rows_rejected.values())
+    assert f"input: {acc.rows_read:,} rows read" in summary.format()
     s, raw, _ = _streams(out)
     assert len(s) == acc.ticks and [x.seq for x in s] == list(range(acc.ticks))
     assert np.all(np.diff([x.t_ns for x in s]) == 30 * 10**9)  # the tag map's 30 s period
