@@ -8,12 +8,6 @@
 - Session defaults (DESIGN section 4): peer mode, multicast scouting off, listening on
   loopback on an ephemeral port; ``--zenoh-config``, ``--connect``, ``--listen`` and
   ``--mode`` override them.
-- A link blocked by backpressure is never closed: Zenoh closes a link whose queue stays
-  blocked for ``transport/link/tx/queue/congestion_control/block/wait_before_close``
-  (5 s by default), which silently drops what was in flight and leaves the consumer waiting
-  for ticks that never come (seen on a loaded 2-core machine: a 24 h run stalled at a
-  quarter). We raise it to :data:`BLOCK_WAIT_BEFORE_CLOSE_US` unless a configuration file
-  sets it; a dead peer is still dropped by the lease (10 s).
 """
 
 from __future__ import annotations
@@ -31,9 +25,6 @@ from services.bus import Received, Reply, poll_wait, split_selector
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)  # loopback, ephemeral port
 MODES = ("peer", "client", "router")
-BLOCK_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
-ZENOH_BLOCK_DEFAULT_US = 5_000_000  # Zenoh's own default of BLOCK_KEY [us]
-BLOCK_WAIT_BEFORE_CLOSE_US = 3_600_000_000  # ours: 1 h [us] (backpressure, never loss)
 
 
 @dataclass(frozen=True)
@@ -77,7 +68,6 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
             conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
         if opts.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
-        _never_close_blocked(conf)
         return conf
     mode = opts.mode or "peer"
     conf = zenoh.Config()
@@ -89,18 +79,7 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
-    _never_close_blocked(conf)
     return conf
-
-
-def _never_close_blocked(conf: zenoh.Config) -> None:
-    """Raise ``wait_before_close`` of blocked links (module docstring) unless it was set."""
-    try:
-        current = json.loads(conf.get_json(BLOCK_KEY))
-    except (zenoh.ZError, ValueError):
-        return
-    if current == ZENOH_BLOCK_DEFAULT_US:
-        conf.insert_json5(BLOCK_KEY, str(BLOCK_WAIT_BEFORE_CLOSE_US))
 
 
 def open_session(opts: ZenohOptions) -> zenoh.Session:
