@@ -57,6 +57,7 @@ LEAK_SOURCES = ("auto", "estimate", "leak", "none")
 MIN_SLEEP_S = 20e-6  # first sleep when nothing has arrived [s]
 MAX_SLEEP_S = 1e-3  # longest sleep between looks at the subscriptions [s]
 POLL_SLICE_S = 0.05  # longest time inside one poll() [s]
+INCOMPLETE_KIND = "service.incomplete"  # Event.kind: finished without the last ticks
 INPUT_GAP_KIND = "input.gap"  # Event.kind: a joined service missed samples (seq gap)
 INPUT_GAP_EVENTS_IN_FULL = 10  # gaps reported one by one, then every 100th
 
@@ -263,6 +264,8 @@ class StreamService(Service):
     stop_wait_s = 10.0  # after a stop request, finish at the latest this much later [s]
     gone_grace_s = 2.0  # a producer whose token went without service.end (it crashed):
     #                     its stream counts as ended this long afterwards [s]
+    end_quiet_s = 10.0  # the replay has ended and nothing has arrived for this long: the
+    #                     ticks still awaited were lost on the way; finish, saying so [s]
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
         super().__init__(cfg, bus, clock)
@@ -273,6 +276,7 @@ class StreamService(Service):
         self._event_sub: Subscription | None = None
         self._live_sub: Subscription | None = None
         self._stop_seen_ns: int | None = None
+        self._last_work_ns: int | None = None  # when pump() last had work (clock ns)
 
     def setup(self) -> None:
         self.setup_io()
@@ -294,6 +298,14 @@ class StreamService(Service):
     def pump(self) -> bool:
         """Take what has arrived and handle it; True if there was any work (subclasses)."""
         raise NotImplementedError
+
+    def _source_done(self) -> bool:
+        """The replay has ended here: its ``service.end`` arrived or its token is gone."""
+        return "replay" in self.ended_services or "replay" in self.gone
+
+    def _quiet_for(self, seconds: float) -> bool:
+        last = self._last_work_ns
+        return last is not None and self.clock.monotonic_ns() - last >= seconds * 1e9
 
     def watch(self) -> set[str]:
         """Drain events (``replay.end``, ``service.end``) and liveliness; returns the
@@ -325,7 +337,13 @@ class StreamService(Service):
         return out
 
     def poll(self, timeout_s: float) -> bool:
-        return poll_loop(self, timeout_s, self.pump, self._finished)
+        return poll_loop(self, timeout_s, self._pump_timed, self._finished)
+
+    def _pump_timed(self) -> bool:
+        worked = self.pump()
+        if worked or self._last_work_ns is None:
+            self._last_work_ns = self.clock.monotonic_ns()
+        return worked
 
     def _finished(self) -> bool:
         if self.force_requested:
@@ -334,6 +352,20 @@ class StreamService(Service):
         end = self.replay_end
         if end is not None and self.done_seq >= end[0]:
             self.finish()
+            return True
+        if end is not None and self._source_done() and self._quiet_for(self.end_quiet_s):
+            # The replay has ended, and what this service still waits for has not come:
+            # lost on the way (a link closed under backpressure, a producer that died).
+            # Waiting longer would hang the run; finish and say how far it got.
+            if self.ended:
+                return True
+            missing = end[0] - self.done_seq
+            self.publish_event(
+                INCOMPLETE_KIND, f"{self.name}: the replay ended at seq {end[0]} but the "
+                f"last tick handled here is seq {self.done_seq}: {missing} ticks never "
+                f"arrived (nothing for {self.end_quiet_s:g} s)", self.last_t_ns, "warning",
+                {"last_seq": end[0], "done_seq": self.done_seq, "missing": missing})
+            self.finish(data={"incomplete": True, "never_arrived": missing})
             return True
         if self.stop_requested:
             now = self.clock.monotonic_ns()

@@ -16,7 +16,7 @@ from pipeline.control import ControllerConfig, PiffGains, inputs_from_sample
 from pipeline.control import initial_state as ctrl_init
 from pipeline.control import step as ctrl_step
 from pipeline.errors import ConfigError
-from pipeline.messages import Gains, PlantSample
+from pipeline.messages import Event, Gains, PlantSample
 from services import keys
 from services.bus import InMemoryBus
 from services.clock import ManualClock
@@ -153,6 +153,33 @@ def test_samples_that_never_arrived_are_counted_by_the_service_itself() -> None:
     assert svc.dropped == 0  # a gap is not a bad message
     end = tap.events("service.end")
     assert end[0].data["input_missing"] == len(lost)
+
+
+def test_ticks_lost_at_the_end_do_not_hang_the_service() -> None:
+    # The replay announced seq 9 and ended, but seq 8 and 9 never arrive (lost on a link).
+    # The service does not wait forever: once nothing has come for end_quiet_s it finishes,
+    # saying how far it got; before that it keeps waiting.
+    cfg = RunConfig(controller="ff", services=("replay", "controller"))
+    svc, bus, tap = _service(cfg)
+    clock = svc.clock
+    assert isinstance(clock, ManualClock)
+    for s in _samples(8):
+        put(bus, keys.sample(), s)
+    put(bus, keys.event(), replay_end(9))
+    put(bus, keys.event(), Event(t_ns=T0_NS + 9 * S_NS, source="replay", kind="service.end",
+                                 severity="info", text="replay finished"))
+    pump([svc])
+    assert len(tap.commands()) == 8 and not svc.ended
+    clock.advance(0.5 * svc.end_quiet_s)
+    pump([svc])
+    assert not svc.ended
+    clock.advance(svc.end_quiet_s)
+    pump([svc])
+    assert svc.ended
+    inc = tap.events("service.incomplete")
+    assert len(inc) == 1 and inc[0].data == {"last_seq": 9, "done_seq": 7, "missing": 2}
+    end = [e for e in tap.events("service.end") if e.source == "controller"]
+    assert end[0].data["incomplete"] is True and end[0].data["never_arrived"] == 2
 
 
 def test_secondary_stream_garbage_and_orphans_are_rejected() -> None:
