@@ -447,13 +447,13 @@ def identify_window(
                 model = replace(model, valve=vf.curve)  # one curve: file, estimator, detector
         except InputError as exc:
             warnings.append(f"valve: {exc}; the detector's defaults apply")
+    else:
+        warnings.append("valve: u_cmd or m_spray not measured; no valve statistics")
     if vf is not None and opts.standing_flow_is_fault and not vf.zero_flow_credible:
         warnings.append(
             f"valve: demand seen only from {vf.demand_min:.3g} to {vf.demand_max:.3g}: the "
             f"flow at a shut valve ({vf.zero_flow_kg_s:.3f} kg/s) is an extrapolation, not "
             "judged as a leak; the detector watches for change from the observed curve")
-    else:
-        warnings.append("valve: u_cmd or m_spray not measured; no valve statistics")
     noise = noise_levels(sig, values, quality, deadbands)
     if vf is not None and "m_spray" in noise:
         # The estimator measures m_spray = valve(lag(u_cmd)) + f + noise: the meter's noise

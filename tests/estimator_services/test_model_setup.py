@@ -178,3 +178,12 @@ def test_warm_up_identifies_from_the_first_window_of_samples() -> None:
     assert np.array_equal(t, sim.t_ns[: k + 1])
     assert all(math.isclose(V[i, sig.index("T_sh_out")], sim.values["T_sh_out"][i])
                for i in range(0, k + 1, 97))
+
+
+def test_valve_warnings_say_what_happened(rm: RunModel) -> None:
+    # A fitted valve: no "not measured" warning; its standing flow judged or not, said once.
+    assert rm.valve_fit is not None
+    assert not any("u_cmd or m_spray not measured" in w for w in rm.warnings), rm.warnings
+    credible = rm.valve_fit.zero_flow_credible
+    assert sum("is an extrapolation" in w for w in rm.warnings) == (0 if credible else 1)
+    assert rm.judges_standing_flow == credible
