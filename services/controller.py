@@ -50,7 +50,7 @@ from services import keys
 from services.bus import Bus, Publisher, Subscription
 from services.clock import Clock
 from services.config import RunConfig
-from services.runtime import END_KIND, Service
+from services.runtime import END_KIND, Service, worth_reporting
 
 ACTIVE_ENV = "HRSG_ALLOW_ACTIVE"  # must be "1" for mode = "active"
 LEAK_SOURCES = ("auto", "estimate", "leak", "none")
@@ -346,6 +346,8 @@ class StreamService(Service):
         return worked
 
     def _finished(self) -> bool:
+        if self.ended:
+            return True
         if self.force_requested:
             self.finish()
             return True
@@ -357,8 +359,6 @@ class StreamService(Service):
             # The replay has ended, and what this service still waits for has not come:
             # lost on the way (a link closed under backpressure, a producer that died).
             # Waiting longer would hang the run; finish and say how far it got.
-            if self.ended:
-                return True
             missing = end[0] - self.done_seq
             self.publish_event(
                 INCOMPLETE_KIND, f"{self.name}: the replay ended at seq {end[0]} but the "
@@ -447,7 +447,7 @@ class JoinedService(StreamService):
         self.input_missing += missing
         self.input_gaps += 1
         n = self.input_gaps
-        if n <= INPUT_GAP_EVENTS_IN_FULL or n % 100 == 0:
+        if worth_reporting(n, INPUT_GAP_EVENTS_IN_FULL, 100):
             self.publish_event(
                 INPUT_GAP_KIND, f"{self.name}: {missing} samples never arrived on {key} "
                 f"(seq {last_seq} -> {seq})", t_ns, "warning",

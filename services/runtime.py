@@ -59,6 +59,13 @@ REJECTED_KIND = "message.rejected"
 REJECT_EVENTS_IN_FULL = 10  # first rejections reported one by one, then every 1000th
 
 
+def worth_reporting(n: int, in_full: int, every: int) -> bool:
+    """Rate limit for the n-th (from 1) occurrence of a repeated condition: the first
+    ``in_full`` are reported one by one, then every ``every``-th, so a flood of bad input
+    cannot flood the event stream (every occurrence is still counted by the caller)."""
+    return n <= in_full or n % every == 0
+
+
 class StartupError(HrsgError):
     """Services of a run did not come up (startup barrier timed out)."""
 
@@ -234,7 +241,7 @@ class Service:
         """
         self.dropped += 1
         n = self.dropped
-        if n <= REJECT_EVENTS_IN_FULL or n % 1000 == 0:
+        if worth_reporting(n, REJECT_EVENTS_IN_FULL, 1000):
             self.publish_event(
                 REJECTED_KIND, f"{self.name}: rejected message on {key}: {reason}"
                 + ("" if n <= REJECT_EVENTS_IN_FULL else f" ({n} rejected so far)"),

@@ -63,7 +63,13 @@ from services import keys
 from services.bus import Bus, Publisher, Subscription, Token
 from services.clock import Clock
 from services.config import RunConfig, to_json
-from services.runtime import REPLAY_END_KIND, StopControl, child_command, decode_event_head
+from services.runtime import (
+    REPLAY_END_KIND,
+    StopControl,
+    child_command,
+    decode_event_head,
+    worth_reporting,
+)
 from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 
 log = logging.getLogger(__name__)
@@ -685,7 +691,7 @@ class Supervisor:
         checked for loss. Counted and reported (the first few, then every 1000th)."""
         self.undecodable += 1
         n = self.undecodable
-        if n <= 10 or n % 1000 == 0:
+        if worth_reporting(n, 10, 1000):
             self.publish_event("supervisor.undecodable",
                                f"supervisor: {key}: a message without a readable seq head "
                                f"({reason}); {n} so far", "warning",
@@ -717,7 +723,7 @@ class Supervisor:
     def _report_loss(self, loss: Loss) -> None:
         self.losses.append(loss)
         n = len(self.losses)
-        if n > MAX_LOSS_EVENTS and n % 100:
+        if not worth_reporting(n, MAX_LOSS_EVENTS, 100):
             return
         what = (f"{loss.missing} messages lost (seq {loss.from_seq} -> {loss.to_seq})"
                 if loss.kind == "gap" else
