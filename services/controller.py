@@ -261,6 +261,7 @@ class StreamService(Service):
     has passed.
     """
 
+    shares_thread = True  # pump_once() says whether there was work (services.runtime)
     stop_wait_s = 10.0  # after a stop request, finish at the latest this much later [s]
     gone_grace_s = 2.0  # a producer whose token went without service.end (it crashed):
     #                     its stream counts as ended this long afterwards [s]
@@ -277,6 +278,7 @@ class StreamService(Service):
         self._live_sub: Subscription | None = None
         self._stop_seen_ns: int | None = None
         self._last_work_ns: int | None = None  # when pump() last had work (clock ns)
+        self._next_between_ns = 0  # pump_once: next between_polls() (clock ns)
 
     def setup(self) -> None:
         self.setup_io()
@@ -337,7 +339,23 @@ class StreamService(Service):
         return out
 
     def poll(self, timeout_s: float) -> bool:
+        self.between_polls()
         return poll_loop(self, timeout_s, self._pump_timed, self._finished)
+
+    def between_polls(self) -> None:
+        """Work done between poll slices, at most POLL_SLICE_S apart (subclasses: e.g.
+        answer queries)."""
+
+    def pump_once(self) -> tuple[bool, bool]:
+        """One pump, no waiting, for a runner that drives several services from one thread
+        (services.runtime.run_in_threads): (still running, had work). Calls
+        :meth:`between_polls` every POLL_SLICE_S."""
+        now = self.clock.monotonic_ns()
+        if now >= self._next_between_ns:
+            self._next_between_ns = now + round(POLL_SLICE_S * 1e9)
+            self.between_polls()
+        worked = self._pump_timed()
+        return not self._finished(), worked
 
     def _pump_timed(self) -> bool:
         worked = self.pump()
@@ -411,6 +429,10 @@ class JoinedService(StreamService):
         for s in self.streams:
             self._subs[s] = self.bus.subscribe(STREAMS[s][0](self.unit))
         self._sample_sub = self.bus.subscribe(keys.sample(self.unit))
+
+    def upstream(self) -> set[str]:
+        # the producers of the streams it joins, and the twin's plant (samples)
+        return {STREAMS[s][2] for s in self.streams} | {"plant"}
 
     def setup_outputs(self) -> None:
         """Declare publishers (subclasses)."""
@@ -515,7 +537,11 @@ class JoinedService(StreamService):
 def poll_loop(svc: Service, timeout_s: float, pump: Any, finished: Any) -> bool:
     """``pump()`` until ``finished()`` (return False) or ``timeout_s`` (at most
     POLL_SLICE_S) has passed without work (return True); sleeps adaptively from MIN_SLEEP_S
-    to MAX_SLEEP_S while nothing arrives, on the service's clock."""
+    to MAX_SLEEP_S while nothing arrives, on the service's clock.
+
+    Polling, not blocking on arrivals: a wake-up callback on Zenoh's receiving thread needs
+    the interpreter lock, so it waits while the service computes and holds up the link
+    (tried, one thread per service: the 2 h twin took 48 s against 34 s polling)."""
     clock = svc.clock
     end_ns = clock.monotonic_ns() + round(min(timeout_s, POLL_SLICE_S) * 1e9)
     delay = MIN_SLEEP_S

@@ -154,9 +154,8 @@ class LeakageService(ModelService):
             self._pub.close()
 
     # --- the queryable ----------------------------------------------------------------
-    def poll(self, timeout_s: float) -> bool:
+    def between_polls(self) -> None:
         self._serve_queries()  # between poll slices (at most 50 ms apart)
-        return super().poll(timeout_s)
 
     def _serve_queries(self) -> bool:
         inbox = self._ack

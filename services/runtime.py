@@ -172,6 +172,18 @@ class Service:
         """Handle what has arrived, waiting at most ``timeout_s``; False when finished."""
         raise NotImplementedError
 
+    shares_thread = False  # True: run_in_threads drives it with the others that share one
+
+    def upstream(self) -> set[str]:
+        """Services whose output this one waits for (the shared thread's order)."""
+        return set()
+
+    def pump_once(self) -> tuple[bool, bool]:
+        """Handle what has arrived without waiting: (still running, had work). Services
+        that share a thread (``shares_thread``) say whether they had work; here, not
+        knowing, the answer is yes, so a runner never waits on our account."""
+        return self.poll(0.0), True
+
     def teardown(self) -> None:
         """Flush and close what :meth:`setup` opened (subclasses)."""
 
@@ -374,6 +386,26 @@ class ThreadsOutcome:
     exceptions: dict[str, BaseException] = field(default_factory=dict)
 
 
+def _failed(svc: Service, exc: Exception, stop: StopControl, errors: dict[str, str],
+            exceptions: dict[str, BaseException]) -> None:
+    if isinstance(exc, HrsgError):
+        errors[svc.name] = str(exc)
+    else:
+        log.exception("service %s failed", svc.name)
+        errors[svc.name] = f"{type(exc).__name__}: {exc}"
+    svc.status = "error"
+    exceptions[svc.name] = exc
+    stop.soft.set()
+
+
+def _stop_service(svc: Service, errors: dict[str, str]) -> None:
+    try:
+        svc.stop()
+    except Exception as exc:
+        log.exception("service %s failed to stop", svc.name)
+        errors.setdefault(svc.name, f"stop: {type(exc).__name__}: {exc}")
+
+
 def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
                   exceptions: dict[str, BaseException], poll_s: float,
                   watch_parent: int | None) -> None:
@@ -387,24 +419,80 @@ def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
             if not svc.poll(poll_s):
                 break
             svc.maybe_heartbeat()
-    except HrsgError as exc:
-        svc.status = "error"
-        errors[svc.name] = str(exc)
-        exceptions[svc.name] = exc
-        stop.soft.set()
     except Exception as exc:
-        log.exception("service %s failed", svc.name)
-        svc.status = "error"
-        errors[svc.name] = f"{type(exc).__name__}: {exc}"
-        exceptions[svc.name] = exc
-        stop.soft.set()
+        _failed(svc, exc, stop, errors, exceptions)
     finally:
-        try:
-            svc.stop()
-        except Exception as exc:
-            log.exception("service %s failed to stop", svc.name)
-            errors.setdefault(svc.name, f"stop: {type(exc).__name__}: {exc}")
+        _stop_service(svc, errors)
         svc.cpu_s = time.thread_time() - cpu0
+
+
+SHARED_MAX_PENDING = 1024  # a service reading more samples ahead gets its own thread: what
+#                            one pump publishes must fit the next one's queue (4,096)
+SHARED_MIN_SLEEP_S = 20e-6  # shared thread, nothing to do: first sleep [s]
+SHARED_MAX_SLEEP_S = 1e-3  # and the longest [s]
+
+
+def flow_order(group: Sequence[Service]) -> list[Service]:
+    """``group`` ordered so that each service comes after those it waits for (``upstream``).
+    A cycle (the twin: plant -> estimator -> gains -> controller -> plant) is cut before
+    the service with the fewest waits left, among those the most others wait for."""
+    left = list(group)
+    out: list[Service] = []
+    while left:
+        names = {s.name for s in left}
+        waits = {s.name: s.upstream() & names - {s.name} for s in left}
+        ready = [s for s in left if not waits[s.name]]
+        if ready:
+            nxt = ready[0]
+        else:
+            nxt = min(left, key=lambda s: (len(waits[s.name]),
+                                           -sum(s.name in w for w in waits.values())))
+        out.append(nxt)
+        left.remove(nxt)
+    return out
+
+
+def _shared_loop(group: Sequence[Service], stop: StopControl, errors: dict[str, str],
+                 exceptions: dict[str, BaseException], watch_parent: int | None) -> None:
+    """Drive several services from one thread: each round pumps each once, in the order
+    given (the order data flow through them), and sleeps adaptively only when none had
+    work. A tick then goes through every one of them in one round, with no thread switch
+    and no wake-up: with one interpreter lock, threads of a lock-step chain spend most of
+    their time handing it over. Each service's own errors, end and CPU time stay its own."""
+    alive = list(group)
+    clock = group[0].clock
+    delay = SHARED_MIN_SLEEP_S
+    thread_time = time.thread_time
+    try:
+        while alive:
+            if stop.soft.is_set():
+                for svc in alive:
+                    svc.request_stop(force=stop.force.is_set())
+            if watch_parent is not None and os.getppid() != watch_parent:
+                stop.soft.set()  # our parent runner died: finish cleanly
+            worked = False
+            for svc in tuple(alive):
+                c0 = thread_time()
+                running = False
+                try:
+                    running, w = svc.pump_once()
+                    worked = worked or w
+                    if running:
+                        svc.maybe_heartbeat()
+                except Exception as exc:
+                    _failed(svc, exc, stop, errors, exceptions)
+                if not running:
+                    alive.remove(svc)
+                    _stop_service(svc, errors)
+                svc.cpu_s += thread_time() - c0
+            if worked:
+                delay = SHARED_MIN_SLEEP_S
+            elif alive:
+                clock.sleep(delay)
+                delay = min(2 * delay, SHARED_MAX_SLEEP_S)
+    finally:
+        for svc in alive:
+            _stop_service(svc, errors)
 
 
 class _PeerWatch:
@@ -456,9 +544,14 @@ def run_in_threads(
     bus: Bus, services: Sequence[Service], *, barrier: Sequence[str] | None = None,
     stop: StopControl | None = None, startup_timeout_s: float = 30.0, poll_s: float = 0.05,
     watch_parent: int | None = None, linger_timeout_s: float = 60.0,
-    linger_remote_s: float = 1.0,
+    linger_remote_s: float = 1.0, share_thread: bool = True,
 ) -> ThreadsOutcome:
-    """Run services, one thread each, on one bus; return when all have finished.
+    """Run services on one bus, in threads; return when all have finished.
+
+    Services that can (``shares_thread``: the stream services) share one thread, driven
+    round by round in the order given (:func:`_shared_loop`), unless ``share_thread`` is
+    False; every other service (replay, recorder, ...) has a thread of its own, since it
+    may block: a replay on a full queue, a recorder waiting for the others.
 
     ``barrier``: service names to wait for before any service is polled (default: the
     services given). ``stop``: set ``stop.soft`` (e.g. from a signal handler) to end the
@@ -490,10 +583,16 @@ def run_in_threads(
                 svc.stop()
         peers.close()
         raise
+    shared = flow_order([s for s in services if share_thread and s.shares_thread
+                         and getattr(s, "max_pending", 0) <= SHARED_MAX_PENDING])
     threads = [threading.Thread(target=_service_loop, name=f"svc-{s.name}",
                                 args=(s, stop, errors, exceptions, poll_s, watch_parent),
                                 daemon=True)
-               for s in services]
+               for s in services if s not in shared]
+    if shared:
+        threads.append(threading.Thread(
+            target=_shared_loop, name="svc-" + "+".join(s.name for s in shared),
+            args=(shared, stop, errors, exceptions, watch_parent), daemon=True))
     for t in threads:
         t.start()
     while any(t.is_alive() for t in threads):
