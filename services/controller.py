@@ -216,6 +216,13 @@ class TickJoin:
     def push(self, stream: str, t_ns: int, item: Any) -> None:
         self._q[stream].append((t_ns, item))
 
+    def head_ready(self) -> bool:
+        """The oldest primary tick can be popped (False: none, or it waits for a stream)."""
+        if not self._prim:
+            return False
+        t = self._prim[0][0]
+        return all(s in self._ended or (q and q[-1][0] >= t) for s, q in self._q.items())
+
     def end(self, stream: str) -> None:
         """No more messages will come on ``stream``."""
         if stream in self._q:
@@ -500,7 +507,13 @@ class JoinedService(StreamService):
                 self.join.push(s, m.t_ns, m)
         for s in ended:  # after draining: what the producer sent before its end is in
             self.join.end(s)
-        while self.join.pending < self.max_pending:
+        join = self.join
+        while join.pending < self.max_pending or (self.streams and not join.head_ready()):
+            # Read ahead at most max_pending ticks of work; but while the oldest tick waits
+            # for another stream, keep reading: that stream may be queued behind samples on
+            # the same link (one receiving thread per link, and it blocks on our full
+            # queue), and we would wait for it for ever. It lags the samples by at most its
+            # producer's own bounded queue, so this stays bounded.
             r = self._sample_sub.try_recv()
             if r is None:
                 break

@@ -16,6 +16,10 @@ JSON ``{"op": "pause" | "resume" | "step" (n) | "seek" (t) | "rate" (speed | afa
 
 In twin mode (``--mode twin``) the ticks go to ``hrsg/<unit>/disturbance`` instead, and the
 plant service (:mod:`services.plant`) publishes ``sample`` in lock-step with the controller.
+The replay then stays at most ``twin_ahead`` ticks ahead of the plant's samples (half the
+plant's read-ahead, ``[services.plant] max_pending_ticks``), so the plant never stops
+reading disturbances: a full queue would hold up the receiving thread of its link, and
+the command it waits for may come over that same link (a deadlock across processes).
 
 Events (``hrsg/<unit>/event``, source ``replay``): ``replay.start``, ``replay.pass`` (a new
 loop pass or a backwards seek), ``replay.gap`` (tick spacing above 1.5 periods),
@@ -35,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from pipeline.errors import InputError, UsageError
@@ -42,7 +47,7 @@ from pipeline.historian.types import Q_STALE, RawBatch, TickBatch
 from pipeline.messages import PlantSample, RawPoint, encode
 from pipeline.signals import QUALITIES
 from services import keys
-from services.bus import Bus, PendingQuery, Publisher, QueryInbox
+from services.bus import Bus, PendingQuery, Publisher, QueryInbox, Subscription
 from services.clock import Clock, PlayerClock
 from services.config import ReplayOptions, RunConfig, TimeSpec, format_t_ns, parse_time_spec
 from services.progress import ReplayProgress
@@ -51,10 +56,18 @@ from services.sources import OpenedSource, TickSource, open_source
 
 TICKS_PER_POLL = 2048  # ticks published per poll() at most (then heartbeat, control)
 POLL_SLICE_S = 0.05  # longest sleep inside one poll() [s]
+TWIN_WAIT_S = 200e-6  # twin: sleep while waiting for the plant to catch up [s]
 CONTROL_EVERY_AFAP = 64  # check the control queryable every N ticks when not pacing
 
 
 _QNAMES = np.array(QUALITIES, dtype=object)  # Q_* code -> quality name
+
+
+class _SeqHead(msgspec.Struct, forbid_unknown_fields=False):
+    seq: int = -1
+
+
+_seq_head = msgspec.json.Decoder(_SeqHead)
 
 
 @dataclass(slots=True)
@@ -241,6 +254,10 @@ class ReplayService(Service):
         self._raw_pub: Publisher | None = None
         self._sample_pub: Publisher | None = None
         self._control: QueryInbox | None = None
+        self._plant_sub: Subscription | None = None  # twin: the plant's samples
+        self._plant_seq = -1  # twin: seq of the last plant sample seen
+        plant_opts = cfg.services_cfg.get("plant", {})
+        self.twin_ahead = max(1, int(plant_opts.get("max_pending_ticks", 256)) // 2)
 
     # --- lifecycle ------------------------------------------------------------------
     def setup(self) -> None:
@@ -250,6 +267,8 @@ class ReplayService(Service):
         self._sample_pub = self.bus.publisher(
             keys.disturbance(self.unit) if self.cfg.mode == "twin" else keys.sample(self.unit))
         self._control = self.bus.queryable(keys.replay_control(self.unit))
+        if self.cfg.mode == "twin":
+            self._plant_sub = self.bus.subscribe(keys.sample(self.unit), capacity=65536)
 
     def teardown(self) -> None:
         self.progress.close(self._last_t_ns)
@@ -260,6 +279,8 @@ class ReplayService(Service):
                 p.close()
         if self._control is not None:
             self._control.close()
+        if self._plant_sub is not None:
+            self._plant_sub.close()
 
     def result(self) -> dict[str, Any]:
         r = super().result()
@@ -306,6 +327,13 @@ class ReplayService(Service):
                 if tick is None:
                     self._end(interrupted=False)
                     return False
+            if self._plant_sub is not None and not self._plant_caught_up():
+                self._pending = tick  # twin: wait for the plant (module docstring)
+                left = (budget_end - clock.monotonic_ns()) / 1e9
+                if left <= 0:
+                    return True
+                clock.sleep(min(left, TWIN_WAIT_S))
+                continue
             stepping = self._steps > 0
             if not self._afap and not stepping and self._anchored:
                 wait = self._pc.wait_s(tick.t_ns)
@@ -324,6 +352,17 @@ class ReplayService(Service):
                 self._steps -= 1
                 self._pc.jump(tick.t_ns)
         return True
+
+    def _plant_caught_up(self) -> bool:
+        """Twin: the plant's samples are at most ``twin_ahead`` ticks behind."""
+        assert self._plant_sub is not None
+        while (r := self._plant_sub.try_recv()) is not None:
+            try:
+                seq = _seq_head.decode(r.payload).seq
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                continue  # the plant's own problem: its consumers count and report it
+            self._plant_seq = max(self._plant_seq, seq)
+        return self._seq - self._plant_seq <= self.twin_ahead
 
     def _next_tick(self) -> _Tick | None:
         while True:

@@ -110,6 +110,37 @@ def test_proposed_joins_gains_and_leak_estimate_by_t_ns() -> None:
     assert kinds == ["control.frozen", "control.resumed", "service.end"]
 
 
+def test_reads_ahead_past_its_limit_only_while_waiting_for_another_stream() -> None:
+    """Across processes, one receiving thread per link feeds every queue of a service: a
+    full sample queue holds up the gains queued behind it on the same link. So while the
+    oldest tick waits for gains, the controller keeps taking samples; when it has work,
+    it takes at most max_pending_ticks at a time (backpressure)."""
+    cfg = with_controller_options(RunConfig(controller="proposed", services=(
+        "replay", "gains", "controller")), max_pending_ticks=4, leak_source="none")
+    svc, bus, tap = _service(cfg)
+    assert svc.streams == ("gains",)
+    smp = _samples(50)
+    for s in smp:
+        put(bus, keys.sample(), s)
+    svc.pump()
+    assert svc.join.pending == 50 and tap.commands() == []  # all taken, all waiting
+    for k in range(50):
+        put(bus, keys.gains(), _gains(k))
+    svc.pump()
+    assert len(tap.commands()) == 50
+    # With the gains there first, the ticks are work: at most 4 taken per pump.
+    more = [sample(k) for k in range(50, 70)]
+    for k in range(50, 70):
+        put(bus, keys.gains(), _gains(k))
+    for s in more:
+        put(bus, keys.sample(), s)
+    svc.pump()
+    assert len(tap.commands()) == 54
+    put(bus, keys.event(), replay_end(69))
+    pump([svc], rounds=5)  # 4 ticks a pump
+    assert [c.seq for c in tap.commands()] == list(range(70)) and svc.ended
+
+
 def test_bad_messages_are_counted_reported_and_skipped() -> None:
     cfg = RunConfig(controller="ff", services=("replay", "controller"))
     svc, bus, tap = _service(cfg)

@@ -45,7 +45,12 @@ def test_join_is_independent_of_arrival_order(case: tuple[list[int], dict[str, l
     orphans: list[tuple[str, int]] = []
 
     def drain() -> None:
-        while (r := j.pop()) is not None:
+        while True:
+            ready = j.head_ready()
+            r = j.pop()
+            assert ready == (r is not None)  # head_ready says whether pop would give
+            if r is None:
+                break
             t, item, got, orph = r
             assert item == ("p", t)
             out.append((t, {s: None if m is None else m[1] for s, m in got.items()}))

@@ -267,3 +267,32 @@ def test_progress_bar_draws_simulated_time_rate_and_eta() -> None:
     off.start(T0_NS, None)
     off.update(T0_NS)
     assert off._progress is None
+
+
+def test_twin_replay_stays_within_half_the_plants_read_ahead() -> None:
+    """Twin mode: the replay waits for the plant's samples, so the plant never has more
+    than half its read-ahead queued (a full queue would block its link; module docstring
+    of services.replay)."""
+    spec = SynthSpec(ticks=100)
+    bus = InMemoryBus()
+    dist = bus.subscribe(keys.disturbance(), capacity=10**6)
+    cfg = replace(_cfg(), mode="twin", services=("replay", "plant"),
+                  services_cfg={"plant": {"max_pending_ticks": 16}})
+    svc = ReplayService(cfg, bus, ManualClock(), source=source(spec))
+    assert svc.twin_ahead == 8
+    svc.start()
+    plant = bus.publisher(keys.sample())
+    got: list[PlantSample] = []
+    done = -1  # seq of the last sample the "plant" published
+    while svc.poll(0.001):
+        while (r := dist.try_recv()) is not None:
+            got.append(msgspec.json.decode(r.payload, type=PlantSample))
+        assert got[-1].seq - done <= svc.twin_ahead  # never further ahead
+        if got[-1].seq - done == svc.twin_ahead:  # held back: the plant simulates a tick
+            done += 1
+            d = got[done]
+            plant.put(msgspec.json.encode(msgspec.structs.replace(d, source="plant")))
+    svc.stop()
+    while (r := dist.try_recv()) is not None:
+        got.append(msgspec.json.decode(r.payload, type=PlantSample))
+    assert [d.seq for d in got] == list(range(100))  # every tick, once, in order
