@@ -272,6 +272,9 @@ class StreamService(Service):
     stop_wait_s = 10.0  # after a stop request, finish at the latest this much later [s]
     gone_grace_s = 2.0  # a producer whose token went without service.end (it crashed):
     #                     its stream counts as ended this long afterwards [s]
+    gone_quiet_s = 60.0  # the replay's token has been gone this long (longer than a
+    #                      supervisor's longest restart backoff, 30 s) without its replay.end
+    #                      reaching here, and nothing has come for end_quiet_s: finish [s]
     end_quiet_s = 10.0  # the replay has ended and nothing has arrived for this long: the
     #                     ticks still awaited were lost on the way; finish, saying so [s]
 
@@ -311,6 +314,12 @@ class StreamService(Service):
     def _source_done(self) -> bool:
         """The replay has ended here: its ``service.end`` arrived or its token is gone."""
         return "replay" in self.ended_services or "replay" in self.gone
+
+    def _gone_for(self, name: str, seconds: float) -> bool:
+        """``name``'s token went at least ``seconds`` ago and has not come back."""
+        at = self._gone_at.get(name)
+        return name in self.gone and at is not None \
+            and self.clock.monotonic_ns() - at >= seconds * 1e9
 
     def _quiet_for(self, seconds: float) -> bool:
         last = self._last_work_ns
@@ -380,16 +389,27 @@ class StreamService(Service):
         if end is not None and self.done_seq >= end[0]:
             self.finish()
             return True
-        if end is not None and self._source_done() and self._quiet_for(self.end_quiet_s):
+        if (end is not None and self._source_done() and self._quiet_for(self.end_quiet_s)) \
+                or (end is None and self._gone_for("replay", self.gone_quiet_s)
+                    and self._quiet_for(self.end_quiet_s)):
             # The replay has ended, and what this service still waits for has not come:
             # lost on the way (a link closed under backpressure, a producer that died).
             # Waiting longer would hang the run; finish and say how far it got.
-            missing = end[0] - self.done_seq
+            # Without replay.end (lost with the link that carried it), the replay's token
+            # has gone: it has exited, and nothing it sent is still coming.
+            if end is not None:
+                missing: int | None = end[0] - self.done_seq
+                text = (f"the replay ended at seq {end[0]} but the last tick handled here "
+                        f"is seq {self.done_seq}: {missing} ticks never arrived")
+            else:
+                missing = None
+                text = (f"the replay has gone without its end reaching here; the last tick "
+                        f"handled here is seq {self.done_seq}")
             self.publish_event(
-                INCOMPLETE_KIND, f"{self.name}: the replay ended at seq {end[0]} but the "
-                f"last tick handled here is seq {self.done_seq}: {missing} ticks never "
-                f"arrived (nothing for {self.end_quiet_s:g} s)", self.last_t_ns, "warning",
-                {"last_seq": end[0], "done_seq": self.done_seq, "missing": missing})
+                INCOMPLETE_KIND, f"{self.name}: {text} (nothing for {self.end_quiet_s:g} s)",
+                self.last_t_ns, "warning",
+                {"last_seq": None if end is None else end[0], "done_seq": self.done_seq,
+                 "missing": missing})
             self.finish(data={"incomplete": True, "never_arrived": missing})
             return True
         if self.stop_requested:

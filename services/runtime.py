@@ -653,6 +653,9 @@ def child_command(name: str, spec: Path, result: Path, quiet: bool, verbose: int
     return [*cmd, name, "--spec", str(spec), "--result", str(result)]
 
 
+PROCESSES_BLOCK_CLOSE_S = 120.0  # run_in_processes: Zenoh's wait_before_close [s]
+
+
 def run_in_processes(
     cfg: RunConfig, *, stop: StopControl | None = None, quiet: bool = False, verbose: int = 0,
     timeout_s: float | None = None,
@@ -670,12 +673,15 @@ def run_in_processes(
     t0 = time.monotonic()
     hub_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     z = cfg.zenoh
+    # A batch run: a link blocked by a slow child must hold its producers back, not close
+    # (Zenoh's 5 s default closed links of a 24 h run, and what was queued on them was lost)
+    block_s = z.block_close_s if z.block_close_s is not None else PROCESSES_BLOCK_CLOSE_S
     hub_opts = ZenohOptions(config_file=z.config_file, connect=z.connect, mode="router",
-                            listen=(hub_ep, *(z.listen or ())))
+                            listen=(hub_ep, *(z.listen or ())), block_close_s=block_s)
     hub = ZenohBus.open(hub_opts)
     child_cfg = replace(cfg, processes=True,
                         zenoh=ZenohOptions(mode="peer", connect=(hub_ep,),
-                                           listen=("tcp/127.0.0.1:0",)))
+                                           listen=("tcp/127.0.0.1:0",), block_close_s=block_s))
     procs: dict[str, subprocess.Popen[bytes]] = {}
     results: list[dict[str, Any]] = []
     errors: dict[str, str] = {}

@@ -455,9 +455,11 @@ class Supervisor:
             self.child_zenoh = replace(z, listen=())
         else:
             hub = f"tcp/127.0.0.1:{free_tcp_port()}"
-            self._bus_opts = ZenohOptions(mode="router", listen=(hub, *(z.listen or ())))
+            self._bus_opts = ZenohOptions(mode="router", listen=(hub, *(z.listen or ())),
+                                          block_close_s=z.block_close_s)
             self.child_zenoh = ZenohOptions(mode="peer", connect=(hub,),
-                                            listen=("tcp/127.0.0.1:0",))
+                                            listen=("tcp/127.0.0.1:0",),
+                                            block_close_s=z.block_close_s)
 
     def open(self, bus: Bus | None = None) -> None:
         """Open the session (or take ``bus``), declare subscribers, publishers, token."""

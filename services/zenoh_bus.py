@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import socket
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +38,9 @@ class ZenohOptions:
     #                                        router) or none (client), unless the file sets it
     mode: str | None = None  # --mode peer|client|router; None = peer (or the file's)
     multicast_scouting: bool = False  # UDP multicast discovery; off unless a file enables it
+    block_close_s: float | None = None  # a link whose queue stays full this long (reliable,
+    #  BLOCK publishers) is closed, and what was queued is lost: Zenoh's wait_before_close;
+    #  None = Zenoh's default (5 s), or the file's
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -56,6 +60,16 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
     """
     if opts.mode is not None and opts.mode not in MODES:
         raise InputError(f"Zenoh mode must be one of {', '.join(MODES)}, not {opts.mode!r}")
+    conf = _base_config(opts)
+    if opts.block_close_s is not None:
+        conf.insert_json5(BLOCK_CLOSE_KEY, json.dumps(round(opts.block_close_s * 1e6)))
+    return conf
+
+
+BLOCK_CLOSE_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"  # us
+
+
+def _base_config(opts: ZenohOptions) -> zenoh.Config:
     if opts.config_file is not None:
         try:
             conf = zenoh.Config.from_file(opts.config_file)
@@ -82,8 +96,21 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
     return conf
 
 
+_log_started = False
+
+
+def _start_zenoh_log() -> None:
+    """Zenoh's own log (links opened and closed, congestion) on stderr when ``RUST_LOG`` is
+    set, e.g. ``RUST_LOG=zenoh=info hrsg replay ...``; once per process."""
+    global _log_started
+    if not _log_started and os.environ.get("RUST_LOG"):
+        _log_started = True
+        zenoh.init_log_from_env_or("error")
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session; a bad endpoint or an unreachable router is an InputError."""
+    _start_zenoh_log()
     conf = make_config(opts)
     try:
         return zenoh.open(conf)

@@ -213,6 +213,39 @@ def test_ticks_lost_at_the_end_do_not_hang_the_service() -> None:
     assert end[0].data["incomplete"] is True and end[0].data["never_arrived"] == 2
 
 
+def test_a_replay_gone_without_its_end_does_not_hang_the_service() -> None:
+    # The link that carried the last samples and replay.end was closed (lost), and the
+    # replay has exited: its token goes. After gone_quiet_s of nothing, the service
+    # finishes, saying how far it got; a replay that comes back in time (restarted by a
+    # supervisor) keeps it running.
+    cfg = RunConfig(controller="ff", services=("replay", "controller"))
+    svc, bus, tap = _service(cfg)
+    clock = svc.clock
+    assert isinstance(clock, ManualClock)
+    token = bus.declare_token(keys.health("u1", "replay"))
+    for s in _samples(8):
+        put(bus, keys.sample(), s)
+    pump([svc])
+    token.close()
+    pump([svc])
+    assert "replay" in svc.gone and not svc.ended
+    clock.advance(0.9 * svc.gone_quiet_s)
+    pump([svc])
+    assert not svc.ended  # longer than the end rule's 10 s: a restart may still come
+    token = bus.declare_token(keys.health("u1", "replay"))  # restarted
+    clock.advance(svc.gone_quiet_s)
+    pump([svc])
+    assert not svc.ended and "replay" not in svc.gone
+    token.close()
+    pump([svc])
+    assert not svc.ended  # quiet for long, but only just gone
+    clock.advance(1.1 * svc.gone_quiet_s)
+    pump([svc])
+    assert svc.ended and len(tap.commands()) == 8
+    inc = tap.events("service.incomplete")
+    assert len(inc) == 1 and inc[0].data == {"last_seq": None, "done_seq": 7, "missing": None}
+
+
 def test_secondary_stream_garbage_and_orphans_are_rejected() -> None:
     cfg = RunConfig(controller="proposed", services=("replay", "gains", "controller"))
     svc, bus, tap = _service(cfg)

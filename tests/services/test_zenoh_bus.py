@@ -39,6 +39,11 @@ def test_defaults_are_peer_no_multicast_loopback() -> None:
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     client = make_config(ZenohOptions(mode="client", connect=("tcp/127.0.0.1:7447",)))
     assert json.loads(client.get_json("listen/endpoints")) == []
+    # Zenoh's own default for closing a link blocked by backpressure, unless told: in us
+    key = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+    assert json.loads(conf.get_json(key)) == 5_000_000
+    assert json.loads(make_config(ZenohOptions(block_close_s=120.0)).get_json(key)) \
+        == 120_000_000
 
 
 def test_pub_sub_across_sessions_in_order(pair: tuple[ZenohBus, ZenohBus]) -> None:
