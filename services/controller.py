@@ -552,7 +552,11 @@ class JoinedService(StreamService):
                 self.input_gap(r.key, self._last_seq, smp.seq, self._last_t, smp.t_ns)
             self._last_seq, self._last_t = smp.seq, smp.t_ns
             self.join.push_primary(smp.t_ns, smp)
-        while (j := self.join.pop()) is not None:
+        handled = 0
+        while handled < self.max_pending and (j := self.join.pop()) is not None:
+            # at most max_pending ticks a pump, however many the join holds: the loop
+            # heartbeats between pumps (a supervisor takes 10 s of silence for a hang)
+            handled += 1
             worked = True
             t, smp, got, orphans = j
             for s, ts, _ in orphans:

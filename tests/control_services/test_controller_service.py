@@ -127,6 +127,9 @@ def test_reads_ahead_past_its_limit_only_while_waiting_for_another_stream() -> N
     for k in range(50):
         put(bus, keys.gains(), _gains(k))
     svc.pump()
+    assert len(tap.commands()) == 4  # at most max_pending ticks handled a pump
+    while svc.pump():
+        pass
     assert len(tap.commands()) == 50
     # With the gains there first, the ticks are work: at most 4 taken per pump.
     more = [sample(k) for k in range(50, 70)]
