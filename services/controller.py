@@ -50,12 +50,10 @@ from services import keys
 from services.bus import Bus, Publisher, Subscription
 from services.clock import Clock
 from services.config import RunConfig
-from services.runtime import END_KIND, Service, worth_reporting
+from services.runtime import END_KIND, MAX_SLEEP_S, MIN_SLEEP_S, Service, worth_reporting
 
 ACTIVE_ENV = "HRSG_ALLOW_ACTIVE"  # must be "1" for mode = "active"
 LEAK_SOURCES = ("auto", "estimate", "leak", "none")
-MIN_SLEEP_S = 20e-6  # first sleep when nothing has arrived [s]
-MAX_SLEEP_S = 1e-3  # longest sleep between looks at the subscriptions [s]
 POLL_SLICE_S = 0.05  # longest time inside one poll() [s]
 INCOMPLETE_KIND = "service.incomplete"  # Event.kind: finished without the last ticks
 INPUT_GAP_KIND = "input.gap"  # Event.kind: a joined service missed samples (seq gap)

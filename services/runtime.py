@@ -428,8 +428,8 @@ def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
 
 SHARED_MAX_PENDING = 1024  # a service reading more samples ahead gets its own thread: what
 #                            one pump publishes must fit the next one's queue (4,096)
-SHARED_MIN_SLEEP_S = 20e-6  # shared thread, nothing to do: first sleep [s]
-SHARED_MAX_SLEEP_S = 1e-3  # and the longest [s]
+MIN_SLEEP_S = 20e-6  # a polling loop with nothing to do: first sleep [s]
+MAX_SLEEP_S = 1e-3  # and the longest, doubling (the shared thread, StreamService.poll) [s]
 
 
 def flow_order(group: Sequence[Service]) -> list[Service]:
@@ -461,7 +461,7 @@ def _shared_loop(group: Sequence[Service], stop: StopControl, errors: dict[str, 
     their time handing it over. Each service's own errors, end and CPU time stay its own."""
     alive = list(group)
     clock = group[0].clock
-    delay = SHARED_MIN_SLEEP_S
+    delay = MIN_SLEEP_S
     thread_time = time.thread_time
     try:
         while alive:
@@ -486,10 +486,10 @@ def _shared_loop(group: Sequence[Service], stop: StopControl, errors: dict[str, 
                     _stop_service(svc, errors)
                 svc.cpu_s += thread_time() - c0
             if worked:
-                delay = SHARED_MIN_SLEEP_S
+                delay = MIN_SLEEP_S
             elif alive:
                 clock.sleep(delay)
-                delay = min(2 * delay, SHARED_MAX_SLEEP_S)
+                delay = min(2 * delay, MAX_SLEEP_S)
     finally:
         for svc in alive:
             _stop_service(svc, errors)
