@@ -406,16 +406,23 @@ def _stop_service(svc: Service, errors: dict[str, str]) -> None:
         errors.setdefault(svc.name, f"stop: {type(exc).__name__}: {exc}")
 
 
+def _pass_on_stop(services: Sequence[Service], stop: StopControl,
+                  watch_parent: int | None) -> None:
+    """A stop request reaches the services; a dead parent runner is one."""
+    if stop.soft.is_set():
+        for svc in services:
+            svc.request_stop(force=stop.force.is_set())
+    if watch_parent is not None and os.getppid() != watch_parent:
+        stop.soft.set()  # our parent runner died: finish cleanly
+
+
 def _service_loop(svc: Service, stop: StopControl, errors: dict[str, str],
                   exceptions: dict[str, BaseException], poll_s: float,
                   watch_parent: int | None) -> None:
     cpu0 = time.thread_time()
     try:
         while True:
-            if stop.soft.is_set():
-                svc.request_stop(force=stop.force.is_set())
-            if watch_parent is not None and os.getppid() != watch_parent:
-                stop.soft.set()  # our parent runner died: finish cleanly
+            _pass_on_stop((svc,), stop, watch_parent)
             if not svc.poll(poll_s):
                 break
             svc.maybe_heartbeat()
@@ -465,11 +472,7 @@ def _shared_loop(group: Sequence[Service], stop: StopControl, errors: dict[str, 
     thread_time = time.thread_time
     try:
         while alive:
-            if stop.soft.is_set():
-                for svc in alive:
-                    svc.request_stop(force=stop.force.is_set())
-            if watch_parent is not None and os.getppid() != watch_parent:
-                stop.soft.set()  # our parent runner died: finish cleanly
+            _pass_on_stop(alive, stop, watch_parent)
             worked = False
             for svc in tuple(alive):
                 c0 = thread_time()
