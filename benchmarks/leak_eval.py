@@ -6,6 +6,10 @@ applied: ``pipeline.scenarios.export.historian_view``) feed the estimator and th
 detector tick by tick. The detector's valve curve and noise levels, and the estimator's
 model parameters, are identified once from separate leak-free runs (``ramp-3mw`` and
 ``ramp-6mw``, seeds 10000/10001: "a window of normal operation"), never from the truth.
+With ``--fit-hours H`` each run is instead set up from its own first H hours, as ``hrsg
+replay`` does by default (``services.model_setup.identify_window``: physics, valve curve and
+lag, noise; the standing flow judged when credible): a normal day's first hours are a night
+with the valve shut and one opening ramp, a harder window than the training ramps.
 
 Per run:
 
@@ -26,6 +30,7 @@ sensor-faults: no leak alarm, the meter fault reported instead.
     .venv/bin/python benchmarks/leak_eval.py                 # the whole suite (about 1 h CPU)
     .venv/bin/python benchmarks/leak_eval.py --quick         # 3 seeds, short runs
     .venv/bin/python benchmarks/leak_eval.py --scenarios leak-onset --seeds 20 --jobs 2
+    .venv/bin/python benchmarks/leak_eval.py --scenarios normal-day --fit-hours 6
 
 Simulations are cached (``--cache``, default ``runs/leak_eval_cache``), so a rerun with
 another detector setting only replays. Prints figures; asserts nothing.
@@ -39,7 +44,7 @@ import math
 import statistics
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import Pool
 from pathlib import Path
 from typing import Any
@@ -151,6 +156,28 @@ class Setup:
     leak: leakage.LeakConfig
     estimator: est.EstimatorConfig | None
     note: str
+    fit_hours: float | None = None  # set up each run from its own first hours instead
+
+
+def identify_from_run(run: Run, hours: float, use_estimator: bool
+                      ) -> tuple[leakage.LeakConfig, est.EstimatorConfig | None, float | None]:
+    """The run's own model from its first ``hours``, as ``hrsg replay`` resolves it
+    (``services.model_setup.identify_window``): (detector, estimator, valve lag [s])."""
+    from pipeline.signals import QUALITIES
+    from services.model_setup import ModelOptions, identify_window
+
+    n = min(len(run.t_ns), round(hours * 3600.0) + 1)
+    sigs = tuple(run.values)
+    V = np.column_stack([run.values[s][:n] for s in sigs])
+    code = {q: i for i, q in enumerate(QUALITIES)}
+    Q = np.full(V.shape, code["good"], dtype=np.int8)
+    for j, s in enumerate(sigs):
+        Q[run.bad[s][:n], j] = code["bad"]
+    Q[~run.present[:n], :] = code["stale"]
+    rm = identify_window(sigs, run.t_ns[:n], V, Q, ModelOptions(fit_hours=hours),
+                         origin="leak_eval run")
+    lag = rm.valve_fit.lag_s if rm.valve_fit is not None else None
+    return rm.leak_config(), rm.estimator_config() if use_estimator else None, lag
 
 
 def identify(cache: Path, use_estimator: bool) -> Setup:
@@ -206,6 +233,7 @@ class Result:
     offset_err: float | None = None  # relative error of meter_offset_kg_s after 10 min
     us_per_tick: float = 0.0
     causes: dict[str, int] = field(default_factory=dict)
+    valve_lag_s: float | None = None  # --fit-hours: the valve lag identified for the run
 
 
 def evaluate(job: tuple[str, int, float | None, Setup, Path]) -> Result:
@@ -215,6 +243,9 @@ def evaluate(job: tuple[str, int, float | None, Setup, Path]) -> Result:
     n = len(tk)
     period = 1.0
     lcfg, ecfg = setup.leak, setup.estimator
+    lag: float | None = None
+    if setup.fit_hours is not None:
+        lcfg, ecfg, lag = identify_from_run(run, setup.fit_hours, ecfg is not None)
     es = est.init(ecfg) if ecfg is not None else None
     ls = leakage.init(lcfg)
     state = np.zeros(n, dtype=np.int8)
@@ -222,7 +253,7 @@ def evaluate(job: tuple[str, int, float | None, Setup, Path]) -> Result:
     fault = np.zeros(n, dtype=bool)
     offset_cause = np.zeros(n, dtype=bool)
     offset_out = np.full(n, np.nan)
-    res = Result(name, seed, n * period / 3600.0)
+    res = Result(name, seed, n * period / 3600.0, valve_lag_s=lag)
     t0 = time.perf_counter()
     prev = "normal"
     for k, (t_ns, vals, qual) in enumerate(tk):
@@ -296,6 +327,10 @@ def report(results: list[Result], setup: Setup, wall_s: float) -> bool:
     print(f"\nleak_eval: {len(results)} runs, {sum(r.hours for r in results):.0f} h simulated, "
           f"{wall_s:.0f} s wall")
     print(setup.note)
+    lags = sorted({r.valve_lag_s for r in results if r.valve_lag_s is not None})
+    if setup.fit_hours is not None:
+        print(f"each run set up from its own first {setup.fit_hours:g} h (--fit-hours): valve "
+              f"lags identified {', '.join(f'{x:g}' for x in lags) or '-'} s")
     hdr = (f"{'scenario':<16}{'seeds':>6}{'hours':>7}{'detected':>10}{'delay med':>11}"
            f"{'delay max':>11}{'FA/day':>8}{'susp/day':>9}{'mag err med':>12}"
            f"{'mag err max':>12}{'us/tick':>9}")
@@ -397,12 +432,19 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--no-estimator", action="store_true",
                     help="detector only (no estimator f in the magnitude)")
+    ap.add_argument("--fit-hours", type=float, default=None,
+                    help="set up each run from its own first hours (as hrsg replay does) "
+                         "instead of the training ramps")
     ap.add_argument("--cache", type=Path, default=REPO / "runs" / "leak_eval_cache")
     ap.add_argument("--json", type=Path, default=None, help="write per-run results here")
     args = ap.parse_args()
     names = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     t0 = time.perf_counter()
     setup = identify(args.cache, not args.no_estimator)
+    if args.fit_hours is not None:
+        if not args.fit_hours > 0:
+            ap.error("--fit-hours must be > 0")
+        setup = replace(setup, fit_hours=args.fit_hours)
     jobs = []
     for name in names:
         seeds, hours = SUITE.get(name, (20, None))
@@ -426,6 +468,7 @@ def main() -> int:
     if args.json:
         args.json.write_text(json.dumps([r.__dict__ for r in results], indent=1))
     del ok  # the PASS/FAIL lines say it; a benchmark does not fail the build
+    return 0
 
 
 if __name__ == "__main__":

@@ -59,7 +59,7 @@ from pipeline.historian.types import TagMap
 from pipeline.identify import FitOptions, FittedModel, NarxOptions, fit_ticks
 from pipeline.identify.modelfile import load_model, model_from_toml, model_to_toml
 from pipeline.leakage import AlarmConfig, LeakConfig, ValveFit
-from pipeline.leakage.valvefit import DEFAULT_LAGS_S, lagged_demand, long_run_std
+from pipeline.leakage.valvefit import DEFAULT_LAGS_S, lag_criterion, lagged_demand, long_run_std
 from pipeline.messages import PlantSample
 from pipeline.plant.model import PaperParams
 from pipeline.plant.valve import ValveCurve
@@ -376,11 +376,12 @@ def valve_stats(curve: ValveCurve, u: NDArray[np.float64], m: NDArray[np.float64
                 ok: NDArray[np.bool_], period_s: float) -> ValveFit:
     """Lag and residual scales of a *given* valve curve on data (a model file's curve).
 
-    The lag is the one of :data:`DEFAULT_LAGS_S` with the smallest robust residual scale;
+    The lag is the one of :data:`DEFAULT_LAGS_S` with the smallest long-run residual scale
+    (:func:`pipeline.leakage.valvefit.lag_criterion`), as the fit chooses it;
     ``zero_flow_kg_s`` the median residual (flow beyond the curve, >= 0), the scales those
     of ``m - curve(lag(u)) - median``, as :func:`pipeline.leakage.fit_valve_curve` reports.
     """
-    best: tuple[float, float, NDArray[np.float64]] | None = None
+    best: tuple[float, float, float, NDArray[np.float64]] | None = None
     for tau in [t for t in DEFAULT_LAGS_S if t == 0.0 or t >= 0.5 * period_s] or [0.0]:
         v = lagged_demand(np.where(np.isfinite(u), u, np.nan), period_s, tau)
         sel = ok & np.isfinite(v)
@@ -390,11 +391,12 @@ def valve_stats(curve: ValveCurve, u: NDArray[np.float64], m: NDArray[np.float64
         r[sel] = m[sel] - curve.flow_at(v[sel])
         med = float(np.median(r[sel]))
         scale = float(1.4826 * np.median(np.abs(r[sel] - med)))
-        if best is None or scale < best[0] * (1.0 - 1e-6):
-            best = (scale, tau, r)
+        crit = lag_criterion(r - med, sel, scale)
+        if best is None or crit < best[0] * (1.0 - 1e-6):
+            best = (crit, scale, tau, r)
     if best is None:
         raise InputError("valve statistics: fewer than 20 usable (u_cmd, m_spray) samples")
-    scale, tau, r = best
+    _, scale, tau, r = best
     sel = np.isfinite(r)
     med = float(np.median(r[sel]))
     lr = long_run_std(r - med, sel)

@@ -58,8 +58,13 @@ def arl(mu: float, nu: float, h: float, sigma: float, cells: int = CELLS) -> flo
     lo = (c[None, :] - 0.5 * w - c[:, None] + shift) / sigma
     Q = ndtr(up) - ndtr(lo)
     Q[:, 0] = ndtr(up[:, 0])  # everything that falls to or below zero
-    L = np.linalg.solve(np.eye(cells) - Q, np.ones(cells))
-    return float(L[0])
+    try:
+        L0 = float(np.linalg.solve(np.eye(cells) - Q, np.ones(cells))[0])
+    except np.linalg.LinAlgError:  # S never leaves zero (a drift of > 8 sigma): never crosses
+        return math.inf
+    # An ARL is >= 1; anything else is the solve breaking down on a chain that all but never
+    # leaves zero (I - Q singular to working precision): as good as never.
+    return L0 if math.isfinite(L0) and L0 >= 1.0 else math.inf
 
 
 def arl_siegmund(mu: float, nu: float, h: float, sigma: float) -> float:

@@ -4,14 +4,23 @@ Per tick ``k`` (flows kg/s, temperatures degC)::
 
     v_k   = lag(u_cmd)                         demand after the identified valve lag
     r_k   = m_spray_k - valve(v_k)             flow residual: leak + meter offset + noise
-    z_k   = clip(r_k, -c, c)                   spikes bounded, c = max(clip_sigmas sigma, delta)
+    z_k   = clip(dz(r_k, a_k), -c, c)          spikes bounded, c = max(clip_sigmas sigma, delta)
     S+_k  = min(cap h, max(0, S+_{k-1} + z_k - nu))     leak side (more water than the valve)
     S-_k  = min(cap h, max(0, S-_{k-1} - z_k - nu))     meter reading low (never a leak)
 
 ``nu = delta / 2`` and ``h`` from the target false-alarm rate (:mod:`pipeline.leakage.cusum`,
 with the residual's long-run std identified by :func:`fit_valve_curve`). The raw condition is
 ``S+ >= h``, held until ``S+ < (1 - deadband) h`` (deadband); its start (onset) is the last
-tick at which ``S+`` left zero.
+tick at which ``S+`` left zero. A single clipped spike must not cross: where ``c - nu >= h``
+(quiet residuals give an ``h`` well below ``delta / 2``) the clip is ``nu + h / 2`` instead.
+
+**Beyond the fitted range.** The curve is a measurement only over the demand it was fitted
+on (``valve_range``); beyond it, it is a straight extrapolation of its end segment, and a real
+characteristic bends (the simulated plant's valve gains 5 % per 10 % of travel above 3 kg/s,
+more near its seat). There the CUSUMs allow for that error, ``dz(r, a) = sign(r) max(|r| -
+a, 0)`` with ``a_k = extrapolation_gain_error x |valve(v_k) - valve(range end)|``: the flow
+extrapolated times a relative gain error (0 inside the range), so a leak there must exceed
+``nu + a_k`` to accumulate.
 
 **Cause.** Water that really enters the DSH cools the steam as the mixing balance says; a
 meter offset does not. From the DSH balance at equilibrium (DESIGN 5,
@@ -122,6 +131,9 @@ class LeakConfig:
     confirm_unresolved: bool = False  # confirm a leak when temperatures cannot tell [-]
     magnitude_window_s: float = 300.0  # Huber running-mean window [s]
     estimator_bias_kg_s: float = 0.05  # model-error allowance on the estimator's f [kg/s]
+    valve_range: tuple[float, float] | None = None  # demand range the curve was fitted on
+    extrapolation_gain_error: float = 0.05  # valve flow error allowed beyond valve_range,
+    # per unit of flow extrapolated (relative gain error of the straight extrapolation) [-]
     buffer_s: float = 900.0  # residual history kept for onset windows [s]
 
     def __post_init__(self) -> None:
@@ -139,6 +151,10 @@ class LeakConfig:
             raise ConfigError("leakage: buffer_s must cover the thermal and magnitude windows")
         if not (self.thermal_ref_s > 0 and self.thermal_clean_tau_s > 0):
             raise ConfigError("leakage: thermal_ref_s and thermal_clean_tau_s must be > 0")
+        if not self.extrapolation_gain_error >= 0:
+            raise ConfigError("leakage: extrapolation_gain_error must be >= 0")
+        if self.valve_range is not None and not self.valve_range[0] <= self.valve_range[1]:
+            raise ConfigError("leakage: valve_range must be (low, high) with low <= high")
 
     @classmethod
     def from_fit(cls, fit: ValveFit, *, standing_flow_is_fault: bool = True,
@@ -156,6 +172,7 @@ class LeakConfig:
             "sigma_kg_s": max(fit.residual_std_kg_s, 1e-6),
             "sigma_lr_kg_s": max(fit.residual_lr_std_kg_s, fit.residual_std_kg_s, 1e-6),
             "period_s": period_s,
+            "valve_range": (fit.demand_min, fit.demand_max),
         }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
@@ -244,6 +261,7 @@ class DetectorState:
     alarm: isa.AlarmState = field(default_factory=isa.AlarmState)
     prev_state: LeakState = "normal"
     prev_cause: LeakCause = "none"
+    q_range: tuple[float, float] | None = None  # valve flow at the ends of valve_range
 
 
 @dataclass(frozen=True, slots=True)
@@ -263,13 +281,19 @@ class LeakOut:
 def init(cfg: LeakConfig) -> DetectorState:
     """A detector waiting for its first tick; the threshold is derived here."""
     n_buf = math.ceil(cfg.buffer_s / cfg.period_s) + 1
+    h = cfg.threshold()
+    clip = max(cfg.clip_sigmas * cfg.sigma_kg_s, cfg.min_leak_kg_s)
+    if clip - cfg.nu >= h:  # one clipped spike would cross on its own (h small: quiet data)
+        clip = cfg.nu + 0.5 * h
     return DetectorState(
-        h=cfg.threshold(),
+        h=h,
         nu=cfg.nu,
-        clip=max(cfg.clip_sigmas * cfg.sigma_kg_s, cfg.min_leak_kg_s),
+        clip=clip,
         n_buf=n_buf,
         r_buf=np.full(n_buf, np.nan),
         rT_buf=np.full(n_buf, np.nan),
+        q_range=None if cfg.valve_range is None else (
+            valve_flow(cfg.valve, cfg.valve_range[0]), valve_flow(cfg.valve, cfg.valve_range[1])),
     )
 
 
@@ -463,7 +487,12 @@ def step(
     # CUSUMs with hysteresis (held while the meter is faulted or the demand unknown).
     h = st.h
     if r is not None and st.fault is None:
-        z = min(max(r, -st.clip), st.clip)
+        z = r
+        if st.q_range is not None and q_v is not None:  # beyond the fitted range: the
+            a = cfg.extrapolation_gain_error * max(q_v - st.q_range[1],  # curve's own error
+                                                   st.q_range[0] - q_v, 0.0)
+            z = math.copysign(max(abs(r) - a, 0.0), r)
+        z = min(max(z, -st.clip), st.clip)
         cap = cfg.cap_factor * h
         if st.s_hi == 0.0:
             st.onset_hi = (k, t_ns)

@@ -21,8 +21,13 @@ nothing below ``u0 = -q0 / s_0`` (dead band); then the standing flow is 0.
 
 Fit: bounded linear least squares (``scipy.optimize.lsq_linear``, ``s_i >= 0``) inside
 iteratively reweighted Huber loops (c = 1.345 sigma, sigma = 1.4826 MAD of the residuals), so
-spikes and transients do not bend the curve. The lag ``tau`` is chosen among candidates by
-the smallest robust residual scale.
+spikes and transients do not bend the curve. Knots at quantiles follow where the demand
+stays; a stretch it only crosses (the opening ramp after a night with the valve shut) is split
+so that no segment is wider than ``1 / segments`` of the demand range, and the first segment,
+whose slope is extended to zero demand, is no narrower than a quarter of that (:func:`_knots`).
+The lag ``tau`` is chosen among candidates by the smallest long-run residual scale
+(:func:`lag_criterion`): a wrong lag shows as runs of one sign while the demand moves, which
+the per-sample scale hardly sees.
 
 Residual scales for the detector: ``sigma`` (per sample, robust) and the long-run ``sigma_lr``
 by batch means, ``sigma_lr^2 = b var(block means of b samples)``, the variance per sample of
@@ -42,6 +47,7 @@ from pipeline.plant.valve import ValveCurve
 
 Vec = NDArray[np.float64]
 MIN_SAMPLES = 20  # fewer usable samples than this cannot identify a curve
+MIN_SEGMENT_SAMPLES = 40  # an inserted knot leaves at least this many samples per segment
 MAX_EXTRAPOLATION = 0.25  # smallest demand at most this share of the largest (q0 credible)
 DEFAULT_LAGS_S: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 30.0, 60.0)
 
@@ -100,6 +106,52 @@ def lagged_demand(u: ArrayLike, period_s: float, tau_s: float) -> Vec:
             v = uk if not math.isfinite(v) else v + a * (uk - v)
         out[k] = v
     return out
+
+
+def _knots(vs: Vec, segments: int) -> Vec:
+    """Segment knots for the demand samples ``vs`` (module docstring): quantiles, the lowest
+    segment split at its quarter and half, and every segment wider than ``1 / segments`` of
+    the demand range split evenly, as far as each piece keeps ``MIN_SEGMENT_SAMPLES``; the
+    first segment no narrower than a quarter of that.
+
+    Quantiles alone follow where the demand *stays*: a valve held shut for most of the
+    window (a night at low load) piles them onto zero, and the range it crosses only on its
+    way up becomes one straight segment. Its curvature then goes into the lag (a long lag
+    bends a straight line's response to a ramp like a convex curve) and into the long-run
+    residual scale, and the wrong lag raises flow residuals at every later fast move.
+    """
+    K = max(1, segments)
+    probs = np.linspace(0.0, 1.0, K + 1)
+    if len(vs) >= 40 * (K + 2) and K > 1:  # refine the low end, where q0 is extrapolated
+        probs = np.concatenate(([0.0, 0.25 / K, 0.5 / K], probs[1:]))
+    q = np.quantile(vs, probs)
+    span = float(q[-1] - q[0])
+    if span <= 1e-9 * max(1.0, abs(float(q[-1]))):
+        raise InputError("valve fit: the demand does not vary in the usable data")
+    width = span / K
+    srt = np.sort(vs)
+    cand = [float(q[0])]
+    for a, b in zip(q[:-1].tolist(), q[1:].tolist(), strict=True):
+        pieces = max(1, math.ceil((b - a) / width - 1e-9))
+        while pieces > 1:  # evenly spaced, each piece holding enough samples for its slope
+            edges = a + (b - a) * np.arange(pieces + 1) / pieces
+            counts = np.diff(np.searchsorted(srt, edges, side="right"))
+            if int(counts.min()) >= MIN_SEGMENT_SAMPLES:
+                break
+            pieces -= 1
+        cand += [a + (b - a) * j / pieces for j in range(1, pieces)] + [b]
+    knots = [cand[0]]
+    for k in cand[1:]:
+        if k - knots[-1] > 0.02 * span:
+            knots.append(k)
+    # The flow at zero demand extends the first segment's slope over the distance from the
+    # lowest demand to zero: a first segment only as wide as a dwell at the lowest demand
+    # (the low-end quantiles all fall there) would extrapolate the noise of that dwell.
+    while len(knots) > 2 and knots[1] - knots[0] < 0.25 * width:
+        del knots[1]
+    if len(knots) < 2:
+        knots.append(float(q[-1]))
+    return np.array(knots)
 
 
 def _basis(v: Vec, knots: Vec) -> Vec:
@@ -176,6 +228,23 @@ def long_run_std(r: ArrayLike, ok: ArrayLike | None = None, block: int | None = 
     return max(math.sqrt(b * float(np.var(means, ddof=1))), plain)
 
 
+def lag_criterion(r: ArrayLike, sel: ArrayLike, scale: float) -> float:
+    """What the lag is chosen by: the long-run (batch-means) std of the residuals ``r``
+    (``sel`` usable), each clipped at 4 robust scales ``scale`` as the detector clips its
+    CUSUM increments; ``scale`` itself when too few blocks.
+
+    A wrong lag leaves a residual of one sign for as long as the demand keeps moving one
+    way (a load ramp): rare in a window that mostly holds still, so the per-sample robust
+    scale hardly sees it (and the curve, free to bend along a ramp seen once, absorbs part
+    of it), but it is a run of same-signed residuals, which is what a CUSUM adds up and what
+    the long-run std measures. The detector's threshold grows with that std, so this lag
+    is also the one that lets it detect fastest at its false-alarm rate.
+    """
+    c = 4.0 * max(scale, 1e-12)
+    lr = long_run_std(np.clip(np.asarray(r, dtype=float), -c, c), sel)
+    return lr if math.isfinite(lr) else scale
+
+
 def fit_valve_curve(
     demand: ArrayLike,
     flow: ArrayLike,
@@ -201,35 +270,22 @@ def fit_valve_curve(
         raise InputError(f"valve fit: {int(ok.sum())} usable samples, need {MIN_SAMPLES}")
     lags = [t for t in lags_s if t == 0.0 or t >= 0.5 * period_s] or [0.0]
 
-    best: tuple[float, float, Vec, Vec, Vec, Vec] | None = None
+    best: tuple[float, float, float, Vec, Vec, Vec, Vec] | None = None
     for tau in lags:
         v = lagged_demand(np.where(np.isfinite(u), u, np.nan), period_s, tau)
         sel = ok & np.isfinite(v)
         vs = v[sel]
-        K = max(1, segments)
-        probs = np.linspace(0.0, 1.0, K + 1)
-        if len(vs) >= 40 * (K + 2) and K > 1:  # refine the low end, where q0 is extrapolated
-            probs = np.concatenate(([0.0, 0.25 / K, 0.5 / K], probs[1:]))
-        q = np.quantile(vs, probs)
-        span = float(q[-1] - q[0])
-        if span <= 1e-9 * max(1.0, abs(float(q[-1]))):
-            raise InputError("valve fit: the demand does not vary in the usable data")
-        knots = [float(q[0])]
-        for k in q[1:]:
-            if k - knots[-1] > 0.02 * span:
-                knots.append(float(k))
-        if len(knots) < 2:
-            knots.append(float(q[-1]))
-        kn = np.array(knots)
+        kn = _knots(vs, segments)
         A = _basis(vs, kn)
         coef, _ = _irls(A, m[sel])
         r_all = np.full(len(u), np.nan)
         r_all[sel] = m[sel] - A @ coef
         scale = _robust_scale(r_all[sel])
-        if best is None or scale < best[0] * (1.0 - 1e-6):
-            best = (scale, tau, kn, coef, r_all, A)
+        crit = lag_criterion(r_all, sel, scale)
+        if best is None or crit < best[0] * (1.0 - 1e-6):
+            best = (crit, scale, tau, kn, coef, r_all, A)
     assert best is not None
-    scale, tau, kn, coef, r_all, A = best
+    _, scale, tau, kn, coef, r_all, A = best
     sel = np.isfinite(r_all)
     sigma_lr = long_run_std(r_all, sel)
     if not math.isfinite(sigma_lr):

@@ -80,3 +80,12 @@ def test_threshold_floor_and_errors() -> None:
     assert cusum.threshold(1e6, 0.4, 0.1) == pytest.approx(0.1)
     with pytest.raises(ValueError):
         cusum.threshold(10.0, 0.0, 0.1)
+
+
+@pytest.mark.parametrize("sigma", [0.02, 0.012, 0.005])
+def test_quiet_residuals_give_a_threshold_not_an_error(sigma: float) -> None:
+    # The design drift (0.15 kg/s) is 7-30 sigma: the chain never leaves zero, I - Q is
+    # singular in floating point. The ARL is unbounded, not an exception.
+    assert cusum.arl(0.0, 0.15, sigma, sigma) == math.inf
+    h = cusum.threshold(cusum.arl0_ticks(0.01, 1.0), 0.15, sigma, sigma)
+    assert h == pytest.approx(sigma)

@@ -181,6 +181,58 @@ def test_single_spike_is_not_an_alarm(cfg: LeakConfig) -> None:
     assert not any(s.state == "confirmed" for s in statuses)
 
 
+def _meter_run(cfg: LeakConfig, u: np.ndarray, m: np.ndarray) -> list:
+    stt = init(cfg)
+    out = []
+    for k in range(len(u)):
+        stt, o = step(cfg, stt, (k + 1) * S, {"u_cmd": float(u[k]), "m_spray": float(m[k])}, {})
+        out.append(o.status)
+    return out
+
+
+def test_a_single_spike_opens_no_deviation_even_on_quiet_data() -> None:
+    # White meter noise of 0.015 kg/s: the target false-alarm rate needs a threshold far below
+    # the drift (h << delta / 2), so a spike clipped at delta alone would cross it.
+    rng = np.random.default_rng(4)
+    cfg = LeakConfig(valve=VALVE, sigma_kg_s=0.015, sigma_lr_kg_s=0.02)
+    assert cfg.threshold() < 0.5 * cfg.nu
+    u = np.full(600, 2.0)
+    m = VALVE.flow_at(u) + 0.015 * rng.standard_normal(len(u))
+    m[300] += 5.0
+    statuses = _meter_run(cfg, u, m)
+    assert not any(s.raw_active for s in statuses)
+    assert all(s.state == "normal" for s in statuses)
+    # ... while the design leak still opens one within seconds.
+    m[400:] += cfg.min_leak_kg_s
+    statuses = _meter_run(cfg, u, m)
+    k = _first(statuses, lambda s: s.state == "suspected")
+    assert k is not None and 400 <= k <= 405
+
+
+def test_beyond_the_fitted_range_the_curve_error_is_allowed_for() -> None:
+    # Fitted (and exact) on 0..2.8 kg/s of demand; beyond, the real valve gains 7 % more than
+    # the straight extrapolation of its last segment. Taken to 4.8 kg/s without a leak, the
+    # meter reads 0.14 kg/s above the curve: no deviation. The design leak there, and a
+    # smaller excess inside the fitted range, still open one.
+    rng = np.random.default_rng(6)
+    curve = ValveCurve((0.0, 2.8), (0.0, 2.8))
+    cfg = LeakConfig(valve=curve, sigma_kg_s=0.03, sigma_lr_kg_s=0.035, valve_range=(0.0, 2.8))
+    u = np.concatenate([np.full(300, 2.5), np.linspace(2.5, 4.8, 460), np.full(1800, 4.8)])
+    true = curve.flow_at(u) + 0.07 * np.maximum(u - 2.8, 0.0)
+    noise = 0.03 * rng.standard_normal(len(u))
+    assert not any(s.raw_active for s in _meter_run(cfg, u, true + noise))
+    leaky = true + noise
+    leaky[1500:] += cfg.min_leak_kg_s
+    statuses = _meter_run(cfg, u, leaky)
+    k = _first(statuses, lambda s: s.raw_active)
+    assert k is not None and 1500 <= k <= 1510
+    inside = np.full(600, 2.0)
+    m = curve.flow_at(inside) + 0.03 * rng.standard_normal(600)
+    m[300:] += 0.2
+    k = _first(_meter_run(cfg, inside, m), lambda s: s.raw_active)
+    assert k is not None and 300 <= k <= 310
+
+
 def test_time_must_increase(cfg: LeakConfig) -> None:
     stt = init(cfg)
     stt, _ = step(cfg, stt, 10, {"m_spray": 1.0, "u_cmd": 1.0}, {})

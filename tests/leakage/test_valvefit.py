@@ -11,8 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pipeline import leakage
 from pipeline.errors import InputError
 from pipeline.leakage import LeakConfig, fit_valve_curve, lagged_demand, long_run_std
+from pipeline.plant.hifi import DEFAULT_VALVE, HifiParams
 from pipeline.plant.valve import ValveCurve
 
 RNG = np.random.default_rng(11)
@@ -96,6 +98,85 @@ def test_valve_lag_is_identified() -> None:
     fit = fit_valve_curve(u, m, np.ones(len(u), bool), period_s=1.0)
     assert fit.lag_s == 5.0
     assert fit.zero_flow_kg_s == pytest.approx(0.3, abs=0.03)
+
+
+def _shut_night_then_one_ramp(rng: np.random.Generator) -> np.ndarray:
+    """Demand of a day's first hours (the normal-day scenario's shape): the valve shut for
+    4.4 h, one opening ramp to 2.05 kg/s in 9 min, a creep to 2.7 kg/s over 25 min, then DCS
+    trim about 2.7 kg/s (AR(1), 2 min memory) for 67 min."""
+    n_day, a = 4000, math.exp(-1.0 / 120.0)
+    w = rng.normal(0.0, 0.06 * math.sqrt(1.0 - a * a), n_day)
+    trim = np.zeros(n_day)
+    for k in range(1, n_day):
+        trim[k] = a * trim[k - 1] + w[k]
+    return np.concatenate([np.zeros(16000), np.linspace(0.0, 2.05, 554),
+                           np.linspace(2.05, 2.7, 1500), 2.7 + trim])
+
+
+def test_a_window_mostly_shut_identifies_the_valve_it_crossed_once() -> None:
+    # The plant's own S-shaped characteristic (seat dead zone, low gain when nearly shut)
+    # and actuator lag, white meter noise. Knots at demand quantiles all fell on the shut
+    # valve (78 % of the window): one straight segment from 0 to 2.6 kg/s, 0.2 kg/s off the
+    # valve mid-ramp, a wrong lag absorbing part of that (60 s on the simulated normal day,
+    # whose evening ramp then confirmed a leak), and a long-run residual scale ten times the
+    # meter noise.
+    rng = np.random.default_rng(3)
+    tau, noise = HifiParams().valve_tau_s, 0.03
+    u = _shut_night_then_one_ramp(rng)
+    m = DEFAULT_VALVE.flow_at(lagged_demand(u, 1.0, tau)) + noise * rng.normal(size=len(u))
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool), period_s=1.0)
+    crossed = np.linspace(0.3, 2.6, 47)  # demand seen only on the ramp
+    np.testing.assert_allclose(fit.observed_curve().flow_at(crossed),
+                               DEFAULT_VALVE.flow_at(crossed), atol=2 * noise)
+    assert fit.lag_s <= 8.0  # the actuator's 3 s, give or take a candidate
+    # With the valve right, what remains is the meter's white noise: its long-run std is
+    # its per-sample std (batch means of independent samples).
+    assert fit.residual_lr_std_kg_s <= 1.5 * noise
+
+    # Later the same day, leak-free: the load takes the demand beyond the window (to
+    # 3.9 kg/s at 4 g/s^2) and back. No deviation may open; the design leak on the same
+    # day must open one.
+    u2 = np.concatenate([np.full(600, 2.7), np.linspace(2.7, 3.9, 300), np.full(1200, 3.9),
+                         np.linspace(3.9, 2.7, 300), np.full(600, 2.7)])
+    cfg = LeakConfig.from_fit(fit, standing_flow_is_fault=False)
+    for leak in (0.0, 0.3):
+        m2 = (DEFAULT_VALVE.flow_at(lagged_demand(u2, 1.0, tau)) + leak
+              + noise * rng.normal(size=len(u2)))
+        st = leakage.init(cfg)
+        states = set()
+        for k in range(len(u2)):
+            st, out = leakage.step(cfg, st, (k + 1) * 10**9,
+                                   {"u_cmd": float(u2[k]), "m_spray": float(m2[k])}, {})
+            states.add(out.status.state)
+        assert ("suspected" in states) == (leak > 0.0), (leak, states)
+        assert "confirmed" not in states  # no temperatures: never confirmed (cause unknown)
+
+
+def test_a_dwell_at_the_lowest_demand_does_not_set_the_flow_at_a_shut_valve() -> None:
+    # leak_eval's training window: the simulated plant (no leak, no meter offset) on its
+    # 3 and 6 MW/min ramps, the valve trimming about 0.88 kg/s at low load and never shut.
+    # The flow extrapolated to zero demand continues the first segment; the low-end
+    # quantiles all fell inside that dwell, a segment 0.04 kg/s wide, and its slope set a
+    # "standing flow" of 0.03-0.48 kg/s depending on the lag tried. The valve passes
+    # nothing when shut (a seat dead zone): whatever the lag, no standing flow.
+    from pipeline.scenarios import simulate_scenario
+    from pipeline.scenarios.export import historian_view
+
+    us, ms = [], []
+    for name, seed in (("ramp-3mw", 10000), ("ramp-6mw", 10001)):
+        res = simulate_scenario(name, hours=1.0, seed=seed)
+        assert float(np.max(res.truth["leak_kg_s"])) == 0.0
+        view = historian_view(res)
+        us.append(view.values["u_cmd"])
+        ms.append(view.values["m_spray"])
+    u, m = np.concatenate(us), np.concatenate(ms)
+    ok = np.isfinite(u) & np.isfinite(m)
+    assert np.min(u[ok]) > 0.8  # never near a shut valve
+    assert DEFAULT_VALVE.flow_of(0.0) == 0.0
+    for tau in (0.0, 1.0, 2.0, 3.0, 5.0):
+        fit = fit_valve_curve(u, m, ok, period_s=1.0, lags_s=(tau,))
+        assert not fit.zero_flow_credible
+        assert fit.zero_flow_kg_s <= 0.05, (tau, fit.zero_flow_kg_s, fit.knots[:3])
 
 
 def test_unusable_samples_are_ignored() -> None:
