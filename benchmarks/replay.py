@@ -106,6 +106,12 @@ class _DirectBus:
     def publisher(self, key: str) -> _DirectPublisher:
         return _DirectPublisher(self, key)
 
+    def health_publisher(self, key: str) -> _DirectPublisher:
+        return _DirectPublisher(self, key)
+
+    def blocked_put_s(self) -> float:
+        return 0.0
+
     def subscribe(self, key_expr: str, capacity: int = 4096) -> _NullSub:
         return _NullSub()
 

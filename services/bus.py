@@ -14,12 +14,13 @@ The port (``Bus`` and friends, docs/internals.md) is what a service sees; ``Zeno
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 from services import keys
 
@@ -76,6 +77,15 @@ class Bus(Protocol):
     """The port: what a service may do on the bus."""
 
     def publisher(self, key: str) -> Publisher: ...
+    def health_publisher(self, key: str) -> Publisher:
+        """A publisher that never blocks: a message for a subscriber whose queue is full is
+        dropped for that subscriber (Zenoh: ``CongestionControl.DROP``, a higher priority).
+        For health data sent while the service's own publishers wait on backpressure."""
+        ...
+    def blocked_put_s(self) -> float:
+        """How long the oldest ``put`` still in progress on this bus has waited [s]; 0.0
+        when none is (a put waits while a subscriber's queue is full: backpressure)."""
+        ...
     def subscribe(self, key_expr: str, capacity: int = 4096) -> Subscription: ...
     def queryable(self, key: str) -> QueryInbox: ...
     def get(
@@ -84,6 +94,15 @@ class Bus(Protocol):
     def declare_token(self, key: str) -> Token: ...
     def subscribe_liveliness(self, key_expr: str) -> Subscription: ...
     def close(self) -> None: ...
+
+
+def blocked_for(pubs: list[Any], now: float | None = None) -> float:
+    """Longest wait of a put in progress among ``pubs`` (each with ``put_since``, the
+    monotonic start of its put or 0.0) [s]; 0.0 when none is in a put."""
+    starts: list[float] = [p.put_since for p in pubs if p.put_since > 0.0]
+    if not starts:
+        return 0.0
+    return max(0.0, (time.monotonic() if now is None else now) - min(starts))
 
 
 def split_selector(selector: str) -> tuple[str, dict[str, str]]:
@@ -137,8 +156,12 @@ class _MemSubscription:
         self._q: queue.Queue[Received] = queue.Queue(maxsize=max(1, capacity))
         self.closed = False
 
-    def _push(self, item: Received) -> None:
+    def _push(self, item: Received, droppable: bool = False) -> None:
         # Blocks while full: the publisher waits for this subscriber (backpressure).
+        if droppable:
+            with contextlib.suppress(queue.Full):
+                self._q.put_nowait(item)
+            return
         while not self.closed:
             try:
                 self._q.put(item, timeout=0.05)
@@ -165,14 +188,20 @@ class _MemSubscription:
 
 
 class _MemPublisher:
-    def __init__(self, bus: InMemoryBus, key: str) -> None:
+    def __init__(self, bus: InMemoryBus, key: str, droppable: bool = False) -> None:
         if "*" in key:
             raise ValueError(f"cannot publish on a wildcard key expression: {key}")
         self.key = key
         self._bus = bus
+        self._droppable = droppable
+        self.put_since = 0.0  # monotonic start of the put in progress; 0.0: none
 
     def put(self, payload: bytes) -> None:
-        self._bus._deliver(self.key, bytes(payload))
+        self.put_since = time.monotonic()
+        try:
+            self._bus._deliver(self.key, bytes(payload), self._droppable)
+        finally:
+            self.put_since = 0.0
 
     def close(self) -> None:
         pass
@@ -245,12 +274,21 @@ class InMemoryBus:
         self._queryables: list[_MemQueryable] = []
         self._tokens: list[_MemToken] = []
         self._route: dict[str, tuple[_MemSubscription, ...]] = {}
+        self._pubs: list[_MemPublisher] = []  # blocking ones, for blocked_put_s
         self.closed = False
         self.published = 0  # puts so far, for tests
 
     # --- pub/sub
     def publisher(self, key: str) -> _MemPublisher:
-        return _MemPublisher(self, key)
+        pub = _MemPublisher(self, key)
+        self._pubs.append(pub)
+        return pub
+
+    def health_publisher(self, key: str) -> _MemPublisher:
+        return _MemPublisher(self, key, droppable=True)
+
+    def blocked_put_s(self) -> float:
+        return blocked_for(self._pubs)
 
     def subscribe(self, key_expr: str, capacity: int = 4096) -> _MemSubscription:
         sub = _MemSubscription(self, key_expr, capacity)
@@ -267,7 +305,7 @@ class InMemoryBus:
                 self._live_subs.remove(sub)
             self._route.clear()
 
-    def _deliver(self, key: str, payload: bytes) -> None:
+    def _deliver(self, key: str, payload: bytes, droppable: bool = False) -> None:
         route = self._route.get(key)
         if route is None:
             with self._lock:
@@ -276,7 +314,7 @@ class InMemoryBus:
         self.published += 1
         item = Received(key, payload, "put")
         for sub in route:  # outside the lock: a full subscriber blocks only this publisher
-            sub._push(item)
+            sub._push(item, droppable)
 
     # --- queries
     def queryable(self, key: str) -> _MemQueryable:

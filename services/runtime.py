@@ -148,6 +148,8 @@ class Service:
         self._hb_period_ns = max(1, round(cfg.heartbeat_period_s * 1e9))
         self._event_pub: Publisher | None = None
         self._health_pub: Publisher | None = None
+        self._stall_pub: Publisher | None = None  # never blocks: see stalled_heartbeat
+        self._hb_lock = threading.Lock()  # seq: the loop's heartbeats and the pulse's
         self._token: Token | None = None
         self._outbox: _Outbox | None = None
         self._stopped = False
@@ -158,6 +160,7 @@ class Service:
         """Declare publishers and subscribers (:meth:`setup`), then the liveliness token."""
         self._event_pub = self.bus.publisher(keys.event(self.unit))
         self._health_pub = self.bus.publisher(keys.health(self.unit, self.name))
+        self._stall_pub = self.bus.health_publisher(keys.health(self.unit, self.name))
         if self.consumes_own_output:
             self._outbox = _Outbox()
         self.setup()
@@ -203,7 +206,7 @@ class Service:
                 self._outbox.close()
             if self._token is not None:
                 self._token.close()
-            for pub in (self._event_pub, self._health_pub):
+            for pub in (self._event_pub, self._health_pub, self._stall_pub):
                 if pub is not None:
                     pub.close()
 
@@ -260,13 +263,36 @@ class Service:
                 t_ns, "warning", {"key": key, "reason": reason, "rejected": n},
             )
 
+    def _next_hb_seq(self) -> int:
+        with self._hb_lock:
+            seq = self._hb_seq
+            self._hb_seq += 1
+            return seq
+
     def heartbeat(self) -> None:
         hb = Heartbeat(service=self.name, status=self.status, processed=self.processed,
-                       dropped=self.dropped, t_ns=self.last_t_ns, seq=self._hb_seq,
+                       dropped=self.dropped, t_ns=self.last_t_ns, seq=self._next_hb_seq(),
                        wall_ns=self.clock.wall_ns(), pid=os.getpid())
-        self._hb_seq += 1
         self._next_hb_ns = self.clock.monotonic_ns() + self._hb_period_ns
         self._put(self._health_pub, encode(hb))
+
+    def heartbeat_overdue(self) -> bool:
+        """The loop has missed its heartbeat by a full period (it is busy or held)."""
+        return self.clock.monotonic_ns() >= self._next_hb_ns + self._hb_period_ns
+
+    def stalled_heartbeat(self, blocked_s: float) -> None:
+        """Heartbeat from another thread (:class:`Pulse`) while the service's loop is held
+        in a put by backpressure: status ``stalled``, ``detail.blocked_put_s``. Sent on a
+        publisher that never blocks, so a supervisor can tell a service waiting for a slow
+        consumer from a hung one."""
+        if self._stall_pub is None:
+            return
+        hb = Heartbeat(service=self.name, status="stalled", processed=self.processed,
+                       dropped=self.dropped, t_ns=self.last_t_ns, seq=self._next_hb_seq(),
+                       wall_ns=self.clock.wall_ns(), pid=os.getpid(),
+                       detail={"blocked_put_s": round(blocked_s, 3)})
+        with contextlib.suppress(Exception):  # the session may be closing; health only
+            self._stall_pub.put(encode(hb))
 
     def maybe_heartbeat(self) -> None:
         if self.clock.monotonic_ns() >= self._next_hb_ns:
@@ -359,6 +385,49 @@ def stop_on_signals(on_signal: Callable[[int], None]) -> Iterator[None]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+class Pulse:
+    """A helper thread that speaks for services held in a put by backpressure.
+
+    A reliable publisher waits while a subscriber's queue is full; the waiting service
+    cannot heartbeat, and to a supervisor it would look hung. Every ``period_s`` the pulse
+    looks at the bus (:meth:`Bus.blocked_put_s`): when a put has waited a full period, each
+    running service whose own heartbeat is overdue sends a ``stalled`` one
+    (:meth:`Service.stalled_heartbeat`). A service that is busy or hung outside a put gets
+    none, so the supervisor's hang detection still sees it.
+    """
+
+    def __init__(self, bus: Bus, services: Sequence[Service], period_s: float) -> None:
+        self._bus = bus
+        self._services = tuple(services)
+        self._period_s = period_s
+        self._done = threading.Event()
+        self.sent = 0  # stalled heartbeats sent
+        self._thread = threading.Thread(target=self._run, name="pulse", daemon=True)
+
+    def start(self) -> Pulse:
+        self._thread.start()
+        return self
+
+    def check(self) -> None:
+        """One look (the thread's body; tests call it directly)."""
+        blocked = self._bus.blocked_put_s()
+        if blocked < self._period_s:
+            return
+        for svc in self._services:
+            if svc.status == "running" and svc.heartbeat_overdue():
+                svc.stalled_heartbeat(blocked)
+                self.sent += 1
+
+    def _run(self) -> None:
+        while not self._done.wait(self._period_s):
+            self.check()
+
+    def stop(self) -> None:
+        self._done.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
 
 
 class StopControl:
@@ -547,7 +616,7 @@ def run_in_threads(
     bus: Bus, services: Sequence[Service], *, barrier: Sequence[str] | None = None,
     stop: StopControl | None = None, startup_timeout_s: float = 30.0, poll_s: float = 0.05,
     watch_parent: int | None = None, linger_timeout_s: float = 60.0,
-    linger_remote_s: float = 1.0, share_thread: bool = True,
+    linger_remote_s: float = 1.0, share_thread: bool = True, pulse: bool = False,
 ) -> ThreadsOutcome:
     """Run services on one bus, in threads; return when all have finished.
 
@@ -563,6 +632,8 @@ def run_in_threads(
     run here are elsewhere: once ours have finished we wait (up to ``linger_timeout_s``)
     until those have ended or gone, so nothing we queued is dropped with our session; with
     no such services but remote sessions connected, we wait ``linger_remote_s`` for them.
+    ``pulse``: run a :class:`Pulse`, so that services held in a put by backpressure still
+    heartbeat (``stalled``); a supervised child does.
     """
     stop = stop or StopControl()
     t0 = time.monotonic()
@@ -598,6 +669,8 @@ def run_in_threads(
             args=(shared, stop, errors, exceptions, watch_parent), daemon=True))
     for t in threads:
         t.start()
+    beat = Pulse(bus, services, services[0].cfg.heartbeat_period_s).start() \
+        if pulse and services else None
     while any(t.is_alive() for t in threads):
         for t in threads:
             t.join(0.05)
@@ -605,6 +678,8 @@ def run_in_threads(
         if stop.soft.is_set():
             for s in services:
                 s.request_stop(force=stop.force.is_set())
+    if beat is not None:
+        beat.stop()
     log.info("%s finished after %.2f s", ", ".join(s.name for s in services),
              time.monotonic() - t0)
     _linger(bus, peers, stop, linger_timeout_s, linger_remote_s)

@@ -11,7 +11,10 @@ own Zenoh session. The supervisor
   process is alive but whose heartbeat (matched by pid) has not come for
   ``heartbeat_timeout_s``, or whose token has been gone that long, is hung: SIGKILL, then
   restarted like a crash. A hung subscriber stalls every reliable publisher (congestion
-  control BLOCK), and a service blocked in a put cannot beat either: while no sample
+  control BLOCK), and a service blocked in a put cannot beat either: its pulse thread
+  (:class:`~services.runtime.Pulse`) then sends ``stalled`` heartbeats on a publisher that
+  never blocks, and such a service counts as hung only after ``stall_timeout_s``
+  (``supervisor.backpressure`` is reported once per stall); likewise, while no sample
   moves, a silent service counts as hung only when its process is stopped or after
   ``stall_timeout_s``; after one such kill the others get a full timeout to speak again;
 - reports each restart, hang and give-up as an :class:`~pipeline.messages.Event` on
@@ -348,7 +351,11 @@ class Child:
     restart_at: float = 0.0
     token: bool = False
     token_lost_mono: float | None = None
-    last_hb_mono: float | None = None
+    last_hb_mono: float | None = None  # last heartbeat from its loop (progress)
+    last_alive_mono: float | None = None  # last heartbeat of any kind (stalled ones too)
+    stalled_since_mono: float | None = None  # first stalled heartbeat since its last loop one
+    stalled_beats: int = 0  # stalled heartbeats (held in a put by backpressure)
+    held_reported: bool = False  # supervisor.backpressure published for this stall
     heartbeats: int = 0  # of this process; the 2nd comes from its loop (past the barrier)
     last_t_ns: int = 0  # plant time of its last heartbeat
     returncodes: list[int] = field(default_factory=list)
@@ -359,7 +366,8 @@ class Child:
 
     def detail(self) -> dict[str, Any]:
         return {"state": self.state, "pid": self.pid, "restarts": self.restarts,
-                "failures": self.failures}
+                "failures": self.failures, "stalled": self.stalled_since_mono is not None,
+                "stalled_beats": self.stalled_beats}
 
 
 @dataclass
@@ -551,6 +559,9 @@ class Supervisor:
         c.token = False
         c.token_lost_mono = None
         c.last_hb_mono = None
+        c.last_alive_mono = None
+        c.stalled_since_mono = None
+        c.held_reported = False
         c.heartbeats = 0
         c.killed_for = None
         c.stop_sent = 0
@@ -678,6 +689,14 @@ class Supervisor:
                 continue
             c = self.children.get(hb.service)
             if c is not None and c.state == "running" and hb.pid == c.pid:
+                c.last_alive_mono = now
+                if hb.status == "stalled":  # alive, its loop held in a put (Pulse)
+                    c.stalled_beats += 1
+                    if c.stalled_since_mono is None:
+                        c.stalled_since_mono = now
+                    continue
+                c.stalled_since_mono = None
+                c.held_reported = False
                 c.last_hb_mono = now
                 c.heartbeats += 1
                 if hb.t_ns:
@@ -752,7 +771,25 @@ class Supervisor:
         if now < self._hung_grace_until:
             return
         silent = None if c.last_hb_mono is None else now - c.last_hb_mono
-        if silent is not None and silent > o.heartbeat_timeout_s:
+        held = (c.stalled_since_mono is not None and c.last_alive_mono is not None
+                and now - c.last_alive_mono <= o.heartbeat_timeout_s)
+        if silent is not None and silent > o.heartbeat_timeout_s and held:
+            # Its loop is held in a put (its pulse says so): a consumer is slower than the
+            # stream. Backpressure, reported once, and hung only after stall_timeout_s.
+            if silent <= o.stall_timeout_s and not _stopped(c.pid):
+                if not c.held_reported:
+                    c.held_reported = True
+                    self.publish_event(
+                        "supervisor.backpressure",
+                        f"supervisor: {c.name} has been held in a put for {silent:.0f} s "
+                        f"(a consumer is slower than the stream); hung after "
+                        f"{o.stall_timeout_s:.0f} s", "warning",
+                        {"service": c.name, "held_s": round(silent, 1),
+                         "stall_timeout_s": o.stall_timeout_s})
+                return
+            log.info("%s held in a put for %.1f s", c.name, silent)
+            self._kill(c, "hung")
+        elif silent is not None and silent > o.heartbeat_timeout_s:
             # The whole pipeline waiting (no new sample) is backpressure behind a slow or
             # restarting consumer, not a hang of this one: unless the process is stopped,
             # it only counts as hung after stall_timeout_s.

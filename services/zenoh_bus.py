@@ -1,7 +1,9 @@
 """The bus port on Eclipse Zenoh (zenoh-python 1.x).
 
 - Publishers are ``Reliability.RELIABLE`` with ``CongestionControl.BLOCK``: a replay as
-  fast as possible waits for slow subscribers instead of losing messages.
+  fast as possible waits for slow subscribers instead of losing messages. Health
+  publishers (``health_publisher``) are the exception: ``DROP`` at a higher priority, so
+  a service held in a put by backpressure can still say it is alive (``blocked_put_s``).
 - Subscribers use ``FifoChannel`` handlers and are pulled from the service's own thread
   (``try_recv``; ``recv(timeout_s)`` is built on it with short adaptive sleeps, since the
   channel's blocking ``recv`` has no timeout). No user code runs on Zenoh's threads.
@@ -16,13 +18,14 @@ import contextlib
 import json
 import os
 import socket
+import time
 from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
 from pipeline.errors import InputError
-from services.bus import Received, Reply, poll_wait, split_selector
+from services.bus import Received, Reply, blocked_for, poll_wait, split_selector
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)  # loopback, ephemeral port
 MODES = ("peer", "client", "router")
@@ -120,6 +123,7 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 
 
 _PUT = zenoh.SampleKind.PUT
+_monotonic = time.monotonic
 
 
 def _received(sample: Any) -> Received:
@@ -128,19 +132,32 @@ def _received(sample: Any) -> Received:
 
 
 class ZenohPublisher:
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, health: bool = False) -> None:
         self.key = key
+        self.put_since = 0.0  # monotonic start of the put in progress; 0.0: none
+        self.closed = False
+        # Health data (``health``) never waits: on a full link it is dropped for that link
+        # only, and its higher priority gets it past the data queued on the others.
         self._pub: Any = session.declare_publisher(
             key,
             encoding=zenoh.Encoding.APPLICATION_JSON,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=(zenoh.CongestionControl.DROP if health
+                                else zenoh.CongestionControl.BLOCK),
+            priority=zenoh.Priority.INTERACTIVE_HIGH if health else zenoh.Priority.DATA,
             reliability=zenoh.Reliability.RELIABLE,
         )
 
     def put(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        # The start is kept so that a helper thread can tell a put held by backpressure
+        # (Zenoh releases the interpreter lock while it waits) from a hung service.
+        self.put_since = _monotonic()
+        try:
+            self._pub.put(payload)
+        finally:
+            self.put_since = 0.0
 
     def close(self) -> None:
+        self.closed = True
         with contextlib.suppress(zenoh.ZError):  # session already closed
             self._pub.undeclare()
 
@@ -211,13 +228,22 @@ class ZenohBus:
     def __init__(self, session: zenoh.Session, owns_session: bool = True) -> None:
         self.session: Any = session
         self._owns = owns_session
+        self._pubs: list[ZenohPublisher] = []  # blocking ones, for blocked_put_s
 
     @classmethod
     def open(cls, opts: ZenohOptions) -> ZenohBus:
         return cls(open_session(opts))
 
     def publisher(self, key: str) -> ZenohPublisher:
-        return ZenohPublisher(self.session, key)
+        pub = ZenohPublisher(self.session, key)
+        self._pubs = [p for p in self._pubs if not p.closed] + [pub]
+        return pub
+
+    def health_publisher(self, key: str) -> ZenohPublisher:
+        return ZenohPublisher(self.session, key, health=True)
+
+    def blocked_put_s(self) -> float:
+        return blocked_for(self._pubs)
 
     def subscribe(self, key_expr: str, capacity: int = 4096) -> ZenohSubscription:
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))

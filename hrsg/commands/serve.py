@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
                 outcome = run_in_threads(
                     bus, [svc], barrier=cfg.services, stop=stop,
                     startup_timeout_s=cfg.startup_timeout_s,
-                    watch_parent=os.getppid() if as_child else None)
+                    watch_parent=os.getppid() if as_child else None, pulse=True)
         finally:
             bus.close()
     except HrsgError as exc:

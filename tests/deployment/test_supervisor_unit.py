@@ -150,3 +150,69 @@ def test_undecodable_messages_on_a_watched_stream_are_counted_and_reported() -> 
         assert all(e.data["key"] == keys.sample() for e in bad)
     finally:
         sup.close()
+
+
+def test_a_child_held_in_a_put_is_backpressure_until_stall_timeout_then_hung() -> None:
+    # Its loop silent past heartbeat_timeout_s but its pulse beating "stalled": reported
+    # once as supervisor.backpressure, not killed; past stall_timeout_s it is hung. A
+    # child silent without stalled beats is hung at heartbeat_timeout_s as before.
+    import os
+
+    import msgspec
+
+    from pipeline.messages import Event, Heartbeat, encode
+    from services import keys
+    from services.bus import InMemoryBus
+    from services.clock import ManualClock
+    from services.supervisor import Supervisor
+
+    cfg = RunConfig(replay=ReplayOptions(file="x.csv"), services=("replay", "controller"))
+    opts = supervisor_options(cfg)
+    sup = Supervisor(cfg, opts, ManualClock())
+    bus = InMemoryBus()
+    events = bus.subscribe(keys.event(), capacity=100)
+    sup.open(bus)
+    killed: list[str] = []
+    sup._kill = lambda c, why: killed.append(f"{c.name}:{why}")  # type: ignore[method-assign]
+    try:
+        c = sup.children["controller"]
+        c.state, c.pid, c.heartbeats = "running", os.getpid(), 2
+        hb = bus.publisher(keys.health(cfg.unit, "controller"))
+
+        def beat(status: str) -> None:
+            hb.put(encode(Heartbeat(service="controller", status=status, processed=1,
+                                    dropped=0, pid=os.getpid())))
+            sup._drain()
+
+        beat("running")
+        t0 = c.last_hb_mono
+        assert t0 is not None
+        beat("stalled")
+        assert c.stalled_since_mono is not None and c.stalled_beats == 1
+        assert c.last_hb_mono == t0  # a stalled beat is not progress
+        sup._last_sample_mono = t0 + 1e9  # samples keep moving: not a whole-pipeline stall
+        held = t0 + opts.heartbeat_timeout_s + 1.0
+        c.last_alive_mono = held - 0.5
+        sup._check(c, held)
+        sup._check(c, held + 1.0)
+        assert killed == []
+        got = []
+        while (r := events.try_recv()) is not None:
+            got.append(msgspec.json.decode(r.payload, type=Event))
+        back = [e for e in got if e.kind == "supervisor.backpressure"]
+        assert len(back) == 1 and back[0].data["service"] == "controller"
+        late = t0 + opts.stall_timeout_s + 1.0
+        c.last_alive_mono = late - 0.5
+        sup._check(c, late)
+        assert killed == ["controller:hung"]
+        # a loop heartbeat ends the stall; silence without stalled beats is a hang
+        killed.clear()
+        sup._hung_grace_until = 0.0  # (a kill gives the others a full timeout)
+        beat("running")
+        assert c.stalled_since_mono is None
+        t1 = c.last_hb_mono
+        assert t1 is not None
+        sup._check(c, t1 + opts.heartbeat_timeout_s + 1.0)
+        assert killed == ["controller:hung"]
+    finally:
+        sup.close()
