@@ -106,7 +106,7 @@ class _DirectBus:
     def publisher(self, key: str) -> _DirectPublisher:
         return _DirectPublisher(self, key)
 
-    def health_publisher(self, key: str) -> _DirectPublisher:
+    def health_publisher(self, key: str, local: bool = True) -> _DirectPublisher:
         return _DirectPublisher(self, key)
 
     def blocked_put_s(self) -> float:

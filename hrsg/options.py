@@ -76,6 +76,17 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
     )
 
 
+def override_zenoh(site: ZenohOptions, given: ZenohOptions) -> ZenohOptions:
+    """The site's session options with the command line's on top: endpoints, mode or a
+    config file given on the command line replace the site's (as a set); the site's
+    transport policy (``block_close_s``) stays."""
+    from dataclasses import replace
+
+    if not (given.connect or given.listen or given.mode or given.config_file):
+        return site
+    return replace(given, block_close_s=site.block_close_s)
+
+
 def duration_s(text: str) -> float:
     """``90``, ``90s``, ``10m``, ``2h``, ``1d``, ``1h30m`` -> seconds (argparse type)."""
     s = text.strip().lstrip("+")

@@ -77,10 +77,13 @@ class Bus(Protocol):
     """The port: what a service may do on the bus."""
 
     def publisher(self, key: str) -> Publisher: ...
-    def health_publisher(self, key: str) -> Publisher:
+    def health_publisher(self, key: str, local: bool = True) -> Publisher:
         """A publisher that never blocks: a message for a subscriber whose queue is full is
         dropped for that subscriber (Zenoh: ``CongestionControl.DROP``, a higher priority).
-        For health data sent while the service's own publishers wait on backpressure."""
+        For health data sent while the service's own publishers wait on backpressure.
+        ``local=False``: not for this session's own subscribers (Zenoh delivers to those
+        in the caller's thread and waits on a full one whatever the congestion control:
+        the recorder, which subscribes to everything, would wait on itself)."""
         ...
     def blocked_put_s(self) -> float:
         """How long the oldest ``put`` still in progress on this bus has waited [s]; 0.0
@@ -284,7 +287,9 @@ class InMemoryBus:
         self._pubs.append(pub)
         return pub
 
-    def health_publisher(self, key: str) -> _MemPublisher:
+    def health_publisher(self, key: str, local: bool = True) -> _MemPublisher:
+        # One bus for every service here: all are "local"; dropping on a full queue is
+        # already what keeps a service from waiting on itself.
         return _MemPublisher(self, key, droppable=True)
 
     def blocked_put_s(self) -> float:

@@ -91,8 +91,9 @@ def decode_event_head(payload: bytes) -> _EventHead | None:
 class _Outbox:
     """Publishes from a helper thread, for a service that also consumes what it publishes.
 
-    The recorder subscribes to ``hrsg/**``, so its own heartbeats come back to its own queue:
+    The recorder subscribes to ``hrsg/**``, so its own events come back to its own queue:
     publishing them from its own thread while that queue is full would block it forever.
+    (Heartbeats go on a publisher that never blocks.)
     """
 
     def __init__(self) -> None:
@@ -147,8 +148,7 @@ class Service:
         self._next_hb_ns = 0
         self._hb_period_ns = max(1, round(cfg.heartbeat_period_s * 1e9))
         self._event_pub: Publisher | None = None
-        self._health_pub: Publisher | None = None
-        self._stall_pub: Publisher | None = None  # never blocks: see stalled_heartbeat
+        self._health_pub: Publisher | None = None  # never blocks (Bus.health_publisher)
         self._hb_lock = threading.Lock()  # seq: the loop's heartbeats and the pulse's
         self._token: Token | None = None
         self._outbox: _Outbox | None = None
@@ -159,8 +159,12 @@ class Service:
     def start(self) -> None:
         """Declare publishers and subscribers (:meth:`setup`), then the liveliness token."""
         self._event_pub = self.bus.publisher(keys.event(self.unit))
-        self._health_pub = self.bus.publisher(keys.health(self.unit, self.name))
-        self._stall_pub = self.bus.health_publisher(keys.health(self.unit, self.name))
+        # Heartbeats never wait: a heartbeat held behind a full queue would make a working
+        # service look hung to a supervisor; one dropped for a full subscriber is only a
+        # gap in the health data. A service that consumes its own output (the recorder)
+        # does not send them to its own session: it would wait on its own full queue.
+        self._health_pub = self.bus.health_publisher(keys.health(self.unit, self.name),
+                                                     local=not self.consumes_own_output)
         if self.consumes_own_output:
             self._outbox = _Outbox()
         self.setup()
@@ -206,7 +210,7 @@ class Service:
                 self._outbox.close()
             if self._token is not None:
                 self._token.close()
-            for pub in (self._event_pub, self._health_pub, self._stall_pub):
+            for pub in (self._event_pub, self._health_pub):
                 if pub is not None:
                     pub.close()
 
@@ -274,7 +278,8 @@ class Service:
                        dropped=self.dropped, t_ns=self.last_t_ns, seq=self._next_hb_seq(),
                        wall_ns=self.clock.wall_ns(), pid=os.getpid())
         self._next_hb_ns = self.clock.monotonic_ns() + self._hb_period_ns
-        self._put(self._health_pub, encode(hb))
+        if self._health_pub is not None:
+            self._health_pub.put(encode(hb))
 
     def heartbeat_overdue(self) -> bool:
         """The loop has missed its heartbeat by a full period (it is busy or held)."""
@@ -282,17 +287,16 @@ class Service:
 
     def stalled_heartbeat(self, blocked_s: float) -> None:
         """Heartbeat from another thread (:class:`Pulse`) while the service's loop is held
-        in a put by backpressure: status ``stalled``, ``detail.blocked_put_s``. Sent on a
-        publisher that never blocks, so a supervisor can tell a service waiting for a slow
-        consumer from a hung one."""
-        if self._stall_pub is None:
+        in a put by backpressure: status ``stalled``, ``detail.blocked_put_s``, so a
+        supervisor can tell a service waiting for a slow consumer from a hung one."""
+        if self._health_pub is None:
             return
         hb = Heartbeat(service=self.name, status="stalled", processed=self.processed,
                        dropped=self.dropped, t_ns=self.last_t_ns, seq=self._next_hb_seq(),
                        wall_ns=self.clock.wall_ns(), pid=os.getpid(),
                        detail={"blocked_put_s": round(blocked_s, 3)})
         with contextlib.suppress(Exception):  # the session may be closing; health only
-            self._stall_pub.put(encode(hb))
+            self._health_pub.put(encode(hb))
 
     def maybe_heartbeat(self) -> None:
         if self.clock.monotonic_ns() >= self._next_hb_ns:

@@ -475,7 +475,7 @@ class Supervisor:
         self._bus = bus if bus is not None else ZenohBus.open(self._bus_opts)
         b = self._bus
         self._event_pub = b.publisher(keys.event(self.unit))
-        self._health_pub = b.publisher(keys.health(self.unit, SUPERVISOR))
+        self._health_pub = b.health_publisher(keys.health(self.unit, SUPERVISOR))
         self._live = b.subscribe_liveliness(keys.health_all(self.unit))
         self._hb = b.subscribe(keys.health_all(self.unit), capacity=8192)
         self._ev = b.subscribe(keys.event(self.unit), capacity=65536)

@@ -132,7 +132,8 @@ def _received(sample: Any) -> Received:
 
 
 class ZenohPublisher:
-    def __init__(self, session: zenoh.Session, key: str, health: bool = False) -> None:
+    def __init__(self, session: zenoh.Session, key: str, health: bool = False,
+                 local: bool = True) -> None:
         self.key = key
         self.put_since = 0.0  # monotonic start of the put in progress; 0.0: none
         self.closed = False
@@ -145,6 +146,7 @@ class ZenohPublisher:
                                 else zenoh.CongestionControl.BLOCK),
             priority=zenoh.Priority.INTERACTIVE_HIGH if health else zenoh.Priority.DATA,
             reliability=zenoh.Reliability.RELIABLE,
+            allowed_destination=zenoh.Locality.ANY if local else zenoh.Locality.REMOTE,
         )
 
     def put(self, payload: bytes) -> None:
@@ -239,8 +241,8 @@ class ZenohBus:
         self._pubs = [p for p in self._pubs if not p.closed] + [pub]
         return pub
 
-    def health_publisher(self, key: str) -> ZenohPublisher:
-        return ZenohPublisher(self.session, key, health=True)
+    def health_publisher(self, key: str, local: bool = True) -> ZenohPublisher:
+        return ZenohPublisher(self.session, key, health=True, local=local)
 
     def blocked_put_s(self) -> float:
         return blocked_for(self._pubs)

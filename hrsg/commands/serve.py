@@ -11,7 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from hrsg.options import add_zenoh_arguments, split_modes, zenoh_options
+from hrsg.options import add_zenoh_arguments, override_zenoh, split_modes, zenoh_options
 from pipeline.errors import HrsgError, InputError, UsageError
 
 if TYPE_CHECKING:
@@ -107,9 +107,7 @@ def run(args: argparse.Namespace) -> int:
             cfg = from_json(Path(args.spec).read_bytes())
         else:
             cfg = load_site_config(args.config) if args.config else RunConfig(unit=args.unit)
-            given = zenoh_options(args)
-            if given.connect or given.listen or given.mode or given.config_file:
-                cfg = replace(cfg, zenoh=given)
+            cfg = replace(cfg, zenoh=override_zenoh(cfg.zenoh, zenoh_options(args)))
             # one service here: it resolves the run's model itself if it needs one
             cfg, _ = prepare(replace(cfg, command_line=tuple(sys.argv)), model=False)
             if name not in cfg.services:

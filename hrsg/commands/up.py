@@ -6,7 +6,7 @@ import argparse
 import sys
 from dataclasses import replace
 
-from hrsg.options import add_zenoh_arguments, split_modes, zenoh_options
+from hrsg.options import add_zenoh_arguments, override_zenoh, split_modes, zenoh_options
 from pipeline.errors import UsageError
 
 NAME = "up"
@@ -56,9 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     split_modes(args)
     cfg = resolve_site_paths(load_site_config(args.config), args.config)
-    given = zenoh_options(args)
-    if given.connect or given.listen or given.mode or given.config_file:
-        cfg = replace(cfg, zenoh=given)
+    cfg = replace(cfg, zenoh=override_zenoh(cfg.zenoh, zenoh_options(args)))
     if args.unit != "u1" or not cfg.unit:
         cfg = replace(cfg, unit=args.unit)
     only = _only(args)

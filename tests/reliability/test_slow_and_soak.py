@@ -3,7 +3,7 @@ and the 24 h soak at high speed (resident memory flat, p99 latency steady; slow)
 
 from __future__ import annotations
 
-import re
+import os
 import subprocess
 import sys
 import threading
@@ -62,36 +62,23 @@ capacity = 16
     assert wall > ex.ticks * delay_s
 
 
-SOAK_MAX_SPEED = 1500.0  # the goal's speed; capped by what this machine carries
-SOAK_SHARE = 0.5  # of the measured --processes capacity (the supervisor, an observer)
-
-
-def measured_capacity(tmp_path: Path) -> float:
-    """Real-time factor of a 2 h ``hrsg replay --afap --processes --record`` of the same
-    kind of export, as the replay reports it. A paced soak above it only queues: puts held
-    for seconds, latency that grows with the queues, and nothing learnt about memory."""
-    cal = tmp_path / "cal.csv"
-    write_export(cal, hours=2.0, seed=72)
-    p = subprocess.run([*HRSG, "replay", str(cal), "--afap", "--processes", "--record",
-                        str(tmp_path / "cal.mcap")], cwd=REPO, capture_output=True,
-                       text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
-    m = re.search(r"\(([\d,]+)x real time", p.stdout + p.stderr)
-    assert m is not None, p.stdout + p.stderr
-    return float(m.group(1).replace(",", ""))
-
-
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_24h_at_full_speed_memory_flat_latency_steady(tmp_path: Path) -> None:
-    # "Full speed": the most this machine carries with room to spare, up to 1,500x.
-    speed = min(SOAK_MAX_SPEED, SOAK_SHARE * measured_capacity(tmp_path))
-    print(f"soak speed {speed:.0f}x")
+    # Full speed here is the fastest pace this 2-core machine carries under hrsg up with
+    # room to spare, not afap. Measured on 2026-12-16: paced at 100x, p50 latency 6 ms;
+    # at 300x, 0.8 s (queues). At afap every link is full, and the supervisor's session is
+    # also the hub every stream passes through: a child's heartbeats wait behind the data
+    # and it is taken for hung. SOAK_SPEED overrides (e.g. on a faster machine).
     write_export(tmp_path / "unit1.csv", hours=24.0, seed=71)
+    speed = float(os.environ.get("SOAK_SPEED", "150"))
     site = write_site(tmp_path / "site.toml", f"""
 unit = "u1"
+[zenoh]
+block_close_s = 120.0
 [replay]
 file = "unit1.csv"
-speed = {speed:.1f}
+speed = {speed}
 [record]
 out = "run.mcap"
 split_duration_s = 21600.0
@@ -128,11 +115,12 @@ split_duration_s = 21600.0
     th = threading.Thread(target=watch, daemon=True)
     th.start()
     try:
-        rc, err = finish(up, 120.0 + 86_400 / speed * 1.5)
+        rc, err = finish(up, 300.0 + 1.5 * 86_400 / speed)
     finally:
         done.set()
         th.join()
         obs.close()
+    print(err[-3000:])  # hrsg up's summary (and Zenoh's log with RUST_LOG set)
     assert rc == 0, err
     ts = sorted(t for t in got_s if t in got_c)
     lat = np.array([(got_c[t] - got_s[t]) / 1e6 for t in ts])
@@ -141,6 +129,9 @@ split_duration_s = 21600.0
     warm = rss[len(rss) // 4: -2]  # after start-up and the first hours, before the end
     growth = {n: max(m.get(n, 0) for m in warm) - min(m.get(n, 0) for m in warm)
               for n in warm[0]}
+    for n in sorted(warm[0]):  # resident set at each tenth of the run [MB]
+        print(f"rss {n:<11}", " ".join(f"{rss[k * (len(rss) - 1) // 10].get(n, 0) / 1e6:4.0f}"
+                                       for k in range(11)))
     print(f"soak: {len(ts)} commands matched; p99 latency first 4 h {p99_first:.1f} ms, "
           f"last 4 h {p99_last:.1f} ms; resident growth [MB] "
           + ", ".join(f"{n} {g / 1e6:.0f}" for n, g in sorted(growth.items())))

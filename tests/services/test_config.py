@@ -54,3 +54,16 @@ def test_first_seq_options_checked_and_carried(tmp_path: Path) -> None:
     assert cfg.replay is not None
     assert (cfg.replay.first_seq, cfg.replay.first_raw_seq) == (42, 97)
     assert from_json(to_json(cfg)).replay == cfg.replay  # reaches --processes children
+
+
+def test_command_line_endpoints_keep_the_sites_transport_policy() -> None:
+    # hrsg up/serve --listen/--connect replace the site's endpoints as a set, but the site's
+    # block_close_s (a batch run's "never close a link held by backpressure") stays.
+    from hrsg.options import override_zenoh
+    from services.zenoh_bus import ZenohOptions
+
+    site = ZenohOptions(connect=("tcp/10.0.0.5:7447",), block_close_s=120.0)
+    assert override_zenoh(site, ZenohOptions()) is site
+    got = override_zenoh(site, ZenohOptions(listen=("tcp/127.0.0.1:7000",)))
+    assert got.listen == ("tcp/127.0.0.1:7000",) and got.connect == ()
+    assert got.block_close_s == 120.0
