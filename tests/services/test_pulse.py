@@ -146,3 +146,46 @@ def test_zenoh_stalled_beats_reach_a_watcher_while_a_link_is_full() -> None:
         slow.close()  # releases the held put
         watch.close()
         bus.close()
+
+
+class Consuming(Service):
+    """Like the recorder: subscribes to everything, its own health included."""
+
+    name = "recorder"
+    consumes_own_output = True
+
+    def setup(self) -> None:
+        self.all = self.bus.subscribe("hrsg/**", capacity=2)  # never read here
+
+
+@pytest.mark.zenoh
+def test_zenoh_a_service_whose_own_queue_is_full_still_heartbeats_without_waiting() -> None:
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    watch = ZenohBus.open(ZenohOptions(listen=(ep,)))
+    bus = ZenohBus.open(ZenohOptions(connect=(ep,), listen=()))
+    try:
+        health = watch.subscribe("hrsg/*/health/**", capacity=1000)
+        svc = Consuming(_cfg(), bus, WallClock())
+        svc.start()
+        time.sleep(1.0)  # routes declared
+        filler = watch.publisher("hrsg/u1/x")
+        for _ in range(10):  # its own queue (2) full; the rest waits in Zenoh's queues
+            threading.Thread(target=filler.put, args=(b"{}",), daemon=True).start()
+        time.sleep(0.5)
+        t = threading.Thread(target=lambda: [svc.heartbeat() for _ in range(5)], daemon=True)
+        t.start()
+        t.join(3.0)
+        assert not t.is_alive(), "a heartbeat waited on the service's own full queue"
+        deadline = time.monotonic() + 5.0
+        got = 0
+        while got < 5 and time.monotonic() < deadline:
+            r = health.recv(0.2)
+            if r is not None and msgspec.json.decode(r.payload, type=Heartbeat).service \
+                    == "recorder":
+                got += 1
+        assert got >= 5  # the start-up beat and ours reached the watcher
+        svc.all.close()  # the held fillers go through before the sessions close
+        time.sleep(0.5)
+    finally:
+        bus.close()
+        watch.close()
