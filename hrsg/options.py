@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import re
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from pipeline.errors import UsageError
@@ -80,8 +81,6 @@ def override_zenoh(site: ZenohOptions, given: ZenohOptions) -> ZenohOptions:
     """The site's session options with the command line's on top: endpoints, mode or a
     config file given on the command line replace the site's (as a set); the site's
     transport policy (``block_close_s``) stays."""
-    from dataclasses import replace
-
     if not (given.connect or given.listen or given.mode or given.config_file):
         return site
     return replace(given, block_close_s=site.block_close_s)

@@ -99,13 +99,11 @@ class Bus(Protocol):
     def close(self) -> None: ...
 
 
-def blocked_for(pubs: list[Any], now: float | None = None) -> float:
+def blocked_for(pubs: list[Any]) -> float:
     """Longest wait of a put in progress among ``pubs`` (each with ``put_since``, the
     monotonic start of its put or 0.0) [s]; 0.0 when none is in a put."""
     starts: list[float] = [p.put_since for p in pubs if p.put_since > 0.0]
-    if not starts:
-        return 0.0
-    return max(0.0, (time.monotonic() if now is None else now) - min(starts))
+    return max(0.0, time.monotonic() - min(starts)) if starts else 0.0
 
 
 def split_selector(selector: str) -> tuple[str, dict[str, str]]:

@@ -267,19 +267,20 @@ class Service:
                 t_ns, "warning", {"key": key, "reason": reason, "rejected": n},
             )
 
-    def _next_hb_seq(self) -> int:
+    def _beat(self, status: str, detail: dict[str, Any] | None = None) -> None:
+        if self._health_pub is None:
+            return
         with self._hb_lock:
             seq = self._hb_seq
             self._hb_seq += 1
-            return seq
+        hb = Heartbeat(service=self.name, status=status, processed=self.processed,
+                       dropped=self.dropped, t_ns=self.last_t_ns, seq=seq,
+                       wall_ns=self.clock.wall_ns(), pid=os.getpid(), detail=detail or {})
+        self._health_pub.put(encode(hb))
 
     def heartbeat(self) -> None:
-        hb = Heartbeat(service=self.name, status=self.status, processed=self.processed,
-                       dropped=self.dropped, t_ns=self.last_t_ns, seq=self._next_hb_seq(),
-                       wall_ns=self.clock.wall_ns(), pid=os.getpid())
         self._next_hb_ns = self.clock.monotonic_ns() + self._hb_period_ns
-        if self._health_pub is not None:
-            self._health_pub.put(encode(hb))
+        self._beat(self.status)
 
     def heartbeat_overdue(self) -> bool:
         """The loop has missed its heartbeat by a full period (it is busy or held)."""
@@ -289,14 +290,8 @@ class Service:
         """Heartbeat from another thread (:class:`Pulse`) while the service's loop is held
         in a put by backpressure: status ``stalled``, ``detail.blocked_put_s``, so a
         supervisor can tell a service waiting for a slow consumer from a hung one."""
-        if self._health_pub is None:
-            return
-        hb = Heartbeat(service=self.name, status="stalled", processed=self.processed,
-                       dropped=self.dropped, t_ns=self.last_t_ns, seq=self._next_hb_seq(),
-                       wall_ns=self.clock.wall_ns(), pid=os.getpid(),
-                       detail={"blocked_put_s": round(blocked_s, 3)})
         with contextlib.suppress(Exception):  # the session may be closing; health only
-            self._health_pub.put(encode(hb))
+            self._beat("stalled", {"blocked_put_s": round(blocked_s, 3)})
 
     def maybe_heartbeat(self) -> None:
         if self.clock.monotonic_ns() >= self._next_hb_ns:
