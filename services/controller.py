@@ -25,6 +25,7 @@ secondary message for a tick that never came) is counted in ``dropped``, reporte
 
 from __future__ import annotations
 
+import abc
 import os
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -254,7 +255,7 @@ class TickJoin:
 # The shared service loop
 
 
-class StreamService(Service):
+class StreamService(Service, abc.ABC):
     """Base of the controller, gains and plant services: the event and liveliness watch,
     the adaptive poll loop and the end of the run.
 
@@ -305,9 +306,9 @@ class StreamService(Service):
                 sub.close()
         self.close_io()
 
+    @abc.abstractmethod
     def pump(self) -> bool:
         """Take what has arrived and handle it; True if there was any work (subclasses)."""
-        raise NotImplementedError
 
     def _source_done(self) -> bool:
         """The replay has ended here: its ``service.end`` arrived or its token is gone."""
