@@ -75,6 +75,7 @@ queryable calls :func:`acknowledge`, :func:`shelve`, :func:`unshelve`.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -224,6 +225,9 @@ class _Episode:
     cause: Cause = "pending"
     mag: float = 0.0  # median of r since the onset, over magnitude_window_s [kg/s]
     n_mag: int = 0  # samples in that median
+    win: list[float] | None = None  # the finite r of ticks [win_a, win_b), sorted
+    win_a: int = 0
+    win_b: int = 0
 
 
 @dataclass(slots=True)
@@ -351,6 +355,39 @@ def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
     return ep
 
 
+def _magnitude(st: DetectorState, ep: _Episode, a: int, b: int) -> None:
+    """``ep.mag`` = the median of the finite residuals of ticks [a, b) still in the ring
+    buffer (``np.median``'s value: the middle one, or the mean of the two middle ones), and
+    ``ep.n_mag`` their count; both unchanged when there is none.
+
+    The window slides a tick at a time, so it is kept sorted (``ep.win``): the ticks that
+    leave it are removed and those that enter inserted, by bisection, instead of a median
+    of the whole window every tick. Rebuilt from the buffer when it does not overlap the
+    last one or the buffer has since overwritten a tick of it."""
+    a = max(a, st.k - st.n_buf + 1, 0)
+    srt = ep.win
+    buf, n = st.r_buf, st.n_buf
+    if (srt is None or a < ep.win_a or a > ep.win_b or b < ep.win_b
+            or ep.win_a <= st.k - n):
+        w = _window(buf, st, a, b)
+        srt = sorted(w[np.isfinite(w)].tolist())
+    else:
+        for i in range(ep.win_a, a):
+            x = float(buf[i % n])
+            if math.isfinite(x):
+                del srt[bisect.bisect_left(srt, x)]
+        for i in range(ep.win_b, b):
+            x = float(buf[i % n])
+            if math.isfinite(x):
+                bisect.insort(srt, x)
+    ep.win, ep.win_a, ep.win_b = srt, a, max(a, b)
+    m = len(srt)
+    if m:
+        h = m // 2
+        ep.mag = srt[h] if m % 2 else (srt[h - 1] + srt[h]) / 2.0
+        ep.n_mag = m
+
+
 def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, float | None]:
     """Leak vs meter offset from the thermal residual (module docstring): (cause, D_T)."""
     if ep.side < 0:
@@ -361,12 +398,13 @@ def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, f
     r = _window(st.r_buf, st, a, st.k + 1)
     t = _window(st.rT_buf, st, a, st.k + 1)
     both = np.isfinite(r) & np.isfinite(t)
-    if int(both.sum()) < cfg.thermal_min_ticks:
+    if np.count_nonzero(both) < cfg.thermal_min_ticks:
         return ep.cause, None
-    rs, ts = r[both], t[both]
+    ts = t[both]
     ref = ep.ref_T if ep.ref_T is not None else 0.0
     if ep.cause in ("leak", "meter_offset"):  # decided: only the reported D_T
-        return ep.cause, float(np.mean(ts)) - ref
+        return ep.cause, float(ts.sum()) / len(ts) - ref  # np.mean's value, without its cost
+    rs = r[both]
     d_r = float(np.mean(rs))
     mu_T, var_T, n_eff = _stats(ts)
     d_T = mu_T - ref
@@ -515,11 +553,8 @@ def step(
         if k > ep.last_k:  # this tick is not yet in the magnitude (opened on an earlier tick)
             ep.last_k = k
             n_win = max(1, round(cfg.magnitude_window_s / cfg.period_s))
-            win = _window(st.r_buf, st, max(ep.onset_k, k - n_win + 1), k + 1)
-            win = win[np.isfinite(win)]
-            if len(win):  # median of the residual since the onset, over the last window
-                ep.mag = float(np.median(win))
-                ep.n_mag = len(win)
+            # median of the residual since the onset, over the last window
+            _magnitude(st, ep, max(ep.onset_k, k - n_win + 1), k + 1)
         cause, thermal_leak = _resolve(cfg, st, ep)
         if cause == "pending" and ((thermal_leak is None and r_T is None
                                     and k - ep.onset_k >= settle) or k - ep.onset_k > max_post):

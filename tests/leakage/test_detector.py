@@ -271,3 +271,38 @@ def test_arbitrary_inputs_never_crash(cfg: LeakConfig, rows: list) -> None:
         assert s.leak_kg_s >= 0.0 and math.isfinite(s.leak_kg_s)
         if s.state == "confirmed":
             assert s.cause in ("leak", "meter_fault")
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(st.floats(-5.0, 5.0), st.just(math.nan)), min_size=1, max_size=400),
+       st.lists(st.tuples(st.integers(0, 3), st.integers(0, 40)), min_size=1, max_size=60),
+       st.integers(5, 90))
+def test_magnitude_median_kept_sorted_equals_numpy_median(r: list, moves: list,
+                                                           n_buf: int) -> None:
+    """The sliding median of the magnitude (kept sorted, updated by the ticks that enter
+    and leave) is np.median of the window's finite residuals, however the window moves:
+    a tick at a time, jumps, a start held at the onset, windows beyond the ring buffer."""
+    from pipeline.leakage import detector as det
+
+    state = det.DetectorState(h=1.0, nu=0.1, clip=1.0, n_buf=n_buf,
+                              r_buf=np.full(n_buf, np.nan), rT_buf=np.full(n_buf, np.nan))
+    ep = det._Episode(1, 0, 0, None, 0.0, 0)
+    onset = 0
+    k = -1
+    for step_k, (grow, width) in enumerate(moves):
+        for _ in range(1 + grow):  # new ticks into the ring buffer
+            k += 1
+            state.k = k
+            state.r_buf[k % n_buf] = r[k % len(r)]
+        if step_k % 7 == 3:
+            onset = k  # a new onset: the window restarts
+        a = max(onset, k - width + 1)
+        before = (ep.mag, ep.n_mag)
+        det._magnitude(state, ep, a, k + 1)
+        w = det._window(state.r_buf, state, a, k + 1)
+        w = w[np.isfinite(w)]
+        if len(w):
+            assert ep.mag == float(np.median(w))
+            assert ep.n_mag == len(w)
+        else:
+            assert (ep.mag, ep.n_mag) == before
