@@ -34,3 +34,14 @@ def test_water_enthalpy_matches_iapws(T: float) -> None:
 def test_saturation_temperature_is_iapws() -> None:
     t = steam_tables(P_BAR, P_W_BAR)
     assert t.T_sat_c == pytest.approx(IAPWS97(P=P_BAR / 10, x=1.0).T - 273.15, abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(T=st.floats(5.0, 800.0), p=st.floats(1.0, 200.0))
+def test_table_builder_enthalpy_is_iapws97s_own(T: float, p: float) -> None:
+    """The tables' builder (the region's basic equation, iapws's region choice) gives
+    exactly IAPWS97(P, T).h, in regions 1, 2 and 3 alike."""
+    from pipeline.plant.steam import if97_h
+
+    ref = IAPWS97(P=p / 10, T=T + 273.15)
+    assert if97_h(T, p) == float(ref.h)
