@@ -201,8 +201,8 @@ def core_loop(cfg: RunConfig, recording: Path) -> CoreLoop:
     from pipeline.messages import PlantSample, encode
     from services.bus import InMemoryBus
     from services.clock import WallClock
-    from services.controller import leak_of
     from services.mcap_store import iter_messages
+    from services.stream import leak_of
 
     bus, clock = InMemoryBus(), WallClock()
     built = {n: registry.build(n, cfg, bus, clock) for n in

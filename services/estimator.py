@@ -23,7 +23,7 @@ Events (``source = "estimator"``), all in plant time, none carrying wall time:
   restarted the filter from the measurements.
 
 Out-of-order or undecodable samples are counted in ``dropped``, reported as
-``message.rejected`` and skipped (:class:`services.controller.JoinedService`).
+``message.rejected`` and skipped (:class:`services.stream.JoinedService`).
 
 Options, ``[services.estimator]``::
 

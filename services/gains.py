@@ -2,7 +2,7 @@
 
 Per tick ``t`` of the sample stream it joins, by ``t_ns``, the leak estimate of the same
 tick when the run has one (``estimate(t)`` from the estimator, or the leak detector's
-``leak(t)``; :func:`services.controller.resolve_leak_source`), runs one
+``leak(t)``; :func:`services.stream.resolve_leak_source`), runs one
 :func:`pipeline.pinn.online.step` (one Adam step every ``adapt_every`` ticks, weights
 projected to ``|theta| <= 1``) and publishes one ``Gains`` message on ``hrsg/<unit>/gains``
 (DESIGN fields plus ``weight_max_abs``, the loss terms, ``lyapunov_v``, ``frozen``), every
@@ -40,7 +40,7 @@ from services import keys
 from services.bus import Bus, Publisher
 from services.clock import Clock
 from services.config import RunConfig
-from services.controller import JoinedService, leak_of, positive_int, resolve_leak_source
+from services.stream import JoinedService, leak_of, positive_int, resolve_leak_source
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = REPO / "recordings" / "models" / "pinn-small.pt"

@@ -1,7 +1,7 @@
 """Leak-detector service: ``sample`` (+ ``estimate``) -> ``leak``, and the alarm queryable.
 
 Per tick ``t`` of the sample stream it joins, by ``t_ns``, the estimator's ``estimate(t)``
-when the estimator takes part in the run (:class:`services.controller.TickJoin`: a tick
+when the estimator takes part in the run (:class:`services.stream.TickJoin`: a tick
 waits until the estimate of that tick, a later one, or the estimator's end has arrived, so
 the result never depends on timing or process layout), runs
 :func:`pipeline.leakage.step` with the estimate's ``leak_kg_s`` and ``var["leak_kg_s"]``

@@ -32,7 +32,7 @@ joins them by ``t_ns`` (the controller reads at most a few hundred ticks ahead),
 streams run on from the first tick.
 
 :class:`ModelService` is the base of the estimator and leakage services: a
-:class:`services.controller.JoinedService` (deterministic ``t_ns`` join, bad-message
+:class:`services.stream.JoinedService` (deterministic ``t_ns`` join, bad-message
 handling, end of stream) that also ends after a stop request when the sample producer has
 gone without announcing its end (a replay that failed on a damaged file).
 """
@@ -68,7 +68,7 @@ from services import keys
 from services.bus import Bus, Subscription
 from services.clock import Clock
 from services.config import RunConfig, parse_time_spec
-from services.controller import JoinedService
+from services.stream import JoinedService
 
 log = logging.getLogger(__name__)
 

@@ -56,7 +56,7 @@ from services import keys
 from services.bus import Bus, Publisher, Subscription
 from services.clock import Clock
 from services.config import RunConfig
-from services.controller import StreamService, positive_int
+from services.stream import StreamService, positive_int
 
 _sample_dec = msgspec.json.Decoder(PlantSample)
 _command_dec = msgspec.json.Decoder(ControlCommand)

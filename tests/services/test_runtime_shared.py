@@ -15,8 +15,8 @@ from services import keys
 from services.bus import Bus, InMemoryBus, Publisher, Subscription
 from services.clock import Clock, WallClock
 from services.config import RunConfig
-from services.controller import StreamService
 from services.runtime import Service, flow_order, run_in_threads
+from services.stream import StreamService
 
 N = 300
 
