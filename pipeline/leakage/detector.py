@@ -50,9 +50,14 @@ the deviation stays *suspected* (cause ``leak``, ``cause_resolved`` false) unles
 ``confirm_unresolved``. A negative deviation (``S-``) is a meter offset, never a leak.
 
 **Meter fault.** A bad-quality, stale or missing ``m_spray``, or one frozen (unchanged within
-``frozen_tol_kg_s`` for ``frozen_window_s`` and ``frozen_min_ticks``; a reading at the low-
-flow cutoff with the valve shut is not frozen), is cause ``meter_fault``: the CUSUMs are
-reset and held, no leak alarm can activate, and the fault clears after ``fault_clear_s`` of
+``frozen_tol_kg_s`` for ``frozen_window_s`` and ``frozen_min_ticks`` while the valve flow
+moved by ``frozen_move_kg_s`` or more, or for ``frozen_steady_s`` whatever the valve did; a
+reading at the low-flow cutoff with the valve shut is not frozen), is cause
+``meter_fault``. The valve's movement is the evidence: an exception-reporting historian
+records a steady flow only when it leaves the deadband, and between two equal records the
+resampled reading is constant for as long as the flow stays steady (on a 24 h normal day
+exported that way, 42 false "frozen" faults without it). In a fault the CUSUMs are reset
+and held, no leak alarm can activate, and the fault clears after ``fault_clear_s`` of
 healthy readings. ``on_delay_s >= frozen_window_s`` lets a frozen meter be caught before a
 residual it causes could confirm.
 
@@ -117,6 +122,13 @@ class LeakConfig:
     frozen_window_s: float = 10.0  # meter unchanged this long is frozen [s]
     frozen_min_ticks: int = 3  # ... and for at least this many ticks [-]
     frozen_tol_kg_s: float = 1e-9  # "unchanged": |change| <= this [kg/s]
+    frozen_move_kg_s: float = 0.1  # ... while the valve flow moved by at least this [kg/s]
+    #                               (below the drift nu = min_leak_kg_s / 2: a frozen meter
+    #                               is caught before the residual it causes accumulates)
+    frozen_steady_s: float = 45.0  # ... or unchanged this long whatever the valve did [s]
+    #                                (longer than the 30 s a replay interpolates across at most
+    #                                by default, max_gap_s: a reading constant between two
+    #                                equal records of an export is no evidence of a freeze)
     meter_cutoff_kg_s: float | None = None  # meter low-flow cutoff [kg/s]; None = none
     fault_clear_s: float = 10.0  # healthy readings this long before a meter fault clears [s]
     params: PaperParams = field(default_factory=PaperParams)  # mixing balance (h_evap_c, d4)
@@ -152,6 +164,9 @@ class LeakConfig:
             raise ConfigError("leakage: buffer_s must cover the thermal and magnitude windows")
         if not (self.thermal_ref_s > 0 and self.thermal_clean_tau_s > 0):
             raise ConfigError("leakage: thermal_ref_s and thermal_clean_tau_s must be > 0")
+        if not (self.frozen_move_kg_s >= 0 and self.frozen_steady_s >= self.frozen_window_s):
+            raise ConfigError("leakage: frozen_move_kg_s must be >= 0 and frozen_steady_s "
+                              ">= frozen_window_s")
         if not self.extrapolation_gain_error >= 0:
             raise ConfigError("leakage: extrapolation_gain_error must be >= 0")
         if self.valve_range is not None and not self.valve_range[0] <= self.valve_range[1]:
@@ -260,6 +275,8 @@ class DetectorState:
     last_m: float | None = None  # last meter reading
     changed_t_ns: int = 0  # last time the meter reading changed
     unchanged_ticks: int = 0
+    qv_lo: float = math.inf  # valve flow range since the meter reading last changed [kg/s]
+    qv_hi: float = -math.inf
     fault: str | None = None  # present meter fault: missing, bad_quality, stale, ... frozen
     healthy_since_ns: int | None = None
     alarm: isa.AlarmState = field(default_factory=isa.AlarmState)
@@ -471,12 +488,18 @@ def step(
             st.changed_t_ns = t_ns
             st.unchanged_ticks = 0
             st.last_m = m
+            st.qv_lo, st.qv_hi = math.inf, -math.inf
         else:
             st.unchanged_ticks += 1
+        if q_v is not None:
+            st.qv_lo, st.qv_hi = min(st.qv_lo, q_v), max(st.qv_hi, q_v)
         cut = cfg.meter_cutoff_kg_s
         at_cutoff = cut is not None and m <= cut and (q_v is None or q_v <= cut)
+        still = t_ns - st.changed_t_ns
         if (st.unchanged_ticks >= cfg.frozen_min_ticks and not at_cutoff
-                and t_ns - st.changed_t_ns >= cfg.frozen_window_s * NS):
+                and still >= cfg.frozen_window_s * NS
+                and (st.qv_hi - st.qv_lo >= cfg.frozen_move_kg_s
+                     or still >= cfg.frozen_steady_s * NS)):
             fault_now = "frozen"
     if fault_now is not None:
         st.healthy_since_ns = None

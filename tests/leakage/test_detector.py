@@ -306,3 +306,40 @@ def test_magnitude_median_kept_sorted_equals_numpy_median(r: list, moves: list,
             assert ep.n_mag == len(w)
         else:
             assert (ep.mag, ep.n_mag) == before
+
+
+def _meter_run(cfg: LeakConfig, u: np.ndarray, m: np.ndarray) -> list:
+    """Detector over demand ``u`` and meter ``m`` (1 s ticks, no temperatures)."""
+    stt = init(cfg)
+    faults = []
+    for k in range(len(u)):
+        v = {"u_cmd": float(u[k]), "m_spray": float(m[k])}
+        stt, out = step(cfg, stt, (1_700_000_000 + k) * S, v, dict.fromkeys(v, "good"))
+        faults.append(out.message(k).fault)
+    return faults
+
+
+def test_a_steady_flow_held_between_equal_export_records_is_not_a_frozen_meter(
+        cfg: LeakConfig) -> None:
+    """An exception-reporting export records a steady flow seldom; between two equal records
+    the resampled reading is constant (here 30 s, the default longest interpolation). With
+    the valve steady that is no evidence of a freeze; the same reading held longer than
+    frozen_steady_s, or held while the valve moves, is a frozen meter."""
+    rng = np.random.default_rng(3)
+    n = 400
+    u = np.full(n, 3.0)
+    q = float(cfg.valve.flow_at(3.0))
+    m = q + rng.normal(0.0, 0.03, n)
+    m[100:130] = m[100]  # two equal records 30 s apart, interpolated
+    m[200:300] = m[200]  # a frozen meter, valve steady
+    faults = _meter_run(cfg, u, m)
+    assert all(f is None for f in faults[:200])
+    k = next(i for i, f in enumerate(faults) if f == "frozen")
+    assert k == 200 + cfg.frozen_steady_s  # the first tick with 45 s of the same reading
+    # Frozen while the valve moves: caught once the valve flow has moved by frozen_move.
+    u2 = np.concatenate([np.full(100, 3.0), 3.0 + 0.02 * np.arange(1, 101)])
+    m2 = np.array([float(cfg.valve.flow_at(x)) for x in u2]) + rng.normal(0.0, 0.03, 200)
+    m2[100:] = m2[100]
+    faults2 = _meter_run(cfg, u2, m2)
+    k2 = next(i for i, f in enumerate(faults2) if f == "frozen")
+    assert 100 + cfg.frozen_window_s <= k2 < 100 + cfg.frozen_steady_s
