@@ -109,7 +109,11 @@ def test_each_service_killed_in_turn_is_restarted_and_the_gap_reported(tmp_path:
                   Recorded.read(files[:1]).by_topic[keys.sample()])
     assert missing and missing[0] == r0_last + 1
     assert missing == list(range(missing[0], missing[-1] + 1))  # one run
-    assert unrec[0].data["from_seq"] >= missing[0]
+    # The range opens at the first sample the supervisor drains after the recorder's token
+    # went. Samples still in flight to the supervisor then, which the recorder had written,
+    # are counted too (seen once on a loaded machine: 22 ticks); at most
+    # the same 0.25 s of wall time as at the end.
+    assert unrec[0].data["from_seq"] >= missing[0] - 45, (missing[0], unrec[0].data)
     # The supervisor closes the range when it sees the recorder's token again; the replay's
     # session learns of the new subscriber on its own path, so a few ticks after the token
     # may still miss it: at most 0.25 s of wall time (45 ticks at 180x) beyond the report.
