@@ -308,17 +308,6 @@ def test_magnitude_median_kept_sorted_equals_numpy_median(r: list, moves: list,
             assert (ep.mag, ep.n_mag) == before
 
 
-def _meter_run(cfg: LeakConfig, u: np.ndarray, m: np.ndarray) -> list:
-    """Detector over demand ``u`` and meter ``m`` (1 s ticks, no temperatures)."""
-    stt = init(cfg)
-    faults = []
-    for k in range(len(u)):
-        v = {"u_cmd": float(u[k]), "m_spray": float(m[k])}
-        stt, out = step(cfg, stt, (1_700_000_000 + k) * S, v, dict.fromkeys(v, "good"))
-        faults.append(out.message(k).fault)
-    return faults
-
-
 def test_a_steady_flow_held_between_equal_export_records_is_not_a_frozen_meter(
         cfg: LeakConfig) -> None:
     """An exception-reporting export records a steady flow seldom; between two equal records
@@ -332,7 +321,7 @@ def test_a_steady_flow_held_between_equal_export_records_is_not_a_frozen_meter(
     m = q + rng.normal(0.0, 0.03, n)
     m[100:130] = m[100]  # two equal records 30 s apart, interpolated
     m[200:300] = m[200]  # a frozen meter, valve steady
-    faults = _meter_run(cfg, u, m)
+    faults = [o.fault for o in _meter_run(cfg, u, m)]
     assert all(f is None for f in faults[:200])
     k = next(i for i, f in enumerate(faults) if f == "frozen")
     assert k == 200 + cfg.frozen_steady_s  # the first tick with 45 s of the same reading
@@ -340,6 +329,6 @@ def test_a_steady_flow_held_between_equal_export_records_is_not_a_frozen_meter(
     u2 = np.concatenate([np.full(100, 3.0), 3.0 + 0.02 * np.arange(1, 101)])
     m2 = np.array([float(cfg.valve.flow_at(x)) for x in u2]) + rng.normal(0.0, 0.03, 200)
     m2[100:] = m2[100]
-    faults2 = _meter_run(cfg, u2, m2)
+    faults2 = [o.fault for o in _meter_run(cfg, u2, m2)]
     k2 = next(i for i, f in enumerate(faults2) if f == "frozen")
     assert 100 + cfg.frozen_window_s <= k2 < 100 + cfg.frozen_steady_s
