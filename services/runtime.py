@@ -24,6 +24,7 @@ with its own Zenoh peer session connected to a router session held by the parent
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import json
 import logging
@@ -120,11 +121,12 @@ class _Outbox:
         self._thread.join(timeout_s)
 
 
-class Service:
+class Service(abc.ABC):
     """Base of every service: lifecycle, counters, heartbeat, events, end of stream.
 
     Subclasses set ``name``, implement :meth:`setup` (declare subscribers and publishers)
-    and :meth:`poll`, and may implement :meth:`teardown` and :meth:`result`.
+    and :meth:`poll` (abstract: a service without it fails when built, not mid-run), and
+    may implement :meth:`teardown` and :meth:`result`.
     """
 
     name: str = "service"
@@ -172,12 +174,12 @@ class Service:
         self.status = "running"
         self.heartbeat()
 
-    def setup(self) -> None:
+    def setup(self) -> None:  # noqa: B027 (an optional hook: by default nothing to declare)
         """Declare subscribers, publishers, queryables (subclasses)."""
 
+    @abc.abstractmethod
     def poll(self, timeout_s: float) -> bool:
         """Handle what has arrived, waiting at most ``timeout_s``; False when finished."""
-        raise NotImplementedError
 
     shares_thread = False  # True: run_in_threads drives it with the others that share one
 
@@ -191,7 +193,7 @@ class Service:
         knowing, the answer is yes, so a runner never waits on our account."""
         return self.poll(0.0), True
 
-    def teardown(self) -> None:
+    def teardown(self) -> None:  # noqa: B027 (an optional hook: by default nothing to close)
         """Flush and close what :meth:`setup` opened (subclasses)."""
 
     def stop(self) -> None:

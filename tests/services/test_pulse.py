@@ -34,6 +34,9 @@ class Publishing(Service):
             self.pub.put(b"%d" % i)
             self.processed += 1
 
+    def poll(self, timeout_s: float) -> bool:  # driven by push() here, never polled
+        return not self.stop_requested
+
 
 def _cfg() -> RunConfig:
     return RunConfig(heartbeat_period_s=0.1)
@@ -156,6 +159,9 @@ class Consuming(Service):
 
     def setup(self) -> None:
         self.all = self.bus.subscribe("hrsg/**", capacity=2)  # never read here
+
+    def poll(self, timeout_s: float) -> bool:  # never polled: its queue stays full
+        return not self.stop_requested
 
 
 @pytest.mark.zenoh

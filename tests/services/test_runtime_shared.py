@@ -138,6 +138,9 @@ class _Named(Service):
     def upstream(self) -> set[str]:
         return self._up
 
+    def poll(self, timeout_s: float) -> bool:  # only ordered here, never run
+        return False
+
 
 @pytest.mark.parametrize("given", [["controller", "gains", "plant", "estimator", "leakage"],
                                    ["leakage", "estimator", "controller", "gains", "plant"]])
