@@ -377,9 +377,9 @@ class JoinedService(StreamService):
                 sub.close()
         self.close_outputs()
 
+    @abc.abstractmethod
     def on_tick(self, sample: PlantSample, got: dict[str, Any]) -> None:
         """Handle one joined tick (subclasses)."""
-        raise NotImplementedError
 
     def result(self) -> dict[str, Any]:
         r = super().result()
