@@ -58,8 +58,9 @@ records a steady flow only when it leaves the deadband, and between two equal re
 resampled reading is constant for as long as the flow stays steady (on a 24 h normal day
 exported that way, 42 false "frozen" faults without it). In a fault the CUSUMs are reset
 and held, no leak alarm can activate, and the fault clears after ``fault_clear_s`` of
-healthy readings. ``on_delay_s >= frozen_window_s`` lets a frozen meter be caught before a
-residual it causes could confirm.
+healthy readings. ``on_delay_s >= frozen_window_s``, and ``frozen_move_kg_s`` below the
+drift, let a frozen meter be caught before a residual it causes could confirm (with the
+valve steady it causes none).
 
 **Magnitude.** The median ``m`` of ``r`` over the ticks since the onset, at most the last
 ``magnitude_window_s`` (robust to spikes, follows a leak that grows), variance
