@@ -58,7 +58,6 @@ from services.clock import Clock
 from services.config import RunConfig
 from services.stream import StreamService, positive_int
 
-_sample_dec = msgspec.json.Decoder(PlantSample)
 _command_dec = msgspec.json.Decoder(ControlCommand)
 
 
@@ -292,8 +291,6 @@ class PlantService(StreamService):
                              truth_for(cfg, self.opts))
         self.max_pending = max(1, self.opts.max_pending_ticks)
         self._pending: deque[PlantSample] = deque()  # disturbance ticks read, not simulated
-        self._last_seq = -1  # seq of the last disturbance tick accepted
-        self._last_t: int | None = None  # its t_ns
         self._u: float | None = None  # command for the last sample, once it has come
         self._dist_sub: Subscription | None = None
         self._cmd_sub: Subscription | None = None
@@ -345,14 +342,7 @@ class PlantService(StreamService):
             if r is None:
                 break
             worked = True
-            try:
-                d = _sample_dec.decode(r.payload)
-            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-                self.reject(r.key, f"not a PlantSample: {exc}")
-                continue
-            if d.seq <= self._last_seq or (self._last_t is not None and d.t_ns <= self._last_t):
-                self.reject(r.key, f"out of order: seq {d.seq}, t_ns {d.t_ns} after seq "
-                            f"{self._last_seq}, t_ns {self._last_t}", d.t_ns)
+            if (d := self.take_sample(r)) is None:
                 continue
             self._last_seq, self._last_t = d.seq, d.t_ns
             self._pending.append(d)

@@ -26,7 +26,7 @@ import msgspec
 from pipeline.errors import ConfigError
 from pipeline.messages import Gains, LeakStatus, PlantSample, StateEstimate
 from services import keys
-from services.bus import Bus, Subscription
+from services.bus import Bus, Received, Subscription
 from services.clock import Clock
 from services.config import RunConfig
 from services.runtime import END_KIND, MAX_SLEEP_S, MIN_SLEEP_S, Service, worth_reporting
@@ -193,6 +193,24 @@ class StreamService(Service, abc.ABC):
         self._stop_seen_ns: int | None = None
         self._last_work_ns: int | None = None  # when pump() last had work (clock ns)
         self._next_between_ns = 0  # pump_once: next between_polls() (clock ns)
+        self._last_seq = -1  # seq of the last sample-stream tick accepted (take_sample)
+        self._last_t: int | None = None  # its t_ns
+
+    def take_sample(self, r: Received) -> PlantSample | None:
+        """A message of a PlantSample stream (samples, or the twin's disturbances) decoded
+        and checked to come after the last one taken (seq and t_ns); None when it is
+        rejected (``message.rejected``). The caller accepts it by setting ``_last_seq`` and
+        ``_last_t``."""
+        try:
+            smp = _sample_dec.decode(r.payload)
+        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+            self.reject(r.key, f"not a PlantSample: {exc}")
+            return None
+        if smp.seq <= self._last_seq or (self._last_t is not None and smp.t_ns <= self._last_t):
+            self.reject(r.key, f"out of order: seq {smp.seq}, t_ns {smp.t_ns} after seq "
+                        f"{self._last_seq}, t_ns {self._last_t}", smp.t_ns)
+            return None
+        return smp
 
     def setup(self) -> None:
         self.setup_io()
@@ -344,8 +362,6 @@ class JoinedService(StreamService):
         self.missing: dict[str, int] = {}  # ticks joined without a message, per stream
         self._sample_sub: Subscription | None = None
         self._subs: dict[str, Subscription] = {}
-        self._last_seq = -1  # seq of the last sample accepted
-        self._last_t: int | None = None  # its t_ns
         self.input_missing = 0  # samples this service never got (seq gaps) [ticks]
         self.input_gaps = 0  # seq gaps seen on the sample stream
         self._last_sec_t: dict[str, int] = {}
@@ -442,15 +458,7 @@ class JoinedService(StreamService):
             if r is None:
                 break
             worked = True
-            try:
-                smp = _sample_dec.decode(r.payload)
-            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-                self.reject(r.key, f"not a PlantSample: {exc}")
-                continue
-            if smp.seq <= self._last_seq or (self._last_t is not None
-                                              and smp.t_ns <= self._last_t):
-                self.reject(r.key, f"out of order: seq {smp.seq}, t_ns {smp.t_ns} after seq "
-                            f"{self._last_seq}, t_ns {self._last_t}", smp.t_ns)
+            if (smp := self.take_sample(r)) is None:
                 continue
             if self._last_seq >= 0 and smp.seq > self._last_seq + 1:
                 self.input_gap(r.key, self._last_seq, smp.seq, self._last_t, smp.t_ns)
