@@ -182,6 +182,11 @@ class GainsService(JoinedService):
         return r
 
 
+def prewarm(cfg: RunConfig) -> None:
+    """Import torch and the PINN ahead of :func:`build` (services.registry.prewarm)."""
+    import pipeline.pinn.online  # noqa: F401  (torch: about 1 s)
+
+
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> GainsService:
     """Registry factory (services.registry)."""
     return GainsService(cfg, bus, clock)

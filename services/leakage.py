@@ -315,6 +315,12 @@ def _json(obj: Any) -> bytes:
     return json.dumps(obj).encode()
 
 
+def prewarm(cfg: RunConfig) -> None:
+    """Import scipy.optimize (the CUSUM threshold's root finder, 0.3-0.5 s) ahead of
+    :func:`build` (services.registry.prewarm)."""
+    import scipy.optimize  # noqa: F401
+
+
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> LeakageService:
     """Registry factory (services.registry)."""
     return LeakageService(cfg, bus, clock)

@@ -68,6 +68,7 @@ from services import keys
 from services.bus import Bus, Subscription
 from services.clock import Clock
 from services.config import RunConfig, parse_time_spec
+from services.forked import can_fork, run_beside
 from services.stream import JoinedService
 
 log = logging.getLogger(__name__)
@@ -93,6 +94,7 @@ class ModelOptions:
     narx: bool = False  # also fit the NARX dx2 term (the estimator does not use it) [-]
     standing_flow_is_fault: bool = True  # flow at a shut valve is reported as leak/offset [-]
     write: bool = True  # with --record OUT.mcap, write the model to OUT.model.toml [-]
+    worker: bool = True  # identify in a forked worker beside the start-up (resolve) [-]
 
     @classmethod
     def from_run(cls, cfg: RunConfig) -> ModelOptions:
@@ -110,7 +112,7 @@ class ModelOptions:
         return cls(path=None if path in (None, "") else str(path), fit_hours=hours,
                    narx=bool(t.get("narx", False)),
                    standing_flow_is_fault=bool(t.get("standing_flow_is_fault", True)),
-                   write=bool(t.get("write", True)))
+                   write=bool(t.get("write", True)), worker=bool(t.get("worker", True)))
 
 
 def with_model_options(cfg: RunConfig, **options: Any) -> RunConfig:
@@ -580,21 +582,58 @@ def _align(signals: tuple[str, ...], values: NDArray[np.float64], quality: NDArr
 
 
 
-def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None) -> RunModel | None:
+def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None,
+            meanwhile: Callable[[], None] | None = None) -> RunModel | None:
     """The run's model: prepared, from ``--model``, or identified from the replay input;
     None when neither a model nor a readable input file is given (a live feed, an injected
-    tick source: :class:`WarmUp`)."""
+    tick source: :class:`WarmUp`).
+
+    ``meanwhile()`` (the caller's own start-up) runs once in any case; when the model is
+    read from the replay input and ``[services.model] worker`` allows, beside it: the
+    reading and the fit run in a forked worker (:mod:`services.forked`), on another core."""
+    return _resolve_timed(cfg, progress, meanwhile)[0]
+
+
+def _resolve_timed(cfg: RunConfig, progress: Callable[[str], None] | None,
+                   meanwhile: Callable[[], None] | None) -> tuple[RunModel | None, float]:
+    """:func:`resolve` and the seconds the model took, ``meanwhile`` not counted."""
+    t0 = time.perf_counter()
     t = cfg.services_cfg.get("model", {})
+    opts = None
+    rm: RunModel | None = None
     if isinstance(t, Mapping) and t.get("prepared") is not None:
-        return RunModel.from_table(t["prepared"])
-    opts = ModelOptions.from_run(cfg)
-    if cfg.replay is not None and not os.path.isfile(cfg.replay.file):
-        # Nothing to read ahead (an injected tick source, or no such file: the replay
-        # itself reports that): the model comes from --model, or the stream (warm-up).
-        cfg = replace(cfg, replay=None)
-    if opts.path is None and cfg.replay is None:
-        return None
-    return _resolve(cfg, opts, progress)
+        rm = RunModel.from_table(t["prepared"])
+    else:
+        opts = ModelOptions.from_run(cfg)
+        if cfg.replay is not None and not os.path.isfile(cfg.replay.file):
+            # Nothing to read ahead (an injected tick source, or no such file: the replay
+            # itself reports that): the model comes from --model, or the stream (warm-up).
+            cfg = replace(cfg, replay=None)
+    if opts is not None and cfg.replay is not None and meanwhile is not None \
+            and opts.worker and can_fork():
+        return identify_beside(cfg, opts, progress, meanwhile)
+    if opts is not None and (opts.path is not None or cfg.replay is not None):
+        rm = _resolve(cfg, opts, progress)
+    secs = time.perf_counter() - t0
+    if meanwhile is not None:
+        meanwhile()
+    return rm, secs
+
+
+def identify_beside(cfg: RunConfig, opts: ModelOptions,
+                    progress: Callable[[str], None] | None,
+                    meanwhile: Callable[[], None] | None) -> tuple[RunModel, float]:
+    """:func:`_resolve` from the replay input in a forked worker while ``meanwhile()`` runs
+    here (:func:`services.forked.run_beside`): the model and the worker's seconds. The same
+    model, byte for byte: its JSON form crosses, as to a ``--processes`` child."""
+
+    def work(say: Callable[[str], None]) -> tuple[dict[str, Any], float]:
+        t0 = time.perf_counter()
+        rm = _resolve(cfg, opts, say if progress is not None else None)
+        return rm.to_table(), time.perf_counter() - t0
+
+    table, secs = run_beside(work, meanwhile, progress)
+    return RunModel.from_table(table), secs
 
 
 def _resolve(cfg: RunConfig, opts: ModelOptions,
@@ -639,21 +678,24 @@ def model_file_for(cfg: RunConfig) -> Path | None:
     return out.with_name(out.stem + ".model.toml")
 
 
-def prepare_run_model(cfg: RunConfig, progress: Callable[[str], None] | None = None
+def prepare_run_model(cfg: RunConfig, progress: Callable[[str], None] | None = None,
+                      meanwhile: Callable[[], None] | None = None
                       ) -> tuple[RunConfig, RunModel | None, float]:
     """Resolve the run's model once, before the services start (module docstring).
 
     Returns ``(cfg with services_cfg["model"]["prepared"], the model, seconds it took)``;
     ``cfg`` unchanged when no service of the run needs a model or no model can be resolved
     before the stream (live feed). Writes ``OUT.model.toml`` beside a recording.
+    ``meanwhile()`` is run once in any case, beside the identification when it can be
+    (:func:`resolve`); the seconds are the model's alone.
     """
     if not wants_model(cfg):
+        if meanwhile is not None:
+            meanwhile()
         return cfg, None, 0.0
-    t0 = time.perf_counter()
-    rm = resolve(cfg, progress)
+    rm, elapsed = _resolve_timed(cfg, progress, meanwhile)
     if rm is None:
         return cfg, None, 0.0
-    elapsed = time.perf_counter() - t0
     opts = ModelOptions.from_run(cfg)
     path = model_file_for(cfg)
     if path is not None and opts.write and path.parent.is_dir():

@@ -38,6 +38,7 @@ used) is counted in ``dropped``, reported as ``message.rejected`` and skipped.
 from __future__ import annotations
 
 import bisect
+import csv
 import importlib
 import math
 from collections import deque
@@ -160,24 +161,53 @@ class LeakTruth:
 
     @classmethod
     def read(cls, path: str | Path) -> LeakTruth:
-        """From a truth CSV (columns ``t_ns``, ``leak_kg_s``); InputError when unusable."""
-        import pandas as pd
-
+        """From a truth CSV (columns ``t_ns``, ``leak_kg_s``; any others ignored); rows
+        whose two cells are not numbers are skipped, as ``pandas.to_numeric(errors=
+        "coerce")`` would (read with :mod:`csv`: pandas costs 0.2-0.5 s to import at the
+        twin's start). InputError when unusable."""
         p = str(path)
+        t_l: list[int] = []
+        f_l: list[float] = []
         try:
-            df = pd.read_csv(p, usecols=["t_ns", "leak_kg_s"])
+            with open(p, newline="", encoding="utf-8-sig") as fh:
+                rows = csv.reader(fh)
+                head = next(rows, None)
+                cols = [c.strip() for c in head] if head is not None else []
+                if "t_ns" not in cols or "leak_kg_s" not in cols:
+                    raise InputError("not a truth file: it needs the columns t_ns and "
+                                     f"leak_kg_s (header: {','.join(cols) or 'none'})", file=p)
+                it, jf = cols.index("t_ns"), cols.index("leak_kg_s")
+                for row in rows:
+                    t = _int_cell(row[it]) if it < len(row) else None
+                    f = _float_cell(row[jf]) if jf < len(row) else None
+                    if t is not None and f is not None:
+                        t_l.append(t)
+                        f_l.append(f)
         except FileNotFoundError:
             raise InputError("no such truth file", file=p) from None
-        except (ValueError, OSError, UnicodeDecodeError, pd.errors.ParserError) as exc:
+        except (OSError, UnicodeDecodeError, csv.Error) as exc:
             raise InputError(f"not a truth file (t_ns, leak_kg_s): {exc}", file=p) from None
-        t = pd.to_numeric(df["t_ns"], errors="coerce")
-        f = pd.to_numeric(df["leak_kg_s"], errors="coerce")
-        ok = (t.notna() & f.notna()).to_numpy()
-        if not ok.any():
+        if not t_l:
             raise InputError("truth file has no usable leak_kg_s rows", file=p)
-        tt = t.to_numpy()[ok].astype(np.int64)
+        tt = np.array(t_l, dtype=np.int64)
         order = np.argsort(tt, kind="stable")
-        return cls(tt[order], np.maximum(f.to_numpy(dtype=np.float64)[ok][order], 0.0))
+        return cls(tt[order], np.maximum(np.array(f_l, dtype=np.float64)[order], 0.0))
+
+
+def _float_cell(text: str) -> float | None:
+    try:
+        x = float(text)
+    except ValueError:
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _int_cell(text: str) -> int | None:
+    try:
+        return int(text)  # exact: t_ns is beyond a float's 53 bits
+    except ValueError:
+        x = _float_cell(text)
+        return None if x is None else int(x)
 
 
 def truth_for(cfg: RunConfig, opts: PlantOptions) -> LeakTruth | None:
@@ -362,6 +392,17 @@ class PlantService(StreamService):
             self.last_t_ns = s.t_ns
             self.done_seq = s.seq
         return worked
+
+
+def prewarm(cfg: RunConfig) -> None:
+    """The high-fidelity plant's steam tables (cached, 0.1-0.2 s) ahead of :func:`build`
+    (services.registry.prewarm)."""
+    if cfg.plant in (None, "", "hifi"):
+        from pipeline.plant.hifi import HifiParams
+        from pipeline.plant.steam import steam_tables
+
+        p = HifiParams()
+        steam_tables(p.p_steam_bar, p.p_spray_bar)
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> PlantService:

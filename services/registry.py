@@ -131,6 +131,20 @@ def factory_of(name: str, cfg: RunConfig) -> Callable[[RunConfig, Bus, Clock], S
     return fn
 
 
+def prewarm(cfg: RunConfig) -> None:
+    """Import what the services of ``cfg``'s run will need (each service's module, and
+    whatever its optional ``prewarm(cfg)`` imports: torch for the gains service), ahead of
+    building them: ``hrsg replay`` does it while its model is identified beside it
+    (services.model_setup.resolve)."""
+    import sys
+
+    for name in cfg.services or selected(cfg):
+        fn = factory_of(name, cfg)
+        warm = getattr(sys.modules.get(fn.__module__), "prewarm", None)
+        if callable(warm):
+            warm(cfg)
+
+
 def build(name: str, cfg: RunConfig, bus: Bus, clock: Clock) -> Service:
     """Build the named service for ``cfg``'s run."""
     svc = factory_of(name, cfg)(cfg, bus, clock)

@@ -114,7 +114,11 @@ def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> Ru
         if not quiet:
             print(text, file=sys.stderr, flush=True)
 
-    cfg, rm, secs = prepare_run_model(cfg, progress=say)
+    from services import registry
+
+    # Threads: the services' imports (torch) run here while a forked worker identifies.
+    meanwhile = None if cfg.processes else (lambda: registry.prewarm(cfg))
+    cfg, rm, secs = prepare_run_model(cfg, progress=say, meanwhile=meanwhile)
     if rm is not None:
         say(f"{rm.describe()}, in {secs:.1f} s")
         for w in rm.warnings:

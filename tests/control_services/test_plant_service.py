@@ -161,6 +161,30 @@ def test_leak_truth_reader_rejects_what_is_not_a_truth_file(tmp_path: Path) -> N
     assert (t.at(5), t.at(15), t.at(25)) == (0.0, 0.5, 1.0)
 
 
+def test_leak_truth_reader_agrees_with_pandas(tmp_path: Path) -> None:
+    """The truth reader (csv module) against pandas.read_csv + to_numeric(coerce): the
+    bundled demo's truth file, and one with blank, non-numeric and unsorted rows."""
+    import pandas as pd
+
+    from tests.conftest import RECORDINGS
+
+    odd = tmp_path / "odd.truth.csv"
+    odd.write_text("x,leak_kg_s,t_ns\n1,0.5,30\n2,,40\n3,abc,50\n4,0.25,10\n"
+                   "5,-0.1,20\n6,0.7,\n7,1e-1,60\n")
+    for path in (RECORDINGS / "demo" / "demo-leak-ramp6.csv.truth.csv", odd):
+        df = pd.read_csv(path, usecols=["t_ns", "leak_kg_s"])
+        t = pd.to_numeric(df["t_ns"], errors="coerce")
+        f = pd.to_numeric(df["leak_kg_s"], errors="coerce")
+        ok = (t.notna() & f.notna()).to_numpy()
+        tt = t.to_numpy()[ok].astype(np.int64)
+        order = np.argsort(tt, kind="stable")
+        got = LeakTruth.read(path)
+        assert np.array_equal(got.t_ns, tt[order])
+        assert np.array_equal(got.leak_kg_s,
+                              np.maximum(f.to_numpy(dtype=np.float64)[ok][order], 0.0))
+    assert LeakTruth.read(odd).t_ns.tolist() == [10, 20, 30, 60]
+
+
 def test_bad_commands_and_disturbances_are_counted_and_skipped() -> None:
     svc, bus, tap = _service(_twin_cfg(USER))
     put(bus, keys.disturbance(), sample(0))

@@ -4,6 +4,7 @@ a model file; the same for every service of the run; recorded; warm-up on a live
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -187,3 +188,49 @@ def test_valve_warnings_say_what_happened(rm: RunModel) -> None:
     credible = rm.valve_fit.zero_flow_credible
     assert sum("is an extrapolation" in w for w in rm.warnings) == (0 if credible else 1)
     assert rm.judges_standing_flow == credible
+
+
+def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch
+                                                                 ) -> None:
+    """``prepare_run_model(meanwhile=...)``: the fit runs in a forked worker while
+    ``meanwhile`` runs here; the model, its file and the progress lines are those of the
+    fit in this process."""
+    import services.model_setup as ms
+    from services.forked import can_fork
+
+    forks: list[int] = []
+    real = ms.run_beside
+
+    def spy(*a: object, **k: object) -> object:
+        forks.append(1)
+        return real(*a, **k)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ms, "run_beside", spy)
+    inline_lines: list[str] = []
+    cfg1, rm1, _ = prepare_run_model(_demo_cfg(tmp_path, fit_hours=0.5), inline_lines.append)
+    assert not forks  # no meanwhile: nothing to overlap, the fit runs here
+    calls: list[int] = []
+    lines: list[str] = []
+    cfg2, rm2, secs = prepare_run_model(_demo_cfg(tmp_path, fit_hours=0.5), lines.append,
+                                        meanwhile=lambda: calls.append(os.getpid()))
+    assert calls == [os.getpid()] and forks == ([1] if can_fork() else [])
+    assert rm1 is not None and rm2 is not None and secs > 0
+    assert rm2.to_table() == rm1.to_table() and rm2.sha256 == rm1.sha256
+    assert cfg2.services_cfg["model"] == cfg1.services_cfg["model"]
+    assert lines == inline_lines and lines[0].startswith("identifying the model from")
+    assert model_file_for(cfg2).read_text() == rm1.toml  # type: ignore[union-attr]
+    # [services.model] worker = false keeps the fit here.
+    forks.clear()
+    calls.clear()
+    _, rm3, _ = prepare_run_model(_demo_cfg(tmp_path, fit_hours=0.5, worker=False),
+                                  meanwhile=lambda: calls.append(1))
+    assert forks == [] and calls == [1] and rm3 is not None and rm3.sha256 == rm1.sha256
+
+
+def test_an_error_of_the_worker_is_the_error_of_the_command(tmp_path: Path) -> None:
+    cfg = _demo_cfg(tmp_path, path=str(tmp_path / "missing.toml"))
+    calls: list[int] = []
+    with pytest.raises(InputError, match=r"missing\.toml: model file not found") as ei:
+        prepare_run_model(cfg, meanwhile=lambda: calls.append(1))
+    assert ei.value.file == str(tmp_path / "missing.toml") and calls == [1]
