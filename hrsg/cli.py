@@ -7,6 +7,7 @@ tag, never a traceback); 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import os
@@ -128,5 +129,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
 
+def run() -> NoReturn:
+    """The ``hrsg`` program (console script, ``python -m hrsg.cli``): :func:`main`, then
+    :func:`exit_now`. Tests and other callers use :func:`main`, which returns."""
+    exit_now(main())
+
+
+def exit_now(rc: int) -> NoReturn:
+    """End the process with status ``rc`` without the interpreter's teardown of every
+    module: with torch loaded it takes 0.4-0.6 s (about 5 % of a 2 h twin replay) and does
+    nothing a finished command needs. What does matter runs first: the ``atexit`` handlers
+    (logging's flush and close, ``weakref.finalize`` callbacks such as temporary
+    directories) and the flush of stdout and stderr. While another non-daemon thread is
+    still running, or where ``atexit`` cannot be run by hand, the normal exit instead."""
+    import atexit
+    import threading
+
+    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
+    others = [t for t in threading.enumerate()
+              if t is not threading.current_thread() and not t.daemon]
+    if run_exitfuncs is None or others:
+        sys.exit(rc)
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:  # output piped into e.g. `head`: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except ValueError:  # stdout closed
+        pass
+    run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

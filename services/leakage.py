@@ -49,6 +49,7 @@ from typing import Any
 
 from pipeline import leakage
 from pipeline.errors import ConfigError, InputError
+from pipeline.leakage import cusum
 from pipeline.messages import LeakStatus, PlantSample, StateEstimate, encode
 from services import keys
 from services.bus import Bus, PendingQuery, Publisher, QueryInbox
@@ -315,10 +316,18 @@ def _json(obj: Any) -> bytes:
     return json.dumps(obj).encode()
 
 
-def prewarm(cfg: RunConfig) -> None:
-    """Import scipy.optimize (the CUSUM threshold's root finder, 0.3-0.5 s) ahead of
-    :func:`build` (services.registry.prewarm)."""
-    import scipy.optimize  # noqa: F401
+def precompute(cfg: RunConfig, model: RunModel | None) -> Any:
+    """The CUSUM threshold of the run's detector (scipy: 0.3-0.5 s to import), ahead of
+    :func:`build` (services.registry.precompute); None without a model yet (live feed)."""
+    if model is None:
+        return None
+    model.leak_config(LeakageOptions.from_run(cfg).detector).threshold()
+    return cusum.known_thresholds()
+
+
+def install(cfg: RunConfig, thresholds: Any) -> None:
+    """Cache :func:`precompute`'s thresholds (services.registry.install)."""
+    cusum.remember_thresholds(thresholds)
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> LeakageService:

@@ -591,12 +591,34 @@ def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None,
     ``meanwhile()`` (the caller's own start-up) runs once in any case; when the model is
     read from the replay input and ``[services.model] worker`` allows, beside it: the
     reading and the fit run in a forked worker (:mod:`services.forked`), on another core."""
-    return _resolve_timed(cfg, progress, meanwhile)[0]
+    return _resolve_timed(cfg, progress, StartUp(meanwhile=meanwhile))[0]
+
+
+@dataclass(frozen=True)
+class StartUp:
+    """A command's own start-up work, arranged around the model's identification
+    (:func:`prepare_run_model`): ``meanwhile()`` here, while the model is identified in a
+    worker when there is one; ``beside(model)`` (model None when there is none), after the
+    fit and in the same worker, returns picklable results that ``settle(results)`` takes
+    here. Without a worker, all three run here, in that order after the fit."""
+
+    meanwhile: Callable[[], None] | None = None
+    beside: Callable[[RunModel | None], Any] | None = None
+    settle: Callable[[Any], None] | None = None
+
+    def here(self, rm: RunModel | None) -> None:
+        """The three in this process."""
+        if self.meanwhile is not None:
+            self.meanwhile()
+        if self.beside is not None:
+            done = self.beside(rm)
+            if self.settle is not None:
+                self.settle(done)
 
 
 def _resolve_timed(cfg: RunConfig, progress: Callable[[str], None] | None,
-                   meanwhile: Callable[[], None] | None) -> tuple[RunModel | None, float]:
-    """:func:`resolve` and the seconds the model took, ``meanwhile`` not counted."""
+                   startup: StartUp) -> tuple[RunModel | None, float]:
+    """:func:`resolve` and the seconds the model took, the start-up work not counted."""
     t0 = time.perf_counter()
     t = cfg.services_cfg.get("model", {})
     opts = None
@@ -609,30 +631,38 @@ def _resolve_timed(cfg: RunConfig, progress: Callable[[str], None] | None,
             # Nothing to read ahead (an injected tick source, or no such file: the replay
             # itself reports that): the model comes from --model, or the stream (warm-up).
             cfg = replace(cfg, replay=None)
-    if opts is not None and cfg.replay is not None and meanwhile is not None \
-            and opts.worker and can_fork():
-        return identify_beside(cfg, opts, progress, meanwhile)
+    if opts is not None and cfg.replay is not None and opts.worker and can_fork() \
+            and (startup.meanwhile is not None or startup.beside is not None):
+        return identify_beside(cfg, opts, progress, startup)
     if opts is not None and (opts.path is not None or cfg.replay is not None):
         rm = _resolve(cfg, opts, progress)
     secs = time.perf_counter() - t0
-    if meanwhile is not None:
-        meanwhile()
+    startup.here(rm)
     return rm, secs
 
 
 def identify_beside(cfg: RunConfig, opts: ModelOptions,
                     progress: Callable[[str], None] | None,
-                    meanwhile: Callable[[], None] | None) -> tuple[RunModel, float]:
-    """:func:`_resolve` from the replay input in a forked worker while ``meanwhile()`` runs
-    here (:func:`services.forked.run_beside`): the model and the worker's seconds. The same
-    model, byte for byte: its JSON form crosses, as to a ``--processes`` child."""
+                    startup: StartUp) -> tuple[RunModel, float]:
+    """:func:`_resolve` from the replay input in a forked worker while
+    ``startup.meanwhile()`` runs here (:func:`services.forked.run_beside`), then
+    ``startup.beside`` in the worker and ``startup.settle`` here: the model and the fit's
+    seconds. The same model, byte for byte: its JSON form crosses, as to a
+    ``--processes`` child."""
 
-    def work(say: Callable[[str], None]) -> tuple[dict[str, Any], float]:
+    def work(say: Callable[[str], None]) -> tuple[dict[str, Any], float, Any]:
         t0 = time.perf_counter()
         rm = _resolve(cfg, opts, say if progress is not None else None)
-        return rm.to_table(), time.perf_counter() - t0
+        secs = time.perf_counter() - t0
+        table = rm.to_table()
+        # beside() sees the model as this process will have it (from its JSON form)
+        done = startup.beside(RunModel.from_table(table)) if startup.beside is not None \
+            else None
+        return table, secs, done
 
-    table, secs = run_beside(work, meanwhile, progress)
+    table, secs, done = run_beside(work, startup.meanwhile, progress)
+    if startup.beside is not None and startup.settle is not None:
+        startup.settle(done)
     return RunModel.from_table(table), secs
 
 
@@ -679,21 +709,23 @@ def model_file_for(cfg: RunConfig) -> Path | None:
 
 
 def prepare_run_model(cfg: RunConfig, progress: Callable[[str], None] | None = None,
-                      meanwhile: Callable[[], None] | None = None
+                      meanwhile: Callable[[], None] | None = None,
+                      startup: StartUp | None = None,
                       ) -> tuple[RunConfig, RunModel | None, float]:
     """Resolve the run's model once, before the services start (module docstring).
 
     Returns ``(cfg with services_cfg["model"]["prepared"], the model, seconds it took)``;
     ``cfg`` unchanged when no service of the run needs a model or no model can be resolved
     before the stream (live feed). Writes ``OUT.model.toml`` beside a recording.
-    ``meanwhile()`` is run once in any case, beside the identification when it can be
-    (:func:`resolve`); the seconds are the model's alone.
+    ``startup`` (or just its ``meanwhile``): the command's own start-up work, run once in
+    any case, beside the identification when it can be (:class:`StartUp`); the seconds are
+    the model's alone.
     """
+    su = startup if startup is not None else StartUp(meanwhile=meanwhile)
     if not wants_model(cfg):
-        if meanwhile is not None:
-            meanwhile()
+        su.here(None)
         return cfg, None, 0.0
-    rm, elapsed = _resolve_timed(cfg, progress, meanwhile)
+    rm, elapsed = _resolve_timed(cfg, progress, su)
     if rm is None:
         return cfg, None, 0.0
     opts = ModelOptions.from_run(cfg)

@@ -394,15 +394,24 @@ class PlantService(StreamService):
         return worked
 
 
-def prewarm(cfg: RunConfig) -> None:
-    """The high-fidelity plant's steam tables (cached, 0.1-0.2 s) ahead of :func:`build`
-    (services.registry.prewarm)."""
-    if cfg.plant in (None, "", "hifi"):
-        from pipeline.plant.hifi import HifiParams
-        from pipeline.plant.steam import steam_tables
+def precompute(cfg: RunConfig, model: Any) -> Any:
+    """The high-fidelity plant's steam tables (0.1 s to build, 0.3 s to import iapws and
+    scipy), ahead of :func:`build` (services.registry.precompute): None for a user's
+    plant."""
+    if cfg.plant not in (None, "", "hifi"):
+        return None
+    from pipeline.plant.hifi import HifiParams
+    from pipeline.plant.steam import steam_tables
 
-        p = HifiParams()
-        steam_tables(p.p_steam_bar, p.p_spray_bar)
+    p = HifiParams()
+    return steam_tables(p.p_steam_bar, p.p_spray_bar)
+
+
+def install(cfg: RunConfig, tables: Any) -> None:
+    """Cache :func:`precompute`'s tables (services.registry.install)."""
+    from pipeline.plant.steam import remember_steam_tables
+
+    remember_steam_tables(tables)
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> PlantService:

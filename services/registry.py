@@ -22,7 +22,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import ConfigError
 
@@ -136,13 +136,41 @@ def prewarm(cfg: RunConfig) -> None:
     whatever its optional ``prewarm(cfg)`` imports: torch for the gains service), ahead of
     building them: ``hrsg replay`` does it while its model is identified beside it
     (services.model_setup.resolve)."""
+    for _, warm in _hooks(cfg, "prewarm"):
+        warm(cfg)
+
+
+def _hooks(cfg: RunConfig, hook: str) -> list[tuple[str, Callable[..., Any]]]:
     import sys
 
+    out = []
     for name in cfg.services or selected(cfg):
-        fn = factory_of(name, cfg)
-        warm = getattr(sys.modules.get(fn.__module__), "prewarm", None)
-        if callable(warm):
-            warm(cfg)
+        fn = getattr(sys.modules.get(factory_of(name, cfg).__module__), hook, None)
+        if callable(fn):
+            out.append((name, fn))
+    return out
+
+
+def precompute(cfg: RunConfig, model: Any) -> dict[str, Any]:
+    """What the services of ``cfg``'s run can compute before they start, without torch,
+    by service: each module's optional ``precompute(cfg, model) -> picklable | None``
+    (the high-fidelity plant's steam tables, the leak detector's CUSUM threshold).
+    ``model``: the run's :class:`services.model_setup.RunModel`, or None. ``hrsg replay``
+    runs it in the worker that identifies the model, then :func:`install` here."""
+    out: dict[str, Any] = {}
+    for name, fn in _hooks(cfg, "precompute"):
+        value = fn(cfg, model)
+        if value is not None:
+            out[name] = value
+    return out
+
+
+def install(cfg: RunConfig, computed: dict[str, Any]) -> None:
+    """Hand :func:`precompute`'s results to the services' modules (``install(cfg, value)``),
+    before they are built."""
+    for name, fn in _hooks(cfg, "install"):
+        if name in computed:
+            fn(cfg, computed[name])
 
 
 def build(name: str, cfg: RunConfig, bus: Bus, clock: Clock) -> Service:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -50,3 +51,20 @@ def test_every_command_has_help() -> None:
     for name in names:
         out = run(name, "--help")
         assert out.returncode == 0 and f"hrsg {name}" in out.stdout, name
+
+
+def test_the_program_exits_quickly_without_losing_output_or_cleanup(tmp_path: Path) -> None:
+    """hrsg.cli.exit_now (the console script's exit): the status, every byte written to
+    stdout, and the atexit work (a temporary directory's finalizer) all survive."""
+    script = ("import sys, tempfile\n"
+              "from hrsg.cli import exit_now\n"
+              "d = tempfile.TemporaryDirectory(dir=sys.argv[1])\n"
+              "print(d.name)\n"
+              "sys.stdout.write('x' * 200000 + '\\n')\n"
+              "exit_now(3)\n")
+    p = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True,
+                       text=True, check=False)
+    assert p.returncode == 3, p.stderr
+    name, xs = p.stdout.splitlines()
+    assert xs == "x" * 200000
+    assert Path(name).parent == tmp_path and not Path(name).exists()

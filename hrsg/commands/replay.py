@@ -115,10 +115,16 @@ def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> Ru
             print(text, file=sys.stderr, flush=True)
 
     from services import registry
+    from services.model_setup import StartUp
 
-    # Threads: the services' imports (torch) run here while a forked worker identifies.
-    meanwhile = None if cfg.processes else (lambda: registry.prewarm(cfg))
-    cfg, rm, secs = prepare_run_model(cfg, progress=say, meanwhile=meanwhile)
+    # Threads: the services' imports (torch) run here while a forked worker identifies the
+    # model, then derives what the services can without torch (steam tables, the CUSUM
+    # threshold); --processes: each child starts its own service.
+    startup = None if cfg.processes else StartUp(
+        meanwhile=lambda: registry.prewarm(cfg),
+        beside=lambda model: registry.precompute(cfg, model),
+        settle=lambda computed: registry.install(cfg, computed))
+    cfg, rm, secs = prepare_run_model(cfg, progress=say, startup=startup)
     if rm is not None:
         say(f"{rm.describe()}, in {secs:.1f} s")
         for w in rm.warnings:

@@ -17,7 +17,6 @@ temperature in degC, pressure in bar.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
@@ -135,13 +134,34 @@ class SteamTables:
         return self.T_steam(h)
 
 
-@lru_cache(maxsize=8)
+_TABLES: dict[tuple[float, float], SteamTables] = {}  # steam_tables' cache
+
+
 def steam_tables(p_bar: float = 100.0, p_water_bar: float = 125.0) -> SteamTables:
-    """Build (once per pressure pair, then cached) the IF97 tables.
+    """The IF97 tables of a pressure pair: built once (about 0.1 s, and 0.3 s to import
+    ``iapws`` and scipy the first time), then cached (:func:`remember_steam_tables`).
 
     p_bar: steam pressure [bar]; p_water_bar: spray-water pressure [bar] (feed-pump side).
-    About 0.1 s to build.
     """
+    key = (float(p_bar), float(p_water_bar))
+    tables = _TABLES.get(key)
+    if tables is None:
+        tables = _TABLES[key] = _build_tables(*key)
+    return tables
+
+
+def cached_steam_tables() -> list[SteamTables]:
+    """The tables built or remembered in this process."""
+    return list(_TABLES.values())
+
+
+def remember_steam_tables(tables: SteamTables) -> None:
+    """Cache tables built elsewhere (``hrsg replay``'s start-up worker process: the same
+    function of the same pressures, so the same tables)."""
+    _TABLES[(float(tables.p_bar), float(tables.p_water_bar))] = tables
+
+
+def _build_tables(p_bar: float, p_water_bar: float) -> SteamTables:
     t_sat = saturation_temperature_c(p_bar)
     t_sat_w = saturation_temperature_c(p_water_bar)
     # Steam grid from just above saturation, aligned to the grid step.

@@ -234,3 +234,30 @@ def test_an_error_of_the_worker_is_the_error_of_the_command(tmp_path: Path) -> N
     with pytest.raises(InputError, match=r"missing\.toml: model file not found") as ei:
         prepare_run_model(cfg, meanwhile=lambda: calls.append(1))
     assert ei.value.file == str(tmp_path / "missing.toml") and calls == [1]
+
+
+def test_startup_work_beside_the_fit_runs_in_the_worker_and_settles_here(tmp_path: Path
+                                                                         ) -> None:
+    from services.forked import can_fork
+    from services.model_setup import StartUp
+
+    order: list[str] = []
+    settled: list[object] = []
+
+    def beside(model: RunModel | None) -> tuple[int, str | None]:
+        return os.getpid(), None if model is None else model.sha256
+
+    su = StartUp(meanwhile=lambda: order.append("meanwhile"), beside=beside,
+                 settle=settled.append)
+    _, rm, _ = prepare_run_model(_demo_cfg(tmp_path, fit_hours=0.5), startup=su)
+    assert rm is not None and order == ["meanwhile"] and len(settled) == 1
+    pid, sha = settled[0]  # type: ignore[misc]
+    assert sha == rm.sha256  # the model as the services will have it
+    assert (pid != os.getpid()) == can_fork()
+    # Without a model to resolve (no estimator, no detector): all three here, model None.
+    settled.clear()
+    cfg = with_model_options(_demo_cfg(tmp_path), fit_hours=0.5)
+    cfg = replace(cfg, services_cfg={**cfg.services_cfg, "estimator": {"enabled": False},
+                                     "leakage": {"enabled": False}})
+    _, none, _ = prepare_run_model(cfg, startup=su)
+    assert none is None and settled == [(os.getpid(), None)]
