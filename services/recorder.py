@@ -36,6 +36,10 @@ from services.mcap_store import Recording, RecordingHeader
 from services.runtime import END_KIND, Service
 
 DRAIN_PER_POLL = 8192  # messages handled per poll() at most
+TRICKLE = 256  # a poll that took fewer messages than this drained a steady trickle: then
+BATCH_WAIT_S = 2e-3  # wait this long before the next look, so messages are taken in
+#                      batches: every wake-up takes the interpreter lock from the stream
+#                      services (a 2 h twin: ~10,000 wake-ups a second otherwise) [s]
 LOST_QUIET_S = 0.5  # after a service vanished without service.end: wait for stragglers [s]
 
 
@@ -151,6 +155,8 @@ class RecorderService(Service):
             self.processed += n
             if top > self.last_t_ns:
                 self.last_t_ns = top
+            if n < TRICKLE:
+                self.clock.sleep(BATCH_WAIT_S)
         self._maybe_flush()
         return not self._should_finish()
 

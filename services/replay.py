@@ -56,7 +56,9 @@ from services.sources import OpenedSource, TickSource, open_source
 
 TICKS_PER_POLL = 2048  # ticks published per poll() at most (then heartbeat, control)
 POLL_SLICE_S = 0.05  # longest sleep inside one poll() [s]
-TWIN_WAIT_S = 200e-6  # twin: sleep while waiting for the plant to catch up [s]
+TWIN_WAIT_S = 2e-3  # twin: sleep while waiting for the plant to catch up (it is up to
+#                    twin_ahead ticks behind: a few ms more do not stall it, and fewer
+#                    wake-ups leave the interpreter lock to the stream services) [s]
 CONTROL_EVERY_AFAP = 64  # check the control queryable every N ticks when not pacing
 
 

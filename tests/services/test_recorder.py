@@ -53,6 +53,7 @@ def test_payloads_as_received_schemas_log_time_metadata(tmp_path: Path) -> None:
     bus.publisher(keys.event()).put(encode(Event(t_ns=10**18 + 9, source="a",
                                                  kind="service.end", severity="info",
                                                  text="a finished")))
+    wall_at_receipt = clock.wall_ns()  # the manual clock moves only when the recorder waits
     while rec.poll(0.01):
         pass
     rec.stop()
@@ -67,7 +68,7 @@ def test_payloads_as_received_schemas_log_time_metadata(tmp_path: Path) -> None:
     assert got[keys.sample()][:3] == (s, 10**18, 10**18)
     assert got["hrsg/u1/custom"][:2] == (odd, 10**18 + 5)
     assert got["hrsg/u1/custom"][3] is None
-    assert got["hrsg/u1/health/a"][1] == clock.wall_ns()  # heartbeat t_ns 0 -> wall time
+    assert got["hrsg/u1/health/a"][1] == wall_at_receipt  # heartbeat t_ns 0 -> wall time
     assert got["hrsg/u1/junk"][0] == b"not json" and "elsewhere/x" not in got
     assert rec.unparsed == 1
     sc = got[keys.sample()][3]
