@@ -544,8 +544,8 @@ def _shared_loop(group: Sequence[Service], stop: StopControl, errors: dict[str, 
         while alive:
             _pass_on_stop(alive, stop, watch_parent)
             worked = False
+            c0 = thread_time()  # one reading per service a round: each ends the last's
             for svc in tuple(alive):
-                c0 = thread_time()
                 running = False
                 try:
                     running, w = svc.pump_once()
@@ -557,7 +557,9 @@ def _shared_loop(group: Sequence[Service], stop: StopControl, errors: dict[str, 
                 if not running:
                     alive.remove(svc)
                     _stop_service(svc, errors)
-                svc.cpu_s += thread_time() - c0
+                c1 = thread_time()
+                svc.cpu_s += c1 - c0
+                c0 = c1
             if worked:
                 delay = MIN_SLEEP_S
             elif alive:

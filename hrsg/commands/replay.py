@@ -98,9 +98,22 @@ def run(args: argparse.Namespace) -> int:
                  "checkpoint": str(Path(args.pinn_model).resolve())}
         cfg = replace(cfg, services_cfg={**cfg.services_cfg, "gains": gains})
     cfg = _with_run_model(cfg, args, quiet)
+    _freeze_startup_objects()
     summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)))
     print(summary.format())
     return 130 if summary.interrupted else 0
+
+
+def _freeze_startup_objects() -> None:
+    """What the start-up built (torch's and every other module, the model) lives as long
+    as the run: out of the cyclic collector's way, so that its full collections do not
+    scan 190,000 objects (80-90 ms each) while the stream runs. No collection first (it
+    would cost as much): what little start-up garbage is frozen with the rest stays until
+    the process exits. In the command only: a process that calls run_replay repeatedly
+    (the tests) keeps the collector as it is."""
+    import gc
+
+    gc.freeze()
 
 
 def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> RunConfig:
