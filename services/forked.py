@@ -21,6 +21,7 @@ not copied and the child does not touch what they guard.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import pickle
@@ -74,8 +75,14 @@ def _child(work: Callable[[Say], Any], w: int) -> None:
 def run_beside(work: Callable[[Say], T], meanwhile: Callable[[], None] | None = None,
                progress: Say | None = None) -> T:
     """``work`` in a forked worker, ``meanwhile()`` here; ``work``'s value (module
-    docstring). Call only when :func:`can_fork` is true."""
+    docstring). Call only when :func:`can_fork` is true. The cyclic collector ignores the
+    objects that exist at the fork until the worker has ended (``gc.freeze``, undone on
+    return, with any freeze of the caller's): its collections would write to every
+    object, and so copy every page the two processes share."""
     r, w = os.pipe()
+    # Out of the collector's sight until the worker is done: a collection in either process
+    # would write to every object's header, copying each shared page (copy-on-write).
+    gc.freeze()
     pid = os.fork()
     if pid == 0:  # pragma: no cover - the child ends in os._exit
         os.close(r)
@@ -104,6 +111,7 @@ def run_beside(work: Callable[[Say], T], meanwhile: Callable[[], None] | None = 
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         _, status = os.waitpid(pid, 0)
+        gc.unfreeze()
     if got is None:
         how = f"signal {-os.waitstatus_to_exitcode(status)}" \
             if os.WIFSIGNALED(status) else f"status {os.waitstatus_to_exitcode(status)}"
