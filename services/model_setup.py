@@ -582,25 +582,23 @@ def _align(signals: tuple[str, ...], values: NDArray[np.float64], quality: NDArr
 
 
 
-def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None,
-            meanwhile: Callable[[], None] | None = None) -> RunModel | None:
+def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None) -> RunModel | None:
     """The run's model: prepared, from ``--model``, or identified from the replay input;
     None when neither a model nor a readable input file is given (a live feed, an injected
-    tick source: :class:`WarmUp`).
-
-    ``meanwhile()`` (the caller's own start-up) runs once in any case; when the model is
-    read from the replay input and ``[services.model] worker`` allows, beside it: the
-    reading and the fit run in a forked worker (:mod:`services.forked`), on another core."""
-    return _resolve_timed(cfg, progress, StartUp(meanwhile=meanwhile))[0]
+    tick source: :class:`WarmUp`). In this process (:func:`prepare_run_model` can fit in a
+    worker beside the command's own start-up)."""
+    return _resolve_timed(cfg, progress, StartUp())[0]
 
 
 @dataclass(frozen=True)
 class StartUp:
     """A command's own start-up work, arranged around the model's identification
-    (:func:`prepare_run_model`): ``meanwhile()`` here, while the model is identified in a
-    worker when there is one; ``beside(model)`` (model None when there is none), after the
-    fit and in the same worker, returns picklable results that ``settle(results)`` takes
-    here. Without a worker, all three run here, in that order after the fit."""
+    (:func:`prepare_run_model`): ``meanwhile()`` here, while the model is read and fitted
+    in a forked worker (:mod:`services.forked`, on another core) when the model comes from
+    the replay input and ``[services.model] worker`` allows; ``beside(model)`` (model None
+    when there is none), after the fit and in the same worker, returns picklable results
+    that ``settle(results)`` takes here. Without a worker, all three run here, in that
+    order after the fit."""
 
     meanwhile: Callable[[], None] | None = None
     beside: Callable[[RunModel | None], Any] | None = None

@@ -135,7 +135,7 @@ def prewarm(cfg: RunConfig) -> None:
     """Import what the services of ``cfg``'s run will need (each service's module, and
     whatever its optional ``prewarm(cfg)`` imports: torch for the gains service), ahead of
     building them: ``hrsg replay`` does it while its model is identified beside it
-    (services.model_setup.resolve)."""
+    (services.model_setup.StartUp)."""
     for _, warm in _hooks(cfg, "prewarm"):
         warm(cfg)
 
