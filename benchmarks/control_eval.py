@@ -39,8 +39,6 @@ from __future__ import annotations
 import argparse
 import functools
 import math
-import re
-import subprocess
 import sys
 import tempfile
 import time
@@ -379,23 +377,20 @@ def goal_lines(res: Results) -> list[str]:
 def zenoh_check(path: Path, folder: Path) -> list[str]:
     """``hrsg replay PATH --mode twin --controller proposed --afap --record`` as a
     subprocess; its wall time; then its streams against the pure-core twin."""
+    from twin_wall import timed_twin  # benchmarks/, beside this script
+
     from services.mcap_store import iter_messages
 
     out = folder / "twin.mcap"
-    cmd = [sys.executable, "-m", "hrsg.cli", "-q", "replay", str(path), "--mode", "twin",
-           "--controller", "proposed", "--afap", "--record", str(out)]
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
-    wall = time.perf_counter() - t0
+    p, wall, stream = timed_twin(ROOT, path, out)
     if p.returncode != 0:
         return [f"hrsg replay failed ({p.returncode}): {p.stderr.strip()}"]
     first = p.stdout.splitlines()[0] if p.stdout else ""
-    m = re.search(r"of plant time in ([\d.]+) s", first)
     lines = [f"$ hrsg replay {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path} "
              "--mode twin --controller proposed --afap --record twin.mcap",
              f"  {first}",
              f"  wall time of the whole command {wall:.2f} s (goal <= 10 s for 2 h); stream "
-             f"{m.group(1) if m else '?'} s"]
+             f"{'?' if stream is None else f'{stream:.2f}'} s"]
 
     def read(key: str, typ: type[Any]) -> list[Any]:
         return [msgspec.json.decode(x.payload, type=typ)

@@ -30,16 +30,25 @@ DEMO = ROOT / "recordings" / "demo" / "demo-leak-ramp6.csv"
 GOAL_S = 10.0
 
 
-def one_run(repo: Path, file: Path, out: Path) -> tuple[float, float | None]:
+def timed_twin(repo: Path, file: Path, out: Path
+               ) -> tuple[subprocess.CompletedProcess[str], float, float | None]:
+    """``hrsg replay FILE --mode twin --controller proposed --afap --record OUT`` from the
+    checkout ``repo``: (the finished process, its wall time [s], the stream time [s] its
+    summary line reports). ``benchmarks/control_eval.py`` times the real path with it."""
     cmd = [sys.executable, "-m", "hrsg.cli", "-q", "replay", str(file), "--mode", "twin",
            "--controller", "proposed", "--afap", "--record", str(out)]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0
+    m = re.search(r"of plant time in ([\d.]+) s", p.stdout)
+    return p, wall, float(m.group(1)) if m else None
+
+
+def one_run(repo: Path, file: Path, out: Path) -> tuple[float, float | None]:
+    p, wall, stream = timed_twin(repo, file, out)
     if p.returncode != 0:
         raise SystemExit(f"{repo}: hrsg replay failed ({p.returncode}): {p.stderr.strip()}")
-    m = re.search(r"of plant time in ([\d.]+) s", p.stdout)
-    return wall, float(m.group(1)) if m else None
+    return wall, stream
 
 
 def main() -> int:
