@@ -83,16 +83,17 @@ def pinn_inputs(sample: PlantSample, leak_kg_s: float | None) -> Any:
     from pipeline.pinn.online import PinnInputs
 
     v, q = sample.values, sample.quality
-
-    def get(name: str) -> float | None:
-        x = v.get(name)
-        return None if x is None or not is_usable(q.get(name, "good")) else float(x)
-
+    x: list[float | None] = []
+    for name in _PINN_SIGNALS:
+        val = v.get(name)
+        x.append(None if val is None or not is_usable(q.get(name, "good")) else float(val))
     return PinnInputs(
-        t_ns=sample.t_ns, T_sh_out_c=get("T_sh_out"), T_dsh_out_c=get("T_dsh_out"),
-        T_gt_c=get("T_gt"), m_steam_kg_s=get("m_steam"), u_kg_s=get("u_cmd"),
-        leak_kg_s=leak_kg_s, T_sp_c=get("T_sp"), T_dsh_in_c=get("T_dsh_in"),
-        T_spray_c=get("T_spray"))
+        t_ns=sample.t_ns, T_sh_out_c=x[0], T_dsh_out_c=x[1], T_gt_c=x[2], m_steam_kg_s=x[3],
+        u_kg_s=x[4], leak_kg_s=leak_kg_s, T_sp_c=x[5], T_dsh_in_c=x[6], T_spray_c=x[7])
+
+
+_PINN_SIGNALS = ("T_sh_out", "T_dsh_out", "T_gt", "m_steam", "u_cmd", "T_sp", "T_dsh_in",
+                 "T_spray")  # pinn_inputs' order
 
 
 class GainsCore:

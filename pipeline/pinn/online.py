@@ -66,10 +66,6 @@ class PinnInputs:
 
     def row(self, cfg: PinnConfig) -> tuple[Array, str | None]:
         """The history row (``COLUMNS`` order) and why it is invalid (None when valid)."""
-
-        def ok(x: float | None, lo: float, hi: float) -> bool:
-            return x is not None and math.isfinite(x) and lo <= x <= hi
-
         sp = cfg.setpoint_c if cfg.setpoint_c is not None else self.T_sp_c
         checks = (
             ("T_sh_out", self.T_sh_out_c, 200.0, 800.0),
@@ -81,7 +77,7 @@ class PinnInputs:
             ("T_sp", sp, 200.0, 800.0),
         )
         for name, x, lo, hi in checks:
-            if not ok(x, lo, hi):
+            if x is None or not math.isfinite(x) or not lo <= x <= hi:
                 return np.full(len(COLUMNS), np.nan), f"{name} bad or missing"
         assert self.T_gt_c is not None
         t_in = self.T_dsh_in_c
@@ -249,11 +245,11 @@ def step(cfg: PinnConfig, state: PinnState, inp: PinnInputs) -> tuple[PinnState,
         reason = f"tick out of order ({dt_s:g} s after the previous)"
     h = state.hist
     ok = reason is None
-    if not ok:
+    if not ok:  # (a valid row is finite: every input was checked)
         prev, _ = h.last(1)
         row = prev[-1].copy() if len(prev) else row
-    if not np.all(np.isfinite(row)):  # nothing valid yet to hold
-        row = np.zeros(len(COLUMNS))
+        if not np.all(np.isfinite(row)):  # nothing valid yet to hold
+            row = np.zeros(len(COLUMNS))
     # Residual of the new row against the previous one (its water from D ticks before).
     rows, flags = h.last(cfg.spray_delay_ticks + 1)
     r = (0.0, 0.0)
