@@ -707,7 +707,6 @@ def model_file_for(cfg: RunConfig) -> Path | None:
 
 
 def prepare_run_model(cfg: RunConfig, progress: Callable[[str], None] | None = None,
-                      meanwhile: Callable[[], None] | None = None,
                       startup: StartUp | None = None,
                       ) -> tuple[RunConfig, RunModel | None, float]:
     """Resolve the run's model once, before the services start (module docstring).
@@ -715,11 +714,10 @@ def prepare_run_model(cfg: RunConfig, progress: Callable[[str], None] | None = N
     Returns ``(cfg with services_cfg["model"]["prepared"], the model, seconds it took)``;
     ``cfg`` unchanged when no service of the run needs a model or no model can be resolved
     before the stream (live feed). Writes ``OUT.model.toml`` beside a recording.
-    ``startup`` (or just its ``meanwhile``): the command's own start-up work, run once in
-    any case, beside the identification when it can be (:class:`StartUp`); the seconds are
-    the model's alone.
+    ``startup``: the command's own start-up work, run once in any case, beside the
+    identification when it can be (:class:`StartUp`); the seconds are the model's alone.
     """
-    su = startup if startup is not None else StartUp(meanwhile=meanwhile)
+    su = startup if startup is not None else StartUp()
     if not wants_model(cfg):
         su.here(None)
         return cfg, None, 0.0

@@ -100,10 +100,15 @@ class PlantOptions:
 # Plant and truth loading
 
 
+def is_hifi(spec: str | None) -> bool:
+    """``--plant`` names the built-in high-fidelity plant (or nothing: the default)."""
+    return spec is None or spec in ("", "hifi")
+
+
 def load_plant(spec: str | None) -> PlantModel:
     """The plant named by ``--plant`` (module docstring); ConfigError when it cannot be
     built."""
-    if spec is None or spec in ("", "hifi"):
+    if spec is None or is_hifi(spec):
         from pipeline.plant.hifi import HifiPlant
 
         return HifiPlant()
@@ -398,7 +403,7 @@ def precompute(cfg: RunConfig, model: Any) -> Any:
     """The high-fidelity plant's steam tables (0.1 s to build, 0.3 s to import iapws and
     scipy), ahead of :func:`build` (services.registry.precompute): None for a user's
     plant."""
-    if cfg.plant not in (None, "", "hifi"):
+    if not is_hifi(cfg.plant):
         return None
     from pipeline.plant.hifi import HifiParams
     from pipeline.plant.steam import steam_tables

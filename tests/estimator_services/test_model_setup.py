@@ -21,6 +21,7 @@ from services.config import RecordOptions, ReplayOptions, RunConfig, from_json, 
 from services.model_setup import (
     ModelOptions,
     RunModel,
+    StartUp,
     WarmUp,
     identify_window,
     model_file_for,
@@ -193,9 +194,9 @@ def test_valve_warnings_say_what_happened(rm: RunModel) -> None:
 def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
                                                                  monkeypatch: pytest.MonkeyPatch
                                                                  ) -> None:
-    """``prepare_run_model(meanwhile=...)``: the fit runs in a forked worker while
-    ``meanwhile`` runs here; the model, its file and the progress lines are those of the
-    fit in this process."""
+    """``prepare_run_model(startup=StartUp(meanwhile=...))``: the fit runs in a forked
+    worker while ``meanwhile`` runs here; the model, its file and the progress lines are
+    those of the fit in this process."""
     import services.model_setup as ms
     from services.forked import can_fork
 
@@ -212,8 +213,9 @@ def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
     assert not forks  # no meanwhile: nothing to overlap, the fit runs here
     calls: list[int] = []
     lines: list[str] = []
-    cfg2, rm2, secs = prepare_run_model(_demo_cfg(tmp_path, fit_hours=0.5), lines.append,
-                                        meanwhile=lambda: calls.append(os.getpid()))
+    cfg2, rm2, secs = prepare_run_model(
+        _demo_cfg(tmp_path, fit_hours=0.5), lines.append,
+        startup=StartUp(meanwhile=lambda: calls.append(os.getpid())))
     assert calls == [os.getpid()] and forks == ([1] if can_fork() else [])
     assert rm1 is not None and rm2 is not None and secs > 0
     assert rm2.to_table() == rm1.to_table() and rm2.sha256 == rm1.sha256
@@ -224,7 +226,7 @@ def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
     forks.clear()
     calls.clear()
     _, rm3, _ = prepare_run_model(_demo_cfg(tmp_path, fit_hours=0.5, worker=False),
-                                  meanwhile=lambda: calls.append(1))
+                                  startup=StartUp(meanwhile=lambda: calls.append(1)))
     assert forks == [] and calls == [1] and rm3 is not None and rm3.sha256 == rm1.sha256
 
 
@@ -232,14 +234,13 @@ def test_an_error_of_the_worker_is_the_error_of_the_command(tmp_path: Path) -> N
     cfg = _demo_cfg(tmp_path, path=str(tmp_path / "missing.toml"))
     calls: list[int] = []
     with pytest.raises(InputError, match=r"missing\.toml: model file not found") as ei:
-        prepare_run_model(cfg, meanwhile=lambda: calls.append(1))
+        prepare_run_model(cfg, startup=StartUp(meanwhile=lambda: calls.append(1)))
     assert ei.value.file == str(tmp_path / "missing.toml") and calls == [1]
 
 
 def test_startup_work_beside_the_fit_runs_in_the_worker_and_settles_here(tmp_path: Path
                                                                          ) -> None:
     from services.forked import can_fork
-    from services.model_setup import StartUp
 
     order: list[str] = []
     settled: list[object] = []
