@@ -78,7 +78,7 @@ MEASURED = ("T_sh_out", "T_dsh_out", "m_spray")  # the estimator's measurement r
 # Smallest measurement noise std kept [signal units]: a signal interpolated between sparse
 # historian points has almost no second difference, so its estimate needs a floor.
 NOISE_FLOOR = {"T_sh_out": 0.1, "T_dsh_out": 0.1, "m_spray": 0.01}
-SAMPLE_PRODUCERS = ("replay", "plant", "tail")  # services that publish hrsg/<unit>/sample
+SAMPLE_PRODUCERS = ("replay", "plant", "tail", "opcua")  # services that publish hrsg/<unit>/sample
 
 
 # ---------------------------------------------------------------------------------------

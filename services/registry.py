@@ -51,6 +51,18 @@ def has_tail(cfg: RunConfig) -> bool:
     return "file" in t and t.get("enabled", True) is not False
 
 
+def has_opcua(cfg: RunConfig) -> bool:
+    """A live OPC UA source: ``[services.opcua]`` with a tag map (services/opcua_source.py)."""
+    t = cfg.services_cfg.get("opcua") or {}
+    return "tags" in t and t.get("enabled", True) is not False
+
+
+def has_opcua_out(cfg: RunConfig) -> bool:
+    """Advisory outputs on our own OPC UA server: ``[services.opcua_out]`` (opcua_out.py)."""
+    t = cfg.services_cfg.get("opcua_out")
+    return t is not None and t.get("enabled", True) is not False
+
+
 def _enabled(cfg: RunConfig, name: str) -> bool:
     """``[services.NAME] enabled = false`` leaves a registered service out of a run."""
     return bool(cfg.services_cfg.get(name, {}).get("enabled", True))
@@ -93,6 +105,8 @@ REGISTRY: list[ServiceEntry] = [
     ServiceEntry("plant", "services.plant:build", wants_plant, order=90),
     ServiceEntry("replay", "services.replay:build", has_replay, order=100),
     ServiceEntry("tail", "services.tail:build", has_tail, order=100),  # live feed (ops)
+    ServiceEntry("opcua", "services.opcua_source:build", has_opcua, order=100),  # live OPC UA
+    ServiceEntry("opcua_out", "services.opcua_out:build", has_opcua_out, order=40),  # HMI
 ]
 
 

@@ -82,6 +82,7 @@ RESUME_KEY = "_resume"  # services_cfg entry handed to a restarted source
 EXIT_FATAL = 2  # a child that exits 2 had bad input or configuration: never restarted
 MAX_LOSS_EVENTS = 50  # gap/resumed events published in full, then every 100th
 WATCH_DEFAULT = ("sample", "estimate", "leak", "gains", "command")
+SOURCES = ("replay", "tail", "opcua")  # sample sources: restarted with services_cfg["_resume"]
 
 
 @dataclass(frozen=True)
@@ -285,7 +286,7 @@ def restart_config(cfg: RunConfig, name: str, attempt: int, last_sample: tuple[i
     - every other service: unchanged (it picks up the streams where they are).
     """
     sc = {k: dict(v) for k, v in cfg.services_cfg.items()}
-    if name in ("replay", "tail") and last_sample is not None:
+    if name in SOURCES and last_sample is not None:
         t_ns, seq = last_sample
         sc[RESUME_KEY] = {"service": name, "after_t_ns": t_ns, "next_seq": seq + 1,
                           "next_raw_seq": next_raw_seq}
@@ -483,7 +484,7 @@ class Supervisor:
         # of a source this supervisor may restart (its seq continues, RawCursor)
         self._watched: list[tuple[Subscription, str, bool]] = []
         streams = [(s, True) for s in self.opts.watch]
-        if "raw" not in self.opts.watch and ("replay" in self.names or "tail" in self.names):
+        if "raw" not in self.opts.watch and any(n in self.names for n in SOURCES):
             streams.append(("raw", False))
         for stream, count in streams:
             key = f"{keys.prefix(self.unit)}/{keys.check_service(stream)}"
@@ -595,7 +596,7 @@ class Supervisor:
                                "critical", {"service": c.name, "returncode": rc})
             return
         reason = c.killed_for or ("killed by signal " + str(-rc) if rc < 0 else f"exit {rc}")
-        if self.source_ended and c.name not in ("replay", "tail"):
+        if self.source_ended and c.name not in SOURCES:
             c.state = "failed"
             self.publish_event("supervisor.not_restarted",
                                f"supervisor: {c.name} failed ({reason}) after the source "

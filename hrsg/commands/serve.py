@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spec", metavar="RUN.json", help=argparse.SUPPRESS)  # process runner
     p.add_argument("--result", metavar="OUT.json", help=argparse.SUPPRESS)  # process runner
     add_zenoh_arguments(p)
+    from services import dcs_sim
+
+    dcs_sim.add_arguments(p)  # hrsg serve dcs-sim: a simulated DCS (OPC UA server)
 
 
 def _router(args: argparse.Namespace) -> int:
@@ -93,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
     split_modes(args)
     if args.service == "router":
         return _router(args)
+    if args.service == "dcs-sim":
+        from services import dcs_sim
+
+        return dcs_sim.serve(args)
     from services import registry
     from services.clock import WallClock
     from services.config import RunConfig, from_json, load_site_config
@@ -107,6 +114,11 @@ def run(args: argparse.Namespace) -> int:
             cfg = from_json(Path(args.spec).read_bytes())
         else:
             cfg = load_site_config(args.config) if args.config else RunConfig(unit=args.unit)
+            if args.config:
+                from services import opcua_out, opcua_source
+
+                cfg = opcua_out.resolve_site_paths(
+                    opcua_source.resolve_site_paths(cfg, args.config), args.config)
             cfg = replace(cfg, zenoh=override_zenoh(cfg.zenoh, zenoh_options(args)))
             # one service here: it resolves the run's model itself if it needs one
             cfg, _ = prepare(replace(cfg, command_line=tuple(sys.argv)), model=False)

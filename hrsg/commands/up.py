@@ -45,7 +45,7 @@ def _say(text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services import registry
+    from services import opcua_out, opcua_source, registry
     from services.clock import WallClock
     from services.config import load_site_config, new_run_id
     from services.model_setup import wants_model
@@ -56,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
 
     split_modes(args)
     cfg = resolve_site_paths(load_site_config(args.config), args.config)
+    cfg = opcua_out.resolve_site_paths(opcua_source.resolve_site_paths(cfg, args.config),
+                                       args.config)
     cfg = replace(cfg, zenoh=override_zenoh(cfg.zenoh, zenoh_options(args)))
     if args.unit != "u1" or not cfg.unit:
         cfg = replace(cfg, unit=args.unit)
@@ -74,8 +76,10 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, services=names, run_id=cfg.run_id or new_run_id(),
                       command_line=tuple(sys.argv))
     if not cfg.services:
-        raise UsageError("nothing to run: the site configuration names no source ([replay] "
-                         "or [services.tail]) and no recording ([record])")
+        raise UsageError("nothing to run: the site configuration names no source ([replay], "
+                         "[services.tail] or [services.opcua]) and no recording ([record])")
+    if "opcua" in cfg.services and (not only or "opcua" in only):
+        opcua_source.check(cfg)  # bad OPC UA configuration: one line and exit 2, here
     opts = supervisor_options(cfg, only)
     stop = StopControl()
     verbose = int(getattr(args, "verbose", 0))

@@ -80,6 +80,10 @@ class HistorianReader:
             if r not in tagmap.signals:
                 raise InputError(f"required signal {r} is not in the tag map",
                                  file=tagmap.path or self.path)
+        if tagmap.source.format == "opcua":
+            raise InputError("an OPC UA tag map (format = \"opcua\") is for the live OPC UA "
+                             "source ([services.opcua] of a site file), not for a file",
+                             file=tagmap.path or self.path)
         if tagmap.source.format == "mcap":
             raise InputError("an MCAP recording: replay it with `hrsg replay` (the historian "
                              "reader reads CSV and Parquet exports)", file=self.path)

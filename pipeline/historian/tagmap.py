@@ -42,9 +42,10 @@ from typing import Any
 from pipeline.errors import ConfigError, InputError
 from pipeline.historian.types import SignalMap, SourceOptions, TagMap
 from pipeline.historian.units import known_units, lookup
+from pipeline.opcua import config as opcua_config
 from pipeline.signals import SIGNALS
 
-FORMATS = ("long", "wide", "parquet", "mcap")
+FORMATS = ("long", "wide", "parquet", "mcap", "opcua")
 DELIMITERS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "|": "|"}
 _SOURCE_KEYS = {
     "format", "timezone", "timestamp_format", "period_s", "max_gap_s", "delimiter",
@@ -118,9 +119,10 @@ def _parse_source(raw: Any, path: str | None, text: str) -> SourceOptions:
     if not isinstance(raw, dict):
         raise _err("must be a table", path, text, None, "source")
     t = "source"
+    known = _SOURCE_KEYS | (opcua_config.SOURCE_KEYS if raw.get("format") == "opcua" else set())
     for k in raw:
-        if k not in _SOURCE_KEYS:
-            raise _err(f"unknown key (known: {', '.join(sorted(_SOURCE_KEYS))})", path, text, t, k)
+        if k not in known:
+            raise _err(f"unknown key (known: {', '.join(sorted(known))})", path, text, t, k)
     opts: dict[str, Any] = {}
     if "format" in raw:
         fmt = raw["format"]
@@ -165,19 +167,35 @@ def _parse_source(raw: Any, path: str | None, text: str) -> SourceOptions:
     if "timestamp_column" in raw:
         opts["timestamp_column"] = _string(raw["timestamp_column"], path, text, t,
                                            "timestamp_column")
+    if opts.get("format") == "opcua":  # the live OPC UA source (pipeline.opcua.config)
+        opts["opcua"] = opcua_config.parse_source(
+            raw, Path(path).parent if path else None,
+            lambda reason, key: _err(reason, path, text, t, key))
     return SourceOptions(**opts)
 
 
-def _parse_signal(name: str, raw: Any, path: str | None, text: str) -> SignalMap:
+def _parse_signal(name: str, raw: Any, path: str | None, text: str,
+                  opcua: bool = False) -> SignalMap:
     t = f"signals.{name}"
     if name not in SIGNALS:
         raise _err(f"unknown canonical signal {name!r} (known: {', '.join(SIGNALS)})", path,
                    text, t, None)
     if not isinstance(raw, dict):
         raise _err("must be a table", path, text, "signals", name)
+    known = _SIGNAL_KEYS | (opcua_config.SIGNAL_KEYS if opcua else set())
     for k in raw:
-        if k not in _SIGNAL_KEYS:
-            raise _err(f"unknown key (known: {', '.join(sorted(_SIGNAL_KEYS))})", path, text, t, k)
+        if k not in known:
+            raise _err(f"unknown key (known: {', '.join(sorted(known))})", path, text, t, k)
+    node = None
+    if opcua:  # an OPC UA tag map names the node; the tag (raw stream) is its text
+        if "node" not in raw:
+            raise _err("missing key 'node' (a NodeId such as ns=2;s=TAG, or a browse path)",
+                       path, text, t, None)
+        try:
+            node = opcua_config.parse_node(_string(raw["node"], path, text, t, "node")).text
+        except ValueError as exc:
+            raise _err(str(exc), path, text, t, "node") from None
+        raw = {"tag": raw.get("tag", node), **raw}
     for k in ("tag", "unit"):
         if k not in raw:
             raise _err(f"missing key {k!r}", path, text, t, None)
@@ -220,7 +238,7 @@ def _parse_signal(name: str, raw: Any, path: str | None, text: str) -> SignalMap
         raise _err("must be true or false", path, text, t, "optional")
     return SignalMap(signal=name, tag=tag, unit=unit.name, scale=scale, offset=offset,
                      full_scale_kg_s=fs, status_column=status_column, deadband=deadband,
-                     optional=optional, spike_limit=spike_limit)
+                     optional=optional, spike_limit=spike_limit, node=node)
 
 
 def parse_tagmap(text: str, path: str | None = None) -> TagMap:
@@ -241,7 +259,9 @@ def parse_tagmap(text: str, path: str | None = None) -> TagMap:
     sigs_raw = doc.get("signals")
     if not isinstance(sigs_raw, dict) or not sigs_raw:
         raise ConfigError("the tag map maps no signals (no [signals.NAME] table)", file=path)
-    signals = {name: _parse_signal(name, raw, path, text) for name, raw in sigs_raw.items()}
+    opcua = source.format == "opcua"
+    signals = {name: _parse_signal(name, raw, path, text, opcua)
+               for name, raw in sigs_raw.items()}
     seen: dict[str, str] = {}
     for sm in signals.values():
         if sm.tag in seen:

@@ -8,9 +8,13 @@ at hundreds of thousands of rows per second.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from pipeline.opcua.config import OpcuaSourceOptions
 
 # Quality codes in TickBatch.quality, indexing pipeline.signals.QUALITIES.
 Q_GOOD, Q_BAD, Q_QUESTIONABLE, Q_SUBSTITUTED, Q_STALE = 0, 1, 2, 3, 4
@@ -29,6 +33,7 @@ class SourceOptions:
     timestamp_column: str | None = None  # wide/long: timestamp column name; None = detect
     stuck_after_s: float = 600.0  # a value unchanged this long is flagged questionable [s]
     decimal: str | None = None  # decimal mark "." or ","; None = detect (comma only with ; or tab)
+    opcua: OpcuaSourceOptions | None = None  # format = "opcua": endpoint, security, ... (issue 17)
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,7 @@ class SignalMap:
     optional: bool = False  # True: a tag absent from the data drops the signal (a warning)
     spike_limit: float | None = None  # isolated jump and return larger than this (canonical
     # units) -> questionable; None = no spike check
+    node: str | None = None  # format = "opcua": NodeId or browse path (``tag`` then holds it too)
 
 
 @dataclass(frozen=True)
