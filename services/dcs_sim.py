@@ -107,17 +107,18 @@ def build_dcs(opts: DcsSimOptions) -> DcsTable:
     return table
 
 
-def write_tagmap(table: DcsTable, endpoint: str, path: Path, ns: int = 2, **source: Any) -> str:
+def write_tagmap(endpoint: str, path: Path, ns: int = 2, **source: Any) -> str:
     """An OPC UA tag map (format = "opcua") for the simulator's tags; ``source`` adds keys
     to ``[source]`` (security, certificate, ...). Returns the text written."""
     from pipeline.scenarios.export import MAX_GAP_S
+    from pipeline.scenarios.tags import TAGS
 
     lines = ["# OPC UA tag map of hrsg serve dcs-sim (written by services.dcs_sim)",
              "[source]", 'format = "opcua"', f'endpoint = "{endpoint}"', "period_s = 1.0",
              f"max_gap_s = {MAX_GAP_S}"]
     for k, v in source.items():
         lines.append(f"{k} = {_toml(v)}")
-    for t in table.tags:
+    for t in TAGS:
         lines += ["", f"[signals.{t.signal}]", f'node = "ns={ns};s={t.tag}"',
                   f'tag = "{t.tag}"', f'unit = "{t.unit}"']
         if t.full_scale_kg_s is not None:
@@ -406,7 +407,7 @@ def serve(args: argparse.Namespace) -> int:
           f"{', with history' if opts.history else ''}; Ctrl-C to stop",
           file=sys.stderr, flush=True)
     if args.write_tags:
-        write_tagmap(table, opts.endpoint, Path(args.write_tags))
+        write_tagmap(opts.endpoint, Path(args.write_tags))
     stop = StopControl()
 
     async def main() -> None:

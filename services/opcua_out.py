@@ -288,6 +288,7 @@ class OpcuaOutService(StreamService):
 
     def pump(self) -> bool:
         worked = False
+        self.watch()  # replay.end, service.end, liveliness: the end of the run
         for stream, sub in self._subs.items():
             n = 0
             while n < 4096 and (r := sub.try_recv()) is not None:

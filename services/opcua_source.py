@@ -274,6 +274,7 @@ class OpcuaLink:
         self._server_ts_noted: set[int] = set()
         self._abandoned: set[asyncio.Task[Any]] = set()
         self.stopping = False
+        self.check_only = False  # connect, check the nodes, disconnect (hrsg up's check)
         self.connects = 0
         self.first_outcome: str | None = None  # connected | unreachable | fatal
 
@@ -461,6 +462,10 @@ class OpcuaLink:
                 raise self._refused(exc) from None
             self._lost_reason = None
             nodes = await self._resolve(client)
+            if self.check_only:
+                self.first_outcome = "connected"
+                self.stopping = True
+                return client
             await self._subscribe(client, nodes, gen)
             return client
         except BaseException:
@@ -1112,6 +1117,7 @@ def check(cfg: RunConfig, timeout_s: float = 15.0) -> None:
     tm, conn = load_opcua_tagmap(opts.tags)
     sigs = tuple(s for s in SIGNALS if s in tm.signals)
     link = OpcuaLink(tm, conn, sigs, replace(opts, backoff_max_s=0.1), deque())
+    link.check_only = True
     link.start()
     try:
         link.wait_first(timeout_s)

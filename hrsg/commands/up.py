@@ -5,9 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 from hrsg.options import add_zenoh_arguments, override_zenoh, split_modes, zenoh_options
 from pipeline.errors import UsageError
+
+if TYPE_CHECKING:
+    from services.config import RunConfig
 
 NAME = "up"
 HELP = "run every service of a site configuration as supervised processes (shadow mode)"
@@ -40,6 +44,19 @@ def _only(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
+def _model_path(cfg: RunConfig, site_file: str) -> RunConfig:
+    """``[services.model] path`` relative to the site file, as every other site path."""
+    from pathlib import Path
+
+    m = cfg.services_cfg.get("model") or {}
+    p = m.get("path")
+    if not p or Path(str(p)).is_absolute():
+        return cfg
+    sc = dict(cfg.services_cfg)
+    sc["model"] = {**m, "path": str(Path(site_file).resolve().parent / str(p))}
+    return replace(cfg, services_cfg=sc)
+
+
 def _say(text: str) -> None:
     print(f"hrsg up: {text}", file=sys.stderr, flush=True)
 
@@ -58,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = resolve_site_paths(load_site_config(args.config), args.config)
     cfg = opcua_out.resolve_site_paths(opcua_source.resolve_site_paths(cfg, args.config),
                                        args.config)
+    cfg = _model_path(cfg, args.config)
     cfg = replace(cfg, zenoh=override_zenoh(cfg.zenoh, zenoh_options(args)))
     if args.unit != "u1" or not cfg.unit:
         cfg = replace(cfg, unit=args.unit)
