@@ -5,7 +5,8 @@ DCS's cascade PI, as ``hrsg simulate`` runs it, with the same seed the same numb
 computed at start-up and released tick by tick in real time, or ``--speed`` times faster:
 tick ``k`` is written at wall time ``epoch + k * period / speed``. Every plant tag
 (:data:`pipeline.scenarios.tags.TAGS`) is a Double variable ``ns=<ns>;s=<KKS tag>`` under
-``Objects/DCS`` (browse name ``<ns>:<tag>``; ``<ns>`` is 2 on a fresh server), in the
+``Objects/DCS`` (browse name ``<ns>:<tag>``; ``<ns>`` is 2 on a fresh server; beside them the String
+``ns=<ns>;s=DCS.scenario``, the scenario's name), in the
 units a DCS shows (t/h, %, MPa; the tag map written by :func:`write_tagmap` says so), with
 its StatusCode and the tick's plant time as source timestamp. Faults
 (:mod:`pipeline.opcua.dcs`): the scenario's own (bad values with Bad StatusCodes -- an I/O
@@ -107,7 +108,8 @@ def build_dcs(opts: DcsSimOptions) -> DcsTable:
     return table
 
 
-def write_tagmap(endpoint: str, path: Path, ns: int = 2, **source: Any) -> str:
+def write_tagmap(endpoint: str, path: Path, ns: int = 2, max_gap_s: float | None = None,
+                 **source: Any) -> str:
     """An OPC UA tag map (format = "opcua") for the simulator's tags; ``source`` adds keys
     to ``[source]`` (security, certificate, ...). Returns the text written."""
     from pipeline.scenarios.export import MAX_GAP_S
@@ -115,7 +117,7 @@ def write_tagmap(endpoint: str, path: Path, ns: int = 2, **source: Any) -> str:
 
     lines = ["# OPC UA tag map of hrsg serve dcs-sim (written by services.dcs_sim)",
              "[source]", 'format = "opcua"', f'endpoint = "{endpoint}"', "period_s = 1.0",
-             f"max_gap_s = {MAX_GAP_S}"]
+             f"max_gap_s = {MAX_GAP_S if max_gap_s is None else max_gap_s}"]
     for k, v in source.items():
         lines.append(f"{k} = {_toml(v)}")
     for t in TAGS:
@@ -235,6 +237,11 @@ class DcsSim:
                 HistoryDict(max_history_data_response_size=o.history_page))
         dcs = await srv.nodes.objects.add_object(ua.NodeId("DCS", self.ns),
                                                  ua.QualifiedName("DCS", self.ns))
+        info = await dcs.add_variable(ua.NodeId("DCS.scenario", self.ns),
+                                      ua.QualifiedName("scenario", self.ns),
+                                      ua.Variant(o.scenario, ua.VariantType.String))
+        await info.write_attribute(ua.AttributeIds.Description, ua.DataValue(ua.Variant(
+            ua.LocalizedText("the scenario this simulator runs (a String)"))))
         access = ua.AccessLevel.CurrentRead.mask | (ua.AccessLevel.HistoryRead.mask
                                                     if o.history else 0)
         for t in self.table.tags:
@@ -256,8 +263,12 @@ class DcsSim:
             await self._write(k0, history=False)
         await srv.start()
 
+    start_tick: int | None = None  # tests: the tick the plant is at when the server starts
+
     def _first_tick(self) -> int:
         """Tick the plant is at now (0 before its clock runs; later for a restart)."""
+        if self.start_tick is not None:
+            return self.start_tick
         if self.epoch_s is None:
             return 0
         dt = self.period_s / self.opts.speed

@@ -275,6 +275,7 @@ class OpcuaLink:
         self._abandoned: set[asyncio.Task[Any]] = set()
         self.stopping = False
         self.check_only = False  # connect, check the nodes, disconnect (hrsg up's check)
+        self.crashed: str | None = None  # the link's loop died (a bug): the service stops
         self.connects = 0
         self.first_outcome: str | None = None  # connected | unreachable | fatal
 
@@ -287,6 +288,16 @@ class OpcuaLink:
     async def _start_task(self) -> None:
         self._wake = asyncio.Event()
         self._task = asyncio.create_task(self._run())
+        self._task.add_done_callback(self._ended)
+
+    def _ended(self, task: asyncio.Task[None]) -> None:
+        """The link's loop must never end silently: a crash stops the service, said."""
+        if task.cancelled() or self.stopping:
+            return
+        exc = task.exception()
+        if exc is not None:
+            log.error("opcua link crashed", exc_info=exc)
+            self.crashed = f"{type(exc).__name__}: {exc}"
 
     def wait_first(self, timeout_s: float) -> str | None:
         """Wait until the first connection attempt has an outcome (or ``timeout_s``)."""
@@ -375,6 +386,7 @@ class OpcuaLink:
                 self._abandon(client)
                 err = InputError(str(exc), file=self.where)
                 if not self.ever_connected:
+                    log.info("opcua: refused at start-up: %s", err)
                     self.fatal = err
                     self.first_outcome = "fatal"
                     return
@@ -385,6 +397,8 @@ class OpcuaLink:
                 self._abandon(client)
                 failures += 1
                 why = _why(exc)
+                log.info("opcua: connecting to %s failed (%d): %s", self.o.endpoint, failures,
+                         why)
                 if lost_at is None:
                     lost_at = time.monotonic()
                     self.out.append(Lost(f"cannot connect to {self.o.endpoint}: {why}"))
@@ -402,6 +416,7 @@ class OpcuaLink:
                 self.connected = False
                 self.gen += 1  # values of this client from now on are dropped
                 if self.stopping:  # a clean goodbye: close the session (bounded)
+                    log.info("opcua: link stopping after %s", reason)
                     with contextlib.suppress(Exception, asyncio.TimeoutError):
                         await asyncio.wait_for(client.disconnect(), 2.0)
                     return
@@ -870,6 +885,8 @@ class OpcuaSource(Service):
             return False
         if self.link.fatal is not None:
             raise self.link.fatal
+        if self.link.crashed is not None:
+            raise RuntimeError(f"opcua: the OPC UA link stopped: {self.link.crashed}")
         worked = self._drain()
         now = self.clock.monotonic_ns()
         if worked:
@@ -988,6 +1005,7 @@ class OpcuaSource(Service):
                             "endpoint": self.conn.endpoint})
 
     def _restored(self, item: Restored) -> None:
+        self._last_value_ns = self.clock.monotonic_ns()  # idle counts while live only
         if self.book.open is None:
             return
         until = item.first_live_t_ns if item.first_live_t_ns is not None else \

@@ -44,6 +44,7 @@ TRIGGERS = ("status_value", "status_value_timestamp")
 # Keys of [source] that only an OPC UA tag map has.
 SOURCE_KEYS = frozenset({
     "endpoint", "security", "certificate", "private_key", "server_certificate", "trust_dir",
+    "password",  # known only to be refused with the reason (never in a tag map)
     "user", "password_file", "password_env", "sampling_interval_ms",
     "publishing_interval_ms", "queue_size", "trigger", "max_items_per_subscription",
     "timeout_s", "history", "history_page_size",
