@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 HRSG    := $(BIN)/hrsg
 DEMO    := recordings/demo/demo-leak-ramp6.csv
 
-.PHONY: all setup demo test lint typecheck unit soak bench clean system-deps
+.PHONY: all setup demo demo-live test lint typecheck unit soak reliability bench clean system-deps
 
 all: test
 
@@ -33,6 +33,11 @@ demo: setup
 	@mkdir -p runs
 	$(BIN)/python -m hrsg.demo
 
+# Shadow mode beside a simulated DCS over OPC UA: dcs-sim at 10x, hrsg up for 2 min, the report.
+demo-live: setup
+	@mkdir -p runs
+	$(BIN)/python -m hrsg.demo_live
+
 lint: setup
 	$(BIN)/ruff check pipeline services schemas hrsg tests benchmarks
 
@@ -46,6 +51,10 @@ test: lint typecheck unit
 
 soak: setup system-deps
 	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider
+
+# OPC UA faults under hrsg up (server killed/restarted, a 30 s blackhole; about 8 minutes).
+reliability: setup
+	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider tests/opcua -s
 
 bench: setup
 	$(BIN)/python benchmarks/run_all.py

@@ -114,6 +114,7 @@ class OpcuaOptions:
     stop_after_idle_s: float | None = None  # connected, no value this long: end [s, wall]
     max_ticks_per_poll: int = 4096  # ticks published per poll() at most
     max_values_per_poll: int = 20000  # values taken from the link per poll() at most
+    measure_latency: bool = False  # benchmarks: notification -> sample latency in result()
 
     @classmethod
     def from_run(cls, cfg: RunConfig) -> OpcuaOptions:
@@ -276,6 +277,7 @@ class OpcuaLink:
         self.stopping = False
         self.check_only = False  # connect, check the nodes, disconnect (hrsg up's check)
         self.crashed: str | None = None  # the link's loop died (a bug): the service stops
+        self.arrivals: dict[int, int] | None = None  # t_ns -> last arrival (benchmarks)
         self.connects = 0
         self.first_outcome: str | None = None  # connected | unreachable | fatal
 
@@ -352,6 +354,8 @@ class OpcuaLink:
         code = 0 if dv.StatusCode is None else int(dv.StatusCode.value)
         if self._first_live[s] is None:
             self._first_live[s] = t_ns
+        if self.arrivals is not None:  # the latest notification of each tick (benchmark)
+            self.arrivals[t_ns] = time.monotonic_ns()
         item = Values(s, [t_ns], [v], [code])
         if self._buffer is not None:
             self._buffer.append(item)
@@ -824,6 +828,9 @@ class OpcuaSource(Service):
         self._inbox: deque[Any] = deque()
         self.link = OpcuaLink(self.tagmap, self.conn, self.signals, self.opts, self._inbox,
                               self._resume_t)
+        self.latency_ns: list[int] = []  # notification -> sample, per tick (measure_latency)
+        if self.opts.measure_latency:
+            self.link.arrivals = {}
         self._status: list[tuple[str, str | None]] = []  # sid -> (status text, value text)
         self._sid: dict[tuple[int, str | None], int] = {}
         self._line = 1
@@ -871,6 +878,8 @@ class OpcuaSource(Service):
                  missing_ticks=self.book.missing_ticks, outages=self._outages(),
                  connects=self.link.connects, first_t_ns=self._first_t_ns,
                  last_t_ns=self._last_t_ns, next_seq=self._seq, signals=list(self.signals))
+        if self.opts.measure_latency:
+            r["latency_ns"] = list(self.latency_ns)
         return r
 
     def _outages(self) -> list[dict[str, Any]]:
@@ -1086,6 +1095,9 @@ class OpcuaSource(Service):
                 self._sample_pub.put(encode(PlantSample(
                     t_ns=t, seq=self._seq, values=dict(zip(sig_names, vals[i], strict=True)),
                     quality=dict(zip(sig_names, qn[i], strict=True)), source=NAME)))
+                arr = self.link.arrivals
+                if arr is not None and (a := arr.pop(t, None)) is not None:
+                    self.latency_ns.append(time.monotonic_ns() - a)
                 self.stats.ticks += 1
                 self.processed += 1
                 if self._first_t_ns is None:

@@ -78,7 +78,7 @@ def tagmap(path: Path, port: int, **source: Any) -> Path:
 
 def site(tmp: Path, tags: Path, out_port: int | None = None, record: bool = True,
          opcua: dict[str, Any] | None = None, supervisor: dict[str, Any] | None = None,
-         controller: str = "proposed") -> Path:
+         controller: str = "proposed", extra: str = "") -> Path:
     """A site file for ``hrsg up`` with the OPC UA source."""
     o = {"tags": str(tags), "connect_timeout_s": 3.0, "keepalive_timeout_s": 4.0,
          "backoff_max_s": 3.0, "stop_after_idle_s": 2.0, **(opcua or {})}
@@ -94,7 +94,7 @@ def site(tmp: Path, tags: Path, out_port: int | None = None, record: bool = True
     sup = {"backoff_initial_s": 0.2, "heartbeat_timeout_s": 20.0, **(supervisor or {})}
     lines += ["", "[services.supervisor]"] + [f"{k} = {_toml(v)}" for k, v in sup.items()]
     p = tmp / "site.toml"
-    p.write_text("\n".join(lines) + "\n")
+    p.write_text("\n".join(lines) + "\n" + extra)
     return p
 
 
