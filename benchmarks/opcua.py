@@ -17,6 +17,8 @@ Figures (one run, this machine):
   which adds the publishing interval and the transport;
 - lost notifications: values written by the server - values received (goal 0), and ticks
   published vs expected;
+- both with the 50 sources in one shared thread (the runner's shared loop, as `hrsg replay`
+  drives stream services) and with a thread each (`--threads`);
 - CPU per wall second of the sources' process and of the server process (``psutil``), and
   per item.
 
@@ -29,6 +31,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -83,6 +86,7 @@ async def serve(port: int, units: int, seconds: float, report: Path) -> None:
     print("serving", flush=True)
     rng = np.random.default_rng(0)
     writes = 0
+    seconds_written: list[int] = []
     lag: list[float] = []
     t_end = time.time() + seconds
     try:
@@ -101,8 +105,10 @@ async def serve(port: int, units: int, seconds: float, report: Path) -> None:
                     ServerTimestamp=now))
                 writes += 1
             lag.append(time.time() - t_w)
+            seconds_written.append(int(nxt))
     finally:
-        report.write_text(json.dumps({"writes": writes, "write_pass_s": lag}))
+        report.write_text(json.dumps({"writes": writes, "write_pass_s": lag,
+                                      "seconds": seconds_written}))
         await srv.stop()
 
 
@@ -110,8 +116,8 @@ async def serve(port: int, units: int, seconds: float, report: Path) -> None:
 # The sources
 
 
-def run_sources(port: int, units: int, seconds: float, pub_ms: float, tmp: Path
-                ) -> dict[str, Any]:
+def run_sources(port: int, units: int, seconds: float, pub_ms: float, tmp: Path,
+                shared_thread: bool = True) -> dict[str, Any]:
     import msgspec
     import psutil
 
@@ -141,6 +147,7 @@ def run_sources(port: int, units: int, seconds: float, pub_ms: float, tmp: Path
                                                 "raw": True}})
         svc = OpcuaSource(cfg, bus, WallClock())
         svc.name = f"opcua-u{u}"
+        svc.shares_thread = shared_thread
         services.append(svc)
         subs.append(bus.subscribe(keys.sample(f"u{u}"), capacity=1_000_000))
     stop = StopControl()
@@ -163,12 +170,13 @@ def run_sources(port: int, units: int, seconds: float, pub_ms: float, tmp: Path
     cpu0 = proc.cpu_times()
     w0 = time.time()
     threading.Timer(seconds, stop.soft.set).start()
-    out = run_in_threads(bus, services, startup_timeout_s=60.0, stop=stop)
+    out = run_in_threads(bus, services, barrier=(), stop=stop)  # units differ: no barrier
     wall = time.time() - w0
     cpu1 = proc.cpu_times()
     done = True
     th.join(2.0)
-    lat = np.concatenate([np.asarray(r.get("latency_ns", []), dtype=np.float64)
+    warm = 5  # the first ticks of each source (connecting, initial values) are not counted
+    lat = np.concatenate([np.asarray(r.get("latency_ns", [])[warm:], dtype=np.float64)
                           for r in out.results]) / 1e6
     return {"errors": out.errors, "results": out.results, "wall_s": wall,
             "cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
@@ -180,6 +188,9 @@ def main() -> int:
     ap.add_argument("--units", type=int, default=50)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--publishing-ms", type=float, default=100.0)
+    ap.add_argument("--threads", choices=("shared", "own", "both"), default="both",
+                    help="the sources in one shared thread (the runner's shared loop), a "
+                    "thread each, or both one after the other (default)")
     ap.add_argument("--serve", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--report", type=Path, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -188,10 +199,22 @@ def main() -> int:
         return 0
     import psutil
 
+    items = a.units * len(tags_of_unit())
+    print(f"OPC UA source load: {a.units} units x {len(tags_of_unit())} tags = {items} "
+          f"monitored items, 1 write/s each, publishing interval {a.publishing_ms:g} ms, "
+          f"{a.seconds:g} s; load average before: {os.getloadavg()[0]:.1f} "
+          f"({psutil.cpu_count()} cores)")
+    for mode in (("shared", "own") if a.threads == "both" else (a.threads,)):
+        one_run(a, mode == "shared", items)
+    return 0
+
+
+def one_run(a: argparse.Namespace, shared: bool, items: int) -> None:
+    import psutil
+
     from services.zenoh_bus import free_tcp_port
 
     port = free_tcp_port()
-    items = a.units * len(tags_of_unit())
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         report = tmp / "server.json"
@@ -204,7 +227,7 @@ def main() -> int:
         sp = psutil.Process(srv.pid)
         s_cpu0 = sp.cpu_times()
         s_w0 = time.time()
-        r = run_sources(port, a.units, a.seconds, a.publishing_ms, tmp)
+        r = run_sources(port, a.units, a.seconds, a.publishing_ms, tmp, shared)
         s_cpu1 = sp.cpu_times()
         s_wall = time.time() - s_w0
         srv.wait(timeout=server_s + 30)
@@ -212,35 +235,40 @@ def main() -> int:
     res = r["results"]
     values = sum(x["values"] for x in res)
     ticks = sum(x["ticks"] for x in res)
-    firsts = [x["first_t_ns"] for x in res if x["first_t_ns"]]
-    lasts = [x["last_t_ns"] for x in res if x["last_t_ns"]]
-    expected_ticks = sum((la - fi) // 1_000_000_000 + 1 for fi, la in zip(firsts, lasts,
-                                                                          strict=True))
+    written = np.array(server["seconds"], dtype=np.int64) * 1_000_000_000
+    per_unit = len(tags_of_unit())
+    expected_values = 0
+    expected_ticks = 0
+    for x in res:
+        if x["first_t_ns"] and x["last_t_ns"]:
+            expected_ticks += (x["last_t_ns"] - x["first_t_ns"]) // 1_000_000_000 + 1
+            expected_values += per_unit * int(np.count_nonzero(
+                (written >= x["first_t_ns"]) & (written <= x["last_t_ns"])))
     lat = r["latency_ms"]
-    e2e = np.array([wall - t_ns / 1e9 for t_ns, wall in r["arrivals"]]) * 1e3
+    t_first = min((x["first_t_ns"] for x in res if x["first_t_ns"]), default=0)
+    e2e = np.array([wall - t_ns / 1e9 for t_ns, wall in r["arrivals"]
+                    if t_ns >= t_first + 5_000_000_000]) * 1e3
     late = sum(x["late"] for x in res)
-    print(f"OPC UA source load: {a.units} units x {len(tags_of_unit())} tags = {items} "
-          f"monitored items, 1 write/s each, publishing interval {a.publishing_ms:g} ms, "
-          f"{a.seconds:g} s")
+    outages = sum(len(x["outages"]) for x in res)
+    print(f"-- sources in {'one shared thread' if shared else 'a thread each'}:")
     if r["errors"]:
-        print("errors:", r["errors"])
-    print(f"  ticks published {ticks} of {expected_ticks} expected between each unit's first "
-          f"and last; values received {values}, late {late}")
-    s_cpu = (s_cpu1.user + s_cpu1.system) - (s_cpu0.user + s_cpu0.system)
-    print(f"  server writes (whole server run) {server['writes']}; write pass per second "
-          f"p50 {np.median(server['write_pass_s']) * 1e3:.0f} ms, "
-          f"max {max(server['write_pass_s']) * 1e3:.0f} ms")
+        print("  errors:", r["errors"])
+    print(f"  ticks published {ticks} of {expected_ticks} expected; values received {values} of "
+          f"{expected_values} the server wrote in each unit's span: "
+          f"{expected_values - values} lost; late {late}; outages {outages}")
+    print(f"  server: write pass per second p50 {np.median(server['write_pass_s']) * 1e3:.0f} ms"
+          f", max {max(server['write_pass_s']) * 1e3:.0f} ms")
     if len(lat):
         print(f"  notification -> sample latency: p50 {np.percentile(lat, 50):.1f} ms, "
               f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
               f"({len(lat)} ticks; goal p99 <= 100 ms)")
     if len(e2e):
-        print(f"  server write -> sample latency (source timestamp = the write's second): "
-              f"p50 {np.percentile(e2e, 50):.0f} ms, p99 {np.percentile(e2e, 99):.0f} ms")
+        print(f"  server write -> sample latency: p50 {np.percentile(e2e, 50):.0f} ms, "
+              f"p99 {np.percentile(e2e, 99):.0f} ms")
+    s_cpu = (s_cpu1.user + s_cpu1.system) - (s_cpu0.user + s_cpu0.system)
     print(f"  CPU: sources {r['cpu_s'] / r['wall_s']:.2f} s per s "
-          f"({r['cpu_s'] / r['wall_s'] / items * 1e3:.2f} ms per item-second), "
-          f"server {s_cpu / s_wall:.2f} s per s; machine cores {psutil.cpu_count()}")
-    return 0
+          f"({r['cpu_s'] / r['wall_s'] / items * 1e3:.2f} ms per item-second), server "
+          f"{s_cpu / s_wall:.2f} s per s; load average after: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -42,7 +42,31 @@ def quiet_asyncua(level: int = logging.CRITICAL) -> None:
 
 
 class LoopThread:
-    """An asyncio event loop running in a daemon thread (``name``)."""
+    """An asyncio event loop running in a daemon thread (``name``).
+
+    :meth:`shared` hands out one loop for every OPC UA client of a process (50 sources in
+    one process share one loop thread, not 50), started on first use and stopped when the
+    last user :meth:`release` s it."""
+
+    _shared: LoopThread | None = None
+    _users = 0
+    _lock = threading.Lock()
+
+    @classmethod
+    def shared(cls) -> LoopThread:
+        with cls._lock:
+            if cls._shared is None or cls._shared.loop.is_closed():
+                cls._shared = cls("opcua-loop").start()
+            cls._users += 1
+            return cls._shared
+
+    @classmethod
+    def release(cls) -> None:
+        with cls._lock:
+            cls._users -= 1
+            if cls._users <= 0 and cls._shared is not None:
+                loop, cls._shared, cls._users = cls._shared, None, 0
+                loop.stop()
 
     def __init__(self, name: str) -> None:
         self.loop = asyncio.new_event_loop()

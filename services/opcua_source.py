@@ -55,6 +55,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field, fields, replace
@@ -215,6 +216,19 @@ class Note:
     data: dict[str, Any] = field(default_factory=dict)
 
 
+class Inbox(deque[Any]):
+    """What the link hands to the service: a deque whose ``append`` also wakes the
+    service (``ready``), so the service waits on it instead of polling."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ready = threading.Event()
+
+    def append(self, item: Any) -> None:
+        super().append(item)
+        self.ready.set()
+
+
 class ConfigRefusedError(Exception):
     """The server refused our configuration: bad input, not an outage."""
 
@@ -253,7 +267,7 @@ class OpcuaLink:
         self.opts = opts
         self.out = out
         self.where = tagmap.path or "the tag map"
-        self.loop = LoopThread(f"opcua-{o.endpoint}")
+        self.loop = LoopThread.shared()  # one loop for every OPC UA client of the process
         self.gen = 0  # client generation
         self.connected = False
         self.ever_connected = False
@@ -275,6 +289,7 @@ class OpcuaLink:
         self._server_ts_noted: set[int] = set()
         self._abandoned: set[asyncio.Task[Any]] = set()
         self.stopping = False
+        self._released = False
         self.check_only = False  # connect, check the nodes, disconnect (hrsg up's check)
         self.crashed: str | None = None  # the link's loop died (a bug): the service stops
         self.arrivals: dict[int, int] | None = None  # t_ns -> last arrival (benchmarks)
@@ -284,7 +299,6 @@ class OpcuaLink:
     # --- thread side ------------------------------------------------------------------
     def start(self) -> None:
         quiet_asyncua()
-        self.loop.start()
         self.loop.submit(self._start_task())
 
     async def _start_task(self) -> None:
@@ -324,10 +338,13 @@ class OpcuaLink:
                     await asyncio.wait_for(asyncio.gather(*self._abandoned,
                                                           return_exceptions=True), 1.0)
 
+        if self._released:
+            return
+        self._released = True
         if self.loop.started and not self.loop.loop.is_closed():
             with contextlib.suppress(Exception):
                 self.loop.run(_finish(), timeout_s)
-        self.loop.stop()
+        LoopThread.release()
 
     # --- values -------------------------------------------------------------------------
     def _on_value(self, node: Any, dv: Any) -> None:
@@ -458,7 +475,10 @@ class OpcuaLink:
 
         o = self.o
         timeout = self.opts.connect_timeout_s
-        client = Client(o.endpoint, timeout=timeout, watchdog_intervall=1.0)
+        # asyncua's own probe of the server state: every keepalive_timeout_s, answered within
+        # as long (a probe of 1 s would take a busy host for a dead link)
+        client = Client(o.endpoint, timeout=timeout,
+                        watchdog_intervall=self.opts.keepalive_timeout_s)
         client.name = client.description = "hrsg opcua source"
         client.session_timeout = 60_000
         try:
@@ -825,7 +845,7 @@ class OpcuaSource(Service):
             self.resampler.published_upto = self._resume_t
         self.book = OutageBook(self.period_ns)
         self.stats = OpcuaStats()
-        self._inbox: deque[Any] = deque()
+        self._inbox = Inbox()
         self.link = OpcuaLink(self.tagmap, self.conn, self.signals, self.opts, self._inbox,
                               self._resume_t)
         self.latency_ns: list[int] = []  # notification -> sample, per tick (measure_latency)
@@ -886,12 +906,21 @@ class OpcuaSource(Service):
         return [msgspec.to_builtins(o) for o in self.book.outages]
 
     # --- the loop -----------------------------------------------------------------------
+    shares_thread = True  # several sources in one process (benchmarks) share one thread
+
     def poll(self, timeout_s: float) -> bool:
+        running, worked = self.pump_once()
+        if running and not worked:  # wait for the link (or the next check)
+            self._inbox.ready.wait(min(timeout_s, 0.05))
+        return running
+
+    def pump_once(self) -> tuple[bool, bool]:
+        """One pass without waiting: (still running, had work)."""
         if self._finished:
-            return False
+            return False, False
         if self.stop_requested:
             self._end(interrupted=True)
-            return False
+            return False, True
         if self.link.fatal is not None:
             raise self.link.fatal
         if self.link.crashed is not None:
@@ -909,11 +938,9 @@ class OpcuaSource(Service):
         published = self._publish_ready(self._watermark(idle_s, live), final)
         if (final and not published) or self._past_end():
             self._end(interrupted=False)
-            return False
-        if not published and not worked:
-            self.clock.sleep(min(timeout_s, 0.01))
+            return False, True
         self.maybe_heartbeat()
-        return True
+        return True, worked or published
 
     def _past_end(self) -> bool:
         return self._end_ns is not None and self._last_t_ns is not None \
@@ -932,6 +959,7 @@ class OpcuaSource(Service):
         n = 0
         worked = False
         box = self._inbox
+        box.ready.clear()  # before draining: an item appended from now on wakes us again
         while box and n < self.opts.max_values_per_poll:
             item = box.popleft()
             worked = True
@@ -1146,7 +1174,7 @@ def check(cfg: RunConfig, timeout_s: float = 15.0) -> None:
     opts = OpcuaOptions.from_run(cfg)
     tm, conn = load_opcua_tagmap(opts.tags)
     sigs = tuple(s for s in SIGNALS if s in tm.signals)
-    link = OpcuaLink(tm, conn, sigs, replace(opts, backoff_max_s=0.1), deque())
+    link = OpcuaLink(tm, conn, sigs, replace(opts, backoff_max_s=0.1), Inbox())
     link.check_only = True
     link.start()
     try:
