@@ -17,8 +17,9 @@ Figures (one run, this machine):
   which adds the publishing interval and the transport;
 - lost notifications: values written by the server - values received (goal 0), and ticks
   published vs expected;
-- both with the 50 sources in one shared thread (the runner's shared loop, as `hrsg replay`
-  drives stream services) and with a thread each (`--threads`);
+- with a thread per source (as the service runs), or (``--threads shared|both``) with the
+  50 sources in one shared thread (the runner's shared loop): on a loaded host that layout
+  counted values missing without any outage (an open question);
 - CPU per wall second of the sources' process and of the server process (``psutil``), and
   per item.
 
@@ -188,9 +189,10 @@ def main() -> int:
     ap.add_argument("--units", type=int, default=50)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--publishing-ms", type=float, default=100.0)
-    ap.add_argument("--threads", choices=("shared", "own", "both"), default="both",
+    ap.add_argument("--threads", choices=("shared", "own", "both"), default="own",
                     help="the sources in one shared thread (the runner's shared loop), a "
-                    "thread each, or both one after the other (default)")
+                    "thread each (default: what the service runs with), or both one after "
+                    "the other")
     ap.add_argument("--serve", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--report", type=Path, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()

@@ -906,7 +906,10 @@ class OpcuaSource(Service):
         return [msgspec.to_builtins(o) for o in self.book.outages]
 
     # --- the loop -----------------------------------------------------------------------
-    shares_thread = True  # several sources in one process (benchmarks) share one thread
+    # One thread of its own (a runner may still drive pump_once): with 50 sources sharing
+    # one thread on a loaded 2-core host, benchmarks/opcua.py --threads shared counted
+    # values missing without any outage, not yet understood; a thread each lost none.
+    shares_thread = False
 
     def poll(self, timeout_s: float) -> bool:
         running, worked = self.pump_once()
