@@ -58,6 +58,19 @@ REQUIRED_SIGNALS: tuple[str, ...] = (
 )
 OPTIONAL_SIGNALS: tuple[str, ...] = ("m_fuel", "p_steam")
 
+# Who cannot do their job on a tick where the signal is stale or bad (for the warnings of
+# ``hrsg inspect`` and ``hrsg replay``; pipeline.historian.timing). Model inputs the estimator
+# holds or defaults when missing (T_dsh_in, T_spray, P_gt) are not listed.
+USED_BY: dict[str, tuple[str, ...]] = {
+    "T_sh_out": ("the estimator", "the controller", "the gain service"),
+    "T_sp": ("the controller", "the gain service"),
+    "T_gt": ("the controller's feedforward", "the gain service"),
+    "m_steam": ("the gain service",),
+    "T_dsh_out": ("the gain service",),
+    "u_cmd": ("the leak detector", "the estimator", "the gain service"),
+    "m_spray": ("the leak detector", "the estimator"),
+}
+
 # Sample quality codes (PlantSample.quality values).
 QUALITIES: tuple[str, ...] = ("good", "bad", "questionable", "substituted", "stale")
 GOOD_QUALITIES: frozenset[str] = frozenset({"good", "substituted"})

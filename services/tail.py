@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import io
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -300,11 +300,13 @@ class TailResampler:
     late: returned by ``push`` as a count, never used.
     """
 
-    def __init__(self, signals: tuple[str, ...], period_ns: int, max_gap_ns: int,
-                 stuck_after_ns: int, first_tick_ns: int | None = None) -> None:
+    def __init__(self, signals: tuple[str, ...], period_ns: int,
+                 max_gap_ns: int | Sequence[int], stuck_after_ns: int,
+                 first_tick_ns: int | None = None) -> None:
         self.signals = signals
         self.P = period_ns
-        self.G = max_gap_ns
+        # per signal (TagMap.gap_s): analog, the longest gap interpolated; step, the longest hold
+        self.G = [max_gap_ns] * len(signals) if isinstance(max_gap_ns, int) else list(max_gap_ns)
         self.stuck_after_ns = stuck_after_ns
         self.bufs = [SignalBuffer(SIGNALS[s].resample == Resample.HOLD) for s in signals]
         self.next_tick: int | None = first_tick_ns  # next tick to publish [UTC ns]
@@ -354,13 +356,14 @@ class TailResampler:
     def horizon(self, watermark_ns: int) -> int:
         """Latest time up to which every signal's ticks are determined [UTC ns]."""
         h = None
-        for b in self.bufs:
-            if len(b.recs) == 0:
-                hs = watermark_ns - 1
+        for b, G in zip(self.bufs, self.G, strict=True):
+            if len(b.recs) == 0 or b.hold:  # a step signal holds: needs no next record
+                hs = watermark_ns - 1 if len(b.recs) == 0 else max(int(b.recs["t"][-1]),
+                                                                    watermark_ns - 1)
             else:
                 tl = int(b.recs["t"][-1])
                 bad = int(b.recs["qual"][-1]) == Q_BAD or bool(np.isnan(b.recs["value"][-1]))
-                hs = max(tl, watermark_ns - 1) if (bad or watermark_ns - tl > self.G) else tl
+                hs = max(tl, watermark_ns - 1) if (bad or watermark_ns - tl > G) else tl
             h = hs if h is None else min(h, hs)
         return watermark_ns - 1 if h is None else h
 
@@ -395,7 +398,7 @@ class TailResampler:
         for s, b in enumerate(self.bufs):
             r = b.recs
             v, q = resample(r["t"], r["value"], r["qual"], ticks, hold=b.hold,
-                            max_gap_ns=self.G)
+                            max_gap_ns=self.G[s])
             values[:, s] = v
             quality[:, s] = q
             upto = len(r) if end_of_data else int(np.searchsorted(r["t"], last, side="right"))
@@ -566,7 +569,8 @@ class TailService(Service):
                 cut = chunk.find(b"\n")
                 start_at = size - self.opts.lookback_bytes + cut + 1
                 self._next_line = 0  # line numbers unknown from here on
-        self.resampler = TailResampler(mapped, self.period_ns, round(src.max_gap_s * 1e9),
+        self.resampler = TailResampler(mapped, self.period_ns,
+                                       [round(self.tagmap.gap_s(sig) * 1e9) for sig in mapped],
                                        round(src.stuck_after_s * 1e9), first_tick)
         self._follower = LineFollower(self.path, start_at)
         if self._resume_t is not None or self.opts.start == "end":

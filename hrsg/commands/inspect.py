@@ -142,16 +142,19 @@ def _print_table(doc: dict[str, Any], tags_path: str | None, elapsed: float) -> 
     sig = Table(title="signals (ticks by quality; min/mean/max in canonical units)",
                 header_style="bold")
     for col in ("signal", "tag", "unit", "rows", "used", "good", "bad", "quest.", "subst.",
-                "stale", "min", "mean", "max"):
+                "stale", "interval med/p99/max [s]", "limit [s]", "min", "mean", "max"):
         sig.add_column(col, justify="left" if col in ("signal", "tag", "unit") else "right")
     for name, s in doc["signals"].items():
         q = s["by_quality"]
         unit = s["unit"] if s["unit"] == s["canonical_unit"] else \
             f"{s['unit']}>{s['canonical_unit']}"
+        iv = s.get("intervals") or {}
+        ivs = "/".join(_fmt(iv.get(k)) for k in ("median_s", "p99_s", "max_s")) if iv else "-"
         sig.add_row(name, s["tag"], unit, f"{s['rows']:,}",
                     f"{s['used']:,}", f"{q.get('good', 0):,}", f"{q.get('bad', 0):,}",
                     f"{q.get('questionable', 0):,}", f"{q.get('substituted', 0):,}",
-                    f"{q.get('stale', 0):,}", _fmt(s["min"]), _fmt(s["mean"]), _fmt(s["max"]))
+                    f"{q.get('stale', 0):,}", ivs, _fmt(iv.get("gap_s")), _fmt(s["min"]),
+                    _fmt(s["mean"]), _fmt(s["max"]))
     con.print(sig)
     if doc["notes"]:
         con.print("notes: " + ", ".join(f"{k} {v:,}" for k, v in doc["notes"].items()))

@@ -35,13 +35,23 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import InputError
-from pipeline.historian.resample import StuckState, flag_spikes, flag_stuck, resample
+from pipeline.historian.resample import StuckState, flag_spikes, flag_stuck, resample_refs
 from pipeline.historian.scan import Scanner
 from pipeline.historian.sources import CsvSource, Layout, ParquetSource, resolve_layout, sniff
 from pipeline.historian.spill import RECORD, RunMerger
 from pipeline.historian.tagmap import zone_for
 from pipeline.historian.timestamps import Localizer
-from pipeline.historian.types import Q_BAD, Accounting, RawBatch, TagMap, TickBatch
+from pipeline.historian.timing import new_tally, timing_warnings
+from pipeline.historian.types import (
+    Q_BAD,
+    Q_SUBSTITUTED,
+    Accounting,
+    IntervalSummary,
+    RawBatch,
+    SignalCounts,
+    TagMap,
+    TickBatch,
+)
 from pipeline.signals import QUALITIES, SIGNALS, Resample
 
 Progress = Callable[[str, int, int], None]  # (phase "scan" | "resample", done, total)
@@ -65,6 +75,37 @@ def iso_utc(t_ns: int | None) -> str | None:
     return text + "Z"
 
 
+class _LineTally:
+    """Wide files: a line is used once any of its cells reaches a tick, rejected ``no_tick``
+    when none does. Counts the lost cells of lines that still have cells in play."""
+
+    def __init__(self) -> None:
+        self._lost: dict[int, list[int]] = {}  # line -> [cells lost, cells of the line, t_ns]
+
+    def lost(self, recs: NDArray[np.void]) -> None:
+        for line, nval, t in zip(recs["line"].tolist(), recs["nval"].tolist(),
+                                 recs["t"].tolist(), strict=True):
+            e = self._lost.setdefault(line, [0, nval, t])
+            e[0] += 1
+
+    def settle(self, open_from_ns: int, acc: Accounting) -> None:
+        """Lines whose every cell was lost are rejected; lines older than the oldest cell
+        still in play (``open_from_ns``) had a cell that reached a tick: forgotten."""
+        gone: list[int] = []
+        for line, (n_lost, nval, t) in self._lost.items():
+            if n_lost >= nval:
+                gone.append(line)
+                acc.rows_used -= 1
+                acc.reject("no_tick")
+            elif t < open_from_ns:
+                gone.append(line)
+        if gone:
+            acc.example("no_tick", sorted(ln for ln in gone if ln in self._lost
+                                          and self._lost[ln][0] >= self._lost[ln][1])[:5])
+            for ln in gone:
+                del self._lost[ln]
+
+
 class HistorianReader:
     """A historian export opened with its tag map. Use :func:`open_historian`."""
 
@@ -72,6 +113,8 @@ class HistorianReader:
                  block_bytes: int = 8 << 20, progress: Progress | None = None) -> None:
         self.path = str(path)
         self.tagmap = tagmap
+        self.fixed = tagmap.fixed  # signals given a value in the tag map, not read
+        measured = tagmap.measured()
         self.required = tuple(required)
         self._progress = progress
         for r in self.required:
@@ -90,11 +133,12 @@ class HistorianReader:
             columns = self._source.columns
             delimiter = None
         else:
-            self._source = CsvSource(self.path, sn, tagmap.source.delimiter, block_bytes)
+            self._source = CsvSource(self.path, sn, tagmap.source.delimiter, block_bytes,
+                                     header_line=tagmap.source.header_line)
             columns = self._source.header.columns
             delimiter = self._source.header.delimiter
         try:
-            self.layout: Layout = resolve_layout(columns, tagmap, sn.container, self.path)
+            self.layout: Layout = resolve_layout(columns, measured, sn.container, self.path)
         except InputError:
             self._source.close()
             raise
@@ -114,12 +158,13 @@ class HistorianReader:
         if self.layout.kind == "wide":
             self._mapped = tuple(s for s in SIGNALS if s in self.layout.signal_cols)
         else:
-            self._mapped = tuple(s for s in SIGNALS if s in tagmap.signals)
+            self._mapped = tuple(s for s in SIGNALS if s in measured.signals)
         self._signals: tuple[str, ...] | None = self._mapped if self.layout.kind == "wide" \
             else None
         self._scanner: Scanner | None = None
         self._scanned = False
         self._closed = False
+        self._intervals: dict[str, IntervalSummary] | None = None
 
     # -------------------------------------------------------------- pass 1
 
@@ -189,8 +234,15 @@ class HistorianReader:
 
     @property
     def signals(self) -> tuple[str, ...]:
-        """Canonical signals mapped and present, in :data:`pipeline.signals.SIGNALS` order
-        (a long file is scanned first to know which tags it holds)."""
+        """Canonical signals mapped and present, and those the tag map fixes, in
+        :data:`pipeline.signals.SIGNALS` order (a long file is scanned first to know which
+        tags it holds)."""
+        have = set(self.measured_signals) | set(self.fixed)
+        return tuple(s for s in SIGNALS if s in have)
+
+    @property
+    def measured_signals(self) -> tuple[str, ...]:
+        """Canonical signals mapped to tags and present in the file."""
         if self._signals is None:
             self.scan()
         assert self._signals is not None
@@ -203,6 +255,35 @@ class HistorianReader:
 
     def tag_of(self, signal: str) -> str:
         return self.tagmap.signals[signal].tag
+
+    def intervals(self) -> dict[str, IntervalSummary]:
+        """Per signal present: the time between its records and the share of the tick grid
+        it leaves stale (:mod:`pipeline.historian.timing`). Known after the first pass, so
+        before any tick: ``hrsg replay`` warns with it before streaming."""
+        if self._intervals is None:
+            self.scan()
+            sc = self._scanner
+            assert sc is not None
+            streams = {s: sc.streams[self._mapped.index(s)] for s in self.measured_signals}
+            t_mins = [st.t_min for st in streams.values() if st.t_min is not None]
+            t_maxs = [st.t_max for st in streams.values() if st.t_max is not None]
+            out: dict[str, IntervalSummary] = {}
+            if t_mins:
+                g0, g1 = min(t_mins), max(t_maxs)
+                for name, st in streams.items():
+                    tally = new_tally(self.tagmap, name)
+                    m = st.merger(1 << 16)
+                    bound = g0
+                    while not m.exhausted:
+                        bound += 86_400 * 10**9  # a plant day at a time: memory stays flat
+                        tally.add(m.take_before(bound)["t"])
+                    out[name] = tally.summary(g0, g1)
+            self._intervals = out
+        return self._intervals
+
+    def timing_warnings(self) -> list[str]:
+        """:func:`pipeline.historian.timing.timing_warnings` for this file and tag map."""
+        return timing_warnings(self.tagmap, self.intervals(), present=self.signals)
 
     def status_text(self, sid: int) -> tuple[str, str | None]:
         assert self._scanner is not None
@@ -218,7 +299,7 @@ class HistorianReader:
         sc = self._scanner
         assert sc is not None
         acc = self.acc = copy.deepcopy(self._scan_acc)  # pass-1 counts; pass 2 adds to a copy
-        signals = self.signals
+        signals = self.measured_signals
         k = len(signals)
         stream_of = [self._mapped.index(s) for s in signals]
         streams = [sc.streams[i] for i in stream_of]
@@ -227,14 +308,24 @@ class HistorianReader:
         mergers = [st.merger(block) for st in streams]
         row_merger = sc.rows.merger(block) if sc.rows is not None else None
         P = round(self.tagmap.source.period_s * 1e9)
-        G = round(self.tagmap.source.max_gap_s * 1e9)
+        Gs = [round(self.tagmap.gap_s(s) * 1e9) for s in signals]  # per signal (TagMap.gap_s)
         stuck_ns = round(self.tagmap.source.stuck_after_s * 1e9)
         holds = [SIGNALS[s].resample == Resample.HOLD for s in signals]
         t_mins = [st.t_min for st in streams if st.t_min is not None]
         t_maxs = [st.t_max for st in streams if st.t_max is not None]
+        intervals = self.intervals()
+        for name, value in self.fixed.items():
+            m = self.tagmap.signals[name]
+            acc.signals[name] = SignalCounts(tag="", unit=m.unit, value_min=value,
+                                             value_max=value)
+            acc.signals[name].by_quality = {q: 0 for q in QUALITIES}
         for name in signals:
             acc.signals[name].by_quality = {q: 0 for q in QUALITIES}
             acc.signals[name].records_by_quality = {q: 0 for q in QUALITIES}
+            acc.signals[name].intervals = intervals.get(name)
+        for w in self.timing_warnings():
+            if w not in acc.warnings:
+                acc.warnings.append(w)
         if not t_mins:
             self._finish(acc)
             return
@@ -249,7 +340,9 @@ class HistorianReader:
         if n_total:
             acc.first_tick_ns, acc.last_tick_ns = start, end
         buf: list[NDArray[np.void]] = [np.zeros(0, dtype=RECORD) for _ in range(k)]
-        pub = [0] * k  # first unpublished record in buf[s]
+        reached = [np.zeros(0, dtype=bool) for _ in range(k)]  # buf[s] records a tick took
+        pub = [0] * k  # first record of buf[s] not yet published or rejected
+        lines = _LineTally() if self.layout.kind == "wide" else None
         stuck = [StuckState() for _ in range(k)]
         limits = [self.tagmap.signals[s].spike_limit for s in signals]
         held = [np.zeros(0, dtype=RECORD) for _ in range(k)]  # spike check waits for a next
@@ -288,19 +381,23 @@ class HistorianReader:
                     acc.signals[signals[s]].stuck += nflag
                     acc.note("stuck", nflag)
                 if len(recs):
-                    self._count_used(recs, signals[s], acc)
                     buf[s] = recs if len(buf[s]) == 0 else np.concatenate([buf[s], recs])
+                    reached[s] = np.concatenate([reached[s], np.zeros(len(recs), dtype=bool)])
             if final:
                 horizon = end
             else:
-                horizon = min(self._horizon(buf[s], mergers[s].exhausted, bound, G, held[s])
-                              for s in range(k))
+                horizon = min(self._horizon(buf[s], mergers[s].exhausted, bound, Gs[s],
+                                            held[s], holds[s]) for s in range(k))
                 horizon = min(horizon, end - P)  # the last tick waits for the final window
+            if horizon >= start:  # on the grid: ticks are whole multiples of the period
+                horizon = start + (horizon - start) // P * P
+            ended = [mergers[s].exhausted and len(held[s]) == 0 for s in range(k)]
             while next_tick <= horizon:
                 last = min(horizon, next_tick + (max_ticks - 1) * P)
                 ticks = np.arange(next_tick, last + 1, P, dtype=np.int64)
                 is_last = final and last == end
-                yield self._batch(ticks, buf, pub, holds, signals, G, seq, acc, is_last)
+                yield self._with_fixed(self._batch(ticks, buf, reached, pub, holds, signals,
+                                                   Gs, ended, seq, acc, is_last, lines), acc)
                 seq += len(ticks)
                 next_tick = last + P
                 if self._progress is not None:
@@ -309,20 +406,22 @@ class HistorianReader:
                 break
             bound += max_ticks * P
         if n_total == 0 and any(len(b) for b in buf):
-            yield self._batch(np.zeros(0, dtype=np.int64), buf, pub, holds, signals, G, 0, acc,
-                              True)
+            yield self._with_fixed(self._batch(np.zeros(0, dtype=np.int64), buf, reached, pub,
+                                               holds, signals, Gs, [True] * k, 0, acc, True,
+                                               lines), acc)
         self._finish(acc)
 
     @staticmethod
     def _horizon(recs: NDArray[np.void], exhausted: bool, bound: int, G: int,
-                 held: NDArray[np.void]) -> int:
+                 held: NDArray[np.void], hold: bool) -> int:
         """Last instant up to which this signal's ticks are determined (records < bound;
-        ``held``: a record taken but not yet final, so the ticks before it must wait)."""
+        ``held``: a record taken but not yet final, so the ticks before it must wait). A
+        step signal's ticks need no next record (it holds), an analog one's do."""
         if len(held):
             return int(recs["t"][-1]) if len(recs) else int(held["t"][0]) - 1
         if exhausted:
             return np.iinfo(np.int64).max
-        if len(recs) == 0:
+        if hold or len(recs) == 0:
             return bound - 1
         t_last = int(recs["t"][-1])
         bad = int(recs["qual"][-1]) == Q_BAD or bool(np.isnan(recs["value"][-1]))
@@ -376,13 +475,15 @@ class HistorianReader:
             acc.example("duplicate", recs["line"][dup][:5].tolist())
             sc.rejected["duplicate"] = sc.rejected.get("duplicate", 0) + n
             recs = recs[~dup]
-        acc.rows_used += len(recs)
         return recs
 
     @staticmethod
-    def _count_used(recs: NDArray[np.void], signal: str, acc: Accounting) -> None:
+    def _count_used(recs: NDArray[np.void], signal: str, acc: Accounting, long_rows: bool
+                    ) -> None:
         sc = acc.signals[signal]
         n = len(recs)
+        if long_rows:  # a long file's row is one value (wide rows: _take_rows, _LineTally)
+            acc.rows_used += n
         acc.values_used += n
         sc.used += n
         qc = np.bincount(recs["qual"].astype(np.int64), minlength=len(QUALITIES))
@@ -394,9 +495,14 @@ class HistorianReader:
         acc.start_ns = t0 if acc.start_ns is None else min(acc.start_ns, t0)
         acc.end_ns = t1 if acc.end_ns is None else max(acc.end_ns, t1)
 
-    def _batch(self, ticks: NDArray[np.int64], buf: list[NDArray[np.void]], pub: list[int],
-               holds: list[bool], signals: tuple[str, ...], G: int, seq: int, acc: Accounting,
-               is_last: bool) -> TickBatch:
+    def _batch(self, ticks: NDArray[np.int64], buf: list[NDArray[np.void]],
+               reached: list[NDArray[np.bool_]], pub: list[int], holds: list[bool],
+               signals: tuple[str, ...], Gs: list[int], ended: list[bool], seq: int,
+               acc: Accounting, is_last: bool, lines: _LineTally | None) -> TickBatch:
+        """Resample ``ticks`` and settle the records behind them: a record a tick took goes
+        out in ``raw`` (used); one no tick can take any more is rejected ``no_tick``. The
+        newest record at or before the last tick stays as the anchor of later ticks; while
+        no tick has taken it yet, it waits (``raw`` of a later batch, or ``no_tick``)."""
         n, k = len(ticks), len(signals)
         values = np.full((n, k), np.nan)
         quality = np.zeros((n, k), dtype=np.int8)
@@ -405,24 +511,79 @@ class HistorianReader:
         t_last = int(ticks[-1]) if n else np.iinfo(np.int64).max
         for s in range(k):
             r = buf[s]
+            ref = reached[s]
             if n:
-                v, q = resample(r["t"], r["value"], r["qual"], ticks, hold=holds[s],
-                                max_gap_ns=G)
+                v, q, took = resample_refs(r["t"], r["value"], r["qual"], ticks, hold=holds[s],
+                                           max_gap_ns=Gs[s], end_of_data=ended[s])
                 values[:, s] = v
                 quality[:, s] = q
+                ref = ref | took
                 self._count_ticks(v, q, signals[s], acc)
             upto = len(r) if is_last else int(np.searchsorted(r["t"], t_last, side="right"))
-            if upto > pub[s]:
-                parts.append(r[pub[s]:upto])
-                part_sig.append(np.full(upto - pub[s], s, dtype=np.int16))
-            # keep the last published record as the anchor of later ticks
-            keep_from = max(upto - 1, 0)
+            settled = upto if is_last or upto == 0 or ref[upto - 1] else upto - 1
+            settled = max(settled, pub[s])
+            seg, seg_ref = r[pub[s]:settled], ref[pub[s]:settled]
+            used, lost = seg[seg_ref], seg[~seg_ref]
+            if len(used):
+                parts.append(used)
+                part_sig.append(np.full(len(used), s, dtype=np.int16))
+                self._count_used(used, signals[s], acc, long_rows=lines is None)
+            if len(lost):
+                self._count_no_tick(lost, signals[s], acc, lines)
+            keep_from = max(upto - 1, 0)  # the last record at or before t_last: the anchor
             buf[s] = r[keep_from:]
-            pub[s] = upto - keep_from
+            reached[s] = ref[keep_from:]
+            pub[s] = settled - keep_from
+        if lines is not None:
+            open_from = min((int(b["t"][p]) for b, p in zip(buf, pub, strict=True) if p < len(b)),
+                            default=np.iinfo(np.int64).max)
+            lines.settle(open_from, acc)
         acc.ticks += n
         raw = self._raw(parts, part_sig)
         return TickBatch(signals=signals, t_ns=ticks, values=values, quality=quality, raw=raw,
                          first_seq=seq)
+
+    def _with_fixed(self, b: TickBatch, acc: Accounting) -> TickBatch:
+        """The batch with the tag map's fixed-value signals as columns (quality
+        substituted: set by hand, not measured)."""
+        if not self.fixed:
+            return b
+        out = self.signals
+        n = len(b.t_ns)
+        values = np.full((n, len(out)), np.nan)
+        quality = np.full((n, len(out)), Q_SUBSTITUTED, dtype=np.int8)
+        for j, name in enumerate(out):
+            if name in self.fixed:
+                values[:, j] = self.fixed[name]
+                sc = acc.signals[name]
+                sc.by_quality["substituted"] += n
+                sc.value_sum += self.fixed[name] * n
+                sc.value_ticks += n
+            else:
+                i = b.signals.index(name)
+                values[:, j] = b.values[:, i]
+                quality[:, j] = b.quality[:, i]
+        col = {name: j for j, name in enumerate(out)}
+        raw = b.raw
+        raw.signal = np.array([col[b.signals[i]] for i in raw.signal.tolist()], dtype=np.int16) \
+            if len(raw.signal) else raw.signal
+        return TickBatch(signals=out, t_ns=b.t_ns, values=values, quality=quality, raw=raw,
+                         first_seq=b.first_seq)
+
+    @staticmethod
+    def _count_no_tick(lost: NDArray[np.void], signal: str, acc: Accounting,
+                       lines: _LineTally | None) -> None:
+        """Records no tick took: the row (long) or the cell (wide) is rejected ``no_tick``;
+        a wide line only once none of its cells reached a tick."""
+        n = len(lost)
+        sc = acc.signals[signal]
+        sc.rejected["no_tick"] = sc.rejected.get("no_tick", 0) + n
+        acc.reject_values("no_tick", n)
+        if lines is None:
+            acc.reject("no_tick", n)
+            acc.example("no_tick", lost["line"][:5].tolist())
+        else:
+            lines.lost(lost)
 
     @staticmethod
     def _count_ticks(v: NDArray[np.float64], q: NDArray[np.int8], signal: str,
@@ -510,6 +671,10 @@ def inspect_file(path: str | Path, tagmap: TagMap, *, required: Sequence[str] = 
         return reader.accounting
 
 
+def _finite(x: float) -> float | None:
+    return x if np.isfinite(x) else None
+
+
 def accounting_to_json(acc: Accounting) -> dict[str, Any]:
     """A JSON-ready dict: rows_read, rows_used, rows_rejected, signals, start, end, ticks..."""
     signals: dict[str, Any] = {}
@@ -531,6 +696,10 @@ def accounting_to_json(acc: Accounting) -> dict[str, Any]:
             "mean": sc.value_mean,
             "first": iso_utc(sc.first_ns),
             "last": iso_utc(sc.last_ns),
+            "intervals": None if sc.intervals is None else {
+                "count": sc.intervals.count, "median_s": _finite(sc.intervals.median_s),
+                "p99_s": _finite(sc.intervals.p99_s), "max_s": sc.intervals.max_s,
+                "gap_s": sc.intervals.gap_s, "stale_fraction": sc.intervals.stale_fraction},
         }
     return {
         "file": acc.file,

@@ -1,17 +1,29 @@
 """Resampling recorded values onto the tick grid, and stuck-value flagging. Pure functions.
 
 For a tick at ``t`` and one signal, let ``p`` be its last record at or before ``t`` and ``n``
-its first record after ``t`` (records sorted, duplicates resolved). Then, in this order:
+its first record after ``t`` (records sorted, duplicates resolved); ``G`` is the signal's
+limit (:meth:`~pipeline.historian.types.TagMap.gap_s`). Then, in this order:
 
 1. no ``p``                          -> null, stale (no data yet)
 2. ``t == t_p``                      -> p's value and quality (an exact hit)
 3. p is bad (digital state, bad status) -> null, bad: bad until the next good value
-4. no ``n``, or ``t_n - t_p > max_gap``  -> null, stale: never across a long gap
-5. hold signal (command, setpoint)   -> p's value and quality (zero-order hold)
-6. linear signal, n is bad           -> p's value and quality (exception reporting: the value
+4. step signal (command, setpoint)   -> p's value and quality while ``t - t_p <= G``, then
+                                        null, stale: an exception-reporting historian
+                                        archives a step value when it changes, so it holds
+                                        until the next record, to the end of the file too
+5. analog, ``t_n - t_p > G``         -> null, stale: never across a long gap
+6. analog, no ``n`` (end of data)    -> p's value and quality while ``t - t_p <= G`` (the
+                                        caller says the data has ended: ``end_of_data``),
+                                        else null, stale
+7. analog, n is bad                  -> p's value and quality (exception reporting: the value
                                         stayed within the deadband of p until n)
-7. linear signal                     -> ``v_p + (v_n - v_p) (t - t_p) / (t_n - t_p)``,
+8. analog                            -> ``v_p + (v_n - v_p) (t - t_p) / (t_n - t_p)``,
                                         quality the worse of p and n
+
+A record *reaches* the tick stream when some tick takes its value or its bad state from it:
+as ``p`` (rules 2-4, 6, 7, 8) or as ``n`` (rule 8). ``resample(..., refs=True)`` also
+returns which records the given ticks referenced, so the reader counts a record that never
+reaches a tick under its own reason instead of as used.
 
 Stuck values: a run of records of an analog signal with exactly the same exported value
 that has lasted longer than ``stuck_after`` makes its later records questionable.
@@ -43,18 +55,38 @@ def resample(
     *,
     hold: bool,
     max_gap_ns: int,
+    end_of_data: bool = False,
 ) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
     """Values and qualities at ``ticks`` (UTC ns) from sorted records (the rules above).
 
     rec_t (m,) strictly increasing UTC ns; rec_v (m,) canonical units (NaN for a null
-    value); rec_q (m,) Q_* codes; ticks (n,) increasing. Returns (n,) float64 and (n,) int8.
+    value); rec_q (m,) Q_* codes; ticks (n,) increasing. ``max_gap_ns`` is the signal's
+    ``G``; ``end_of_data``: no record follows the last one given (rule 6). Returns (n,)
+    float64 and (n,) int8.
     """
+    v, q, _ = resample_refs(rec_t, rec_v, rec_q, ticks, hold=hold, max_gap_ns=max_gap_ns,
+                            end_of_data=end_of_data)
+    return v, q
+
+
+def resample_refs(
+    rec_t: NDArray[np.int64],
+    rec_v: NDArray[np.float64],
+    rec_q: NDArray[np.int8],
+    ticks: NDArray[np.int64],
+    *,
+    hold: bool,
+    max_gap_ns: int,
+    end_of_data: bool = False,
+) -> tuple[NDArray[np.float64], NDArray[np.int8], NDArray[np.bool_]]:
+    """:func:`resample`, plus (m,) bool: the records these ticks referenced."""
     n = len(ticks)
+    m = len(rec_t)
     out_v = np.full(n, np.nan)
     out_q = np.full(n, Q_STALE, dtype=np.int8)
-    m = len(rec_t)
+    refs = np.zeros(m, dtype=bool)
     if m == 0 or n == 0:
-        return out_v, out_q
+        return out_v, out_q, refs
     i = np.searchsorted(rec_t, ticks, side="right") - 1  # p index, -1 = none
     has_p = i >= 0
     ic = np.clip(i, 0, m - 1)
@@ -66,30 +98,36 @@ def resample(
     p_bad = (qp == Q_BAD) | np.isnan(vp)
     n_bad = (qn == Q_BAD) | np.isnan(vn)
     exact = has_p & (tp == ticks)
-    gap = ~has_n | ((tn - tp) > max_gap_ns)
     # 2. exact hits
     sel = exact
     out_v[sel] = np.where(p_bad[sel], np.nan, vp[sel])
     out_q[sel] = np.where(p_bad[sel], Q_BAD, qp[sel])
     # 3. bad until the next good value
-    sel = has_p & ~exact & p_bad
-    out_q[sel] = Q_BAD
-    # 4. gaps stay stale (the default); 5.-7. the rest
-    live = has_p & ~exact & ~p_bad & ~gap
-    if hold:
+    bad = has_p & ~exact & p_bad
+    out_q[bad] = Q_BAD
+    from_p = exact | bad
+    if hold:  # 4. step signals hold for G
+        live = has_p & ~exact & ~p_bad & ((ticks - tp) <= max_gap_ns)
         out_v[live] = vp[live]
         out_q[live] = qp[live]
-        return out_v, out_q
-    held = live & n_bad
+        refs[i[from_p | live]] = True
+        return out_v, out_q, refs
+    # 5. gaps stay stale (the default); 6. the end of the data holds for G
+    rest = has_p & ~exact & ~p_bad
+    tail = rest & ~has_n & end_of_data & ((ticks - tp) <= max_gap_ns)
+    live = rest & has_n & ((tn - tp) <= max_gap_ns)
+    held = tail | (live & n_bad)  # 7. the next record is bad: p held
     out_v[held] = vp[held]
     out_q[held] = qp[held]
-    lin = live & ~n_bad
+    lin = live & ~n_bad  # 8. linear
     if lin.any():
         frac = (ticks[lin] - tp[lin]) / (tn[lin] - tp[lin]).astype(np.float64)
         out_v[lin] = vp[lin] + (vn[lin] - vp[lin]) * frac
         worse_n = _RANK[qn[lin]] > _RANK[qp[lin]]
         out_q[lin] = np.where(worse_n, qn[lin], qp[lin])
-    return out_v, out_q
+        refs[jn[lin]] = True
+    refs[i[from_p | held | lin]] = True
+    return out_v, out_q, refs
 
 
 @dataclass

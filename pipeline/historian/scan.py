@@ -169,8 +169,10 @@ class Scanner:
     def _records(self, s: int, t: NDArray[np.int64], lines: NDArray[np.int64],
                  raw: NDArray[np.float64], kind: NDArray[np.int8], texts: dict[int, str],
                  rows: NDArray[np.int64], q_status: NDArray[np.int8],
-                 st_index: NDArray[np.int32], st_text: list[str]) -> None:
-        """Append the records of signal ``s``: ``rows`` index the chunk's arrays."""
+                 st_index: NDArray[np.int32], st_text: list[str],
+                 nval: NDArray[np.uint8] | None = None) -> None:
+        """Append the records of signal ``s``: ``rows`` index the chunk's arrays; ``nval``
+        (wide) the number of values of each line that go on to the second pass."""
         n = len(rows)
         if n == 0:
             return
@@ -178,6 +180,7 @@ class Scanner:
         rec = np.zeros(n, dtype=RECORD)
         rec["t"] = t[rows]
         rec["line"] = lines[rows]
+        rec["nval"] = 1 if nval is None else nval[rows]
         rr = raw[rows]
         rec["raw"] = rr
         rec["value"] = a * rr + b
@@ -321,6 +324,7 @@ class Scanner:
         ok_row = row_reason == 0
         n_ok = np.zeros(n, dtype=np.int64)
         row_names = {1: "blank_row", 3: "bad_timestamp", 4: "nonexistent_local_time"}
+        parsed = []
         for s, signame in enumerate(self.signals):
             sc = self.acc.signals[signame]
             sc.rows += n
@@ -338,8 +342,11 @@ class Scanner:
             good = ok_row & ((vals.kind == V_NUMBER) | (vals.kind == V_TEXT))
             n_ok += good
             self.acc.note("unknown_status", int(np.count_nonzero(good & ~sts.known)))
+            parsed.append((vals, sts, good))
+        nval = np.minimum(n_ok, 255).astype(np.uint8)  # values of each line that go on
+        for s, (vals, sts, good) in enumerate(parsed):
             self._records(s, t, lines, vals.raw, vals.kind, vals.texts, np.flatnonzero(good),
-                          sts.quality, sts.index, sts.text)
+                          sts.quality, sts.index, sts.text, nval)
         for code_r, name in row_names.items():
             self._reject(name, lines[row_reason == code_r], per_value=k)
         none = ok_row & (n_ok == 0)

@@ -326,66 +326,98 @@ class CsvSource:
     """Reads a CSV export block by block (``block_bytes``), with line numbers."""
 
     def __init__(self, path: str, sn: Sniffed, delimiter: str | None,
-                 block_bytes: int = 8 << 20) -> None:
+                 block_bytes: int = 8 << 20, header_line: int | None = None) -> None:
         self.path = path
         self.sniffed = sn
         self.block_bytes = max(block_bytes, 1 << 10)
         self.threads = True  # let pyarrow parse big blocks on several cores
         self._stream = _TextBytes(path, sn)
         self._head = b""
-        self.header = self._read_header(delimiter)
+        self.preamble_lines = 0
+        self.header = self._read_header(delimiter, header_line)
 
-    def _read_header(self, delimiter: str | None) -> CsvHeader:
+    def _read_header(self, delimiter: str | None, header_line: int | None) -> CsvHeader:
         buf = b""
+        need = 60 + (header_line or 0)
         while True:
             more = self._stream.read(HEAD_BYTES)
             buf += more
-            if not more or buf.count(b"\n") > 60 or len(buf) > 4 * HEAD_BYTES:
+            if not more or buf.count(b"\n") > need or len(buf) > 4 * HEAD_BYTES + need * 256:
                 break
         newline = b"\n" if b"\n" in buf or b"\r" not in buf else b"\r"
-        # Find the header (first non-blank line) and its end in bytes.
+        # The head's lines with their end offsets in bytes.
+        lines: list[tuple[str, int]] = []
         pos = 0
-        line_no = 0
-        header_text: str | None = None
         while pos < len(buf):
             end = buf.find(newline, pos)
             stop = len(buf) if end < 0 else end + 1
-            line_no += 1
-            raw_line = _clean_utf8(buf[pos:stop]).decode("utf-8").rstrip("\r\n")
+            lines.append((_clean_utf8(buf[pos:stop]).decode("utf-8").rstrip("\r\n"), stop))
             pos = stop
-            m = re.fullmatch(r"\s*\"?sep=(.)\"?\s*", raw_line)
-            if m and delimiter is None:  # Excel's "sep=;" line names the delimiter
+        for i, (text, _) in enumerate(lines):  # Excel's "sep=;" line names the delimiter
+            m = re.fullmatch(r"\s*\"?sep=(.)\"?\s*", text)
+            if m and delimiter is None:
                 delimiter = m.group(1)
-                continue
-            if raw_line.strip():
-                header_text = raw_line
+                lines[i] = ("", lines[i][1])
+            if m or text.strip():
                 break
-        if header_text is None:
-            raise InputError("no header line (the file holds only blank lines)", file=self.path)
-        self._head = buf[pos:]
-        sample = [ln.rstrip("\r") for ln in _clean_utf8(self._head).decode("utf-8")
-                  .split(newline.decode())[:50]]
-        sample = [ln for ln in sample if ln.strip()]
+        if header_line is not None:
+            if header_line > len(lines):
+                raise InputError(f"[source] header_line = {header_line}, but the file has "
+                                 f"{len(lines)} lines", file=self.path)
+            idx = header_line - 1
+            if not lines[idx][0].strip():
+                raise InputError(f"[source] header_line = {header_line} is a blank line",
+                                 file=self.path, line=header_line)
+        else:
+            idx = self._find_header(lines, delimiter)
+        header_text, stop = lines[idx]
+        line_no = idx + 1
+        self.preamble_lines = idx  # lines before the header (blank, preamble): not rows
+        self._head = buf[stop:]
+        sample = [ln for ln, _ in lines[idx + 1:idx + 51] if ln.strip()]
         if delimiter is None:
             delimiter = detect_delimiter([header_text, *sample])
             if delimiter is None:
                 raise InputError(
                     f"cannot find the delimiter: the header line {header_text[:80]!r} has none "
-                    f"of , ; tab |", file=self.path, line=line_no)
+                    f"of , ; tab | (a preamble before the header? set [source] header_line)",
+                    file=self.path, line=line_no)
         cols = _split_fields(header_text, delimiter)
         if len(cols) < 2:
             other = detect_delimiter([header_text, *sample])
             hint = f"; the file looks {_name(other)}-delimited" if other else ""
             raise InputError(f"the header has one column with delimiter {_name(delimiter)}"
-                             f"{hint} (tag map [source] delimiter)", file=self.path,
-                             line=line_no)
+                             f"{hint} (tag map [source] delimiter, or header_line for a "
+                             f"preamble)", file=self.path, line=line_no)
         columns: list[str] = []
         for i, c in enumerate(cols):
-            c = c.lstrip("\ufeff") or f"column_{i + 1}"
+            c = c.lstrip("\ufeff") or f"column_{i + 1}"  # a blank header cell: column_N
             while c in columns:
                 c += "_dup"
             columns.append(c)
         return CsvHeader(columns, delimiter, line_no, sample, newline)
+
+    def _find_header(self, lines: list[tuple[str, int]], delimiter: str | None) -> int:
+        """Index of the header: the first non-blank line, unless it cannot be one (a single
+        field: the first line of a DCS export's ``PROCESSDATA`` preamble); then the first
+        line with as many fields as most lines after it, and the line after it too."""
+        nonblank = [i for i, (t, _) in enumerate(lines) if t.strip()]
+        if not nonblank:
+            raise InputError("no header line (the file holds only blank lines)", file=self.path)
+        first = nonblank[0]
+        rest = [lines[i][0] for i in nonblank[1:]]
+        d = delimiter or (detect_delimiter(rest[-30:]) if len(rest) > 1 else None)
+        if d is None or len(_split_fields(lines[first][0], d)) >= 2:
+            return first
+        counts = [len(_split_fields(lines[i][0], d)) for i in nonblank]
+        later = counts[1:]
+        data_count = max(set(later), key=later.count)
+        if data_count < 2 or 2 * later.count(data_count) < len(later):
+            return first
+        for k, i in enumerate(nonblank[:-1]):
+            if counts[k] == data_count and counts[k + 1] == data_count:
+                return i
+        return first
 
     @property
     def size(self) -> int:

@@ -22,10 +22,13 @@ from typing import IO
 import numpy as np
 from numpy.typing import NDArray
 
-# One raw record of one signal. ``sid`` indexes the reader's (status, text) table.
+# One raw record of one signal. ``sid`` indexes the reader's (status, text) table; ``nval``
+# is how many values of its input line became records (1 in a long file; wide: the line's
+# usable cells, so the line can be told apart as used once any of them reaches a tick).
+# ``nval`` sits in what was alignment padding: a record is still 40 bytes.
 RECORD = np.dtype(
     [("t", "<i8"), ("line", "<i8"), ("value", "<f8"), ("raw", "<f8"), ("sid", "<i4"),
-     ("qual", "i1")],
+     ("qual", "i1"), ("nval", "u1")],
     align=True,
 )
 # One data line of a wide file (its timestamp), for row-level duplicate resolution.

@@ -11,6 +11,9 @@ stuck_after_s = 600.0           # analog value unchanged this long -> questionab
 delimiter = ";"                 # , ; tab |; detected when omitted
 decimal = ","                   # . or ,; detected when omitted
 timestamp_column = "Time"       # detected when omitted
+hold_max_s = 28800.0            # step signals (u_cmd, T_sp) hold their last record this long [s]
+header_line = 6                 # CSV: 1-based line of the header (detected when omitted:
+                                # preamble lines before it are skipped)
 
 [signals.T_sh_out]
 tag = "10HAH50CT001"
@@ -22,6 +25,12 @@ optional = false                # true: tag absent from the data -> signal dropp
 deadband = 0.1                  # exception deadband (information only)
 spike_limit = 15.0              # isolated jump-and-return larger than this -> questionable
 full_scale_kg_s = 10.0          # unit "%" only: kg/s at 100 %
+max_gap_s = 600.0               # this signal's own limit [s] (analog: longest gap interpolated
+                                # across; step: longest hold); default from [source]
+
+[signals.T_sp]
+value = 540.0                   # a fixed value instead of a tag (a setpoint the DCS never
+unit = "degC"                   # archives): every tick carries it, quality "substituted"
 ```
 
 Every mistake (TOML syntax, unknown key, unknown unit or signal, a unit that does not fit
@@ -41,18 +50,18 @@ from typing import Any
 
 from pipeline.errors import ConfigError, InputError
 from pipeline.historian.types import SignalMap, SourceOptions, TagMap
-from pipeline.historian.units import known_units, lookup
+from pipeline.historian.units import affine_for, known_units, lookup
 from pipeline.signals import SIGNALS
 
 FORMATS = ("long", "wide", "parquet", "mcap")
 DELIMITERS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "|": "|"}
 _SOURCE_KEYS = {
     "format", "timezone", "timestamp_format", "period_s", "max_gap_s", "delimiter",
-    "timestamp_column", "stuck_after_s", "decimal",
+    "timestamp_column", "stuck_after_s", "decimal", "hold_max_s", "header_line",
 }
 _SIGNAL_KEYS = {
     "tag", "unit", "scale", "offset", "full_scale_kg_s", "status_column", "deadband", "optional",
-    "spike_limit",
+    "spike_limit", "max_gap_s", "value",
 }
 _FIXED_OFFSET = re.compile(r"^(?:UTC|GMT)?\s*([+-])(\d{1,2})(?::?(\d{2}))?$", re.IGNORECASE)
 
@@ -74,6 +83,14 @@ def _key_line(text: str, table: str | None, key: str | None) -> int | None:
         if key is not None and current == table and re.match(rf"^\"?{re.escape(key)}\"?\s*=", line):
             return i
     return header_line
+
+
+def key_line(tagmap_text: str | None, table: str | None, key: str | None = None) -> int | None:
+    """1-based line of ``key`` in ``[table]`` of a tag map's text, else of the table's header
+    (None when neither is there): where a warning's fix goes."""
+    if not tagmap_text:
+        return None
+    return _key_line(tagmap_text, table, key)
 
 
 def _err(reason: str, path: str | None, text: str, table: str | None,
@@ -144,7 +161,7 @@ def _parse_source(raw: Any, path: str | None, text: str) -> SourceOptions:
         if not ok:
             raise _err(f"not a usable strptime format: {fmt!r}", path, text, t, "timestamp_format")
         opts["timestamp_format"] = fmt
-    for k in ("period_s", "max_gap_s", "stuck_after_s"):
+    for k in ("period_s", "max_gap_s", "stuck_after_s", "hold_max_s"):
         if k in raw:
             v = _number(raw[k], "value", path, text, t, k)
             if (k == "period_s" and v <= 0) or v < 0:
@@ -165,6 +182,11 @@ def _parse_source(raw: Any, path: str | None, text: str) -> SourceOptions:
     if "timestamp_column" in raw:
         opts["timestamp_column"] = _string(raw["timestamp_column"], path, text, t,
                                            "timestamp_column")
+    if "header_line" in raw:
+        hl = raw["header_line"]
+        if isinstance(hl, bool) or not isinstance(hl, int) or hl < 1:
+            raise _err(f"must be a line number >= 1, got {hl!r}", path, text, t, "header_line")
+        opts["header_line"] = hl
     return SourceOptions(**opts)
 
 
@@ -178,10 +200,14 @@ def _parse_signal(name: str, raw: Any, path: str | None, text: str) -> SignalMap
     for k in raw:
         if k not in _SIGNAL_KEYS:
             raise _err(f"unknown key (known: {', '.join(sorted(_SIGNAL_KEYS))})", path, text, t, k)
-    for k in ("tag", "unit"):
+    fixed = "value" in raw
+    if fixed and "tag" in raw:
+        raise _err("give either a tag or a fixed value, not both", path, text, t, "value")
+    for k in ("unit",) if fixed else ("tag", "unit"):
         if k not in raw:
-            raise _err(f"missing key {k!r}", path, text, t, None)
-    tag = _string(raw["tag"], path, text, t, "tag")
+            raise _err(f"missing key {k!r}" + ("" if k != "tag" else
+                       " (or a fixed value: value = ...)"), path, text, t, None)
+    tag = "" if fixed else _string(raw["tag"], path, text, t, "tag")
     unit_text = _string(raw["unit"], path, text, t, "unit")
     unit = lookup(unit_text)
     if unit is None:
@@ -212,15 +238,26 @@ def _parse_signal(name: str, raw: Any, path: str | None, text: str) -> SignalMap
         spike_limit = _number(raw["spike_limit"], "value", path, text, t, "spike_limit")
         if spike_limit <= 0:
             raise _err("must be > 0", path, text, t, "spike_limit")
+    max_gap = None
+    if "max_gap_s" in raw:
+        max_gap = _number(raw["max_gap_s"], "value", path, text, t, "max_gap_s")
+        if max_gap <= 0:
+            raise _err("must be > 0", path, text, t, "max_gap_s")
     status_column = None
     if "status_column" in raw:
         status_column = _string(raw["status_column"], path, text, t, "status_column")
     optional = raw.get("optional", False)
     if not isinstance(optional, bool):
         raise _err("must be true or false", path, text, t, "optional")
+    value = None
+    if fixed:
+        v = _number(raw["value"], "value", path, text, t, "value")
+        a, b = affine_for(unit, scale=scale, offset=offset, full_scale_kg_s=fs)
+        value = a * v + b
     return SignalMap(signal=name, tag=tag, unit=unit.name, scale=scale, offset=offset,
                      full_scale_kg_s=fs, status_column=status_column, deadband=deadband,
-                     optional=optional, spike_limit=spike_limit)
+                     optional=optional, spike_limit=spike_limit, max_gap_s=max_gap,
+                     value=value)
 
 
 def parse_tagmap(text: str, path: str | None = None) -> TagMap:
@@ -244,6 +281,8 @@ def parse_tagmap(text: str, path: str | None = None) -> TagMap:
     signals = {name: _parse_signal(name, raw, path, text) for name, raw in sigs_raw.items()}
     seen: dict[str, str] = {}
     for sm in signals.values():
+        if sm.value is not None:
+            continue
         if sm.tag in seen:
             raise _err(f"tag {sm.tag!r} is already mapped to {seen[sm.tag]} (one tag, one "
                        f"signal)", path, text, f"signals.{sm.signal}", "tag")

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.signals import SIGNALS, Resample
+
 # Quality codes in TickBatch.quality, indexing pipeline.signals.QUALITIES.
 Q_GOOD, Q_BAD, Q_QUESTIONABLE, Q_SUBSTITUTED, Q_STALE = 0, 1, 2, 3, 4
 
@@ -29,6 +31,11 @@ class SourceOptions:
     timestamp_column: str | None = None  # wide/long: timestamp column name; None = detect
     stuck_after_s: float = 600.0  # a value unchanged this long is flagged questionable [s]
     decimal: str | None = None  # decimal mark "." or ","; None = detect (comma only with ; or tab)
+    # Extensions (issue 14):
+    hold_max_s: float = 28800.0  # step signals (commands, setpoints) hold their last record
+    # this long at most, to the end of the file too [s]; PI's CompMax default, 8 h
+    header_line: int | None = None  # CSV: 1-based line of the header; None = detect (the
+    # first line whose fields match the data lines after it; preamble lines are skipped)
 
 
 @dataclass(frozen=True)
@@ -46,6 +53,12 @@ class SignalMap:
     optional: bool = False  # True: a tag absent from the data drops the signal (a warning)
     spike_limit: float | None = None  # isolated jump and return larger than this (canonical
     # units) -> questionable; None = no spike check
+    value: float | None = None  # a fixed value (canonical units) for a signal the export
+    # lacks, e.g. a setpoint the DCS never archives; then ``tag`` is empty and every tick
+    # carries it with quality "substituted"
+    max_gap_s: float | None = None  # this signal's own limit [s]: analog, no interpolation
+    # across a longer gap; step signal, the longest hold. None = the [source] default
+    # (max_gap_s for analog signals, hold_max_s for step signals)
 
 
 @dataclass(frozen=True)
@@ -59,6 +72,30 @@ class TagMap:
 
     def by_tag(self) -> dict[str, SignalMap]:
         return {m.tag: m for m in self.signals.values()}
+
+    @property
+    def fixed(self) -> dict[str, float]:
+        """Signals given a fixed value instead of a tag (``[signals.NAME] value = ...``)."""
+        return {name: m.value for name, m in self.signals.items() if m.value is not None}
+
+    def measured(self) -> TagMap:
+        """The tag map without its fixed-value signals: what is read from the export."""
+        if not self.fixed:
+            return self
+        return TagMap(source=self.source, path=self.path, text=self.text,
+                      signals={k: m for k, m in self.signals.items() if m.value is None})
+
+    def gap_s(self, signal: str) -> float:
+        """The signal's resampling limit [s]: its own ``max_gap_s`` when the tag map gives
+        one, else ``[source] hold_max_s`` for a step signal (command, setpoint: the longest
+        hold of its last record) and ``[source] max_gap_s`` for an analog one (the longest
+        gap interpolated across)."""
+        m = self.signals.get(signal)
+        if m is not None and m.max_gap_s is not None:
+            return m.max_gap_s
+        if SIGNALS[signal].resample == Resample.HOLD:
+            return self.source.hold_max_s
+        return self.source.max_gap_s
 
 
 @dataclass
@@ -102,6 +139,19 @@ class TickBatch:
         return len(self.t_ns)
 
 
+@dataclass(frozen=True)
+class IntervalSummary:
+    """Time between consecutive records of one signal (distinct times, file-wide)."""
+
+    count: int  # intervals measured (records - 1)
+    median_s: float  # quantiles to 3 significant digits [s]
+    p99_s: float
+    max_s: float  # exact [s]
+    gap_s: float  # the signal's own max_gap_s (analog) or longest hold (step signals) [s]
+    stale_fraction: float  # share of the tick grid's span this signal leaves stale: gaps
+    # beyond gap_s (analog: whole gaps; step: past the hold), and before its first record
+
+
 @dataclass
 class SignalCounts:
     tag: str
@@ -121,6 +171,7 @@ class SignalCounts:
     value_ticks: int = 0
     first_ns: int | None = None  # first and last used row, UTC ns
     last_ns: int | None = None
+    intervals: IntervalSummary | None = None  # time between records (after the first pass)
 
     @property
     def value_mean(self) -> float | None:

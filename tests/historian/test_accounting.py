@@ -102,7 +102,35 @@ def test_gap_longer_than_max_gap_is_stale(tmp_path: Path) -> None:
     u = sig.index("u_cmd")
     assert (got["quality"][5:30, j] == Q_STALE).all() and np.isnan(got["values"][5:30, j]).all()
     assert got["values"][30, j] == 530.0
-    assert (got["quality"][1:30, u] == Q_STALE).all()  # a hold signal too: 30 s > 10 s
+    # a step signal holds its record across the gap (exception reporting: it did not change)
+    assert (got["quality"][1:30, u] == Q_GOOD).all() and (got["values"][1:30, u] == 1).all()
+
+
+def test_step_signal_holds_to_its_limit_and_to_the_end(tmp_path: Path) -> None:
+    rows = [("TT", ts(s), 500 + s, "Good") for s in range(0, 60)] + [
+        ("UU", ts(0), 1, "Good"), ("UU", ts(5), 2, "Good")]
+    got, acc, sig = read(write_long(tmp_path / "h.csv", rows), hold_max_s=40.0)
+    u = sig.index("u_cmd")
+    q, v = got["quality"][:, u], got["values"][:, u]
+    assert len(q) == 60  # the grid ends with the last record of any signal
+    assert (v[5:46] == 2).all() and (q[5:46] == Q_GOOD).all()  # held 40 s after its record
+    assert (q[46:] == Q_STALE).all() and np.isnan(v[46:]).all()  # then stale
+    assert acc.balanced and acc.rows_used == 62
+
+
+def test_per_signal_max_gap_overrides_the_source(tmp_path: Path) -> None:
+    rows = [("TT", ts(0), 500, "Good"), ("TT", ts(30), 530, "Good"),
+            ("UU", ts(0), 1, "Good"), ("UU", ts(30), 2, "Good")]
+    path = write_long(tmp_path / "o.csv", rows)
+    tm = tagmap({"T_sh_out": {"tag": "TT", "unit": "degC", "max_gap_s": 60.0},
+                 "u_cmd": {"tag": "UU", "unit": "kg/s", "max_gap_s": 5.0}},
+                period_s=1.0, max_gap_s=10.0)
+    with open_historian(path, tm) as r:
+        got = collect(r.iter_batches(max_ticks=16))
+        sig = r.signals
+    j, u = sig.index("T_sh_out"), sig.index("u_cmd")
+    np.testing.assert_allclose(got["values"][:31, j], 500 + np.arange(31))  # 30 s <= 60 s
+    assert (got["quality"][1:6, u] == Q_GOOD).all() and (got["quality"][6:30, u] == Q_STALE).all()
 
 
 def test_stuck_analog_flagged_not_commands(tmp_path: Path) -> None:

@@ -94,7 +94,8 @@ def wide_rows(tr: dict[str, Any]) -> tuple[list[str], list[tuple[str, ...]]]:
     return header, rows
 
 
-def expected_ticks(tr: dict[str, Any], signals: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+def expected_ticks(tr: dict[str, Any], signals: tuple[str, ...], max_gap_s: float = 10.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
     start = min(int(t[0]) for t, _ in tr.values())
     end = max(int(t[-1]) for t, _ in tr.values())
     ticks = np.arange(start, end + 1)
@@ -102,10 +103,12 @@ def expected_ticks(tr: dict[str, Any], signals: tuple[str, ...]) -> tuple[np.nda
     for j, name in enumerate(signals):
         t, v = tr[name]
         inside = (ticks >= t[0]) & (ticks <= t[-1])
-        if name == "u_cmd":  # a command: zero-order hold
+        if name == "u_cmd":  # a command: zero-order hold, to the end of the file (< 8 h)
             vals[inside, j] = interp1d(t, v, kind="previous")(ticks[inside])
-        else:
+            vals[ticks > t[-1], j] = v[-1]
+        else:  # analog: linear, and its last record held max_gap_s at the end of the data
             vals[inside, j] = np.interp(ticks[inside], t, v)
+            vals[(ticks > t[-1]) & (ticks - t[-1] <= max_gap_s), j] = v[-1]
     return ticks, vals
 
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.interpolate import interp1d
 
-from pipeline.historian.resample import StuckState, flag_stuck, resample
+from pipeline.historian.resample import StuckState, flag_stuck, resample, resample_refs
 from pipeline.historian.types import Q_BAD, Q_GOOD, Q_QUESTIONABLE, Q_STALE, Q_SUBSTITUTED
 
 S = 1_000_000_000
@@ -38,27 +38,32 @@ def test_hold_is_previous_value_step() -> None:
 
 
 def reference(t: list[int], v: list[float], q: list[int], tick: int, hold: bool,
-              gap: int) -> tuple[float, int]:
-    """The rules of pipeline.historian.resample, one tick at a time, as written there."""
+              gap: int, end_of_data: bool) -> tuple[float, int, set[int]]:
+    """The rules of pipeline.historian.resample, one tick at a time, as written there; also
+    the records the tick takes its value or state from."""
     before = [i for i in range(len(t)) if t[i] <= tick]
     if not before:
-        return math.nan, Q_STALE
+        return math.nan, Q_STALE, set()
     p = before[-1]
     p_bad = q[p] == Q_BAD or math.isnan(v[p])
     if t[p] == tick:
-        return (math.nan, Q_BAD) if p_bad else (v[p], q[p])
+        return (math.nan, Q_BAD, {p}) if p_bad else (v[p], q[p], {p})
     if p_bad:
-        return math.nan, Q_BAD
-    n = p + 1 if p + 1 < len(t) else None
-    if n is None or t[n] - t[p] > gap:
-        return math.nan, Q_STALE
+        return math.nan, Q_BAD, {p}
     if hold:
-        return v[p], q[p]
+        return (v[p], q[p], {p}) if tick - t[p] <= gap else (math.nan, Q_STALE, set())
+    n = p + 1 if p + 1 < len(t) else None
+    if n is None:
+        if end_of_data and tick - t[p] <= gap:
+            return v[p], q[p], {p}
+        return math.nan, Q_STALE, set()
+    if t[n] - t[p] > gap:
+        return math.nan, Q_STALE, set()
     if q[n] == Q_BAD or math.isnan(v[n]):
-        return v[p], q[p]
+        return v[p], q[p], {p}
     frac = (tick - t[p]) / (t[n] - t[p])
     worst = q[n] if RANK[q[n]] > RANK[q[p]] else q[p]
-    return v[p] + (v[n] - v[p]) * frac, worst
+    return v[p] + (v[n] - v[p]) * frac, worst, {p, n}
 
 
 records = st.lists(
@@ -68,22 +73,30 @@ records = st.lists(
 
 
 @settings(max_examples=300, deadline=None)
-@given(recs=records, hold=st.booleans(), gap=st.integers(0, 30), step=st.integers(1, 7))
+@given(recs=records, hold=st.booleans(), gap=st.integers(0, 30), step=st.integers(1, 7),
+       end_of_data=st.booleans())
 def test_vectorised_equals_rules(recs: list[tuple[int, float, int]], hold: bool, gap: int,
-                                 step: int) -> None:
+                                 step: int, end_of_data: bool) -> None:
     t = list(np.cumsum([r[0] for r in recs]).tolist())
     v = [r[1] for r in recs]
     q = [r[2] for r in recs]
     ticks = np.arange(0, (t[-1] if t else 10) + 10, step, dtype=np.int64)
-    out, qual = resample(np.array(t, np.int64), np.array(v, float), np.array(q, np.int8), ticks,
-                         hold=hold, max_gap_ns=gap)
+    out, qual, refs = resample_refs(np.array(t, np.int64), np.array(v, float),
+                                    np.array(q, np.int8), ticks, hold=hold, max_gap_ns=gap,
+                                    end_of_data=end_of_data)
+    out2, qual2 = resample(np.array(t, np.int64), np.array(v, float), np.array(q, np.int8),
+                           ticks, hold=hold, max_gap_ns=gap, end_of_data=end_of_data)
+    assert np.array_equal(out, out2, equal_nan=True) and np.array_equal(qual, qual2)
+    taken: set[int] = set()
     for k, tick in enumerate(ticks.tolist()):
-        rv, rq = reference(t, v, q, tick, hold, gap)
+        rv, rq, took = reference(t, v, q, tick, hold, gap, end_of_data)
+        taken |= took
         assert int(qual[k]) == rq, (tick, t, v, q)
         if math.isnan(rv):
             assert math.isnan(out[k])
         else:
             assert math.isclose(out[k], rv, rel_tol=1e-12, abs_tol=1e-9)
+    assert set(np.flatnonzero(refs).tolist()) == taken
 
 
 def test_stuck_flags_after_threshold_and_carries_state() -> None:

@@ -12,7 +12,7 @@ import pytest
 
 import hrsg.cli
 import hrsg.commands.inspect
-from pipeline.historian import load_tagmap, open_historian
+from pipeline.historian import Q_SUBSTITUTED, load_tagmap, open_historian
 
 from ..conftest import REPO
 from .helpers import collect
@@ -40,7 +40,10 @@ def test_every_row_accounted(read: dict) -> None:
     assert not acc.rows_rejected and acc.balanced
     assert acc.ticks == 14_401  # 30 s means, 30 s ticks, 5 days: one tick per row
     assert acc.format == "wide"
-    assert set(read["signals"]) == {"T_sh_out", "u_cmd", "m_spray", "m_steam", "p_steam", "T_gt"}
+    assert set(read["signals"]) == {"T_sh_out", "u_cmd", "m_spray", "m_steam", "p_steam", "T_gt",
+                                    "T_sp"}  # T_sp: the tag map's fixed setpoint
+    j = read["signals"].index("T_sp")
+    assert (read["values"][:, j] == 540.0).all() and (read["quality"][:, j] == Q_SUBSTITUTED).all()
 
 
 def test_times_are_china_standard_time(read: dict) -> None:
