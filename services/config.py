@@ -83,6 +83,28 @@ class RunConfig:
     tagmap_text: str | None = None  # tag map TOML text as used (audit record)
     tagmap_path: str | None = None
     services_cfg: dict[str, dict[str, Any]] = field(default_factory=dict)  # [services.NAME]
+    period_s: float | None = None  # tick period of the run's sample stream [s] (the input's
+    # own: the tag map's period_s, or an MCAP's sample spacing); None = not known yet, see
+    # run_period_s
+
+
+def run_period_s(cfg: RunConfig) -> float:
+    """The run's tick period [s]: ``cfg.period_s``, else the tail's tag map's ``period_s``
+    (a live source), else 1 s. Every service sizes its watchdogs, windows and horizons on
+    it; none assumes 1 s."""
+    if cfg.period_s is not None:
+        return cfg.period_s
+    tail = cfg.services_cfg.get("tail")
+    if isinstance(tail, dict) and tail.get("file"):
+        from pipeline.historian.tagmap import default_tagmap_for, load_tagmap
+
+        try:
+            tm = load_tagmap(tail["tags"]) if tail.get("tags") else \
+                default_tagmap_for(tail["file"])
+            return tm.source.period_s
+        except (OSError, ValueError):
+            pass  # the tail reports its own tag-map errors
+    return 1.0
 
 
 def new_run_id() -> str:

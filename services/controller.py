@@ -47,7 +47,7 @@ from pipeline.messages import Gains, PlantSample, encode
 from services import keys
 from services.bus import Bus, Publisher
 from services.clock import Clock
-from services.config import RunConfig
+from services.config import RunConfig, run_period_s
 from services.stream import STREAMS, JoinedService, leak_of, positive_int, resolve_leak_source
 
 ACTIVE_ENV = "HRSG_ALLOW_ACTIVE"  # must be "1" for mode = "active"
@@ -85,6 +85,7 @@ class ControllerServiceOptions:
             raise ConfigError(f"[services.controller.law] controller = "
                               f"{law_t['controller']!r} disagrees with the run's controller "
                               f"{cfg.controller!r} (set it once, top-level or --controller)")
+        law_t.setdefault("period_s", run_period_s(cfg))  # the run's own tick
         try:
             law = ControllerConfig.from_dict(law_t)
         except (TypeError, ValueError) as exc:
@@ -160,6 +161,8 @@ def run_mode(cfg: RunConfig, opts: ControllerServiceOptions) -> Mode:
 class ControllerService(JoinedService):
     """Publishes ``command`` per sample (module docstring)."""
 
+    held_role = "frozen (advisory held)"  # what a held tick means (the run summary)
+
     name = "controller"
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
@@ -195,6 +198,7 @@ class ControllerService(JoinedService):
         self._pub.put(encode(out.message(self._seq)))
         self._seq += 1
         self.frozen_ticks += out.frozen
+        self.count_tick(out.reason if out.frozen else None)
         for ev in out.events:
             self.publish_event(ev.kind, ev.text, out.t_ns, ev.severity, dict(ev.data))
 

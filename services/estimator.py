@@ -166,6 +166,8 @@ class EventLimiter:
 class EstimatorService(ModelService):
     """Publishes ``estimate`` per sample (module docstring)."""
 
+    held_role = "predict only (no measurement update)"  # what a held tick means (the run summary)
+
     name = "estimator"
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
@@ -220,6 +222,9 @@ class EstimatorService(ModelService):
             return
         self._pub.put(encode(eo.message(self._seq)))
         self._seq += 1
+        self.count_tick(None if eo.nis_dof else
+                        "rows rejected" if eo.rejected else
+                        "no measurement: " + (", ".join(eo.skipped) or "none usable"))
         if eo.nis is not None and math.isfinite(eo.nis):
             self._nis_sum += eo.nis
             self._dof_sum += eo.nis_dof

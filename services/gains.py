@@ -39,7 +39,7 @@ from pipeline.signals import is_usable
 from services import keys
 from services.bus import Bus, Publisher
 from services.clock import Clock
-from services.config import RunConfig
+from services.config import RunConfig, run_period_s
 from services.stream import JoinedService, leak_of, positive_int, resolve_leak_source
 
 REPO = Path(__file__).resolve().parent.parent
@@ -101,12 +101,13 @@ class GainsCore:
     benchmark's pure-core loop both drive this)."""
 
     def __init__(self, checkpoint: str | Path | None = DEFAULT_CHECKPOINT,
-                 overrides: Mapping[str, Any] | None = None) -> None:
+                 overrides: Mapping[str, Any] | None = None,
+                 period_s: float | None = None) -> None:
         import torch
 
         from pipeline.pinn import checkpoint as ckpt
         from pipeline.pinn import online
-        from pipeline.pinn.config import PinnConfig
+        from pipeline.pinn.config import PinnConfig, for_period
         from pipeline.pinn.network import GainNet
 
         torch.set_num_threads(1)
@@ -129,6 +130,8 @@ class GainsCore:
                 kept = {k: v for k, v in net.state_dict().items() if k not in ("lo", "span")}
                 fresh.load_state_dict(kept, strict=False)
                 net = fresh
+        if period_s is not None and "period_s" not in (overrides or {}):
+            cfg = for_period(cfg, period_s)  # the run's own tick, the checkpoint's times kept
         self.cfg = cfg
         self.state = online.initial_state(cfg, net)
 
@@ -141,6 +144,8 @@ class GainsCore:
 class GainsService(JoinedService):
     """Publishes ``gains`` per sample (module docstring)."""
 
+    held_role = "frozen (gains held, no adaptation)"  # what a held tick means (the run summary)
+
     name = "gains"
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
@@ -149,7 +154,7 @@ class GainsService(JoinedService):
         self.leak_source = resolve_leak_source(cfg, self.opts.leak_source)
         self.streams = () if self.leak_source == "none" else (self.leak_source,)
         self.max_pending = max(1, self.opts.max_pending_ticks)
-        self.core = GainsCore(self.opts.checkpoint, self.opts.pinn)
+        self.core = GainsCore(self.opts.checkpoint, self.opts.pinn, run_period_s(cfg))
         self._seq = 0
         self.adapt_steps = 0
         self.frozen_ticks = 0
@@ -171,6 +176,7 @@ class GainsService(JoinedService):
         self._seq += 1
         self.adapt_steps = msg.steps
         self.frozen_ticks += msg.frozen
+        self.count_tick((msg.reason or "frozen") if msg.frozen else None)
         self.max_weight_abs = max(self.max_weight_abs, msg.weight_max_abs)
         for ev in out.events:
             self.publish_event(ev.kind, ev.text, out.t_ns, ev.severity, dict(ev.data))

@@ -121,6 +121,8 @@ def parse_command(req: Mapping[str, Any]) -> Command | None:
 class LeakageService(ModelService):
     """Publishes ``leak`` per sample and serves the leak/ack queryable (module docstring)."""
 
+    held_role = "detection held"  # what a held tick means (the run summary)
+
     name = "leakage"
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
@@ -281,6 +283,8 @@ class LeakageService(ModelService):
         self._seq += 1
         self.last = msg
         self.ticks_by_state[msg.state] = self.ticks_by_state.get(msg.state, 0) + 1
+        self.count_tick(None if msg.fault is None else f"meter fault {msg.fault}"
+                        if msg.fault != "warming_up" else "warming up")
 
     def _announce(self, t_ns: int) -> None:
         c, st, rm = self.lcfg, self.state, self.run_model

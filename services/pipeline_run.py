@@ -80,6 +80,7 @@ class RunSummary:
         width = max((len(t) for t in self.topics), default=0)
         for topic, n in sorted(self.topics.items()):
             lines.append(f"  {topic:<{width}}  {n:>10,}")
+        lines.extend(held_lines(self.results))
         if self.rows_read is not None:
             rej = sum(self.rows_rejected.values())
             lines.append(f"input: {self.rows_read:,} rows read, {self.rows_used:,} used, "
@@ -93,6 +94,32 @@ class RunSummary:
         return "\n".join(lines)
 
 
+def held_lines(results: list[dict[str, Any]]) -> list[str]:
+    """Per stream service, the share of ticks it could not do its job on, and why: a run
+    that looks fine and did nothing says so."""
+    out: list[str] = []
+    rows = [r for r in results if isinstance(r.get("ticks"), int) and r.get("held_ticks")
+            is not None]
+    if not rows:
+        return out
+    out.append("services (ticks where a service could not do its job):")
+    width = max(len(str(r.get("name"))) for r in rows)
+    for r in rows:
+        n, held = int(r["ticks"]), dict(r["held_ticks"])
+        total = sum(held.values())
+        name = f"{r.get('name')!s:<{width}}"
+        if n == 0:
+            out.append(f"  {name}  no ticks")
+        elif total == 0:
+            out.append(f"  {name}  did its job on all {n:,} ticks")
+        else:
+            why = ", ".join(f"{k} {v:,}" for k, v in list(held.items())[:4])
+            more = f", +{len(held) - 4} more reasons" if len(held) > 4 else ""
+            out.append(f"  {name}  {r.get('role', 'held')} on {100 * total / n:.1f} % of "
+                       f"{n:,} ticks: {why}{more}")
+    return out
+
+
 def _sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -102,7 +129,8 @@ def _sha256(path: str) -> str:
 
 
 def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool = True,
-            progress: Callable[[str], None] | None = None
+            progress: Callable[[str], None] | None = None,
+            warn: Callable[[str], None] | None = None
             ) -> tuple[RunConfig, OpenedSource | None]:
     """Resolve services, open the input (fail early), fill the audit fields, and (with
     ``model``) resolve the run's model once (:func:`services.model_setup.prepare_run_model`:
@@ -119,9 +147,13 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool =
     if cfg.replay is not None:
         if source is None:
             source = open_source(cfg.replay.file, cfg.replay.tags, cfg.unit)
+        if warn is not None:  # before any service starts: what the input cannot give them
+            for w in source.warnings():
+                warn(w)
         tm = source.tagmap
         cfg = replace(cfg, input_sha256=_sha256(cfg.replay.file) if source.kind != "test"
                       else cfg.input_sha256,
+                      period_s=cfg.period_s if cfg.period_s is not None else source.period_s,
                       tagmap_text=None if tm is None else tm.text,
                       tagmap_path=None if tm is None else tm.path)
     if model and not _model_prepared(cfg):
@@ -140,12 +172,14 @@ def _model_prepared(cfg: RunConfig) -> bool:
 
 def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus | None = None,
                clock: Clock | None = None, stop: StopControl | None = None,
-               quiet: bool = False, verbose: int = 0) -> RunSummary:
+               quiet: bool = False, verbose: int = 0,
+               warn: Callable[[str], None] | None = None) -> RunSummary:
     """Run the pipeline on ``cfg``; returns when the replay has ended and all is recorded.
 
-    ``source``, ``bus`` and ``clock`` are injected by tests (threads layout only).
+    ``source``, ``bus`` and ``clock`` are injected by tests (threads layout only); ``warn``
+    gets the input's timing warnings before the services start.
     """
-    cfg, source = prepare(cfg, source)
+    cfg, source = prepare(cfg, source, warn=warn)
     stop = stop or StopControl()
     if cfg.processes:
         if source is not None and source.kind == "test":

@@ -487,6 +487,9 @@ class ReplayService(Service):
             {"file": Path(self.opts.file).name, "kind": self.source.kind,
              "signals": list(tick.signals), "first_t_ns": tick.t_ns,
              "window": [lo, hi], "loop": self.opts.loop})
+        for text in self.source.warnings():  # recorded, as hrsg replay printed them
+            self.publish_event("input.timing", text, tick.t_ns, "warning",
+                               {"file": Path(self.opts.file).name})
 
     def _track_gaps(self, tick: _Tick) -> None:
         """Gap and stale-run events, one per run, emitted when the run ends."""

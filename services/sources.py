@@ -44,6 +44,10 @@ class OpenedSource:
     start_ns: int | None = None
     hints: dict[str, int] = field(default_factory=dict)  # "ticks": total, once the reader knows
     dispose: Callable[[], None] = lambda: None  # release a pre-opened reader never used
+    period_s: float | None = None  # tick period of the stream [s] (tag map; MCAP: spacing)
+    warnings: Callable[[], list[str]] = lambda: []  # the input's timing warnings (the
+    # historian reader's first pass: which signals a service needs would be stale, with the
+    # tag-map fix), known before the first tick
 
     def close(self) -> None:
         self.dispose()
@@ -191,8 +195,15 @@ def open_source(file: str, tags: str | None, unit: str) -> OpenedSource:
             found = [t for t, n in qs.topics.items() if keys.stream_name(t) == "sample" and n]
             hint = f" (found {', '.join(found)}: use --unit)" if found else ""
             raise InputError(f"no {keys.sample(unit)} messages to replay{hint}", file=file)
+        n = qs.topics.get(keys.sample(unit), 0)
+        period = None
+        if n > 1 and qs.end_ns > qs.start_ns:  # the recorded samples' mean spacing
+            mean = (qs.end_ns - qs.start_ns) / (n - 1) / 1e9
+            whole = round(mean)  # raw rows a little outside the ticks: snap to whole seconds
+            period = float(whole) if whole >= 1 and abs(mean - whole) < 0.05 * mean else \
+                round(mean, 3) or None
         return OpenedSource(lambda: McapTickSource(file, unit), "mcap", None,
-                            start_ns=qs.start_ns, end_ns=qs.end_ns)
+                            start_ns=qs.start_ns, end_ns=qs.end_ns, period_s=period)
     open_historian, load_tagmap, default_tagmap_for = _historian_api()
     tagmap = load_tagmap(tags) if tags else default_tagmap_for(file)
     hints: dict[str, int] = {}
@@ -210,6 +221,11 @@ def open_source(file: str, tags: str | None, unit: str) -> OpenedSource:
 
     # Fail early (bad format, unmapped tags) before any service starts.
     opened = [reader()]
+    first = opened[0]
+
+    def warnings() -> list[str]:
+        fn = getattr(first, "timing_warnings", None)
+        return list(fn()) if fn is not None else []
 
     def factory() -> TickSource:
         return opened.pop() if opened else reader()
@@ -221,4 +237,5 @@ def open_source(file: str, tags: str | None, unit: str) -> OpenedSource:
                 close()
 
     return OpenedSource(factory, "historian", tagmap, tagmap.source.timezone,
-                        hints=hints, dispose=dispose)
+                        hints=hints, dispose=dispose, warnings=warnings,
+                        period_s=tagmap.source.period_s)

@@ -366,6 +366,8 @@ class JoinedService(StreamService):
         self.input_gaps = 0  # seq gaps seen on the sample stream
         self._last_sec_t: dict[str, int] = {}
         self._producers: dict[str, str] = {}  # producing service -> stream
+        self.ticks_out = 0  # ticks this service published an output for
+        self.held_ticks: dict[str, int] = {}  # of which frozen or held, by reason
 
     # --- lifecycle ------------------------------------------------------------------
     def setup_io(self) -> None:
@@ -397,14 +399,29 @@ class JoinedService(StreamService):
     def on_tick(self, sample: PlantSample, got: dict[str, Any]) -> None:
         """Handle one joined tick (subclasses)."""
 
+    def count_tick(self, held: str | None) -> None:
+        """One output published; ``held``: why it was frozen or held (None: it did its job).
+        The reason's detail after ":" or " (" is dropped, so the reasons stay few."""
+        self.ticks_out += 1
+        if held is not None:
+            key = held.split(":")[0].split(" (")[0].strip() or held
+            self.held_ticks[key] = self.held_ticks.get(key, 0) + 1
+
     def result(self) -> dict[str, Any]:
         r = super().result()
         r.update(waits_for=list(self.streams), missing=dict(self.missing),
-                 input_missing=self.input_missing)
+                 input_missing=self.input_missing, ticks=self.ticks_out,
+                 held_ticks=dict(sorted(self.held_ticks.items(), key=lambda kv: -kv[1])),
+                 role=self.held_role)
         return r
 
+    # what a held tick means for this service, in the run's summary (subclasses)
+    held_role = "held"
+
     def finish(self, t_ns: int | None = None, data: dict[str, Any] | None = None) -> None:
-        super().finish(t_ns, {"input_missing": self.input_missing, **(data or {})})
+        super().finish(t_ns, {"input_missing": self.input_missing, "ticks": self.ticks_out,
+                              "frozen_ticks": dict(sorted(self.held_ticks.items())),
+                              **(data or {})})
 
     def input_gap(self, key: str, last_seq: int, seq: int, before_t_ns: int | None,
                   t_ns: int) -> None:

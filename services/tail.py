@@ -63,7 +63,7 @@ from pipeline.historian.sources import Chunk, CsvSource, Layout, resolve_layout,
 from pipeline.historian.spill import RECORD
 from pipeline.historian.tagmap import default_tagmap_for, load_tagmap, zone_for
 from pipeline.historian.timestamps import Localizer
-from pipeline.historian.types import Q_BAD, Accounting, TagMap
+from pipeline.historian.types import Q_BAD, Q_STALE, Accounting, TagMap
 from pipeline.messages import PlantSample, RawPoint, encode
 from pipeline.signals import QUALITIES, SIGNALS, Resample
 from services import keys
@@ -395,10 +395,15 @@ class TailResampler:
         quality = np.zeros((len(ticks), k), dtype=np.int8)
         parts: list[NDArray[np.void]] = []
         sigs: list[NDArray[np.int16]] = []
-        for s, b in enumerate(self.bufs):
+        outage: NDArray[np.bool_] | None = None  # every analog signal stale: no holds
+        for s in sorted(range(k), key=lambda j: self.bufs[j].hold):  # analog signals first
+            b = self.bufs[s]
             r = b.recs
             v, q = resample(r["t"], r["value"], r["qual"], ticks, hold=b.hold,
-                            max_gap_ns=self.G[s])
+                            max_gap_ns=self.G[s], outage=outage if b.hold else None)
+            if not b.hold:
+                none = (q == Q_STALE) | (q == Q_BAD)
+                outage = none if outage is None else outage & none
             values[:, s] = v
             quality[:, s] = q
             upto = len(r) if end_of_data else int(np.searchsorted(r["t"], last, side="right"))
@@ -411,7 +416,7 @@ class TailResampler:
         if parts:
             raw = np.concatenate(parts)
             rs = np.concatenate(sigs)
-            order = np.lexsort((raw["line"], raw["t"]))
+            order = np.lexsort((rs, raw["line"], raw["t"]))  # a line's cells in signal order
             raw, rs = raw[order], rs[order]
         else:
             raw, rs = np.zeros(0, dtype=RECORD), np.zeros(0, dtype=np.int16)

@@ -99,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, services_cfg={**cfg.services_cfg, "gains": gains})
     cfg = _with_run_model(cfg, args, quiet)
     _freeze_startup_objects()
-    summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)))
+    summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)),
+                         warn=lambda w: print(f"warning: {w}", file=sys.stderr, flush=True))
     print(summary.format())
     return 130 if summary.interrupted else 0
 

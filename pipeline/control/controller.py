@@ -79,10 +79,23 @@ class ControllerConfig:
     leak_max_kg_s: float = 5.0  # leak estimates above this are implausible (watchdog) [kg/s]
     track_tau_s: float = 30.0  # shadow: integral tracks the DCS's output with this tau [s];
     #                            0 = exact tracking; math.inf = free-running advice
-    max_gap_s: float = 5.0  # a tick later than this after the previous one freezes [s]
-    period_s: float = 1.0  # nominal tick, used as dt on the first tick [s]
-    t_min_c: float = 200.0  # plausible temperature range of T_sh_out, T_gt, setpoint [degC]
+    max_gap_s: float | None = None  # a tick later than this after the previous one freezes
+    #                                 [s]; None = max_gap_ticks periods
+    period_s: float = 1.0  # the run's tick, used as dt on the first tick [s]
+    max_gap_ticks: float = 5.0  # the watchdog's default limit, in periods [-]
+    gains_period_s: float = 1.0  # the tick the feedback gains (fixed or the PINN's) are for [s]
+    loop_delay_s: float = 20.0  # the loop's dead time plus its closed-loop time constant,
+    #                             as the gains were designed for [s]. At a longer tick T a
+    #                             sampled loop acts up to a tick later: Kp and Ki are scaled
+    #                             by (loop_delay_s + gains_period_s) / (loop_delay_s + T)
+    #                             (SIMC's Kc ~ 1 / (tau_c + theta), theta grown by T); 1 at
+    #                             gains_period_s. math.inf = never scaled. 20 s: about 10 s
+    #                             of dead time and tau_c = theta; chosen on tuning seeds 0-1
+    #                             of leak-persistent at 5-60 s (benchmarks/periods.py)
+    t_min_c: float = 200.0  # plausible temperature range of T_sh_out and the setpoint [degC]
     t_max_c: float = 800.0  # (outside it the input counts as bad) [degC]
+    t_gt_max_c: float = 1100.0  # plausible T_gt above t_min_c [degC]: a GT exhaust is below
+    #                             700, a boiler furnace (a heat-input proxy) up to ~1000
     kp_max: float = 5.0  # proposed: received gains must lie in [0, *_max], else bad input
     ki_max: float = 0.5  # [(kg/s)/(degC s)]
     kff_max: float = 2.0  # [(kg/s)/degC]
@@ -92,11 +105,25 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLER_KINDS:
             raise ValueError(f"unknown controller {self.controller!r}")
-        if not self.max_gap_s > 0 or not self.period_s > 0:
+        if not self.gap_limit_s > 0 or not self.period_s > 0:
             raise ValueError("max_gap_s and period_s must be > 0")
         if not self.track_tau_s >= 0 or not self.pv_tau_s >= 0 or not self.ff_tau_s >= 0:
             raise ValueError("track_tau_s, pv_tau_s and ff_tau_s must be >= 0")
         self.limits  # noqa: B018 - validates the law's limits
+
+    @property
+    def sampling_scale(self) -> float:
+        """Factor on Kp and Ki for the run's tick (``loop_delay_s``); 1 at or below
+        ``gains_period_s``."""
+        if self.period_s <= self.gains_period_s or math.isinf(self.loop_delay_s):
+            return 1.0
+        return (self.loop_delay_s + self.gains_period_s) / (self.loop_delay_s + self.period_s)
+
+    @property
+    def gap_limit_s(self) -> float:
+        """The watchdog's limit: ``max_gap_s``, or ``max_gap_ticks`` periods of the run."""
+        return self.max_gap_s if self.max_gap_s is not None else \
+            self.max_gap_ticks * self.period_s
 
     @property
     def limits(self) -> LawLimits:
@@ -269,7 +296,8 @@ def check_inputs(cfg: ControllerConfig, inp: ControllerInputs) -> str | None:
         return "T_sh_out bad or missing"
     if cfg.setpoint_c is None and temp_bad(inp.T_sp_c):
         return "T_sp bad or missing"
-    if cfg.controller in ("ff", "proposed") and temp_bad(inp.T_gt_c):
+    if cfg.controller in ("ff", "proposed") and (
+            _bad(inp.T_gt_c) or not cfg.t_min_c <= inp.T_gt_c <= cfg.t_gt_max_c):  # type: ignore[operator]
         return "T_gt bad or missing"
     if cfg.controller == "baseline" and (_bad(inp.T_dsh_out_c)
                                          or not 0.0 < inp.T_dsh_out_c < cfg.t_max_c):  # type: ignore[operator]
@@ -300,7 +328,7 @@ def step(
     reason = None
     if dt_s <= 0.0:
         reason = f"tick out of order ({dt_s:g} s after the previous)"
-    elif dt_s > cfg.max_gap_s:
+    elif dt_s > cfg.gap_limit_s:
         reason = f"stale: {dt_s:g} s since the previous tick"
     if reason is None:
         reason = check_inputs(cfg, inp)
@@ -326,6 +354,9 @@ def step(
 
     gains = cfg.fixed_gains if cfg.controller == "ff" else inp.gains
     assert gains is not None and inp.T_gt_c is not None
+    scale = cfg.sampling_scale
+    if scale != 1.0:  # a coarse tick: the feedback gains as a sampled loop can take them
+        gains = PiffGains(kp=gains.kp * scale, ki=gains.ki * scale, kff=gains.kff)
     restart = not state.started or state.frozen
     # Measurement filters (first order, exact): the law sees T_f and T_gt_f.
     T_f = _lowpass(None if restart else state.T_f, inp.T_sh_out_c, dt_s, cfg.pv_tau_s)

@@ -44,6 +44,7 @@ from pipeline.historian.timestamps import Localizer
 from pipeline.historian.timing import new_tally, timing_warnings
 from pipeline.historian.types import (
     Q_BAD,
+    Q_STALE,
     Q_SUBSTITUTED,
     Accounting,
     IntervalSummary,
@@ -509,12 +510,20 @@ class HistorianReader:
         parts: list[NDArray[np.void]] = []
         part_sig: list[NDArray[np.int16]] = []
         t_last = int(ticks[-1]) if n else np.iinfo(np.int64).max
-        for s in range(k):
+        # Analog signals first: where none of them has a value (stale across a gap, or bad),
+        # the plant is not being recorded (a collector outage): step signals do not hold
+        # across it.
+        outage: NDArray[np.bool_] | None = None
+        for s in sorted(range(k), key=lambda j: holds[j]):
             r = buf[s]
             ref = reached[s]
             if n:
                 v, q, took = resample_refs(r["t"], r["value"], r["qual"], ticks, hold=holds[s],
-                                           max_gap_ns=Gs[s], end_of_data=ended[s])
+                                           max_gap_ns=Gs[s], end_of_data=ended[s],
+                                           outage=outage if holds[s] else None)
+                if not holds[s]:
+                    none = (q == Q_STALE) | (q == Q_BAD)
+                    outage = none if outage is None else outage & none
                 values[:, s] = v
                 quality[:, s] = q
                 ref = ref | took
@@ -605,8 +614,8 @@ class HistorianReader:
         if parts:
             recs = np.concatenate(parts)
             sig = np.concatenate(part_sig)
-            order = np.lexsort((recs["line"], recs["t"]))
-            recs, sig = recs[order], sig[order]
+            order = np.lexsort((sig, recs["line"], recs["t"]))  # a wide line's cells in
+            recs, sig = recs[order], sig[order]                 # signal order
         else:
             recs, sig = np.zeros(0, dtype=RECORD), np.zeros(0, dtype=np.int16)
         pairs = self._scanner.status.pairs

@@ -10,7 +10,10 @@ limit (:meth:`~pipeline.historian.types.TagMap.gap_s`). Then, in this order:
 4. step signal (command, setpoint)   -> p's value and quality while ``t - t_p <= G``, then
                                         null, stale: an exception-reporting historian
                                         archives a step value when it changes, so it holds
-                                        until the next record, to the end of the file too
+                                        until the next record, to the end of the file too;
+                                        not inside a collector outage (``outage``: the
+                                        ticks where no analog signal has a value, stale
+                                        or bad: the plant was not recorded): stale there
 5. analog, ``t_n - t_p > G``         -> null, stale: never across a long gap
 6. analog, no ``n`` (end of data)    -> p's value and quality while ``t - t_p <= G`` (the
                                         caller says the data has ended: ``end_of_data``),
@@ -56,16 +59,17 @@ def resample(
     hold: bool,
     max_gap_ns: int,
     end_of_data: bool = False,
+    outage: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
     """Values and qualities at ``ticks`` (UTC ns) from sorted records (the rules above).
 
     rec_t (m,) strictly increasing UTC ns; rec_v (m,) canonical units (NaN for a null
     value); rec_q (m,) Q_* codes; ticks (n,) increasing. ``max_gap_ns`` is the signal's
-    ``G``; ``end_of_data``: no record follows the last one given (rule 6). Returns (n,)
-    float64 and (n,) int8.
+    ``G``; ``end_of_data``: no record follows the last one given (rule 6); ``outage`` (n,)
+    ticks a step signal does not hold across (rule 4). Returns (n,) float64 and (n,) int8.
     """
     v, q, _ = resample_refs(rec_t, rec_v, rec_q, ticks, hold=hold, max_gap_ns=max_gap_ns,
-                            end_of_data=end_of_data)
+                            end_of_data=end_of_data, outage=outage)
     return v, q
 
 
@@ -78,6 +82,7 @@ def resample_refs(
     hold: bool,
     max_gap_ns: int,
     end_of_data: bool = False,
+    outage: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int8], NDArray[np.bool_]]:
     """:func:`resample`, plus (m,) bool: the records these ticks referenced."""
     n = len(ticks)
@@ -106,8 +111,10 @@ def resample_refs(
     bad = has_p & ~exact & p_bad
     out_q[bad] = Q_BAD
     from_p = exact | bad
-    if hold:  # 4. step signals hold for G
+    if hold:  # 4. step signals hold for G, not across a collector outage
         live = has_p & ~exact & ~p_bad & ((ticks - tp) <= max_gap_ns)
+        if outage is not None:
+            live &= ~outage
         out_v[live] = vp[live]
         out_q[live] = qp[live]
         refs[i[from_p | live]] = True

@@ -39,7 +39,7 @@ class PinnConfig:
     scale_dT_gt_c: float = 5.0  # T_gt change over delay_s [degC]
     scale_e_c: float = 5.0  # SH error and its change over delay_s [degC]
     scale_du_kg_s: float = 2.0  # spray change over delay_s [kg/s]
-    scale_resid_c: float = 0.2  # one-tick model residual [degC]
+    scale_resid_c: float = 0.2  # one-tick model residual per second of tick [degC/s]
     # --- the law the network tunes (should equal the controller's config) -------------------
     t_gt0_c: float = 600.0  # feedforward reference [degC]
     u_max_kg_s: float = 10.0  # spray limit [kg/s]
@@ -188,3 +188,21 @@ class PinnConfig:
             else:
                 kw[k] = v
         return cls(**kw)
+
+
+def for_period(cfg: PinnConfig, period_s: float) -> PinnConfig:
+    """``cfg`` at another tick period, its times kept: one Adam step as often in seconds
+    (``adapt_every`` ticks rescaled), and the history window widened where one rollout and
+    its lead-in no longer fit in it. Every other size is already in seconds."""
+    if not period_s > 0:
+        raise ValueError(f"period_s must be > 0, got {period_s}")
+    if period_s == cfg.period_s:
+        return cfg
+    from dataclasses import replace
+
+    every = cfg.adapt_every
+    if every > 0:
+        every = max(1, round(every * cfg.period_s / period_s))
+    probe = replace(cfg, period_s=period_s, adapt_every=every, window_s=1e12)
+    need = (probe.min_window_ticks + 1) * period_s  # one rollout and its lead-in, in seconds
+    return replace(probe, window_s=max(cfg.window_s, need))

@@ -192,8 +192,8 @@ def features_one(cfg: PinnConfig, values: Array, resid: Array) -> Array:
         (v[X1] - vd[X1]) / se,
         (v[U] - half) / half,
         (v[U] - vd[U]) / cfg.scale_du_kg_s,
-        r[0] / cfg.scale_resid_c,
-        r[1] / cfg.scale_resid_c,
+        r[0] / (cfg.scale_resid_c * cfg.period_s),
+        r[1] / (cfg.scale_resid_c * cfg.period_s),
     ])
 
 
@@ -214,7 +214,10 @@ def features(cfg: PinnConfig, values: Array, resid: Array, idx: ArrayLike) -> Ar
         (u - u_max/2) / (u_max/2),   (u[k] - u[k-d]) / s_du,
         mean(r1 over the last R rows) / s_r,   mean(r2 over the last R rows) / s_r
 
-    with d = delay_ticks, R = resid_ticks, rows before 0 clamped to 0.
+    with d = delay_ticks, R = resid_ticks, rows before 0 clamped to 0, and
+    ``s_r = scale_resid_c * period_s``: a one-tick residual grows with the tick (the model's
+    error integrates over it), so it is taken per second of tick, as the network learnt it
+    at 1 s.
     """
     k = np.atleast_1d(np.asarray(idx, dtype=np.int64))
     kd = np.maximum(k - cfg.delay_ticks, 0)
@@ -232,5 +235,5 @@ def features(cfg: PinnConfig, values: Array, resid: Array, idx: ArrayLike) -> Ar
     out[:, 3] = (v[k, X1] - v[kd, X1]) / cfg.scale_e_c
     out[:, 4] = (v[k, U] - half) / half
     out[:, 5] = (v[k, U] - v[kd, U]) / cfg.scale_du_kg_s
-    out[:, 6:8] = r_mean / cfg.scale_resid_c
-    return out
+    out[:, 6:8] = r_mean / (cfg.scale_resid_c * cfg.period_s)  # per second of tick: the
+    return out                                             # same order at any period

@@ -284,15 +284,27 @@ class HifiPlant:
         self, u_kg_s: float, disturbances: Mapping[str, float], dt_s: float
     ) -> dict[str, float]:
         """Advance ``dt_s`` seconds with demand ``u_kg_s`` and the disturbances held;
-        returns the measured signals at the end of the step."""
-        p = self.params
-        t = self.tables
-        exp = math.exp
+        returns the measured signals at the end of the step. A step longer than
+        ``MAX_STEP_S`` (a coarse export's tick in the twin) is integrated in equal substeps
+        no longer than that, the demand and disturbances held over it (zero-order hold), so
+        the plant's dynamics do not depend on the controller's sampling period."""
         self._take(disturbances)
         u = float(u_kg_s)
         if u != u:
             u = self.u_cmd  # NaN demand: hold
         self.u_cmd = u
+        n = max(1, math.ceil(dt_s / self.MAX_STEP_S - 1e-9))
+        for _ in range(n):
+            self._advance(u, dt_s / n)
+        return self._measure()
+
+    MAX_STEP_S = 1.0  # longest internal integration step [s] (the scenarios' own tick)
+
+    def _advance(self, u: float, dt_s: float) -> None:
+        """One integration step of ``dt_s`` with demand ``u`` and the disturbances held."""
+        p = self.params
+        t = self.tables
+        exp = math.exp
         # Actuator: first-order lag toward the clamped demand, rate limited.
         target = min(max(u, 0.0), p.u_max_kg_s)
         move = (target - self.valve_pos) * (1.0 - exp(-dt_s / p.valve_tau_s))
@@ -322,7 +334,6 @@ class HifiPlant:
         self.tc_sh += (self.x1 - self.tc_sh) * (1.0 - exp(-dt_s / p.tc_sh_tau_s))
         self.tc_dsh += (self.x2 - self.tc_dsh) * (1.0 - exp(-dt_s / p.tc_dsh_tau_s))
         self.meter += (w - self.meter) * (1.0 - exp(-dt_s / p.meter_tau_s))
-        return self._measure()
 
     # ------------------------------------------------------------------ internals
     def _delayed(self, target_mass: float) -> float:

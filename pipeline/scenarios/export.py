@@ -36,11 +36,57 @@ from numpy.typing import NDArray
 
 from pipeline.errors import InputError
 from pipeline.scenarios.catalog import PLANT_ZONE
-from pipeline.scenarios.compress import compress
+from pipeline.scenarios.compress import Deadband, compress
 from pipeline.scenarios.spec import TRUTH_COLUMNS, SimResult
 from pipeline.scenarios.tags import DIGITAL_STATES, TAGS, TagSpec
 
 FORMATS = ("long", "wide", "parquet")
+ARCHIVES = ("compressed", "exception", "sampled")
+
+
+@dataclass(frozen=True)
+class Archive:
+    """How the historian stored each tag (``hrsg simulate --period --archive --heartbeat``).
+
+    ``compressed`` (default): exception reporting and swinging-door compression with the
+    tags' deadbands, at most ``heartbeat_s`` between archived points (PI's ExcMax/CompMax).
+    ``exception``: exception reporting only (no compression), with the tags' exception
+    deviations and a heartbeat of ``heartbeat_s``: a steady setpoint appears once per
+    heartbeat. ``sampled``: every tag every ``period_s`` (a DCS export at a fixed interval).
+    ``period_s`` > the simulation's tick first keeps only the samples at whole multiples of
+    it (snapshots, UTC), whatever the mode.
+    """
+
+    mode: str = "compressed"  # compressed | exception | sampled
+    period_s: float = 0.0  # export sampling interval [s]; 0 = the simulation's own tick
+    heartbeat_s: float = 60.0  # longest time between archived points of a tag [s]
+
+    def __post_init__(self) -> None:
+        if self.mode not in ARCHIVES:
+            raise InputError(f"unknown archive {self.mode!r}; valid: {', '.join(ARCHIVES)}")
+        if self.period_s < 0 or not self.heartbeat_s > 0:
+            raise InputError("the export period must be >= 0 and the heartbeat > 0 s")
+
+    def sample_period_s(self, tick_s: float) -> float:
+        """The export's sampling interval: ``period_s``, at least the simulation's tick."""
+        return max(self.period_s, tick_s)
+
+    def deadband(self, tag: TagSpec) -> Deadband:
+        """The tag's archive settings under this mode (``sampled``: unused)."""
+        db = tag.deadband
+        hb = self.heartbeat_s
+        if self.mode == "exception":
+            return Deadband(exc_dev=db.exc_dev, comp_dev=0.0, exc_max_s=hb, comp_max_s=hb,
+                            step=db.step)
+        return Deadband(exc_dev=db.exc_dev, comp_dev=db.comp_dev, exc_max_s=hb,
+                        comp_max_s=hb, step=db.step)
+
+    def tag_map_limits(self, tick_s: float) -> tuple[float, float]:
+        """(period_s, max_gap_s) of the tag map written with the export."""
+        p = self.sample_period_s(tick_s)
+        if self.mode == "sampled":
+            return p, 3.0 * p
+        return p, max(MAX_GAP_S, 1.5 * self.heartbeat_s, 3.0 * p)
 TIMESTAMP_FORMAT = "%d-%b-%Y %H:%M:%S"
 MAX_GAP_S = 90.0  # tag map: longest hole the reader interpolates across [s]
 _CHUNK_ROWS = 65536  # rows formatted per write
@@ -125,12 +171,23 @@ class _Events:
     bad: NDArray[np.bool_]
 
 
-def _tag_events(view: HistorianView, spec: TagSpec, period_s: float) -> _Events:
-    """Archived events of one tag: export units, rounded, exception + compression."""
-    ticks = np.flatnonzero(view.present)
+def _tag_events(view: HistorianView, spec: TagSpec, period_s: float,
+                archive: Archive | None = None, t_ns: NDArray[np.int64] | None = None
+                ) -> _Events:
+    """Archived events of one tag: export units, rounded, archived as ``archive`` says
+    (default: exception + compression, 60 s heartbeat)."""
+    archive = archive or Archive()
+    present = view.present
+    P = archive.sample_period_s(period_s)
+    if P > period_s and t_ns is not None:  # snapshots at whole multiples of the period
+        present = present & (t_ns % round(P * 1e9) == 0)
+    ticks = np.flatnonzero(present)
     x = view.values[spec.signal][ticks] * spec.factor
     x = np.round(x, spec.decimals) + 0.0  # + 0.0: no "-0.00"
-    keep = compress(ticks * period_s, x, spec.deadband)
+    if archive.mode == "sampled":
+        keep = np.arange(len(ticks))
+    else:
+        keep = compress(ticks * period_s, x, archive.deadband(spec))
     tk = ticks[keep]
     xv = x[keep]
     codes = view.state[spec.signal][tk]
@@ -177,10 +234,18 @@ def _toml_str(s: str) -> str:
 
 
 def tagmap_text(
-    result: SimResult, fmt: str, command: str | None = None, status_columns: bool = True
+    result: SimResult, fmt: str, command: str | None = None, status_columns: bool = True,
+    archive: Archive | None = None,
 ) -> str:
     """The tag map (TOML, DESIGN section 6) of an export of ``result`` in ``fmt``."""
     spec = result.spec
+    archive = archive or Archive()
+    period, max_gap = archive.tag_map_limits(spec.period_s)
+    how = {"compressed": f"Exception reporting + swinging-door compression (max "
+                         f"{archive.heartbeat_s:g} s between archived points);",
+           "exception": f"Exception reporting only, heartbeat {archive.heartbeat_s:g} s (a "
+                        f"steady tag appears once per heartbeat);",
+           "sampled": f"Every tag sampled every {period:g} s (no deadband);"}[archive.mode]
     lines = [
         f"# Tag map of a simulated historian export: scenario {spec.name}, seed {spec.seed}, "
         f"{spec.hours:g} h.",
@@ -192,7 +257,7 @@ def tagmap_text(
     if command:
         lines.append(f"# Made by: {command}")
     lines += [
-        "# Exception reporting + swinging-door compression (max 60 s between archived points);",
+        f"# {how}",
         "# deadband = worst-case archive reconstruction error, canonical units.",
         "",
         "[source]",
@@ -203,8 +268,8 @@ def tagmap_text(
         lines.append(f"timestamp_format = {_toml_str(TIMESTAMP_FORMAT)}")
         lines.append('delimiter = ","')
     lines += [
-        f"period_s = {spec.period_s:.1f}",
-        f"max_gap_s = {MAX_GAP_S:.1f}",
+        f"period_s = {period:.1f}",
+        f"max_gap_s = {max_gap:.1f}",
     ]
     if fmt != "parquet":
         lines.append('timestamp_column = "Timestamp"')
@@ -215,7 +280,8 @@ def tagmap_text(
             lines.append(f"full_scale_kg_s = {t.full_scale_kg_s:.1f}")
         if fmt == "wide" and status_columns:
             lines.append(f"status_column = {_toml_str(t.tag + ' Status')}")
-        lines.append(f"deadband = {t.deadband_canonical():.4g}")
+        if archive.mode != "sampled":
+            lines.append(f"deadband = {t.deadband_canonical(archive.deadband(t)):.4g}")
     return "\n".join(lines) + "\n"
 
 
@@ -243,6 +309,7 @@ def write_export(
     command: str | None = None,
     truth_every: int = 1,
     status_columns: bool = True,
+    archive: Archive | None = None,
 ) -> ExportSummary:
     """Write FILE (``out``), FILE.tags.toml and FILE.truth.csv (module docstring).
 
@@ -255,7 +322,7 @@ def write_export(
         raise InputError(f"truth_every must be >= 1, got {truth_every}")
     out = Path(out)
     view = historian_view(result)
-    per_tag = [_tag_events(view, t, result.spec.period_s) for t in TAGS]
+    per_tag = [_tag_events(view, t, result.spec.period_s, archive, result.t_ns) for t in TAGS]
     counts = {t.tag: len(e.tick) for t, e in zip(TAGS, per_tag, strict=True)}
     bad_rows = int(sum(int(e.bad.sum()) for e in per_tag))
     # All events in time order, tags in table order within a tick.
@@ -306,8 +373,8 @@ def write_export(
     else:
         _write_parquet(out, result, order, tag_i, tick, bads, texts)
     tags_path = Path(str(out) + ".tags.toml")
-    tags_path.write_text(tagmap_text(result, fmt, command, status_columns), encoding="utf-8",
-                         newline="")
+    tags_path.write_text(tagmap_text(result, fmt, command, status_columns, archive),
+                         encoding="utf-8", newline="")
     truth_path = Path(str(out) + ".truth.csv")
     write_truth(truth_path, result, view, truth_every)
     return ExportSummary(

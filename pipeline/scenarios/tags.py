@@ -44,9 +44,10 @@ class TagSpec:
     description: str  # what the tag measures
     full_scale_kg_s: float | None = None  # for "%": kg/s at 100 %
 
-    def deadband_canonical(self) -> float:
-        """Worst-case reconstruction error of the archive, in canonical units."""
-        db = self.deadband
+    def deadband_canonical(self, deadband: Deadband | None = None) -> float:
+        """Worst-case reconstruction error of the archive, in canonical units (``deadband``:
+        other archive settings than the tag's own)."""
+        db = deadband or self.deadband
         err = db.exc_dev if db.step else db.comp_dev + 2.0 * db.exc_dev
         return err / self.factor + 0.5 * 10.0**-self.decimals / self.factor
 

@@ -24,7 +24,7 @@ from pipeline.historian.resample import resample
 from pipeline.historian.spill import RECORD
 from pipeline.historian.types import Q_BAD, Q_GOOD, Q_STALE
 from pipeline.messages import Event, PlantSample, RawPoint
-from pipeline.signals import QUALITIES, SIGNALS, Resample
+from pipeline.signals import QUALITIES
 from services import keys
 from services.bus import InMemoryBus
 from services.clock import WallClock
@@ -188,13 +188,9 @@ def test_dead_feed_turns_stale_by_the_wall_clock(tmp_path: Path) -> None:
     # about 1.5 - 0.1 s of plant time extrapolated at 1x, less the max_gap wait
     assert 1 <= len(after) <= 3
     assert [s.t_ns for s in after] == [ts[-1] + (i + 1) * SEC for i in range(len(after))]
-    steps = {n for n in after[0].values if SIGNALS[n].resample == Resample.HOLD}
-    assert steps  # u_cmd, T_sp: a step signal holds its last record (hold_max_s, 8 h)
-    for s in after:
-        analog = {n: q for n, q in s.quality.items() if n not in steps}
-        assert set(analog.values()) <= {"stale", "bad"}
-        assert all(s.values[n] is None for n in analog)
-        assert all(s.values[n] == samples[len(ts) - 1].values[n] for n in steps)
+    for s in after:  # step signals too: a dead feed is an outage, nothing is held across it
+        assert set(s.quality.values()) <= {"stale", "bad"}
+        assert all(v is None for v in s.values.values())
 
 
 def test_rotation_reads_the_new_file(tmp_path: Path) -> None:
@@ -297,8 +293,11 @@ def test_incremental_ticks_equal_batch_resampling(data: st.DataObject) -> None:
     assert got_t == ticks.tolist()
     v = np.concatenate(got_v)
     q = np.concatenate(got_q)
+    outage = None  # T_sh_out (linear) first: where it has no value, u_cmd does not hold
     for s, r in enumerate(per):
-        ev, eq = resample(r["t"], r["value"], r["qual"], ticks, hold=s == 1, max_gap_ns=gap * SEC)
+        ev, eq = resample(r["t"], r["value"], r["qual"], ticks, hold=s == 1, max_gap_ns=gap * SEC,
+                          outage=outage)
+        outage = (eq == Q_STALE) | (eq == Q_BAD)
         np.testing.assert_array_equal(v[:, s], ev)
         np.testing.assert_array_equal(q[:, s], eq)
 

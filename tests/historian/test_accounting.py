@@ -102,8 +102,20 @@ def test_gap_longer_than_max_gap_is_stale(tmp_path: Path) -> None:
     u = sig.index("u_cmd")
     assert (got["quality"][5:30, j] == Q_STALE).all() and np.isnan(got["values"][5:30, j]).all()
     assert got["values"][30, j] == 530.0
-    # a step signal holds its record across the gap (exception reporting: it did not change)
-    assert (got["quality"][1:30, u] == Q_GOOD).all() and (got["values"][1:30, u] == 1).all()
+    # nothing at all was recorded from 4 s to 30 s (every analog signal stale across a gap:
+    # a collector outage), so the step signal does not hold across it either
+    assert (got["quality"][1:5, u] == Q_GOOD).all()
+    assert (got["quality"][5:30, u] == Q_STALE).all()
+
+
+def test_step_signal_holds_across_its_own_quiet_stretch(tmp_path: Path) -> None:
+    # u_cmd archived at 0 s and 30 s only, T_sh_out every second: no outage, u_cmd held
+    rows = [("TT", ts(s), 500 + s, "Good") for s in range(31)] + [
+        ("UU", ts(0), 1, "Good"), ("UU", ts(30), 2, "Good")]
+    got, acc, sig = read(write_long(tmp_path / "q.csv", rows))
+    u = sig.index("u_cmd")
+    assert (got["quality"][:31, u] == Q_GOOD).all()
+    assert (got["values"][:30, u] == 1).all() and got["values"][30, u] == 2
 
 
 def test_step_signal_holds_to_its_limit_and_to_the_end(tmp_path: Path) -> None:

@@ -1,6 +1,7 @@
 """The tick grid never drifts, and ``rows_used`` means "reached the tick stream".
 
-Property test over arbitrary gap layouts, periods, limits and batch sizes: every tick is a
+Property test over arbitrary gap layouts, periods, limits and batch sizes (an analog signal
+and a step signal, which does not hold across the analog one's gaps: an outage): every tick is a
 whole multiple of ``period_s`` in UTC, the grid is contiguous, the batches do not change the
 result, a used row at a whole tick makes that tick non-stale, and the rows counted as used
 (and published on ``raw``) are exactly the rows the documented rules take a tick's value or
@@ -100,7 +101,8 @@ def test_grid_never_drifts_and_used_rows_reach_ticks(
     assert acc.values_used == len(got["raw_t"])
     # 3. the rows used are exactly those the rules take a tick from (over the whole grid)
     t0 = ns(T0)
-    for name, (t_ms, recs) in series.items():
+    outage: set[int] = set()  # ticks where the analog signal is stale: a collector outage
+    for name, (t_ms, recs) in series.items():  # T_sh_out (analog) first, then u_cmd
         j = signals.index(name)
         rec_t = [t0 + x * MS for x in t_ms]
         v = [math.nan if s_ == "Bad" else float(val) for _, val, s_ in recs]
@@ -109,7 +111,12 @@ def test_grid_never_drifts_and_used_rows_reach_ticks(
         G = round((hold_max_s if hold else max_gap_s) * S)
         taken: set[int] = set()
         for tick in t_ns.tolist():
-            _, _, took = reference(rec_t, v, q, tick, hold, G, True)
+            rv, rq, took = reference(rec_t, v, q, tick, hold, G, True)
+            if not hold and rq in (Q_STALE, Q_BAD):
+                outage.add(tick)
+            if hold and tick in outage and rq != Q_BAD and took and \
+                    rec_t[min(took)] != tick:  # a hold (not an exact hit) inside an outage
+                took = set()
             taken |= took
         used_t = sorted(got["raw_t"][got["raw_signal"] == j].tolist())
         assert used_t == sorted(rec_t[i] for i in taken), name

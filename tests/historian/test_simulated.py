@@ -18,7 +18,6 @@ from pipeline.historian import (
     default_tagmap_for,
     open_historian,
 )
-from pipeline.signals import SIGNALS, Resample
 
 from ..conftest import RECORDINGS
 from .helpers import collect
@@ -86,13 +85,10 @@ def test_sensor_faults_seen_where_the_truth_says() -> None:
     idx, _ = at_truth(got, truth)
     fault = truth["sensor_fault"].fillna("")
     q = got["quality"][idx]
-    # the 5-minute collector gap: every analog signal stale; step signals (commands,
-    # setpoints) hold their last record, as an exception-reporting historian means it
+    # the 5-minute collector gap: every signal stale (step signals do not hold across an
+    # outage: nothing was recorded)
     gap = (fault == "gap").to_numpy()
-    steps = [j for j, s in enumerate(signals) if SIGNALS[s].resample == Resample.HOLD]
-    analog = [j for j in range(len(signals)) if j not in steps]
-    assert gap.sum() > 0 and steps and (q[np.ix_(gap, analog)] == Q_STALE).all()
-    assert (q[np.ix_(gap, steps)] == Q_GOOD).all()
+    assert gap.sum() > 0 and (q[gap] == Q_STALE).all()
     # bad-quality bursts: the named signals are bad (digital states), at most a tick late
     for label in {f for f in fault if f.startswith("bad:")}:
         rows = np.flatnonzero((fault == label).to_numpy())
