@@ -179,7 +179,7 @@ def _tag_events(view: HistorianView, spec: TagSpec, period_s: float,
     archive = archive or Archive()
     present = view.present
     P = archive.sample_period_s(period_s)
-    if P > period_s and t_ns is not None:  # snapshots at whole multiples of the period
+    if period_s < P and t_ns is not None:  # snapshots at whole multiples of the period
         present = present & (t_ns % round(P * 1e9) == 0)
     ticks = np.flatnonzero(present)
     x = view.values[spec.signal][ticks] * spec.factor

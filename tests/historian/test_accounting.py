@@ -112,7 +112,7 @@ def test_step_signal_holds_across_its_own_quiet_stretch(tmp_path: Path) -> None:
     # u_cmd archived at 0 s and 30 s only, T_sh_out every second: no outage, u_cmd held
     rows = [("TT", ts(s), 500 + s, "Good") for s in range(31)] + [
         ("UU", ts(0), 1, "Good"), ("UU", ts(30), 2, "Good")]
-    got, acc, sig = read(write_long(tmp_path / "q.csv", rows))
+    got, _, sig = read(write_long(tmp_path / "q.csv", rows))
     u = sig.index("u_cmd")
     assert (got["quality"][:31, u] == Q_GOOD).all()
     assert (got["values"][:30, u] == 1).all() and got["values"][30, u] == 2

@@ -111,7 +111,7 @@ def test_grid_never_drifts_and_used_rows_reach_ticks(
         G = round((hold_max_s if hold else max_gap_s) * S)
         taken: set[int] = set()
         for tick in t_ns.tolist():
-            rv, rq, took = reference(rec_t, v, q, tick, hold, G, True)
+            _, rq, took = reference(rec_t, v, q, tick, hold, G, True)
             if not hold and rq in (Q_STALE, Q_BAD):
                 outage.add(tick)
             if hold and tick in outage and rq != Q_BAD and took and \
