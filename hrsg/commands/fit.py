@@ -147,6 +147,16 @@ def read_ticks(path: str, tagmap: Any, read_cb: Any, skip_h: float, hours: float
     return signals, np.concatenate(ts), np.concatenate(vs), np.concatenate(qs), info
 
 
+def _timing_cause(exc: InputError, read_info: dict[str, Any], path: str) -> InputError:
+    """``exc`` in the words of the reader's timing warning about its signal, when there is
+    one (a signal present but stale: the period or max_gap_s is the cause, with its fix)."""
+    tag = getattr(exc, "tag", None)
+    for w in read_info.get("warnings", []):
+        if tag and w.startswith(f"{tag} is stale"):
+            return InputError(f"cannot fit: {w}", file=path, tag=tag)
+    return exc
+
+
 def _jsonable(v: Any) -> Any:
     """NaN/inf -> None (JSON has neither), recursively."""
     if isinstance(v, dict):
@@ -203,7 +213,11 @@ def run(args: argparse.Namespace) -> int:
             args.file, tagmap, read_cb, args.skip_hours, args.hours
         )
         t_read = time.perf_counter() - t0
-        result = fit_ticks(signals, t_ns, values, quality, opts, fit_cb, source=str(args.file))
+        try:
+            result = fit_ticks(signals, t_ns, values, quality, opts, fit_cb,
+                               source=str(args.file))
+        except InputError as exc:  # the real cause, where the file's timing is it
+            raise _timing_cause(exc, read_info, str(args.file)) from None
     finally:
         if bar is not None and bar.live.is_started:
             bar.stop()

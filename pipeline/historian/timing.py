@@ -159,7 +159,7 @@ def timing_warnings(tagmap: TagMap, intervals: Mapping[str, IntervalSummary],
         regular = iv.count > 0 and iv.p99_s <= 1.5 * iv.median_s
         if regular and not hold and iv.median_s > max(iv.gap_s, 1.5 * period):
             # a sampled export, coarser than the tick: the period itself is the fix
-            p_new = _nice_ceil(iv.median_s) if iv.median_s > 60 else iv.median_s
+            p_new = float(round(iv.median_s)) if iv.median_s >= 1 else iv.median_s
             fix = (f"the export is sampled every {_fmt_s(iv.median_s)}: set period_s = "
                    f"{p_new:g} and max_gap_s = {3 * p_new:g} under [source] "
                    f"({_where(tagmap, 'source', 'period_s')})")

@@ -195,22 +195,37 @@ def prepare(
         cols[s] = v
         codes[s] = c
 
+    def why_unusable(s: str) -> str:
+        """What makes signal ``s`` unusable, by share of the window's ticks."""
+        c = codes[s]
+        parts = [f"{name.replace('_', ' ')} on {100 * float(np.mean(c == k)):.0f} %"
+                 for name, k in code_of.items() if k and np.any(c == k)]
+        return ", ".join(parts) or "no value"
+
     # Optional signals too sparse to use are dropped rather than excluding the ticks.
+    why_unusable_dropped: dict[str, str] = {}
     for s in list(cols):
         frac = float(np.mean(codes[s] == 0))
         if s in REQUIRED:
             if frac == 0.0:
-                raise InputError(f"signal {s} has no usable value in the window", tag=s)
+                raise InputError(f"signal {s} is in the data but has no usable tick in the "
+                                 f"window ({why_unusable(s)} of the ticks)", tag=s)
             continue
         if frac < opt.min_signal_fraction:
             warnings.append(
                 f"{s}: usable on {100 * frac:.0f} % of the window only; not used by the fit"
             )
+            why_unusable_dropped[s] = f"usable on {100 * frac:.0f} % of the ticks only (" \
+                f"{why_unusable(s)})"
             del cols[s], codes[s]
 
     water = "m_spray" if "m_spray" in cols else "u_cmd"
     if water not in cols:
-        raise InputError("neither m_spray nor u_cmd is usable: the spray is unknown", tag="m_spray")
+        present = [s for s in ("m_spray", "u_cmd") if s in signals]
+        detail = "; ".join(f"{s} in the data but {why_unusable_dropped.get(s, 'unusable')}"
+                           for s in present) or "neither is mapped or in the data"
+        raise InputError(f"no usable spray signal (m_spray or u_cmd): {detail}",
+                         tag=present[0] if present else "m_spray")
     if water == "u_cmd":
         warnings.append(
             "m_spray not measured: the spray demand u_cmd is taken as the water flow (linear valve)"

@@ -25,7 +25,7 @@ to its end, never reset. Progress goes to an optional ``progress(stage, fraction
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -43,6 +43,7 @@ from pipeline.identify.physics import (
     derived,
     fit_physics,
     nominal_point,
+    period_holds,
 )
 from pipeline.identify.simulate import (
     Inputs,
@@ -465,7 +466,11 @@ def fit_ticks(
         sel = np.linspace(0, len(pieces) - 1, opt.physics.max_chunks).round().astype(int)
         pieces = [pieces[i] for i in sorted(set(sel.tolist()))]
     ch = chunks(inp, pieces)
-    phys: PhysicsFit = fit_physics(prior, inp, ch, data.train, has_T_gt, opt.physics, progress)
+    holds, period_warnings = period_holds(prior, nominal_point(inp, train_idx), T)
+    popt = opt.physics
+    if holds:  # dynamics faster than the ticks: fit the statics only
+        popt = replace(popt, hold=(*popt.hold, *holds))
+    phys: PhysicsFit = fit_physics(prior, inp, ch, data.train, has_T_gt, popt, progress)
     p = phys.params
 
     valve, valve_note = (None, "not requested")
@@ -504,7 +509,7 @@ def fit_ticks(
         defaults["T_dsh_in"] = nominal["T_dsh_in"]
     metrics = {f"physics_{k}": v for k, v in held_phys.items() if k != "ticks"}
     metrics.update({f"narx_{k}": v for k, v in held_narx.items() if k != "ticks"})
-    warnings = list(data.warnings) + list(phys.warnings)
+    warnings = list(data.warnings) + period_warnings + list(phys.warnings)
     if "T_spray" not in data.columns:
         warnings.append(
             f"T_spray not measured: {T_spray_fill:g} degC assumed (h_evap_c absorbs the error)"

@@ -102,6 +102,8 @@ class PhysicsOptions:
     clusters_per_param: float = 2.0  # clusters needed per free parameter for the CIs [-]
     block_memory_factor: float = 2.0  # fallback blocks: at least this many model memories [-]
     min_block_s: float = 60.0  # fallback blocks: at least this long [s]
+    hold: tuple[tuple[str, str], ...] = ()  # (parameter, why) held at the prior whatever the
+    #                                         data (e.g. dynamics faster than the period)
 
 
 @dataclass(frozen=True)
@@ -424,6 +426,10 @@ def fit_physics(
     error) and their chunks ``ch`` (output error)."""
     opt = opt or PhysicsOptions()
     free, fixed, warnings = choose_free(inp, has_T_gt, opt)
+    for name, why in opt.hold:
+        if name in free:
+            free.remove(name)
+            fixed[name] = why
     idx = np.concatenate([np.arange(a, b) for a, b in pieces])
     regressed: dict[str, float] = {}
     p0 = prior
@@ -572,6 +578,33 @@ def nominal_point(inp: Inputs, idx: NDArray[np.int64]) -> dict[str, float]:
     if inp.T_dsh_in is not None:
         out["T_dsh_in"] = float(np.nanmedian(inp.T_dsh_in[idx]))
     return out
+
+
+def period_holds(prior: PaperParams, nominal: dict[str, float], period_s: float,
+                 ticks_per_tau: float = 2.0) -> tuple[list[tuple[str, str]], list[str]]:
+    """Parameters a tick of ``period_s`` cannot identify: a time constant needs at least
+    ``ticks_per_tau`` ticks within it. The time constants are the prior's at the data's
+    nominal point (a fit at such a period would return whatever fits the noise: a 600 s
+    export "finds" SH time constants of hours). Returns (parameter, reason) pairs to hold
+    and one warning per time scale held."""
+    d7 = nominal["m_steam"] + nominal["w"]
+    taus = {"SH": (1.0 / (prior.K2 * (d7 + 0.5 * prior.ua)), ("K2", "ua")),
+            "DSH": (1.0 / (prior.K3 * d7), ("K3",))}
+    holds: list[tuple[str, str]] = []
+    warns: list[str] = []
+    for what, (tau, names) in taus.items():
+        need = tau / ticks_per_tau
+        if period_s <= need:
+            continue
+        why = (f"the data's period {period_s:g} s is too long for the {what} time constant "
+               f"(about {tau:.0f} s; it needs ticks of {need:.0f} s or shorter): held at "
+               f"the prior")
+        holds += [(n, why) for n in names]
+        warns.append(f"period {period_s:g} s: the {what} dynamics (time constant about "
+                     f"{tau:.0f} s) cannot be identified, {', '.join(names)} held at the "
+                     f"prior; only the static relations are fitted from this data (an "
+                     f"export at {need:.0f} s or finer would identify them)")
+    return holds, warns
 
 
 def derived(p: PaperParams, nominal: dict[str, float]) -> dict[str, float]:

@@ -42,7 +42,8 @@ class AnalysisConfig:
     load_quiet_s: float = 300.0  # load quiet this long re-arms the change detector [s]
     valve_deadband_kg_s: float = 0.05  # valve reversal hysteresis [kg/s]
     u_max_kg_s: float = 10.0  # full valve stroke, for travel in % [kg/s]
-    max_gap_s: float = 30.0  # integrals do not bridge gaps longer than this [s]
+    max_gap_s: float | None = None  # integrals do not bridge gaps longer than this [s];
+    #                                 None = the run's own tick x 3, at least 30 s
     alarm_states: tuple[str, ...] = ("confirmed",)  # LeakStatus states that count as alarm
     leak_min_kg_s: float = 0.0  # a true leak above this is "present" [kg/s]
     assume_no_leak: bool = False  # no truth: declare the run leak-free (alarms are false)
@@ -75,7 +76,7 @@ def config_from_mapping(
         elif isinstance(current, bool) or key == "assume_no_leak":
             if not isinstance(value, bool):
                 raise ConfigError(f"analysis.{key} must be true or false", file=file)
-        elif isinstance(current, float) or key == "setpoint_c":
+        elif isinstance(current, float) or key in ("setpoint_c", "max_gap_s"):
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ConfigError(f"analysis.{key} must be a number", file=file)
             value = float(value)
@@ -253,6 +254,10 @@ def analyze(
         notes.append("no sample or command stream: control KPIs are null")
     t0 = int(grid[0]) if len(grid) else 0
     t_s = (grid - t0).astype(np.float64) / 1e9
+    period_s = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 1.0
+    max_gap_s = cfg.max_gap_s if cfg.max_gap_s is not None else max(30.0, 3.0 * period_s)
+    ctx["period_s"] = period_s  # every integral follows the run's own tick
+    ctx["max_gap_s"] = max_gap_s
     nan = np.full(len(grid), np.nan)
     ctx["start_utc"] = _utc(int(grid[0])) if len(grid) else None
     ctx["end_utc"] = _utc(int(grid[-1])) if len(grid) else None
@@ -300,12 +305,12 @@ def analyze(
         disturbances_t_s=dist, settle_band_c=cfg.settle_band_c,
         settle_hold_s=cfg.settle_hold_s, steady_after_s=cfg.steady_after_s,
         valve_deadband_kg_s=cfg.valve_deadband_kg_s, u_max_kg_s=cfg.u_max_kg_s,
-        max_gap_s=cfg.max_gap_s,
+        max_gap_s=max_gap_s,
     )
     k["command_source"] = source
-    k["dcs_spray_kg"] = kpi.integrate(t_s, u_cmd, cfg.max_gap_s) if u_cmd is not None else None
+    k["dcs_spray_kg"] = kpi.integrate(t_s, u_cmd, max_gap_s) if u_cmd is not None else None
     k["measured_spray_kg"] = (
-        kpi.integrate(t_s, m_spray, cfg.max_gap_s) if m_spray is not None else None
+        kpi.integrate(t_s, m_spray, max_gap_s) if m_spray is not None else None
     )
 
     # Advisory vs DCS: the DCS demand the controller saw (dcs_u_kg_s), else the sample's.
@@ -315,7 +320,7 @@ def analyze(
     if dcs_for_cmp is None:
         dcs_for_cmp = u_cmd
     if u_adv is not None and dcs_for_cmp is not None:
-        k.update(kpi.advisory_kpis(t_s, u_adv, dcs_for_cmp, cfg.max_gap_s))
+        k.update(kpi.advisory_kpis(t_s, u_adv, dcs_for_cmp, max_gap_s))
     else:
         k.update(kpi.advisory_kpis(t_s, nan, nan))
 
