@@ -222,7 +222,7 @@ class EstimatorService(ModelService):
             return
         self._pub.put(encode(eo.message(self._seq)))
         self._seq += 1
-        self.count_tick(None if eo.nis_dof else
+        self.count_tick(None if eo.nis_dof or eo.reinitialised else
                         "rows rejected" if eo.rejected else
                         "no measurement: " + (", ".join(eo.skipped) or "none usable"))
         if eo.nis is not None and math.isfinite(eo.nis):

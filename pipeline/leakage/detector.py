@@ -138,7 +138,9 @@ class LeakConfig:
     thermal_ref_s: float = 600.0  # time constant of the clean-operation reference of r_T [s]
     thermal_clean_tau_s: float = 20.0  # EWMA of r that decides "clean" (|.| <= nu / 3) [s]
     thermal_settle_s: float = 10.0  # skipped after the onset (DSH and sensor lags) [s]
-    thermal_min_ticks: int = 10  # samples needed in the post window and the reference [-]
+    thermal_min_ticks: int = 10  # samples needed in the post window and the reference [-],
+    #                              at most thermal_min_s of them (and at least 3)
+    thermal_min_s: float = 10.0  # ... so a coarse tick needs no more time than 1 s ticks [s]
     thermal_z: float = 3.0  # decision level of Z (about 0.13 % one-sided error) [-]
     thermal_window_s: float = 300.0  # post window length; undecided by then: unresolved [s]
     thermal_min_denominator_c: float = 20.0  # x2 - d5 + h_evap_c below this: unusable [degC]
@@ -198,6 +200,12 @@ class LeakConfig:
     def nu(self) -> float:
         """CUSUM drift [kg/s]."""
         return 0.5 * self.min_leak_kg_s
+
+    @property
+    def thermal_needed(self) -> int:
+        """Samples the cause test needs: ``thermal_min_ticks``, but no more than
+        ``thermal_min_s`` of ticks, and at least 3 (at 1 s: 10; at 30 s or 60 s: 3)."""
+        return max(3, min(self.thermal_min_ticks, round(self.thermal_min_s / self.period_s)))
 
     @property
     def sigma_lr(self) -> float:
@@ -359,7 +367,7 @@ def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
     onset_k, onset_t = st.onset_hi if side > 0 else st.onset_lo
     ref: float | None = None
     ref_var = 0.0
-    if st.ref_n >= cfg.thermal_min_ticks:
+    if st.ref_n >= cfg.thermal_needed:
         ref = st.ref_T
         spread = max(st.ref_T2 - st.ref_T * st.ref_T, 0.0)
         # variance of an EWMA of n_ref = 2 tau / T effective samples (before correlation)
@@ -416,7 +424,7 @@ def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, f
     r = _window(st.r_buf, st, a, st.k + 1)
     t = _window(st.rT_buf, st, a, st.k + 1)
     both = np.isfinite(r) & np.isfinite(t)
-    if np.count_nonzero(both) < cfg.thermal_min_ticks:
+    if np.count_nonzero(both) < cfg.thermal_needed:
         return ep.cause, None
     ts = t[both]
     ref = ep.ref_T if ep.ref_T is not None else 0.0
