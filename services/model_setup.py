@@ -59,7 +59,14 @@ from pipeline.historian.types import TagMap
 from pipeline.identify import FitOptions, FittedModel, NarxOptions, fit_ticks
 from pipeline.identify.modelfile import load_model, model_from_toml, model_to_toml
 from pipeline.leakage import AlarmConfig, LeakConfig, ValveFit
-from pipeline.leakage.valvefit import DEFAULT_LAGS_S, lag_criterion, lagged_demand, long_run_std
+from pipeline.leakage.valvefit import (
+    DEFAULT_LAGS_S,
+    lag_criterion,
+    lagged_demand,
+    long_run_std,
+    valve_fit_from_dict,
+    valve_fit_to_dict,
+)
 from pipeline.messages import PlantSample
 from pipeline.plant.model import PaperParams
 from pipeline.plant.valve import ValveCurve
@@ -287,13 +294,7 @@ class RunModel:
             "window": None if self.window is None else list(self.window),
             "warnings": list(self.warnings),
             "standing_flow_is_fault": self.standing_flow_is_fault,
-            "valve_fit": None if vf is None else {
-                "demand": list(vf.curve.demand), "flow": list(vf.curve.flow),
-                "zero_flow_kg_s": vf.zero_flow_kg_s, "zero_flow_se_kg_s": vf.zero_flow_se_kg_s,
-                "lag_s": vf.lag_s, "residual_std_kg_s": vf.residual_std_kg_s,
-                "residual_lr_std_kg_s": vf.residual_lr_std_kg_s, "n_used": vf.n_used,
-                "demand_min": vf.demand_min, "demand_max": vf.demand_max,
-                "extrapolated": vf.extrapolated, "knots": list(vf.knots)},
+            "valve_fit": None if vf is None else valve_fit_to_dict(vf),
         }
 
     @classmethod
@@ -303,16 +304,7 @@ class RunModel:
             v = t.get("valve_fit")
             vf = None
             if v is not None:
-                vf = ValveFit(
-                    curve=ValveCurve(tuple(float(x) for x in v["demand"]),
-                                     tuple(float(x) for x in v["flow"])),
-                    zero_flow_kg_s=float(v["zero_flow_kg_s"]),
-                    zero_flow_se_kg_s=_float(v["zero_flow_se_kg_s"]),
-                    lag_s=float(v["lag_s"]), residual_std_kg_s=float(v["residual_std_kg_s"]),
-                    residual_lr_std_kg_s=float(v["residual_lr_std_kg_s"]),
-                    n_used=int(v["n_used"]), demand_min=float(v["demand_min"]),
-                    demand_max=float(v["demand_max"]), extrapolated=bool(v["extrapolated"]),
-                    knots=tuple(float(x) for x in v["knots"]))
+                vf = valve_fit_from_dict(v)
             w = t.get("window")
             return cls(model=model, valve_fit=vf,
                        noise={str(k): float(x) for k, x in dict(t.get("noise", {})).items()},
@@ -417,7 +409,7 @@ def identify_window(
     signals: Sequence[str], t_ns: NDArray[np.int64], values: NDArray[np.float64],
     quality: NDArray[np.int8], opts: ModelOptions, *, origin: str,
     deadbands: Mapping[str, float] | None = None, model: FittedModel | None = None,
-    model_origin: str | None = None,
+    model_origin: str | None = None, valve_full_scale: float | None = None,
 ) -> RunModel:
     """The run's model from a window of ticks: signals (k,), t_ns (n,), values (n, k),
     quality (n, k) ``Q_*`` codes. With ``model`` (a loaded model file) only the valve
@@ -440,15 +432,28 @@ def identify_window(
             warnings.append(f"identification failed ({exc}): paper default parameters")
             source = "prior"
     vf: ValveFit | None = None
-    if "u_cmd" in col and "m_spray" in col and n:
+    reference = source == "file" and bool(model.valve_fit)  # the unit's reference model
+    if reference:
+        # Its valve and noise as fitted on its own (healthy) window: nothing is learnt from
+        # the file replayed, so a fault in it stays visible.
+        try:
+            vf = valve_fit_from_dict(model.valve_fit)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"[valve_fit] of the model is malformed: {exc}",
+                             file=model_origin or origin) from None
+        warnings.append(f"unit model {model_origin or origin}: valve and noise from its own "
+                        f"fit window; nothing learnt from {origin}")
+    elif "u_cmd" in col and "m_spray" in col and n:
         u, m = values[:, col["u_cmd"]], values[:, col["m_spray"]]
         ok = _usable(quality[:, col["u_cmd"]], u) & _usable(quality[:, col["m_spray"]], m)
         try:
             if source == "file" and model.valve is not None:
                 vf = valve_stats(model.valve, u, m, ok, period)
             else:
-                vf = leakage.fit_valve_curve(u, m, ok, period_s=period)
-                model = replace(model, valve=vf.curve)  # one curve: file, estimator, detector
+                vf = leakage.fit_valve_curve(u, m, ok, period_s=period,
+                                             full_scale=valve_full_scale)
+                # one curve and its statistics: the file, the estimator, the detector
+                model = replace(model, valve=vf.curve, valve_fit=valve_fit_to_dict(vf))
         except InputError as exc:
             warnings.append(f"valve: {exc}; the detector's defaults apply")
     else:
@@ -458,13 +463,16 @@ def identify_window(
             f"valve: demand seen only from {vf.demand_min:.3g} to {vf.demand_max:.3g}: the "
             f"flow at a shut valve ({vf.zero_flow_kg_s:.3f} kg/s) is an extrapolation, not "
             "judged as a leak; the detector watches for change from the observed curve")
-    noise = noise_levels(sig, values, quality, deadbands)
-    if vf is not None and "m_spray" in noise:
+    noise = dict(model.noise) if reference and model.noise else \
+        noise_levels(sig, values, quality, deadbands)
+    if vf is not None and "m_spray" in noise and not reference:
         # The estimator measures m_spray = valve(lag(u_cmd)) + f + noise: the meter's noise
         # about the valve curve is the valve fit's residual (the second difference of the
         # reading also holds the demand's own tick-to-tick moves).
         noise["m_spray"] = max(vf.residual_std_kg_s, _floor("m_spray", deadbands))
     window = (int(t_ns[0]), int(t_ns[-1]), n) if n else None
+    if not reference:
+        model = replace(model, noise=dict(noise))  # the model file carries what was used
     return RunModel(model=model, valve_fit=vf, noise=noise, period_s=period, source=source,
                     origin=model_origin or origin, window=window, warnings=tuple(warnings),
                     standing_flow_is_fault=opts.standing_flow_is_fault,
@@ -474,6 +482,18 @@ def identify_window(
 def from_model_file(path: str, opts: ModelOptions) -> RunModel:
     """A model file alone (no data to measure the valve on: the detector's defaults)."""
     model = _load(path)
+    if model.valve_fit:  # the unit's reference model: its own valve statistics and noise
+        try:
+            vf = valve_fit_from_dict(model.valve_fit)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"[valve_fit] of the model is malformed: {exc}", file=path) \
+                from None
+        return RunModel(model=model, valve_fit=vf, noise=dict(model.noise),
+                        period_s=model.period_s, source="file", origin=path, window=None,
+                        warnings=(f"unit model {path}: valve and noise from its own fit "
+                                  "window",),
+                        standing_flow_is_fault=opts.standing_flow_is_fault,
+                        toml=model_to_toml(model))
     return RunModel(model=model, valve_fit=None, noise={}, period_s=model.period_s,
                     source="file", origin=path, window=None,
                     warnings=("no data to measure the valve lag and residual noise on: the "
@@ -511,6 +531,8 @@ class Window:
     values: NDArray[np.float64]
     quality: NDArray[np.int8]
     deadbands: dict[str, float] = field(default_factory=dict)
+    valve_full_scale: float | None = None  # u_cmd at full travel, from the tag map [kg/s]
+    unit_model: str | None = None  # the tag map's [unit] model (a model file)
 
 
 def read_window(cfg: RunConfig, hours: float) -> Window:
@@ -523,6 +545,7 @@ def read_window(cfg: RunConfig, hours: float) -> Window:
     tm: TagMap | None = opened.tagmap
     deadbands = {} if tm is None else {s: float(m.deadband) for s, m in tm.signals.items()
                                        if m.deadband is not None}
+    full_scale, unit_model = valve_prior(tm)
     src = opened.open()
     t_l: list[NDArray[np.int64]] = []
     v_l: list[NDArray[np.float64]] = []
@@ -560,9 +583,19 @@ def read_window(cfg: RunConfig, hours: float) -> Window:
         opened.close()
     if not t_l:
         return Window(sig, np.zeros(0, np.int64), np.zeros((0, len(sig))),
-                      np.zeros((0, len(sig)), np.int8), deadbands)
+                      np.zeros((0, len(sig)), np.int8), deadbands, full_scale, unit_model)
     return Window(sig, np.concatenate(t_l), np.concatenate(v_l), np.concatenate(q_l),
-                  deadbands)
+                  deadbands, full_scale, unit_model)
+
+
+def valve_prior(tm: TagMap | None) -> tuple[float | None, str | None]:
+    """From a tag map: the demand at full travel (``full_scale_kg_s`` of a u_cmd in %) and
+    the unit's model file (``[unit] model``)."""
+    if tm is None:
+        return None, None
+    m = tm.signals.get("u_cmd")
+    fs = m.full_scale_kg_s if m is not None and m.full_scale_kg_s is not None else None
+    return fs, tm.unit_model
 
 
 def _align(signals: tuple[str, ...], values: NDArray[np.float64], quality: NDArray[np.int8],
@@ -672,6 +705,9 @@ def _resolve(cfg: RunConfig, opts: ModelOptions,
     model = _load(opts.path) if opts.path is not None else None
     t0 = time.perf_counter()
     w = read_window(cfg, opts.fit_hours)
+    model_path = opts.path
+    if model is None and w.unit_model is not None:  # the tag map's [unit] model
+        model, model_path = _load(w.unit_model), w.unit_model
     if progress is not None:
         what = "measuring the valve of the model on" if model is not None else "identifying " \
             "the model from"
@@ -679,13 +715,13 @@ def _resolve(cfg: RunConfig, opts: ModelOptions,
                  f"({len(w.t_ns):,} ticks)")
     if not len(w.t_ns):
         if model is not None:
-            return from_model_file(str(opts.path), opts)
+            return from_model_file(str(model_path), opts)
         rm = prior_model(opts)
         return replace(rm, warnings=("no ticks in the identification window: paper default "
                                      "parameters",), origin=cfg.replay.file)
     rm = identify_window(w.signals, w.t_ns, w.values, w.quality, opts,
                          origin=cfg.replay.file, deadbands=w.deadbands, model=model,
-                         model_origin=opts.path)
+                         model_origin=model_path, valve_full_scale=w.valve_full_scale)
     log.info("%s in %.2f s", rm.describe(), time.perf_counter() - t0)
     return rm
 

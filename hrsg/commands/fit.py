@@ -201,10 +201,12 @@ def run(args: argparse.Namespace) -> int:
         if not args.narx_x2_weight >= 0:
             raise InputError(f"--narx-x2-weight must be >= 0, got {args.narx_x2_weight}")
         narx = replace(narx, oe_x2_weight=args.narx_x2_weight)
+    u_map = tagmap.signals.get("u_cmd")
     opts = FitOptions(
         prior=prior,
         narx=narx,
         fit_valve=not args.no_valve,
+        valve_full_scale=None if u_map is None else u_map.full_scale_kg_s,
     )
     (read_cb, fit_cb), bar = _progress(bool(getattr(args, "quiet", False)))
     t0 = time.perf_counter()

@@ -31,6 +31,11 @@ max_gap_s = 600.0               # this signal's own limit [s] (analog: longest g
 [signals.T_sp]
 value = 540.0                   # a fixed value instead of a tag (a setpoint the DCS never
 unit = "degC"                   # archives): every tick carries it, quality "substituted"
+
+[unit]
+model = "unit1.model.toml"      # the unit's reference model (hrsg fit on healthy data),
+                                # relative to this file: a replay then learns nothing from
+                                # the file it replays, so a fault in it stays visible
 ```
 
 Every mistake (TOML syntax, unknown key, unknown unit or signal, a unit that does not fit
@@ -272,9 +277,10 @@ def parse_tagmap(text: str, path: str | None = None) -> TagMap:
         raise ConfigError(f"not valid TOML: {exc}", file=path,
                           line=int(m.group(1)) if m else None) from None
     for k in doc:
-        if k not in ("source", "signals"):
-            raise _err("unknown table (known: source, signals)", path, text, None, k)
+        if k not in ("source", "signals", "unit"):
+            raise _err("unknown table (known: source, signals, unit)", path, text, None, k)
     source = _parse_source(doc.get("source"), path, text)
+    unit_model = _parse_unit(doc.get("unit"), path, text)
     sigs_raw = doc.get("signals")
     if not isinstance(sigs_raw, dict) or not sigs_raw:
         raise ConfigError("the tag map maps no signals (no [signals.NAME] table)", file=path)
@@ -287,7 +293,26 @@ def parse_tagmap(text: str, path: str | None = None) -> TagMap:
             raise _err(f"tag {sm.tag!r} is already mapped to {seen[sm.tag]} (one tag, one "
                        f"signal)", path, text, f"signals.{sm.signal}", "tag")
         seen[sm.tag] = sm.signal
-    return TagMap(source=source, signals=signals, path=path, text=text)
+    return TagMap(source=source, signals=signals, path=path, text=text, unit_model=unit_model)
+
+
+def _parse_unit(raw: Any, path: str | None, text: str) -> str | None:
+    """``[unit] model = "unit1.model.toml"``: the unit's reference model (relative paths
+    against the tag map's folder)."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise _err("must be a table", path, text, None, "unit")
+    for k in raw:
+        if k not in ("model",):
+            raise _err("unknown key (known: model)", path, text, "unit", k)
+    if "model" not in raw:
+        return None
+    model = _string(raw["model"], path, text, "unit", "model")
+    p = Path(model)
+    if not p.is_absolute() and path is not None:
+        p = Path(path).parent / p
+    return str(p)
 
 
 def load_tagmap(path: str | Path) -> TagMap:

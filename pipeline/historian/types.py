@@ -69,6 +69,8 @@ class TagMap:
     signals: dict[str, SignalMap]  # canonical signal -> mapping
     path: str | None = None  # where it was read from, for messages
     text: str | None = None  # the TOML text, for the audit record
+    unit_model: str | None = None  # [unit] model: the unit's reference model file (from
+    #                                hrsg fit on healthy data), resolved against the tag map
 
     def by_tag(self) -> dict[str, SignalMap]:
         return {m.tag: m for m in self.signals.values()}
@@ -83,7 +85,8 @@ class TagMap:
         if not self.fixed:
             return self
         return TagMap(source=self.source, path=self.path, text=self.text,
-                      signals={k: m for k, m in self.signals.items() if m.value is None})
+                      signals={k: m for k, m in self.signals.items() if m.value is None},
+                      unit_model=self.unit_model)
 
     def gap_s(self, signal: str) -> float:
         """The signal's resampling limit [s]: its own ``max_gap_s`` when the tag map gives

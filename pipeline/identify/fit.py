@@ -104,6 +104,8 @@ class FitOptions:
     prior: PaperParams = field(default_factory=PaperParams)  # start and held values
     T_spray_default_c: float = 165.0  # spray water temperature when not measured [degC]
     fit_valve: bool = True  # identify the valve curve (needs u_cmd and m_spray)
+    valve_full_scale: float | None = None  # u_cmd at full travel (the tag map's full_scale_kg_s
+    #                                        of a demand in %): the valve characteristic's prior
 
 
 @dataclass
@@ -384,33 +386,56 @@ def _references(prior: PaperParams, inp: Inputs, idx: NDArray[np.int64], has_T_g
     return p
 
 
-def _fit_valve(data: FitData) -> tuple[ValveCurve | None, str]:
-    """The valve curve by the leak detector's fit, when it exists and the data allow."""
+def _fit_valve(data: FitData, full_scale: float | None = None
+               ) -> tuple[ValveCurve | None, str, Any]:
+    """The valve curve by the leak detector's fit, when it exists and the data allow, its
+    note, and the whole ValveFit (None when not fitted)."""
     if data.demand is None or "m_spray" not in data.columns:
-        return None, "needs both u_cmd and m_spray"
+        return None, "needs both u_cmd and m_spray", None
     try:
         from pipeline import leakage  # the leak detector's module (another component)
     except ImportError:
-        return None, "pipeline.leakage.fit_valve_curve not available"
+        return None, "pipeline.leakage.fit_valve_curve not available", None
     fitter = getattr(leakage, "fit_valve_curve", None)
     if fitter is None:
-        return None, "pipeline.leakage.fit_valve_curve not available"
+        return None, "pipeline.leakage.fit_valve_curve not available", None
     flow = data.columns["m_spray"]
     usable = np.isfinite(flow) & np.isfinite(data.demand)
     try:
-        res = fitter(data.demand, flow, usable, period_s=data.period_s)
+        res = fitter(data.demand, flow, usable, period_s=data.period_s, full_scale=full_scale)
     except (ValueError, InputError) as exc:
-        return None, f"valve fit failed: {exc}"
+        return None, f"valve fit failed: {exc}", None
     curve = getattr(res, "curve", res)
     if not isinstance(curve, ValveCurve):
-        return None, "valve fit returned no ValveCurve"
+        return None, "valve fit returned no ValveCurve", None
     zero = float(getattr(res, "zero_flow_kg_s", float("nan")))
     lag = float(getattr(res, "lag_s", float("nan")))
     note = (f"fitted by pipeline.leakage.fit_valve_curve (flow at zero demand {zero:.3g} kg/s, "
             f"valve lag {lag:g} s)")
     if getattr(res, "extrapolated", False):
-        note += "; zero demand lies below the data: the flow there is extrapolated"
-    return curve, note
+        note += (f"; zero demand lies below the data: the flow there is extrapolated as a "
+                 f"{getattr(res, 'family', 'piecewise')} characteristic")
+    return curve, note, res
+
+
+def _valve_fit_dict(vfit: Any) -> dict[str, Any]:
+    from pipeline.leakage.valvefit import valve_fit_to_dict
+
+    return dict(valve_fit_to_dict(vfit))
+
+
+def _noise(data: FitData, vfit: Any) -> dict[str, float]:
+    """Measurement noise std of the estimator's rows on the fit window (for a replay that
+    takes the model as the unit's reference and measures nothing on its own file)."""
+    from pipeline.estimator.noise import measurement_noise_std
+
+    out: dict[str, float] = {}
+    for s, floor in (("T_sh_out", 0.1), ("T_dsh_out", 0.1)):
+        if s in data.columns:
+            out[s] = measurement_noise_std(data.columns[s], floor=floor)
+    if vfit is not None:
+        out["m_spray"] = max(float(vfit.residual_std_kg_s), 0.01)
+    return out
 
 
 def _status(name: str, phys: PhysicsFit) -> str:
@@ -473,11 +498,11 @@ def fit_ticks(
     phys: PhysicsFit = fit_physics(prior, inp, ch, data.train, has_T_gt, popt, progress)
     p = phys.params
 
-    valve, valve_note = (None, "not requested")
+    valve, valve_note, vfit = (None, "not requested", None)
     if progress:
         progress("valve", 0.0)
     if opt.fit_valve:
-        valve, valve_note = _fit_valve(data)
+        valve, valve_note, vfit = _fit_valve(data, opt.valve_full_scale)
 
     narx: NarxModel | None = None
     cand_table: list[dict[str, Any]] = []
@@ -535,9 +560,12 @@ def fit_ticks(
         "excluded_ticks": {k: v for k, v in data.exclusions.ticks.items()},
         "ci_method": None if phys.covariance is None else phys.covariance.method,
     }
+    noise = _noise(data, vfit)
     model = FittedModel(
         params=p,
         valve=valve,
+        valve_fit={} if vfit is None else _valve_fit_dict(vfit),
+        noise=noise,
         narx=narx,
         period_s=T,
         defaults=defaults,

@@ -11,6 +11,10 @@ Layout (every table but ``[params]`` optional; units in the comments the writer 
     [fixed]                          # parameter -> why it was held at the prior
     [defaults]                       # disturbance values to use when a signal is missing
     [valve]                          # demand = [...], flow = [...]  (ValveCurve)
+    [valve_fit]                      # the valve's lag, residual scales, standing flow and
+                                     # installed characteristic on the fit window
+                                     # (pipeline.leakage.valvefit.valve_fit_to_dict)
+    [noise]                          # measurement noise std of T_sh_out, T_dsh_out, m_spray
     [narx]                           # NarxModel.as_dict()
     [metrics]                        # held-out figures of the fit report
 
@@ -57,6 +61,10 @@ class FittedModel:
     fixed: Mapping[str, str] = field(default_factory=dict)  # parameter -> why held
     metrics: Mapping[str, float] = field(default_factory=dict)  # held-out errors [degC]
     meta: Mapping[str, Any] = field(default_factory=dict)  # source, window, counts, version
+    # Extensions (issue 15): what a replay with this model as the unit's reference takes
+    # from it instead of measuring on the file it replays.
+    valve_fit: Mapping[str, Any] = field(default_factory=dict)  # valve statistics of the fit
+    noise: Mapping[str, float] = field(default_factory=dict)  # measurement noise std
 
     def default(self, signal: str, fallback: float) -> float:
         """The value to use for a missing disturbance signal."""
@@ -99,6 +107,10 @@ def model_to_toml(model: FittedModel) -> str:
         doc["narx"] = model.narx.as_dict()
     if model.metrics:
         doc["metrics"] = _finite(model.metrics)
+    if model.valve_fit:
+        doc["valve_fit"] = _clean(dict(model.valve_fit))
+    if model.noise:
+        doc["noise"] = _finite(model.noise)
     head = (
         "# hrsg fitted model (DESIGN section 5). Units: K1 [kg/s per unit of d1 * degC],\n"
         "# K2 [1/kg], K3 [1/kg], d1_0/d3 [kg/s*degC], g1 [kg/s], T_gt0/d4_0/h_evap_c/t_ref\n"
@@ -151,7 +163,8 @@ def model_from_toml(text: str, *, path: str | None = None) -> FittedModel:
         period_s = float(doc.get("period_s", 1.0))
         tables = {
             k: dict(doc.get(k, {}))
-            for k in ("ci95", "identified", "fixed", "defaults", "metrics", "meta")
+            for k in ("ci95", "identified", "fixed", "defaults", "metrics", "meta",
+                      "valve_fit", "noise")
         }
         return FittedModel(
             params=params,
@@ -164,6 +177,8 @@ def model_from_toml(text: str, *, path: str | None = None) -> FittedModel:
             fixed={k: str(v) for k, v in tables["fixed"].items()},
             metrics={k: float(v) for k, v in tables["metrics"].items()},
             meta=tables["meta"],
+            valve_fit=tables["valve_fit"],
+            noise={k: float(v) for k, v in tables["noise"].items()},
         )
     except (TypeError, ValueError) as exc:
         raise InputError(f"malformed table: {exc}", file=path) from None

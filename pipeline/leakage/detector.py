@@ -94,6 +94,7 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.estimator.model import lag_step, valve_flow
 from pipeline.leakage import alarm as isa
 from pipeline.leakage import cusum
+from pipeline.leakage.valvefamily import ExtrapolationBand
 from pipeline.leakage.valvefit import ValveFit
 from pipeline.messages import Event, LeakCause, LeakState, LeakStatus, Severity
 from pipeline.plant.model import PaperParams
@@ -150,6 +151,10 @@ class LeakConfig:
     valve_range: tuple[float, float] | None = None  # demand range the curve was fitted on
     extrapolation_gain_error: float = 0.05  # valve flow error allowed beyond valve_range,
     # per unit of flow extrapolated (relative gain error of the straight extrapolation) [-]
+    valve_band: ExtrapolationBand | None = None  # 1-sigma error of the valve curve by demand
+    #                                             (the installed characteristic's spread
+    #                                             beyond the data, valvefamily) [kg/s]
+    band_sigmas: float = 2.0  # flow error allowed beyond the data: this many band sigmas [-]
     buffer_s: float = 900.0  # residual history kept for onset windows [s]
 
     def __post_init__(self) -> None:
@@ -192,6 +197,7 @@ class LeakConfig:
             "sigma_lr_kg_s": max(fit.residual_lr_std_kg_s, fit.residual_std_kg_s, 1e-6),
             "period_s": period_s,
             "valve_range": (fit.demand_min, fit.demand_max),
+            "valve_band": fit.band,
         }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
@@ -561,6 +567,8 @@ def step(
         if st.q_range is not None and q_v is not None:  # beyond the fitted range: the
             a = cfg.extrapolation_gain_error * max(q_v - st.q_range[1],  # curve's own error
                                                    st.q_range[0] - q_v, 0.0)
+            if cfg.valve_band is not None:  # the installed characteristic's spread there
+                a = max(a, cfg.band_sigmas * cfg.valve_band.sigma_at(st.v_lag))
             z = math.copysign(max(abs(r) - a, 0.0), r)
         z = min(max(z, -st.clip), st.clip)
         cap = cfg.cap_factor * h

@@ -37,18 +37,22 @@ a long sum of correlated residuals, which is what a CUSUM accumulates.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.errors import InputError
+from pipeline.leakage.valvefamily import ExtrapolationBand, choose_family, extension
 from pipeline.plant.valve import ValveCurve
 
 Vec = NDArray[np.float64]
 MIN_SAMPLES = 20  # fewer usable samples than this cannot identify a curve
 MIN_SEGMENT_SAMPLES = 40  # an inserted knot leaves at least this many samples per segment
 MAX_EXTRAPOLATION = 0.25  # smallest demand at most this share of the largest (q0 credible)
+SHUT_FRACTION = 0.02  # data down to this share of full scale reach a shut valve: q0 measured
 DEFAULT_LAGS_S: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 30.0, 60.0)
 
 
@@ -67,6 +71,14 @@ class ValveFit:
     demand_max: float  # largest usable demand
     extrapolated: bool  # zero demand lies below the data (q0 is an extrapolation)
     knots: tuple[float, ...]  # segment knots of the fit (demand)
+    # Extensions (issue 15; defaults keep older constructors working):
+    family: str = "piecewise"  # installed characteristic beyond the data (valvefamily), or
+    #                            "measured" when the data reach a shut valve
+    band: ExtrapolationBand | None = None  # 1-sigma flow error of the curve by demand [kg/s]
+    full_scale: float | None = None  # demand at full travel (the prior of the valve's size)
+    shows_standing_flow: bool | None = None  # the data show the standing flow (see below);
+    #                                          None = the older rule on the demand range
+    admissible: tuple[str, ...] = ()  # families the data cannot tell from the chosen one
 
     @property
     def zero_flow_credible(self) -> bool:
@@ -77,7 +89,11 @@ class ValveFit:
         flow at 0 (a concave characteristic's chord does not pass through the origin), so a
         standing flow inferred from it is not reported as a leak (the detector then judges
         change from the observed curve instead). A valve held shut (demand 0 throughout) or seen
-        from 3 % open (Xin'an, over days) is."""
+        from 3 % open (Xin'an, over days) is. With an installed characteristic fitted
+        (``shows_standing_flow`` set): whether the data show a standing flow beyond its
+        extrapolation uncertainty (:func:`pipeline.leakage.valvefamily.choose_family`)."""
+        if self.shows_standing_flow is not None:
+            return self.shows_standing_flow
         return self.demand_min <= MAX_EXTRAPOLATION * max(self.demand_max, 0.0)
 
     def observed_curve(self) -> ValveCurve:
@@ -253,11 +269,15 @@ def fit_valve_curve(
     period_s: float = 1.0,
     segments: int = 6,
     lags_s: tuple[float, ...] = DEFAULT_LAGS_S,
+    full_scale: float | None = None,
 ) -> ValveFit:
     """Fit the monotone valve characteristic ``flow(demand)`` robustly (module docstring).
 
     demand: (n,) DCS demand, kg/s or % (consecutive ticks ``period_s`` apart).
     flow: (n,) measured spray flow, kg/s. usable: (n,) bool, both values good.
+    full_scale: the demand at full travel (the tag map's ``full_scale_kg_s`` for a demand in
+    %; default: 10 kg/s or 1.25 x the largest demand seen, whichever is larger): the prior of
+    the installed characteristic that continues the curve beyond the data.
     Raises :class:`InputError` when fewer than 20 usable samples or the demand never varies.
     """
     u = np.asarray(demand, dtype=float)
@@ -301,31 +321,105 @@ def fit_valve_curve(
         se = math.inf
     slopes = coef[1:]
     flows_at_knots = _basis(kn, kn) @ coef  # fitted flow at each knot
-    if q0 >= 0.0 or slopes[0] <= 0.0:
-        zero = max(q0, 0.0)
-        d = [0.0] + [float(k) for k in kn[1:] if k > 0.0]
-        f = [0.0] + [float(flows_at_knots[i] - zero) for i in range(1, len(kn)) if kn[i] > 0.0]
-    else:  # dead band: no flow below u0
+    vmin, vmax = float(kn[0]), float(kn[-1])
+    fs = float(full_scale) if full_scale is not None and full_scale > 0 else \
+        max(10.0, 1.25 * vmax)
+    measured = vmin <= SHUT_FRACTION * fs  # the data reach a shut valve: q0 is measured
+    v_best = lagged_demand(np.where(np.isfinite(u), u, np.nan), period_s, tau)
+    n_eff = max(float(sel.sum()) * (scale / max(sigma_lr, 1e-12)) ** 2, 2.0)
+    choice = choose_family(v_best[sel], m[sel], fs, sigma_lr, n_eff)
+    if measured:
+        zero, zero_se, shows = (max(q0, 0.0) if slopes[0] > 0.0 else 0.0), se, None
+    else:
+        zero, zero_se, shows = choice.q0_kg_s, choice.q0_se_kg_s, choice.shows_standing_flow
+    # Observed flow (valve + standing flow) at the knots inside the data; beyond them the
+    # installed characteristic (valvefamily.extension), anchored at the data's ends.
+    obs_at_knots = [float(x) for x in flows_at_knots]
+    ext, band = extension(replace(choice, q0_kg_s=zero), (vmin, obs_at_knots[0]),
+                          (vmax, obs_at_knots[-1]))
+    if measured and (q0 < 0.0 and slopes[0] > 0.0):  # dead band: no flow below u0
         u0 = -q0 / float(slopes[0])
-        zero = 0.0
         d = [0.0, u0] + [float(k) for k in kn[1:] if k > u0]
         f = [0.0, 0.0] + [float(flows_at_knots[i]) for i in range(1, len(kn)) if kn[i] > u0]
+    elif measured:
+        d = [0.0] + [float(k) for k in kn[1:] if k > 0.0]
+        f = [0.0] + [float(flows_at_knots[i] - zero) for i in range(1, len(kn)) if kn[i] > 0.0]
+    else:
+        below = [float(x) for x in band.demand if x < vmin]
+        d = below + [float(k) for k in kn]
+        f = [float(ext(np.array([x]))[0]) - zero for x in below] + \
+            [q - zero for q in obs_at_knots]
+    above = [float(x) for x in band.demand if x > vmax]
+    d += above
+    f += [float(ext(np.array([x]))[0]) - zero for x in above]
     if len(d) < 2:  # every knot at or below zero: a single linear segment from 0
         d = [0.0, 1.0]
         f = [0.0, float(slopes[-1])]
     f = list(np.maximum.accumulate(np.maximum(np.array(f), 0.0)))
+    f[0] = 0.0 if d[0] <= 0.0 else f[0]
     curve = ValveCurve(tuple(d), tuple(float(x) for x in f))
-    vmin = float(kn[0])
     return ValveFit(
         curve=curve,
         zero_flow_kg_s=zero,
-        zero_flow_se_kg_s=se,
+        zero_flow_se_kg_s=zero_se,
         lag_s=float(tau),
         residual_std_kg_s=float(scale),
         residual_lr_std_kg_s=float(sigma_lr),
         n_used=int(sel.sum()),
         demand_min=vmin,
-        demand_max=float(kn[-1]),
-        extrapolated=vmin > 0.02 * max(abs(float(kn[-1])), 1e-12),
+        demand_max=vmax,
+        extrapolated=vmin > 0.02 * max(abs(vmax), 1e-12),
         knots=tuple(float(k) for k in kn),
+        family="measured" if measured else choice.chosen.family,
+        band=band,
+        full_scale=fs,
+        shows_standing_flow=shows,
+        admissible=tuple(ff.family for ff in choice.admissible),
     )
+
+
+def valve_fit_to_dict(vf: ValveFit) -> dict[str, object]:
+    """Plain data of a :class:`ValveFit` (JSON and TOML: no None, no inf): the run's prepared
+    model and the model file's ``[valve_fit]`` table."""
+    d: dict[str, object] = {
+        "demand": list(vf.curve.demand), "flow": list(vf.curve.flow),
+        "zero_flow_kg_s": vf.zero_flow_kg_s, "lag_s": vf.lag_s,
+        "residual_std_kg_s": vf.residual_std_kg_s,
+        "residual_lr_std_kg_s": vf.residual_lr_std_kg_s, "n_used": vf.n_used,
+        "demand_min": vf.demand_min, "demand_max": vf.demand_max,
+        "extrapolated": vf.extrapolated, "knots": list(vf.knots), "family": vf.family,
+        "admissible": list(vf.admissible),
+    }
+    if math.isfinite(vf.zero_flow_se_kg_s):
+        d["zero_flow_se_kg_s"] = vf.zero_flow_se_kg_s
+    if vf.band is not None:
+        d["band_demand"] = list(vf.band.demand)
+        d["band_sigma"] = list(vf.band.sigma)
+    if vf.full_scale is not None:
+        d["full_scale"] = vf.full_scale
+    if vf.shows_standing_flow is not None:
+        d["shows_standing_flow"] = vf.shows_standing_flow
+    return d
+
+
+def valve_fit_from_dict(v: Mapping[str, Any]) -> ValveFit:
+    """Inverse of :func:`valve_fit_to_dict` (KeyError, TypeError, ValueError when malformed)."""
+    band = None
+    if "band_demand" in v:
+        band = ExtrapolationBand(tuple(float(x) for x in v["band_demand"]),
+                                 tuple(float(x) for x in v["band_sigma"]))
+    sf = v.get("shows_standing_flow")
+    fs = v.get("full_scale")
+    return ValveFit(
+        curve=ValveCurve(tuple(float(x) for x in v["demand"]),
+                         tuple(float(x) for x in v["flow"])),
+        zero_flow_kg_s=float(v["zero_flow_kg_s"]),
+        zero_flow_se_kg_s=float(v.get("zero_flow_se_kg_s", math.inf)),
+        lag_s=float(v["lag_s"]), residual_std_kg_s=float(v["residual_std_kg_s"]),
+        residual_lr_std_kg_s=float(v["residual_lr_std_kg_s"]),
+        n_used=int(v["n_used"]), demand_min=float(v["demand_min"]),
+        demand_max=float(v["demand_max"]), extrapolated=bool(v["extrapolated"]),
+        knots=tuple(float(x) for x in v["knots"]), family=str(v.get("family", "piecewise")),
+        band=band, full_scale=None if fs is None else float(fs),
+        shows_standing_flow=None if sf is None else bool(sf),
+        admissible=tuple(str(x) for x in v.get("admissible", ())))

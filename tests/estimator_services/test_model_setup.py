@@ -159,8 +159,10 @@ def test_no_readable_input_means_warm_up_or_the_model_file(rm: RunModel, tmp_pat
     f = tmp_path / "m.toml"
     save_model(rm.model, f)
     got = resolve(with_model_options(cfg, path=str(f)))
-    assert got is not None and got.source == "file" and got.valve_fit is None
-    assert got.leak_config().valve == rm.model.valve
+    # the model file carries the valve statistics and noise of its own fit window
+    assert got is not None and got.source == "file" and got.valve_fit == rm.valve_fit
+    assert got.noise == rm.noise
+    assert got.leak_config().valve == rm.leak_config().valve
 
 
 def test_warm_up_identifies_from_the_first_window_of_samples() -> None:

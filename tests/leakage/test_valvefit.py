@@ -233,11 +233,12 @@ def test_real_xinan_valve_shows_flow_at_a_nearly_shut_valve(xinan_csv: Path) -> 
     df = pd.read_csv(xinan_csv, usecols=["TV_8329ZC.AV_0#", "YJJWSLL.AV_0#"])
     u = df["TV_8329ZC.AV_0#"].to_numpy(float)  # % open
     m = df["YJJWSLL.AV_0#"].to_numpy(float) / 3.6  # t/h -> kg/s
-    fit = fit_valve_curve(u, m, np.isfinite(u) & np.isfinite(m), period_s=30.0)
+    fit = fit_valve_curve(u, m, np.isfinite(u) & np.isfinite(m), period_s=30.0,
+                          full_scale=100.0)  # demand in % of travel
     assert fit.extrapolated and fit.demand_min > 2.0
-    assert fit.zero_flow_credible  # from 3 % open
+    assert fit.zero_flow_credible  # from 3 % open, beyond the characteristic's spread
     assert 0.3 <= fit.zero_flow_kg_s <= 0.7
-    assert fit.zero_flow_kg_s > 5 * fit.zero_flow_se_kg_s
+    assert fit.zero_flow_kg_s > 3 * fit.zero_flow_se_kg_s
     # The observed curve reproduces the meter at the lowest openings seen.
     low = u < np.quantile(u, 0.02)
     assert np.median(m[low]) == pytest.approx(
