@@ -18,7 +18,7 @@ import msgspec
 
 Quality = Literal["good", "bad", "questionable", "substituted", "stale"]
 LeakState = Literal["normal", "suspected", "confirmed"]
-LeakCause = Literal["none", "leak", "meter_offset", "meter_fault"]
+LeakCause = Literal["none", "leak", "meter_offset", "meter_fault", "unresolved"]
 Mode = Literal["shadow", "active", "twin"]
 ControllerKind = Literal["proposed", "baseline", "ff"]
 Severity = Literal["debug", "info", "warning", "alarm", "critical"]
@@ -91,6 +91,13 @@ class LeakStatus(_Msg):
     cause_resolved: bool = False  # temperatures told leak from meter offset
     fault: str | None = None  # meter fault reason: bad_quality, missing, frozen
     raw_active: bool = False  # alarm condition before on/off delays and latching
+    # Extensions (issue 15):
+    leak_se_kg_s: float | None = None  # standard error of leak_kg_s: the valve curve's
+    #                                    extrapolation band at the demand, and the noise
+    candidates: list[str] | None = None  # what the deviation may be (cause unresolved or
+    #                                      water unconfirmed): leak, positioner_zero,
+    #                                      meter_offset
+    resolve_by: list[str] | None = None  # measurements that would tell the candidates apart
 
 
 class Gains(_Msg):

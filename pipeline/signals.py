@@ -60,15 +60,20 @@ OPTIONAL_SIGNALS: tuple[str, ...] = ("m_fuel", "p_steam")
 
 # Who cannot do their job on a tick where the signal is stale or bad (for the warnings of
 # ``hrsg inspect`` and ``hrsg replay``; pipeline.historian.timing). Model inputs the estimator
-# holds or defaults when missing (T_dsh_in, T_spray, P_gt) are not listed.
+# holds or defaults when missing (T_dsh_in, T_spray, P_gt) are not listed; nor is the gain
+# service's use of T_dsh_out, for which the estimator's x2 stands in (ESTIMATED_BY).
 USED_BY: dict[str, tuple[str, ...]] = {
     "T_sh_out": ("the estimator", "the controller", "the gain service"),
     "T_sp": ("the controller", "the gain service"),
     "T_gt": ("the controller's feedforward", "the gain service"),
     "m_steam": ("the gain service",),
-    "T_dsh_out": ("the gain service",),
+    "T_dsh_out": ("the leak detector's leak-or-meter-offset test",),
     "u_cmd": ("the leak detector", "the estimator", "the gain service"),
     "m_spray": ("the leak detector", "the estimator"),
+}
+# Signals an unmeasured state estimate stands in for, and who uses it.
+ESTIMATED_BY: dict[str, str] = {
+    "T_dsh_out": "the gain service uses the estimator's x2 instead",
 }
 
 # Sample quality codes (PlantSample.quality values).

@@ -28,13 +28,14 @@ Runs only with ``--controller proposed`` (registry).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 from pipeline.errors import ConfigError, InputError
-from pipeline.messages import Gains, PlantSample, encode
+from pipeline.messages import Gains, PlantSample, StateEstimate, encode
 from pipeline.signals import is_usable
 from services import keys
 from services.bus import Bus, Publisher
@@ -78,8 +79,25 @@ class GainsOptions:
         return opts
 
 
-def pinn_inputs(sample: PlantSample, leak_kg_s: float | None) -> Any:
-    """``PinnInputs`` of one sample (bad-quality signals -> None, as the controller does)."""
+MAX_X2_STD_C = 10.0  # the estimator's x2 stands in for T_dsh_out while its std is below [degC]
+
+
+def estimated_x2(estimate: StateEstimate | None) -> tuple[float | None, float | None]:
+    """The estimator's DSH outlet temperature and its std [degC] (None when absent)."""
+    if estimate is None:
+        return None, None
+    var = estimate.var.get("x2")
+    if var is None or not math.isfinite(var) or not math.isfinite(estimate.x2):
+        return None, None
+    return float(estimate.x2), math.sqrt(max(var, 0.0))
+
+
+def pinn_inputs(sample: PlantSample, leak_kg_s: float | None,
+                estimate: StateEstimate | None = None) -> Any:
+    """``PinnInputs`` of one sample (bad-quality signals -> None, as the controller does).
+    Where T_dsh_out is not usable, the estimator's x2 of the same tick stands in for it
+    while its std is below ``MAX_X2_STD_C`` (an unmeasured state is estimated, not missing).
+    """
     from pipeline.pinn.online import PinnInputs
 
     v, q = sample.values, sample.quality
@@ -87,6 +105,10 @@ def pinn_inputs(sample: PlantSample, leak_kg_s: float | None) -> Any:
     for name in _PINN_SIGNALS:
         val = v.get(name)
         x.append(None if val is None or not is_usable(q.get(name, "good")) else float(val))
+    if x[1] is None:
+        x2, std = estimated_x2(estimate)
+        if x2 is not None and std is not None and std <= MAX_X2_STD_C:
+            x[1] = x2
     return PinnInputs(
         t_ns=sample.t_ns, T_sh_out_c=x[0], T_dsh_out_c=x[1], T_gt_c=x[2], m_steam_kg_s=x[3],
         u_kg_s=x[4], leak_kg_s=leak_kg_s, T_sp_c=x[5], T_dsh_in_c=x[6], T_spray_c=x[7])
@@ -135,9 +157,12 @@ class GainsCore:
         self.cfg = cfg
         self.state = online.initial_state(cfg, net)
 
-    def step(self, sample: PlantSample, leak_kg_s: float | None) -> Any:
-        """One tick: ``GainsOut`` (``.message(seq)``, ``.gains``, ``.events``)."""
-        self.state, out = self._online.step(self.cfg, self.state, pinn_inputs(sample, leak_kg_s))
+    def step(self, sample: PlantSample, leak_kg_s: float | None,
+             estimate: StateEstimate | None = None) -> Any:
+        """One tick: ``GainsOut`` (``.message(seq)``, ``.gains``, ``.events``); ``estimate``
+        (the estimator's message of the tick) stands in for an unmeasured T_dsh_out."""
+        self.state, out = self._online.step(self.cfg, self.state,
+                                            pinn_inputs(sample, leak_kg_s, estimate))
         return out
 
 
@@ -152,7 +177,11 @@ class GainsService(JoinedService):
         super().__init__(cfg, bus, clock)
         self.opts = GainsOptions.from_run(cfg)
         self.leak_source = resolve_leak_source(cfg, self.opts.leak_source)
-        self.streams = () if self.leak_source == "none" else (self.leak_source,)
+        streams = [] if self.leak_source == "none" else [self.leak_source]
+        if "estimator" in cfg.services and "estimate" not in streams:
+            streams.append("estimate")  # its x2 where T_dsh_out is not measured
+        self.streams = tuple(streams)
+        self._said_estimated = False
         self.max_pending = max(1, self.opts.max_pending_ticks)
         self.core = GainsCore(self.opts.checkpoint, self.opts.pinn, run_period_s(cfg))
         self._seq = 0
@@ -170,7 +199,19 @@ class GainsService(JoinedService):
 
     def on_tick(self, sample: PlantSample, got: dict[str, Any]) -> None:
         assert self._pub is not None
-        out = self.core.step(sample, leak_of(self.leak_source, got))
+        est_msg: StateEstimate | None = got.get("estimate")
+        if not self._said_estimated and est_msg is not None and not is_usable(
+                sample.quality.get("T_dsh_out", "good" if sample.values.get("T_dsh_out")
+                                   is not None else "bad")):
+            x2, std = estimated_x2(est_msg)
+            if x2 is not None and std is not None:
+                self._said_estimated = True  # once: the event and the result say so
+                self.publish_event(
+                    "gains.estimated_input", f"T_dsh_out not measured: the gain service uses "
+                    f"the estimator's x2 instead (now {x2:.1f} degC, std {std:.2f} degC; "
+                    f"frozen while its std exceeds {MAX_X2_STD_C:g} degC)", sample.t_ns,
+                    "info", {"signal": "T_dsh_out", "from": "estimate.x2", "std_c": std})
+        out = self.core.step(sample, leak_of(self.leak_source, got), est_msg)
         msg: Gains = out.message(self._seq)
         self._pub.put(encode(msg))
         self._seq += 1
@@ -185,7 +226,8 @@ class GainsService(JoinedService):
         r = super().result()
         r.update(gains=self._seq, adapt_steps=self.adapt_steps, frozen_ticks=self.frozen_ticks,
                  max_weight_abs=self.max_weight_abs, leak_source=self.leak_source,
-                 checkpoint=self.opts.checkpoint)
+                 checkpoint=self.opts.checkpoint, estimated_inputs=(
+                     ["T_dsh_out"] if self._said_estimated else []))
         return r
 
 

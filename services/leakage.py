@@ -55,7 +55,7 @@ from services import keys
 from services.bus import Bus, PendingQuery, Publisher, QueryInbox
 from services.clock import Clock
 from services.config import RunConfig
-from services.model_setup import NS, ModelService, RunModel
+from services.model_setup import NS, ModelService, RunModel, valve_note
 
 OPS = ("ack", "acknowledge", "shelve", "unshelve", "status")
 MAX_TEXT = 200  # longest user / note kept [characters]
@@ -292,10 +292,10 @@ class LeakageService(ModelService):
         text = (f"leak detector: CUSUM threshold {st.h:.3f} kg/s, drift {st.nu:.3f} kg/s, "
                 f"residual sigma {c.sigma_kg_s:.3f} (long-run {c.sigma_lr:.3f}) kg/s")
         if vf is not None and rm.judges_standing_flow:
-            text += f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is judged as a leak"
-        elif vf is not None and rm.standing_flow_is_fault:
-            text += (f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is an extrapolation "
-                     f"(demand {vf.demand_min:.3g}-{vf.demand_max:.3g}), not judged")
+            text += (f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} +- "
+                     f"{vf.zero_flow_se_kg_s:.3f} kg/s is judged as a fault (leak or offset)")
+        elif vf is not None and vf.extrapolated:
+            text += "; " + valve_note(vf).removeprefix("valve: ")
         self.publish_event("leak.setup", text, t_ns, "info", {
             "threshold_kg_s": st.h, "drift_kg_s": st.nu, "sigma_kg_s": c.sigma_kg_s,
             "sigma_lr_kg_s": c.sigma_lr, "period_s": c.period_s,

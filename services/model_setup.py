@@ -59,6 +59,7 @@ from pipeline.historian.types import TagMap
 from pipeline.identify import FitOptions, FittedModel, NarxOptions, fit_ticks
 from pipeline.identify.modelfile import load_model, model_from_toml, model_to_toml
 from pipeline.leakage import AlarmConfig, LeakConfig, ValveFit
+from pipeline.leakage.changepoint import find_change
 from pipeline.leakage.valvefit import (
     DEFAULT_LAGS_S,
     lag_criterion,
@@ -420,6 +421,20 @@ def identify_window(
     n = len(t_ns)
     period = period_of(t_ns, model.period_s if model is not None else 1.0)
     source = "file" if model is not None else "fit"
+    if model is None and "u_cmd" in col and "m_spray" in col and n:
+        # Not the event: fit on the stretch before the first change of the valve residual
+        u0, m0 = values[:, col["u_cmd"]], values[:, col["m_spray"]]
+        ok0 = _usable(quality[:, col["u_cmd"]], u0) & _usable(quality[:, col["m_spray"]], m0)
+        ch = find_change(u0, m0, ok0, period, full_scale=valve_full_scale)
+        if ch is not None:
+            cut = ch.index
+            warnings.append(
+                f"identification window cut at {_iso(int(t_ns[cut]))}: the valve residual "
+                f"changed by {ch.shift_kg_s:+.3f} kg/s there (a leak, a meter or positioner "
+                f"offset?); the model is fitted on the {(cut * period) / 3600:.2f} h before "
+                f"it, so that change stays visible to the detector")
+            t_ns, values, quality = t_ns[:cut], values[:cut], quality[:cut]
+            n = cut
     if model is None:
         try:
             res = fit_ticks(sig, t_ns, values, quality,
@@ -458,11 +473,8 @@ def identify_window(
             warnings.append(f"valve: {exc}; the detector's defaults apply")
     else:
         warnings.append("valve: u_cmd or m_spray not measured; no valve statistics")
-    if vf is not None and opts.standing_flow_is_fault and not vf.zero_flow_credible:
-        warnings.append(
-            f"valve: demand seen only from {vf.demand_min:.3g} to {vf.demand_max:.3g}: the "
-            f"flow at a shut valve ({vf.zero_flow_kg_s:.3f} kg/s) is an extrapolation, not "
-            "judged as a leak; the detector watches for change from the observed curve")
+    if vf is not None and vf.extrapolated:
+        warnings.append(valve_note(vf))
     noise = dict(model.noise) if reference and model.noise else \
         noise_levels(sig, values, quality, deadbands)
     if vf is not None and "m_spray" in noise and not reference:
@@ -477,6 +489,29 @@ def identify_window(
                     origin=model_origin or origin, window=window, warnings=tuple(warnings),
                     standing_flow_is_fault=opts.standing_flow_is_fault,
                     toml=model_to_toml(model))
+
+
+def valve_note(vf: ValveFit) -> str:
+    """What the valve fit says beyond the demand it saw (model warning, leak.setup)."""
+    fam = vf.family.replace("_", "-")
+    at0 = f"{vf.zero_flow_kg_s:.3f} +- {vf.zero_flow_se_kg_s:.3f} kg/s"
+    seen = f"valve: demand seen from {vf.demand_min:.3g} to {vf.demand_max:.3g} only"
+    if vf.zero_flow_credible and vf.zero_flow_kg_s > 0:
+        return (f"{seen}; extrapolated as a {fam} characteristic, the data show a standing "
+                f"flow at a shut valve of {at0}: reported as a finding (a leak, a meter "
+                f"offset or a positioner zero error)")
+    if vf.zero_flow_credible:
+        return f"{seen}; extrapolated as a {fam} characteristic: no standing flow"
+    return (f"{seen}; the data show no standing flow, the {fam} characteristic is "
+            f"extrapolated through the origin (the detector allows for its spread, "
+            f"{', '.join(f.replace('_', '-') for f in vf.admissible[1:]) or 'none'} "
+            f"fitting as well)")
+
+
+def _iso(t_ns: int) -> str:
+    from pipeline.historian.reader import iso_utc
+
+    return iso_utc(t_ns) or "?"
 
 
 def from_model_file(path: str, opts: ModelOptions) -> RunModel:

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from pipeline.historian.tagmap import key_line
 from pipeline.historian.types import IntervalSummary, TagMap
-from pipeline.signals import SIGNALS, USED_BY, Resample
+from pipeline.signals import ESTIMATED_BY, SIGNALS, USED_BY, Resample
 
 STALE_WARN_FRACTION = 0.05  # a needed signal stale on more of the grid than this: a warning
 NO_TICK_WARN_FRACTION = 0.05  # rows that reach no tick, of the rows used: a warning
@@ -143,7 +143,9 @@ def timing_warnings(tagmap: TagMap, intervals: Mapping[str, IntervalSummary],
                 continue
             how = ("its tag is not in the export" if sig in tagmap.signals
                    else "the tag map does not map it")
-            out.append(f"{sig} is missing ({how}); {', '.join(users)} cannot use it. Fix: map "
+            also = f" ({ESTIMATED_BY[sig]})" if sig in ESTIMATED_BY else ""
+            out.append(f"{sig} is missing ({how}); {', '.join(users)} cannot use it{also}. "
+                       f"Fix: map "
                        f"it under [signals.{sig}] with its tag"
                        + (", or give a fixed value = ..." if sig == "T_sp" else "")
                        + f" ({tagmap.path or 'the tag map'})")

@@ -639,7 +639,8 @@ def step(
     if st.fault is not None:
         cause_out = "meter_fault"
     elif ep is not None:
-        cause_out = "meter_offset" if (ep.side < 0 or ep.cause == "meter_offset") else "leak"
+        cause_out = ("meter_offset" if (ep.side < 0 or ep.cause == "meter_offset") else
+                     "unresolved" if ep.cause == "unresolved" else "leak")
     elif st.alarm.annunciated:
         cause_out = st.last_cause
     else:
@@ -675,6 +676,16 @@ def step(
             events.append(_event(t_ns, "leak.meter_offset", "warning",
                                  f"spray flow meter offset suspected: {mag_txt:+.2f} kg/s",
                                  shelved, offset_kg_s=mag_txt))
+        elif state_out == "suspected" and cause_out == "unresolved" and (
+                st.prev_cause != "unresolved"):
+            events.append(_event(
+                t_ns, "leak.unresolved", "warning",
+                f"{mag_txt:.2f} kg/s of spray flow the valve does not explain: a leak, a "
+                f"positioner zero error or a meter offset; the temperatures cannot tell "
+                f"(a DSH outlet temperature would show whether it is water, the valve's "
+                f"position feedback whether the valve is shut)", shelved, leak_kg_s=mag_txt,
+                candidates=["leak", "positioner_zero", "meter_offset"],
+                resolve_by=["T_dsh_out", "valve position feedback"]))
         elif state_out == "suspected" and st.prev_state == "normal":
             events.append(_event(t_ns, "leak.suspected", "warning",
                                  f"spray valve leak suspected: {mag_txt:.2f} kg/s", shelved,
@@ -688,6 +699,11 @@ def step(
     st.t_ns = t_ns
 
     stat = max(st.s_hi, st.s_lo)
+    cands, resolve = _candidates(cfg, values, quality, ep, cause_out)
+    leak_se = None
+    if ep is not None and ep.side > 0 and cause_out in ("leak", "unresolved"):
+        band = cfg.valve_band.sigma_at(st.v_lag) if cfg.valve_band is not None else 0.0
+        leak_se = math.hypot(band, 1.2533 * cfg.sigma_lr / math.sqrt(max(ep.n_mag, 1)))
     status = LeakStatus(
         t_ns=t_ns,
         residual_kg_s=r,
@@ -705,8 +721,30 @@ def step(
         cause_resolved=ep is not None and ep.cause in ("leak", "meter_offset"),
         fault=st.fault,
         raw_active=st.raw_hi or st.raw_lo,
+        leak_se_kg_s=leak_se,
+        candidates=cands,
+        resolve_by=resolve,
     )
     return st, LeakOut(status, tuple(events))
+
+
+def _candidates(cfg: LeakConfig, values: Mapping[str, float | None],
+                quality: Mapping[str, str], ep: _Episode | None, cause: str
+                ) -> tuple[list[str] | None, list[str] | None]:
+    """What a positive deviation may be, and what would tell: water the temperatures did not
+    see is a meter offset, water they saw a leak through the seat or a positioner whose zero
+    is off (the valve not quite shut at zero demand), which only the valve's position
+    feedback (or a stroke test) tells apart."""
+    if ep is None or ep.side <= 0 or cause not in ("leak", "unresolved"):
+        return None, None
+    if cause == "unresolved" or ep.cause != "leak":
+        need = [s for s in ("T_dsh_out", "T_dsh_in", "T_spray")
+                if usable_value(values, quality, s) is None]
+        if not need:
+            need = ["T_dsh_out"]
+        return (["leak", "positioner_zero", "meter_offset"],
+                [*need, "valve position feedback"])
+    return ["leak", "positioner_zero"], ["valve position feedback"]
 
 
 def acknowledge(cfg: LeakConfig, st: DetectorState, t_ns: int

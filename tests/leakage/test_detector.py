@@ -139,7 +139,10 @@ def test_without_temperatures_a_leak_stays_suspected_unless_configured(cfg: Leak
     drop = ("T_dsh_out",)
     statuses, _ = _run(cfg, sim, drop=drop)
     late = statuses[-1]
-    assert late.state == "suspected" and late.cause == "leak" and not late.cause_resolved
+    assert late.state == "suspected" and late.cause == "unresolved" and not late.cause_resolved
+    # what it may be, and what would tell
+    assert late.candidates == ["leak", "positioner_zero", "meter_offset"]
+    assert late.resolve_by is not None and "T_dsh_out" in late.resolve_by
     assert late.leak_kg_s == pytest.approx(0.5, rel=0.1)
     assert late.thermal_leak_kg_s is None
     statuses, _ = _run(replace(cfg, confirm_unresolved=True), sim, drop=drop)

@@ -47,8 +47,10 @@ def test_standing_spray_flow_is_reported_as_suspected_leak_with_its_size(ticks) 
     m = values[:, col["m_spray"]]
     good = np.isin(quality, (Q_GOOD, Q_SUBSTITUTED))
     usable = good[:, col["u_cmd"]] & good[:, col["m_spray"]]
-    fit = fit_valve_curve(u, m, usable, period_s=30.0)
+    fs = load_tagmap(RECORDINGS / "tagmaps" / "xinan-cfb.toml").signals["u_cmd"].full_scale_kg_s
+    fit = fit_valve_curve(u, m, usable, period_s=30.0, full_scale=fs)
     assert fit.extrapolated and 0.3 <= fit.zero_flow_kg_s <= 0.7
+    assert fit.zero_flow_credible  # beyond the installed characteristic's spread
 
     lcfg = LeakConfig.from_fit(fit, period_s=30.0)
     ecfg = est.EstimatorConfig(valve=fit.curve, valve_lag_s=fit.lag_s)
@@ -69,11 +71,13 @@ def test_standing_spray_flow_is_reported_as_suspected_leak_with_its_size(ticks) 
         states.append(s.state)
         kinds += [e.kind for e in out.events]
         if s.state == "suspected":
-            leak_sizes.append(s.leak_kg_s if s.cause == "leak" else s.meter_offset_kg_s)
+            leak_sizes.append(s.meter_offset_kg_s if s.cause == "meter_offset" else s.leak_kg_s)
             causes.add(s.cause)
     assert "confirmed" not in states  # temperatures cannot tell leak from meter offset here
     frac = states.count("suspected") / len(states)
     assert frac > 0.9, frac
-    assert causes <= {"leak", "meter_offset"} and causes
-    assert 0.3 <= float(np.median(leak_sizes)) <= 0.7
-    assert kinds[0] == "leak.suspected"
+    # no DSH outlet temperature: water or meter offset cannot be told, the cause unresolved
+    assert causes == {"unresolved"} or causes <= {"leak", "unresolved"}
+    assert "unresolved" in causes
+    assert 0.3 <= float(np.median(leak_sizes)) <= 0.6
+    assert kinds[0] == "leak.unresolved"  # at once: no temperature could ever tell
