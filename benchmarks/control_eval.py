@@ -6,8 +6,9 @@ What it runs (decided for a 2-core machine; docs/control-services.md):
    ``leak-persistent``, ``leak-onset``) and seed, the scenario is simulated on the
    high-fidelity plant under the plant's DCS and exported like ``hrsg simulate`` does
    (long CSV, tag map, truth). Each export is then replayed through the twin *without the
-   bus*: the same per-tick objects the services run (``services.plant.TwinCore``,
-   ``services.gains.GainsCore``, ``services.controller.ControllerCore``), on the ticks the
+   bus*: the same per-tick objects the services run (``services.stages.plant.TwinCore``,
+   ``services.stages.gains.GainsCore``, ``services.stages.controller.ControllerCore``), on
+   the ticks the
    replay's own reader gives, in the same lock-step (the plant applies the command of tick
    k-1 over ``[t_k-1, t_k)``). The leak estimate for ``proposed`` is the true leak by
    default (``--leak-source truth``; ``none`` for no compensation).
@@ -61,10 +62,10 @@ from pipeline.scenarios import simulate_scenario  # noqa: E402
 from pipeline.scenarios.export import write_export  # noqa: E402
 from pipeline.scenarios.sim import steady_spray  # noqa: E402
 from pipeline.signals import QUALITIES  # noqa: E402
-from services.controller import ControllerCore  # noqa: E402
-from services.gains import DEFAULT_CHECKPOINT, GainsCore  # noqa: E402
-from services.plant import LeakTruth, TwinCore  # noqa: E402
-from services.sources import open_source  # noqa: E402
+from services.stages.controller import ControllerCore  # noqa: E402
+from services.stages.gains import DEFAULT_CHECKPOINT, GainsCore  # noqa: E402
+from services.stages.plant import LeakTruth, TwinCore  # noqa: E402
+from services.storage.sources import open_source  # noqa: E402
 
 HH_C = 523.0  # high-high alarm limit [degC]
 SCENARIOS = ("ramp-3mw", "ramp-6mw", "leak-persistent", "leak-onset")
@@ -379,7 +380,7 @@ def zenoh_check(path: Path, folder: Path) -> list[str]:
     subprocess; its wall time; then its streams against the pure-core twin."""
     from twin_wall import timed_twin  # benchmarks/, beside this script
 
-    from services.mcap_store import iter_messages
+    from services.storage.mcap_store import iter_messages
 
     out = folder / "twin.mcap"
     p, wall, stream = timed_twin(ROOT, path, out)

@@ -167,9 +167,9 @@ def filterpy_reference(ticks: list[Tick], n: int) -> float:
 
 def _service_run(path: Path, tags: str | None, out: Path, processes: bool, with_ours: bool
                  ) -> tuple[Any, float]:
-    from services import model_setup
-    from services.config import RecordOptions, ReplayOptions, RunConfig
-    from services.pipeline_run import run_replay
+    from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+    from services.runtime.pipeline_run import run_replay
+    from services.stages import model as model_setup
 
     off = {"enabled": False}
     sc: dict[str, dict[str, Any]] = {"gains": off, "controller": off}

@@ -7,7 +7,7 @@ detector tick by tick. The detector's valve curve and noise levels, and the esti
 model parameters, are identified once from separate leak-free runs (``ramp-3mw`` and
 ``ramp-6mw``, seeds 10000/10001: "a window of normal operation"), never from the truth.
 With ``--fit-hours H`` each run is instead set up from its own first H hours, as ``hrsg
-replay`` does by default (``services.model_setup.identify_window``: physics, valve curve and
+replay`` does by default (``services.stages.model.identify_window``: physics, valve curve and
 lag, noise; the standing flow judged when credible): a normal day's first hours are a night
 with the valve shut and one opening ramp, a harder window than the training ramps.
 
@@ -162,9 +162,9 @@ class Setup:
 def identify_from_run(run: Run, hours: float, use_estimator: bool
                       ) -> tuple[leakage.LeakConfig, est.EstimatorConfig | None, float | None]:
     """The run's own model from its first ``hours``, as ``hrsg replay`` resolves it
-    (``services.model_setup.identify_window``): (detector, estimator, valve lag [s])."""
+    (``services.stages.model.identify_window``): (detector, estimator, valve lag [s])."""
     from pipeline.signals import QUALITIES
-    from services.model_setup import ModelOptions, identify_window
+    from services.stages.model import ModelOptions, identify_window
 
     n = min(len(run.t_ns), round(hours * 3600.0) + 1)
     sigs = tuple(run.values)

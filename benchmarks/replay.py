@@ -36,12 +36,12 @@ sys.path.insert(0, str(REPO))
 
 import msgspec  # noqa: E402
 
-from services.clock import WallClock  # noqa: E402
-from services.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
-from services.mcap_store import Recording, RecordingHeader  # noqa: E402
-from services.pipeline_run import RunSummary, run_replay  # noqa: E402
-from services.replay import ReplayService  # noqa: E402
-from services.sources import open_source  # noqa: E402
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from services.runtime.pipeline_run import RunSummary, run_replay  # noqa: E402
+from services.stages.replay import ReplayService  # noqa: E402
+from services.storage.mcap_store import Recording, RecordingHeader  # noqa: E402
+from services.storage.sources import open_source  # noqa: E402
+from services.transport.clock import WallClock  # noqa: E402
 
 
 def make_input(hours: float) -> Path:
@@ -166,7 +166,7 @@ def recv_cost(seconds: float) -> None:
 
     import numpy as np
 
-    from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+    from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     a = ZenohBus.open(ZenohOptions(listen=(ep,)))

@@ -4,7 +4,7 @@
    included when the gains service is installed) on a 1 s ``normal-day`` export, with
    recording, as fast as possible: threads in one process, and ``--processes``.
    RTF = plant seconds / wall seconds from the first tick published to the recording
-   finished (``services.pipeline_run.RunSummary``).
+   finished (``services.runtime.pipeline_run.RunSummary``).
 2. End-to-end latency at 1x and 10x: an observer on the run's Zenoh session timestamps each
    ``sample`` and the ``command`` of the same ``t_ns`` on arrival (wall clock, one process
    clock): latency = command received - sample received; p50 and p99.
@@ -54,11 +54,12 @@ import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
 from benchmarks.replay import make_input  # noqa: E402
-from services import keys, registry  # noqa: E402
-from services.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
-from services.model_setup import prepare_run_model  # noqa: E402
-from services.pipeline_run import RunSummary, run_replay  # noqa: E402
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port  # noqa: E402
+from services.runtime import registry  # noqa: E402
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from services.runtime.pipeline_run import RunSummary, run_replay  # noqa: E402
+from services.stages.model import prepare_run_model  # noqa: E402
+from services.transport import keys  # noqa: E402
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port  # noqa: E402
 
 TWIN_INPUT = REPO / "recordings" / "demo" / "demo-leak-ramp6.csv"  # 2 h with a leak ramp
 
@@ -199,10 +200,10 @@ def core_loop(cfg: RunConfig, recording: Path) -> CoreLoop:
     from pipeline import leakage
     from pipeline.errors import InputError
     from pipeline.messages import PlantSample, encode
-    from services.bus import InMemoryBus
-    from services.clock import WallClock
-    from services.mcap_store import iter_messages
-    from services.stream import leak_of
+    from services.runtime.stream import leak_of
+    from services.storage.mcap_store import iter_messages
+    from services.transport.bus import InMemoryBus
+    from services.transport.clock import WallClock
 
     bus, clock = InMemoryBus(), WallClock()
     built = {n: registry.build(n, cfg, bus, clock) for n in

@@ -10,8 +10,8 @@ from typing import TYPE_CHECKING
 from pipeline.errors import UsageError
 
 if TYPE_CHECKING:  # imported lazily: zenoh is not needed to parse arguments
-    from services.config import RecordOptions
-    from services.zenoh_bus import ZenohOptions
+    from services.runtime.config import RecordOptions
+    from services.transport.zenoh_bus import ZenohOptions
 
 ZENOH_MODES = ("peer", "client", "router")
 
@@ -65,7 +65,7 @@ def split_modes(args: argparse.Namespace) -> None:
 
 def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
     """The session options given on the command line (call :func:`split_modes` first)."""
-    from services.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_bus import ZenohOptions
 
     if not hasattr(args, "zenoh_mode"):
         split_modes(args)
@@ -126,7 +126,7 @@ def add_record_arguments(parser: argparse.ArgumentParser) -> None:
 
 def record_options(args: argparse.Namespace) -> RecordOptions | None:
     """RecordOptions from :func:`add_record_arguments`' flags; None without ``--record``."""
-    from services.config import RecordOptions
+    from services.runtime.config import RecordOptions
 
     if not getattr(args, "record", None):
         if getattr(args, "split_size", None) or getattr(args, "split_duration", None):

@@ -87,7 +87,7 @@ def test_boundary_check_catches_every_form() -> None:
         "import datetime as _dt\n_dt.datetime.now()": 1,
         "from datetime import datetime\ndatetime.utcnow()": 1,
         "from datetime import date as D\nD.today()": 1,
-        "from services.bus import Bus": 1,
+        "from services.transport.bus import Bus": 1,
     }
     for src, n in bad.items():
         assert len(boundary_offences(src, "x")) == n, src

@@ -113,7 +113,7 @@ def load_analysis(
 ) -> Analysis:
     """Read ``path`` and analyse it; the truth from ``truth_path`` or found beside the input."""
     from pipeline.report.analysis import analyze
-    from services import runlog
+    from services.storage import runlog
 
     with progress(args, f"reading {path}"):
         run = runlog.read_run(path, unit=args.unit, salvage=args.salvage)

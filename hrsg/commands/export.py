@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     fmt = FORMATS.get(dest.suffix.lower())
     if fmt is None:
         raise UsageError(f"--out {dest}: use a .csv or .parquet file name")
-    from services import runlog
+    from services.storage import runlog
 
     topic, df = runlog.read_topic(args.run, args.topic, unit=args.unit, salvage=args.salvage)
     table = tabulate(df)

@@ -29,8 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _info(path: str, digests: bool) -> dict[str, Any]:
     from dataclasses import asdict
 
-    from services.config import format_t_ns
-    from services.mcap_store import is_mcap, manifest_path, scan, topic_digests
+    from services.runtime.config import format_t_ns
+    from services.storage.mcap_store import is_mcap, manifest_path, scan, topic_digests
 
     if not is_mcap(path):
         with open(path, "rb"):
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return 0 if info["error"] is None else 2
-    from services.config import format_t_ns
+    from services.runtime.config import format_t_ns
 
     state = "complete" if info["complete"] else "NOT finished"
     if info["error"]:

@@ -16,7 +16,7 @@ from hrsg.options import (
 )
 
 if TYPE_CHECKING:
-    from services.config import RunConfig
+    from services.runtime.config import RunConfig
 
 NAME = "replay"
 HELP = "replay a historian export (or an MCAP of an earlier run) through the pipeline"
@@ -70,8 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.config import ReplayOptions, RunConfig
-    from services.pipeline_run import run_replay
+    from services.runtime.config import ReplayOptions, RunConfig
+    from services.runtime.pipeline_run import run_replay
 
     split_modes(args)
     quiet = bool(getattr(args, "quiet", False))
@@ -118,8 +118,8 @@ def _freeze_startup_objects() -> None:
 
 def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> RunConfig:
     """The estimator's and leak detector's model, resolved once before the services start
-    (services.model_setup): --model, or identified from the first --fit-hours of FILE."""
-    from services.model_setup import prepare_run_model, with_model_options
+    (services.stages.model): --model, or identified from the first --fit-hours of FILE."""
+    from services.stages.model import prepare_run_model, with_model_options
 
     cfg = with_model_options(cfg, path=args.model, fit_hours=args.fit_hours)
 
@@ -127,8 +127,8 @@ def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> Ru
         if not quiet:
             print(text, file=sys.stderr, flush=True)
 
-    from services import registry
-    from services.model_setup import StartUp
+    from services.runtime import registry
+    from services.stages.model import StartUp
 
     # Threads: the services' imports (torch) run here while a forked worker identifies the
     # model, then derives what the services can without torch (steam tables, the CUSUM

@@ -15,7 +15,7 @@ from hrsg.options import add_zenoh_arguments, override_zenoh, split_modes, zenoh
 from pipeline.errors import HrsgError, InputError, UsageError
 
 if TYPE_CHECKING:
-    from services.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_bus import ZenohOptions
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _router(args: argparse.Namespace) -> int:
-    from services.runtime import StopControl, stop_on_signals
-    from services.zenoh_bus import ZenohBus
+    from services.runtime.service import StopControl, stop_on_signals
+    from services.transport.zenoh_bus import ZenohBus
 
     opts = zenoh_options(args)
     # --listen wins; else a --zenoh-config file's endpoints stand as written; else the
@@ -67,7 +67,7 @@ def _router(args: argparse.Namespace) -> int:
 
 def _listen_of(opts: ZenohOptions) -> str:
     """The listen endpoints a Zenoh configuration file sets (for the start-up line)."""
-    from services.zenoh_bus import make_config
+    from services.transport.zenoh_bus import make_config
 
     try:
         value = json.loads(make_config(opts).get_json("listen/endpoints"))
@@ -93,12 +93,12 @@ def run(args: argparse.Namespace) -> int:
     split_modes(args)
     if args.service == "router":
         return _router(args)
-    from services import registry
-    from services.clock import WallClock
-    from services.config import RunConfig, from_json, load_site_config
-    from services.pipeline_run import prepare
-    from services.runtime import StopControl, run_in_threads, stop_on_signals
-    from services.zenoh_bus import ZenohBus
+    from services.runtime import registry
+    from services.runtime.config import RunConfig, from_json, load_site_config
+    from services.runtime.pipeline_run import prepare
+    from services.runtime.service import StopControl, run_in_threads, stop_on_signals
+    from services.transport.clock import WallClock
+    from services.transport.zenoh_bus import ZenohBus
 
     name = args.service
     as_child = args.spec is not None

@@ -45,14 +45,14 @@ def _say(text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services import registry
-    from services.clock import WallClock
-    from services.config import load_site_config, new_run_id
-    from services.model_setup import wants_model
-    from services.pipeline_run import prepare
-    from services.runtime import StopControl, stop_on_signals
-    from services.supervisor import run_supervised, supervisor_options
-    from services.tail import resolve_site_paths
+    from services.ops.supervisor import run_supervised, supervisor_options
+    from services.runtime import registry
+    from services.runtime.config import load_site_config, new_run_id
+    from services.runtime.pipeline_run import prepare
+    from services.runtime.service import StopControl, stop_on_signals
+    from services.stages.model import wants_model
+    from services.stages.tail import resolve_site_paths
+    from services.transport.clock import WallClock
 
     split_modes(args)
     cfg = resolve_site_paths(load_site_config(args.config), args.config)
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     names = registry.selected(cfg)
     if "replay" in names and (not only or "replay" in only):
         # The run's model once, for every child (and every restart) of this supervisor,
-        # when one of its services needs it (services.model_setup).
+        # when one of its services needs it (services.stages.model).
         model = wants_model(replace(cfg, services=only or names))
         cfg, source = prepare(replace(cfg, command_line=tuple(sys.argv)), model=model,
                               progress=None if quiet else _say)

@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.mcap_store import verify
+    from services.storage.mcap_store import verify
 
     for path in args.files:
         rep = verify(path, require_manifest=not args.no_manifest)

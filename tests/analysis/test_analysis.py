@@ -17,7 +17,7 @@ from pipeline import messages as m
 from pipeline.errors import ConfigError
 from pipeline.report.analysis import AnalysisConfig, analyze, compare, config_from_mapping
 from pipeline.report.html import render_report
-from services import runlog
+from services.storage import runlog
 from tests.analysis.runs import KEY, T0_NS, analytic_run, write_mcap
 
 REQUIRED_KEYS = ("rmse_c", "peak_overshoot_c", "steady_state_error_c", "time_above_hh_s", "iae",

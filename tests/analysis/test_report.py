@@ -17,7 +17,7 @@ from PIL import Image
 from pipeline.report.analysis import Analysis, analyze
 from pipeline.report.decimate import minmax_indices
 from pipeline.report.html import COLOURS, ROWS, build_figure, render_report
-from services import runlog
+from services.storage import runlog
 from tests.analysis.runs import KEY, closed_loop_run, write_mcap
 
 WINDOW = (1400, 2200)

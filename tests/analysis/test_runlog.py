@@ -14,7 +14,7 @@ from mcap.writer import CompressionType, Writer
 import schemas
 from pipeline import messages as m
 from pipeline.errors import InputError
-from services import runlog
+from services.storage import runlog
 from tests.analysis.runs import KEY, T0_NS, analytic_run, write_mcap
 
 

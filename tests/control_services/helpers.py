@@ -15,9 +15,9 @@ from pipeline.messages import (
     StateEstimate,
     encode,
 )
-from services import keys
-from services.bus import InMemoryBus, Subscription
-from services.runtime import Service
+from services.runtime.service import Service
+from services.transport import keys
+from services.transport.bus import InMemoryBus, Subscription
 
 T0_NS = 1_749_672_000_000_000_000
 S_NS = 1_000_000_000

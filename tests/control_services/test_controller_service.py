@@ -17,11 +17,11 @@ from pipeline.control import initial_state as ctrl_init
 from pipeline.control import step as ctrl_step
 from pipeline.errors import ConfigError
 from pipeline.messages import Event, Gains, PlantSample
-from services import keys
-from services.bus import InMemoryBus
-from services.clock import ManualClock
-from services.config import RunConfig
-from services.controller import ControllerService, with_controller_options
+from services.runtime.config import RunConfig
+from services.stages.controller import ControllerService, with_controller_options
+from services.transport import keys
+from services.transport.bus import InMemoryBus
+from services.transport.clock import ManualClock
 from tests.control_services.helpers import (
     S_NS,
     T0_NS,

@@ -16,11 +16,11 @@ import torch
 from pipeline.errors import InputError
 from pipeline.messages import PlantSample
 from pipeline.pinn import checkpoint, online
-from services import keys
-from services.bus import InMemoryBus
-from services.clock import ManualClock
-from services.config import RunConfig
-from services.gains import DEFAULT_CHECKPOINT, GainsService, pinn_inputs, with_gains_options
+from services.runtime.config import RunConfig
+from services.stages.gains import DEFAULT_CHECKPOINT, GainsService, pinn_inputs, with_gains_options
+from services.transport import keys
+from services.transport.bus import InMemoryBus
+from services.transport.clock import ManualClock
 from tests.control_services.helpers import Tap, estimate, pump, put, replay_end
 
 

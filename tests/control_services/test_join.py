@@ -1,4 +1,4 @@
-"""The t_ns join (services.stream.TickJoin): the result depends only on the streams'
+"""The t_ns join (services.runtime.stream.TickJoin): the result depends only on the streams'
 contents, never on how their messages interleave on arrival."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from typing import Any
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.stream import TickJoin
+from services.runtime.stream import TickJoin
 
 
 def reference(prim: list[int], sec: dict[str, list[int]]) -> list[tuple[int, dict[str, Any]]]:

@@ -14,17 +14,17 @@ import pytest
 from pipeline.errors import ConfigError
 from pipeline.messages import ControlCommand, PlantSample
 from pipeline.plant.hifi import HifiPlant
-from services import keys
-from services.bus import InMemoryBus
-from services.clock import ManualClock
-from services.config import ReplayOptions, RunConfig
-from services.plant import (
+from services.runtime.config import ReplayOptions, RunConfig
+from services.stages.plant import (
     LeakTruth,
     PlantError,
     PlantService,
     disturbances_of,
     load_plant,
 )
+from services.transport import keys
+from services.transport.bus import InMemoryBus
+from services.transport.clock import ManualClock
 from tests.control_services import user_plant
 from tests.control_services.helpers import S_NS, T0_NS, Tap, pump, put, replay_end, sample
 

@@ -14,9 +14,10 @@ import pytest
 from hrsg.cli import main
 from pipeline import kpi
 from pipeline.messages import ControlCommand, Event, Gains, PlantSample
-from services import keys, registry
-from services.config import ReplayOptions, RunConfig
-from services.mcap_store import iter_messages, topic_digests, verify
+from services.runtime import registry
+from services.runtime.config import ReplayOptions, RunConfig
+from services.storage.mcap_store import iter_messages, topic_digests, verify
+from services.transport import keys
 from tests.control_services import user_plant
 
 pytestmark = pytest.mark.zenoh
@@ -116,7 +117,7 @@ def test_user_plant_in_the_twin(leak_export: Path, tmp_path: Path,
     leak = np.interp([d.t_ns for d in dist], truth["t_ns"], truth["leak_kg_s"])
     assert leak.min() > 0.2  # leak-persistent: a leak from the start
     p = user_plant.FirstOrderPlant()
-    from services.plant import disturbances_of
+    from services.stages.plant import disturbances_of
 
     first = {**disturbances_of(dist[0]), "leak_kg_s": float(leak[0])}
     want = [p.reset(first)["T_sh_out"]]

@@ -9,8 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from pipeline.errors import ConfigError
-from services.config import RecordOptions, ReplayOptions, RunConfig
-from services.supervisor import (
+from services.ops.supervisor import (
     LossCounter,
     RawCursor,
     SupervisorOptions,
@@ -19,6 +18,7 @@ from services.supervisor import (
     restart_config,
     supervisor_options,
 )
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
 
 SEC = 1_000_000_000
 
@@ -124,10 +124,10 @@ def test_undecodable_messages_on_a_watched_stream_are_counted_and_reported() -> 
     import msgspec
 
     from pipeline.messages import Event
-    from services import keys
-    from services.bus import InMemoryBus
-    from services.clock import ManualClock
-    from services.supervisor import Supervisor
+    from services.ops.supervisor import Supervisor
+    from services.transport import keys
+    from services.transport.bus import InMemoryBus
+    from services.transport.clock import ManualClock
 
     cfg = RunConfig(replay=ReplayOptions(file="x.csv"), services=("replay", "controller"))
     sup = Supervisor(cfg, supervisor_options(cfg), ManualClock())
@@ -161,10 +161,10 @@ def test_a_child_held_in_a_put_is_backpressure_until_stall_timeout_then_hung() -
     import msgspec
 
     from pipeline.messages import Event, Heartbeat, encode
-    from services import keys
-    from services.bus import InMemoryBus
-    from services.clock import ManualClock
-    from services.supervisor import Supervisor
+    from services.ops.supervisor import Supervisor
+    from services.transport import keys
+    from services.transport.bus import InMemoryBus
+    from services.transport.clock import ManualClock
 
     cfg = RunConfig(replay=ReplayOptions(file="x.csv"), services=("replay", "controller"))
     opts = supervisor_options(cfg)

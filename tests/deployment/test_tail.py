@@ -25,12 +25,12 @@ from pipeline.historian.spill import RECORD
 from pipeline.historian.types import Q_BAD, Q_GOOD, Q_STALE
 from pipeline.messages import Event, PlantSample, RawPoint
 from pipeline.signals import QUALITIES
-from services import keys
-from services.bus import InMemoryBus
-from services.clock import WallClock
-from services.config import RunConfig
-from services.runtime import run_in_threads
-from services.tail import LineFollower, TailOptions, TailResampler, TailService
+from services.runtime.config import RunConfig
+from services.runtime.service import run_in_threads
+from services.stages.tail import LineFollower, TailOptions, TailResampler, TailService
+from services.transport import keys
+from services.transport.bus import InMemoryBus
+from services.transport.clock import WallClock
 from tests.services.export import write_export
 
 SEC = 1_000_000_000

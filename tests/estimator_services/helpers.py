@@ -13,12 +13,12 @@ import msgspec
 import numpy as np
 
 from pipeline.messages import Event, LeakStatus, PlantSample, StateEstimate, encode
-from services import keys
-from services.bus import InMemoryBus, Publisher, Subscription
-from services.clock import ManualClock
-from services.config import RunConfig
-from services.model_setup import ModelOptions, RunModel, identify_window
-from services.runtime import REPLAY_END_KIND, Service
+from services.runtime.config import RunConfig
+from services.runtime.service import REPLAY_END_KIND, Service
+from services.stages.model import ModelOptions, RunModel, identify_window
+from services.transport import keys
+from services.transport.bus import InMemoryBus, Publisher, Subscription
+from services.transport.clock import ManualClock
 from tests.estimator.paper_sim import Sim, SimSpec, simulate
 
 QCODE = {"good": 0, "bad": 1, "questionable": 2, "substituted": 3, "stale": 4}

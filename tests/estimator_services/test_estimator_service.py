@@ -12,10 +12,10 @@ import pytest
 
 from pipeline import estimator as est
 from pipeline.messages import PlantSample, encode
-from services import keys
-from services.estimator import EstimatorService
-from services.estimator import build as build_estimator
-from services.model_setup import RunModel
+from services.stages.estimator import EstimatorService
+from services.stages.estimator import build as build_estimator
+from services.stages.model import RunModel
+from services.transport import keys
 from tests.estimator.paper_sim import SimSpec, simulate
 from tests.estimator_services.helpers import Harness, finite, run_config, samples, train_model
 

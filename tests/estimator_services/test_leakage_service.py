@@ -15,12 +15,12 @@ import pytest
 from pipeline import estimator as est
 from pipeline import leakage
 from pipeline.messages import Event, encode
-from services import keys
-from services.bus import Reply
-from services.estimator import build as build_estimator
-from services.leakage import build as build_leakage
-from services.model_setup import RunModel
-from services.runtime import END_KIND
+from services.runtime.service import END_KIND
+from services.stages.estimator import build as build_estimator
+from services.stages.leakage import build as build_leakage
+from services.stages.model import RunModel
+from services.transport import keys
+from services.transport.bus import Reply
 from tests.estimator.paper_sim import SimSpec, simulate
 from tests.estimator_services.helpers import Harness, run_config, samples, train_model
 

@@ -1,4 +1,4 @@
-"""The run's model (services.model_setup): identified from the first hours of the input, or
+"""The run's model (services.stages.model): identified from the first hours of the input, or
 a model file; the same for every service of the run; recorded; warm-up on a live feed."""
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from pipeline.identify import load_model, save_model
 from pipeline.leakage.valvefit import lagged_demand
 from pipeline.plant.model import PaperParams
 from pipeline.plant.valve import ValveCurve
-from services.config import RecordOptions, ReplayOptions, RunConfig, from_json, to_json
-from services.model_setup import (
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig, from_json, to_json
+from services.stages.model import (
     ModelOptions,
     RunModel,
     StartUp,
@@ -197,8 +197,8 @@ def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
     """``prepare_run_model(startup=StartUp(meanwhile=...))``: the fit runs in a forked
     worker while ``meanwhile`` runs here; the model, its file and the progress lines are
     those of the fit in this process."""
-    import services.model_setup as ms
-    from services.forked import can_fork
+    import services.stages.model as ms
+    from services.runtime.forked import can_fork
 
     forks: list[int] = []
     real = ms.run_beside
@@ -240,7 +240,7 @@ def test_an_error_of_the_worker_is_the_error_of_the_command(tmp_path: Path) -> N
 
 def test_startup_work_beside_the_fit_runs_in_the_worker_and_settles_here(tmp_path: Path
                                                                          ) -> None:
-    from services.forked import can_fork
+    from services.runtime.forked import can_fork
 
     order: list[str] = []
     settled: list[object] = []

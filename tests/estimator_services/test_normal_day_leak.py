@@ -23,9 +23,9 @@ from pipeline.scenarios import build_spec
 from pipeline.scenarios import run as simulate_spec
 from pipeline.scenarios.export import write_export
 from pipeline.signals import QUALITIES
-from services.config import ReplayOptions, RunConfig
-from services.model_setup import prepare_run_model
-from services.sources import open_source
+from services.runtime.config import ReplayOptions, RunConfig
+from services.stages.model import prepare_run_model
+from services.storage.sources import open_source
 
 pytestmark = pytest.mark.slow  # 24 h simulated and replayed: about a minute
 

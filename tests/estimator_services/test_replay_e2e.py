@@ -16,12 +16,12 @@ import pytest
 from hrsg.cli import main
 from pipeline.identify import load_model
 from pipeline.messages import Event, LeakStatus, StateEstimate
-from services import keys
-from services.config import RecordOptions, ReplayOptions, RunConfig
-from services.mcap_store import iter_messages, scan, topic_digests
-from services.model_setup import prepare_run_model
-from services.pipeline_run import run_replay
-from services.runlog import read_truth
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+from services.runtime.pipeline_run import run_replay
+from services.stages.model import prepare_run_model
+from services.storage.mcap_store import iter_messages, scan, topic_digests
+from services.storage.runlog import read_truth
+from services.transport import keys
 from tests.conftest import RECORDINGS
 
 pytestmark = pytest.mark.zenoh

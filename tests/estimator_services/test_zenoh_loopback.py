@@ -12,12 +12,12 @@ import msgspec
 import pytest
 
 from pipeline.messages import Event, LeakStatus, StateEstimate, encode
-from services import keys
-from services.clock import WallClock
-from services.estimator import build as build_estimator
-from services.leakage import build as build_leakage
-from services.runtime import REPLAY_END_KIND, ThreadsOutcome, run_in_threads
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from services.runtime.service import REPLAY_END_KIND, ThreadsOutcome, run_in_threads
+from services.stages.estimator import build as build_estimator
+from services.stages.leakage import build as build_leakage
+from services.transport import keys
+from services.transport.clock import WallClock
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 from tests.estimator.paper_sim import SimSpec, simulate
 from tests.estimator_services.helpers import run_config, samples, train_model
 

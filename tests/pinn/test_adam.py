@@ -64,7 +64,7 @@ def test_parameters_without_a_gradient_are_skipped_like_torch() -> None:
 
 
 def test_gains_core_does_not_import_dynamo() -> None:
-    code = ("import sys, torch; from services.gains import GainsCore; "
+    code = ("import sys, torch; from services.stages.gains import GainsCore; "
             "from pipeline.messages import PlantSample; c = GainsCore(); "
             "v = dict(T_sh_out=517.0, T_dsh_out=420.0, T_gt=600.0, m_steam=65.0, u_cmd=2.0, "
             "T_sp=517.0, T_dsh_in=430.0, T_spray=150.0); "

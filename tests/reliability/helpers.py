@@ -15,9 +15,10 @@ import msgspec
 import psutil
 
 from pipeline.messages import Event
-from services import keys, registry
-from services.config import load_site_config
-from services.mcap_store import iter_messages
+from services.runtime import registry
+from services.runtime.config import load_site_config
+from services.storage.mcap_store import iter_messages
+from services.transport import keys
 
 REPO = Path(__file__).resolve().parents[2]
 HRSG = [sys.executable, "-m", "hrsg.cli"]

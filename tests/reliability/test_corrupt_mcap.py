@@ -1,5 +1,5 @@
-"""MCAP truncated or corrupted at many offsets: the readers (services.mcap_store,
-services.runlog, `hrsg verify`, `hrsg analyze`) never crash: a clear InputError (exit 2,
+"""MCAP truncated or corrupted at many offsets: the readers (services.storage.mcap_store,
+services.storage.runlog, `hrsg verify`, `hrsg analyze`) never crash: a clear InputError (exit 2,
 one line, no traceback), and salvage reads what is readable before the damage."""
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from pipeline.errors import InputError
-from services.config import RecordOptions, ReplayOptions, RunConfig
-from services.mcap_store import iter_messages, manifest_path, verify
-from services.pipeline_run import run_replay
-from services.runlog import read_run
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+from services.runtime.pipeline_run import run_replay
+from services.storage.mcap_store import iter_messages, manifest_path, verify
+from services.storage.runlog import read_run
 from tests.reliability.helpers import REPO
 from tests.services.export import write_export
 

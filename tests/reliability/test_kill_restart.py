@@ -12,10 +12,10 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from services import keys
-from services.mcap_store import verify
-from services.runlog import read_run
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from services.storage.mcap_store import verify
+from services.storage.runlog import read_run
+from services.transport import keys
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 from tests.reliability.helpers import (
     Recorded,
     finish,

@@ -15,9 +15,9 @@ import numpy as np
 import psutil
 import pytest
 
-from services import keys
-from services.mcap_store import verify
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from services.storage.mcap_store import verify
+from services.transport import keys
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 from tests.reliability.helpers import REPO, Recorded, finish, site_services, write_site
 from tests.services.export import write_export
 from tests.services.fakes import pipeline_off_toml

@@ -15,11 +15,11 @@ from typing import Any
 import msgspec
 
 from pipeline.messages import PlantSample, StateEstimate, encode
-from services import keys, registry
-from services.bus import Bus, Publisher, Subscription
-from services.clock import Clock
-from services.config import RunConfig
-from services.runtime import Service
+from services.runtime.config import RunConfig
+from services.runtime.service import Service, registry
+from services.transport import keys
+from services.transport.bus import Bus, Publisher, Subscription
+from services.transport.clock import Clock
 
 _sample = msgspec.json.Decoder(PlantSample)
 RUNTIME = ("recorder", "replay", "tail")  # what a runtime test keeps: sources and recorder

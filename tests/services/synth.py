@@ -23,7 +23,7 @@ from pipeline.historian.types import (
     TagMap,
     TickBatch,
 )
-from services.sources import OpenedSource
+from services.storage.sources import OpenedSource
 
 T0_NS = 1_714_521_600_000_000_000  # 2024-05-01T00:00:00Z
 SIGNALS = ("T_sh_out", "T_dsh_out", "m_steam", "u_cmd", "m_spray", "T_gt")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from services.bus import InMemoryBus, split_selector
+from services.transport.bus import InMemoryBus, split_selector
 
 
 def test_wildcard_subscribers_get_every_message_in_order() -> None:

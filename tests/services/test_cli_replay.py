@@ -13,8 +13,8 @@ import pytest
 from hrsg.cli import main
 from pipeline.historian import inspect_file, load_tagmap
 from pipeline.messages import Event, PlantSample, RawPoint
-from services import keys
-from services.mcap_store import iter_messages, manifest_path, topic_digests, verify
+from services.storage.mcap_store import iter_messages, manifest_path, topic_digests, verify
+from services.transport import keys
 from tests.services.export import Export, write_export
 from tests.services.fakes import pipeline_off
 
@@ -141,8 +141,8 @@ def test_replay_of_an_mcap_recording_gives_the_same_samples(export_1h: Export,
 def test_processes_slow_service_loses_nothing(export_1h: Export, tmp_path: Path) -> None:
     """One process per service, a slow consumer with a tiny queue: backpressure across
     processes, every tick processed once, everything recorded."""
-    from services.config import RecordOptions, ReplayOptions, RunConfig
-    from services.pipeline_run import run_replay
+    from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+    from services.runtime.pipeline_run import run_replay
 
     out = tmp_path / "slow.mcap"
     cfg = RunConfig(
@@ -165,8 +165,8 @@ def test_real_plant_data_replays_every_tick(xinan_csv: Path, tmp_path: Path) -> 
     """The Xin'an CFB boiler export (real DCS data, wide, 30 s): replay and recorder over
     Zenoh account for every tick and every used cell (the pipeline services on this file:
     tests/estimator_services/test_replay_e2e.py)."""
-    from services.config import RecordOptions, ReplayOptions, RunConfig
-    from services.pipeline_run import run_replay
+    from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+    from services.runtime.pipeline_run import run_replay
 
     tags = Path(__file__).resolve().parents[2] / "recordings" / "tagmaps" / "xinan-cfb.toml"
     out = tmp_path / "xinan.mcap"
@@ -214,9 +214,9 @@ def test_run_replay_resolves_the_model_once_before_the_services(export_1h: Expor
     the leak detector run on that one model."""
     from dataclasses import replace
 
-    from services.config import RecordOptions, ReplayOptions, RunConfig
-    from services.model_setup import RunModel, resolve, with_model_options
-    from services.pipeline_run import prepare, run_replay
+    from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+    from services.runtime.pipeline_run import prepare, run_replay
+    from services.stages.model import RunModel, resolve, with_model_options
 
     cfg = with_model_options(RunConfig(
         replay=ReplayOptions(file=str(export_1h.csv), afap=True, end="+5m", progress=False),

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.clock import ManualClock, PlayerClock
+from services.transport.clock import ManualClock, PlayerClock
 
 S = 1_000_000_000
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from pipeline.errors import ConfigError
-from services.config import ReplayOptions, from_json, load_site_config, to_json
-from services.zenoh_bus import make_config
+from services.runtime.config import ReplayOptions, from_json, load_site_config, to_json
+from services.transport.zenoh_bus import make_config
 
 
 def test_relative_paths_are_relative_to_the_site_file(tmp_path: Path,
@@ -60,7 +60,7 @@ def test_command_line_endpoints_keep_the_sites_transport_policy() -> None:
     # hrsg up/serve --listen/--connect replace the site's endpoints as a set, but the site's
     # block_close_s (a batch run's "never close a link held by backpressure") stays.
     from hrsg.options import override_zenoh
-    from services.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_bus import ZenohOptions
 
     site = ZenohOptions(connect=("tcp/10.0.0.5:7447",), block_close_s=120.0)
     assert override_zenoh(site, ZenohOptions()) is site

@@ -14,10 +14,11 @@ import msgspec
 import pytest
 
 from pipeline.messages import Event, PlantSample
-from services import keys, registry
-from services.config import load_site_config
-from services.mcap_store import iter_messages, manifest_path, verify
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from services.runtime import registry
+from services.runtime.config import load_site_config
+from services.storage.mcap_store import iter_messages, manifest_path, verify
+from services.transport import keys
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 from tests.services.export import Export, write_export
 from tests.services.fakes import pipeline_off_toml
 

@@ -1,4 +1,4 @@
-"""services.forked: a function run in a forked worker beside this process's own work."""
+"""services.runtime.forked: a function run in a forked worker beside this process's own work."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.errors import ConfigError, InputError
-from services.forked import can_fork, run_beside
+from services.runtime.forked import can_fork, run_beside
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import schemas
-from services import keys
+from services.transport import keys
 
 
 def test_keys_of_design_section_3() -> None:

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
-from services.mcap_store import (
+from services.storage.mcap_store import (
     McapSink,
     Recording,
     RecordingHeader,

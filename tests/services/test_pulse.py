@@ -12,11 +12,11 @@ import msgspec
 import pytest
 
 from pipeline.messages import Heartbeat
-from services.bus import Bus, InMemoryBus
-from services.clock import WallClock
-from services.config import RunConfig
-from services.runtime import Pulse, Service
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from services.runtime.config import RunConfig
+from services.runtime.service import Pulse, Service
+from services.transport.bus import Bus, InMemoryBus
+from services.transport.clock import WallClock
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 
 
 class Publishing(Service):

@@ -13,13 +13,13 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline.messages import Event, Heartbeat, PlantSample, encode
-from services import keys
-from services.bus import InMemoryBus
-from services.clock import ManualClock, WallClock
-from services.config import RecordOptions, ReplayOptions, RunConfig
-from services.mcap_store import iter_messages, manifest_path, verify
-from services.pipeline_run import run_replay
-from services.recorder import RecorderService
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+from services.runtime.pipeline_run import run_replay
+from services.stages.recorder import RecorderService
+from services.storage.mcap_store import iter_messages, manifest_path, verify
+from services.transport import keys
+from services.transport.bus import InMemoryBus
+from services.transport.clock import ManualClock, WallClock
 from tests.services.fakes import pipeline_off
 from tests.services.synth import SynthReader, SynthSpec, source
 

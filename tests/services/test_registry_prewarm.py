@@ -1,4 +1,4 @@
-"""services.registry.prewarm: what the services of a run import, ahead of building them."""
+"""services.runtime.registry.prewarm: what the services of a run import, ahead of building them."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ DEMO = RECORDINGS / "demo" / "demo-leak-ramp6.csv"
 
 _SCRIPT = """
 import json, sys
-from services import registry
-from services.config import RunConfig, ReplayOptions
+from services.runtime import registry
+from services.runtime.config import RunConfig, ReplayOptions
 cfg = RunConfig(replay=ReplayOptions(file=sys.argv[1]), controller=sys.argv[2],
                 mode=sys.argv[3])
 before = {m: m in sys.modules for m in ("torch", "scipy.optimize")}
@@ -56,9 +56,9 @@ def test_precomputed_results_installed_here_are_what_the_services_would_derive()
     from pipeline.leakage import cusum
     from pipeline.plant.hifi import HifiParams
     from pipeline.plant.steam import _build_tables, steam_tables
-    from services import registry
-    from services.config import ReplayOptions, RunConfig
-    from services.model_setup import prepare_run_model
+    from services.runtime import registry
+    from services.runtime.config import ReplayOptions, RunConfig
+    from services.stages.model import prepare_run_model
 
     cfg = RunConfig(replay=ReplayOptions(file=str(DEMO)), controller="proposed", mode="twin")
     cfg, rm, _ = prepare_run_model(cfg)

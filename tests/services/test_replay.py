@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from pipeline.messages import Event, PlantSample, RawPoint
-from services import keys
-from services.bus import InMemoryBus
-from services.clock import ManualClock
-from services.config import ReplayOptions, RunConfig
-from services.replay import ReplayService
+from services.runtime.config import ReplayOptions, RunConfig
+from services.stages.replay import ReplayService
+from services.transport import keys
+from services.transport.bus import InMemoryBus
+from services.transport.clock import ManualClock
 from tests.services.synth import T0_NS, SynthReader, SynthSpec, source
 
 S = 1_000_000_000
@@ -124,7 +124,7 @@ def test_resumed_replay_continues_both_seq_streams() -> None:
     """A replay restarted after tick k (start just after it, first_seq = k + 1,
     first_raw_seq = the raw rows of ticks 0..k, as the supervisor plans it) gives the rest
     of the uninterrupted stream, message for message."""
-    from services.supervisor import iso_after
+    from services.ops.supervisor import iso_after
 
     spec = SynthSpec(ticks=600, raw_per_tick=1.7)
     reader = SynthReader(spec)
@@ -252,7 +252,7 @@ def test_progress_bar_draws_simulated_time_rate_and_eta() -> None:
 
     from rich.console import Console
 
-    from services.progress import ReplayProgress
+    from services.stages.progress import ReplayProgress
 
     buf = io.StringIO()
     prog = ReplayProgress(True, refresh_hz=1e9,
@@ -272,7 +272,7 @@ def test_progress_bar_draws_simulated_time_rate_and_eta() -> None:
 def test_twin_replay_stays_within_half_the_plants_read_ahead() -> None:
     """Twin mode: the replay waits for the plant's samples, so the plant never has more
     than half its read-ahead queued (a full queue would block its link; module docstring
-    of services.replay)."""
+    of services.stages.replay)."""
     spec = SynthSpec(ticks=100)
     bus = InMemoryBus()
     dist = bus.subscribe(keys.disturbance(), capacity=10**6)

@@ -1,4 +1,4 @@
-"""The threads runner drives the stream services from one shared thread (services.runtime):
+"""The threads runner drives the stream services from one shared thread (services.runtime.service):
 in the order data flow through them, each service's end, errors and results its own."""
 
 from __future__ import annotations
@@ -11,12 +11,12 @@ import pytest
 
 from pipeline.errors import InputError
 from pipeline.messages import Event, encode
-from services import keys
-from services.bus import Bus, InMemoryBus, Publisher, Subscription
-from services.clock import Clock, WallClock
-from services.config import RunConfig
-from services.runtime import Service, flow_order, run_in_threads
-from services.stream import StreamService
+from services.runtime.config import RunConfig
+from services.runtime.service import Service, flow_order, run_in_threads
+from services.runtime.stream import StreamService
+from services.transport import keys
+from services.transport.bus import Bus, InMemoryBus, Publisher, Subscription
+from services.transport.clock import Clock, WallClock
 
 N = 300
 

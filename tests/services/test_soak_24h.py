@@ -10,8 +10,8 @@ import pytest
 
 from hrsg.cli import main
 from pipeline.historian import inspect_file, load_tagmap
-from services import keys
-from services.mcap_store import iter_messages, verify
+from services.storage.mcap_store import iter_messages, verify
+from services.transport import keys
 from tests.services.export import write_export
 
 pytestmark = [pytest.mark.slow, pytest.mark.zenoh]

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port, make_config
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port, make_config
 
 pytestmark = pytest.mark.zenoh
 

@@ -66,11 +66,11 @@ from pipeline.historian.timestamps import Localizer
 from pipeline.historian.types import Q_BAD, Accounting, TagMap
 from pipeline.messages import PlantSample, RawPoint, encode
 from pipeline.signals import QUALITIES, SIGNALS, Resample
-from services import keys
-from services.bus import Bus, Publisher
-from services.clock import Clock
-from services.config import RunConfig
-from services.runtime import REPLAY_END_KIND, Service
+from services.runtime.config import RunConfig
+from services.runtime.service import REPLAY_END_KIND, Service
+from services.transport import keys
+from services.transport.bus import Bus, Publisher
+from services.transport.clock import Clock
 
 NAME = "tail"
 LATE_EVENTS_IN_FULL = 10
@@ -762,7 +762,7 @@ class TailService(Service):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> TailService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return TailService(cfg, bus, clock)
 
 

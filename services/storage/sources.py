@@ -22,8 +22,8 @@ from pipeline.errors import InputError
 from pipeline.historian.types import Accounting, RawBatch, TagMap, TickBatch
 from pipeline.messages import PlantSample, RawPoint
 from pipeline.signals import QUALITIES
-from services import keys
-from services.mcap_store import is_mcap, iter_messages, quick_summary
+from services.storage.mcap_store import is_mcap, iter_messages, quick_summary
+from services.transport import keys
 
 
 class TickSource(Protocol):

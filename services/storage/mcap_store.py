@@ -46,7 +46,7 @@ from mcap.writer import CompressionType, Writer
 import schemas
 from pipeline import __version__
 from pipeline.errors import InputError
-from services import keys
+from services.transport import keys
 
 MANIFEST_FORMAT = "hrsg-mcap-manifest/1"
 MAGIC = b"\x89MCAP0\r\n"

@@ -3,7 +3,7 @@
 Layout read (the recorder's): one channel per key expression (topic = key, e.g.
 ``hrsg/u1/sample``), schema name = message type (``schemas.STREAM_SCHEMAS``), JSON
 messages (msgspec encoding of ``pipeline.messages``), ``log_time = t_ns``, a metadata
-record ``hrsg.run`` (``services.recorder.run_metadata``) and the audit manifest
+record ``hrsg.run`` (``services.stages.recorder.run_metadata``) and the audit manifest
 ``RUN.mcap.manifest.json`` beside the file.
 
 The file is read front to back, record by record, so a run whose recorder died (no

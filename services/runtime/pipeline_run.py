@@ -1,8 +1,8 @@
 """``hrsg replay`` as a function: :func:`run_replay(cfg) -> RunSummary`.
 
-Resolves which services take part (:mod:`services.registry`), opens the input once to
+Resolves which services take part (:mod:`services.runtime.registry`), opens the input once to
 fail early and to fingerprint it (SHA-256, tag map) for the audit record, resolves the
-run's model once (estimator and leak detector, :mod:`services.model_setup`), then runs the
+run's model once (estimator and leak detector, :mod:`services.stages.model`), then runs the
 services in threads on one Zenoh session (default) or one process each (``--processes``).
 SIGINT/SIGTERM end the run cleanly (the MCAP is finished, with its manifest); a second one
 stops at once. The demo and the benchmarks call this directly.
@@ -17,21 +17,21 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from pipeline.errors import HrsgError, InputError
-from services import registry
-from services.bus import Bus
-from services.clock import Clock, WallClock
-from services.config import RunConfig, new_run_id
-from services.mcap_store import manifest_path
-from services.replay import ReplayService
-from services.runtime import (
+from services.runtime import registry
+from services.runtime.config import RunConfig, new_run_id
+from services.runtime.service import (
     Service,
     StopControl,
     run_in_processes,
     run_in_threads,
     stop_on_signals,
 )
-from services.sources import OpenedSource, open_source
-from services.zenoh_bus import ZenohBus
+from services.stages.replay import ReplayService
+from services.storage.mcap_store import manifest_path
+from services.storage.sources import OpenedSource, open_source
+from services.transport.bus import Bus
+from services.transport.clock import Clock, WallClock
+from services.transport.zenoh_bus import ZenohBus
 
 
 class ServiceFailedError(HrsgError):
@@ -105,7 +105,7 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool =
             progress: Callable[[str], None] | None = None
             ) -> tuple[RunConfig, OpenedSource | None]:
     """Resolve services, open the input (fail early), fill the audit fields, and (with
-    ``model``) resolve the run's model once (:func:`services.model_setup.prepare_run_model`:
+    ``model``) resolve the run's model once (:func:`services.stages.model.prepare_run_model`:
     ``--model`` or identified from the input) unless ``cfg`` carries a prepared one, so
     the services of the run, threads or ``--processes`` children, share it as with
     ``hrsg replay``; ``progress`` gets its lines. ``model=False`` leaves it to the
@@ -125,7 +125,7 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool =
                       tagmap_text=None if tm is None else tm.text,
                       tagmap_path=None if tm is None else tm.path)
     if model and not _model_prepared(cfg):
-        from services.model_setup import prepare_run_model  # numpy, scipy: only when run
+        from services.stages.model import prepare_run_model  # numpy, scipy: only when run
 
         cfg, rm, secs = prepare_run_model(cfg, progress)
         if rm is not None and progress is not None:

@@ -1,12 +1,13 @@
 """The bus port every service talks to, and an in-memory implementation for tests.
 
 The port (``Bus`` and friends, docs/internals.md) is what a service sees; ``ZenohBus``
-(:mod:`services.zenoh_bus`) and :class:`InMemoryBus` implement it with the same semantics:
+(:mod:`services.transport.zenoh_bus`) and :class:`InMemoryBus` implement it with the same semantics:
 
 - publishers are reliable and block when a subscriber's bounded queue is full
   (backpressure, never loss);
 - subscribers are pulled (``try_recv``/``recv``) from the service's own thread;
-- key expressions match with Zenoh's rules (``*``, ``**``; :func:`services.keys.intersects`);
+- key expressions match with Zenoh's rules (``*``, ``**``;
+  :func:`services.transport.keys.intersects`);
 - queryables answer ``get`` with one reply per query (JSON by convention);
 - liveliness tokens are seen by liveliness subscribers as ``put`` (alive, including those
   alive at subscription time) and ``delete`` (gone).
@@ -22,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
-from services import keys
+from services.transport import keys
 
 
 class Received(NamedTuple):

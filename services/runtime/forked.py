@@ -7,7 +7,7 @@ has built, with no import or pickling of its inputs) and returns a picklable val
 ``say(text)`` inside it hands a progress line back, and the lines reach ``progress`` here
 in order. Meanwhile this process runs ``meanwhile()``. On a machine with a second core the
 two overlap: ``hrsg replay`` identifies the run's model from the input file this way while
-it imports torch and builds the services (:func:`services.model_setup.prepare_run_model`).
+it imports torch and builds the services (:func:`services.stages.model.prepare_run_model`).
 
 What ``work`` raises is raised here (the exception pickled across, attributes and all, or a
 ``RuntimeError`` holding the worker's traceback when it cannot be). A worker that dies

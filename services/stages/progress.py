@@ -18,7 +18,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from services.config import format_t_ns
+from services.runtime.config import format_t_ns
 
 
 class ReplayProgress:

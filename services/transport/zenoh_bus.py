@@ -25,7 +25,7 @@ from typing import Any
 import zenoh
 
 from pipeline.errors import InputError
-from services.bus import Received, Reply, blocked_for, poll_wait, split_selector
+from services.transport.bus import Received, Reply, blocked_for, poll_wait, split_selector
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)  # loopback, ephemeral port
 MODES = ("peer", "client", "router")

@@ -46,11 +46,11 @@ import msgspec
 
 from pipeline.errors import HrsgError
 from pipeline.messages import Event, Heartbeat, Severity, encode
-from services import keys
-from services.bus import Bus, Publisher, Subscription, Token
-from services.clock import Clock
-from services.config import RunConfig, to_json
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from services.runtime.config import RunConfig, to_json
+from services.transport import keys
+from services.transport.bus import Bus, Publisher, Subscription, Token
+from services.transport.clock import Clock
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Leak-detector service: ``sample`` (+ ``estimate``) -> ``leak``, and the alarm queryable.
 
 Per tick ``t`` of the sample stream it joins, by ``t_ns``, the estimator's ``estimate(t)``
-when the estimator takes part in the run (:class:`services.stream.TickJoin`: a tick
+when the estimator takes part in the run (:class:`services.runtime.stream.TickJoin`: a tick
 waits until the estimate of that tick, a later one, or the estimator's end has arrived, so
 the result never depends on timing or process layout), runs
 :func:`pipeline.leakage.step` with the estimate's ``leak_kg_s`` and ``var["leak_kg_s"]``
@@ -51,11 +51,11 @@ from pipeline import leakage
 from pipeline.errors import ConfigError, InputError
 from pipeline.leakage import cusum
 from pipeline.messages import LeakStatus, PlantSample, StateEstimate, encode
-from services import keys
-from services.bus import Bus, PendingQuery, Publisher, QueryInbox
-from services.clock import Clock
-from services.config import RunConfig
-from services.model_setup import NS, ModelService, RunModel
+from services.runtime.config import RunConfig
+from services.stages.model import NS, ModelService, RunModel
+from services.transport import keys
+from services.transport.bus import Bus, PendingQuery, Publisher, QueryInbox
+from services.transport.clock import Clock
 
 OPS = ("ack", "acknowledge", "shelve", "unshelve", "status")
 MAX_TEXT = 200  # longest user / note kept [characters]
@@ -318,7 +318,7 @@ def _json(obj: Any) -> bytes:
 
 def precompute(cfg: RunConfig, model: RunModel | None) -> Any:
     """The CUSUM threshold of the run's detector (scipy: 0.3-0.5 s to import), ahead of
-    :func:`build` (services.registry.precompute); None without a model yet (live feed)."""
+    :func:`build` (services.runtime.registry.precompute); None without a model yet (live feed)."""
     if model is None:
         return None
     model.leak_config(LeakageOptions.from_run(cfg).detector).threshold()
@@ -326,10 +326,10 @@ def precompute(cfg: RunConfig, model: RunModel | None) -> Any:
 
 
 def install(cfg: RunConfig, thresholds: Any) -> None:
-    """Cache :func:`precompute`'s thresholds (services.registry.install)."""
+    """Cache :func:`precompute`'s thresholds (services.runtime.registry.install)."""
     cusum.remember_thresholds(thresholds)
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> LeakageService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return LeakageService(cfg, bus, clock)

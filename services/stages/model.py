@@ -32,7 +32,7 @@ joins them by ``t_ns`` (the controller reads at most a few hundred ticks ahead),
 streams run on from the first tick.
 
 :class:`ModelService` is the base of the estimator and leakage services: a
-:class:`services.stream.JoinedService` (deterministic ``t_ns`` join, bad-message
+:class:`services.runtime.stream.JoinedService` (deterministic ``t_ns`` join, bad-message
 handling, end of stream) that also ends after a stop request when the sample producer has
 gone without announcing its end (a replay that failed on a damaged file).
 """
@@ -64,12 +64,12 @@ from pipeline.messages import PlantSample
 from pipeline.plant.model import PaperParams
 from pipeline.plant.valve import ValveCurve
 from pipeline.signals import QUALITIES, usable_codes
-from services import keys
-from services.bus import Bus, Subscription
-from services.clock import Clock
-from services.config import RunConfig, parse_time_spec
-from services.forked import can_fork, run_beside
-from services.stream import JoinedService
+from services.runtime.config import RunConfig, parse_time_spec
+from services.runtime.forked import can_fork, run_beside
+from services.runtime.stream import JoinedService
+from services.transport import keys
+from services.transport.bus import Bus, Subscription
+from services.transport.clock import Clock
 
 log = logging.getLogger(__name__)
 
@@ -516,7 +516,7 @@ class Window:
 def read_window(cfg: RunConfig, hours: float) -> Window:
     """The first ``hours`` of the replay input from ``--start`` (through the replay's own
     tick sources: historian files and hrsg MCAP recordings alike)."""
-    from services.sources import open_source
+    from services.storage.sources import open_source
 
     assert cfg.replay is not None
     opened = open_source(cfg.replay.file, cfg.replay.tags, cfg.unit)
@@ -594,7 +594,7 @@ def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None) -> Ru
 class StartUp:
     """A command's own start-up work, arranged around the model's identification
     (:func:`prepare_run_model`): ``meanwhile()`` here, while the model is read and fitted
-    in a forked worker (:mod:`services.forked`, on another core) when the model comes from
+    in a forked worker (:mod:`services.runtime.forked`, on another core) when the model comes from
     the replay input and ``[services.model] worker`` allows; ``beside(model)`` (model None
     when there is none), after the fit and in the same worker, returns picklable results
     that ``settle(results)`` takes here. Without a worker, all three run here, in that
@@ -643,7 +643,7 @@ def identify_beside(cfg: RunConfig, opts: ModelOptions,
                     progress: Callable[[str], None] | None,
                     startup: StartUp) -> tuple[RunModel, float]:
     """:func:`_resolve` from the replay input in a forked worker while
-    ``startup.meanwhile()`` runs here (:func:`services.forked.run_beside`), then
+    ``startup.meanwhile()`` runs here (:func:`services.runtime.forked.run_beside`), then
     ``startup.beside`` in the worker and ``startup.settle`` here: the model and the fit's
     seconds. The same model, byte for byte: its JSON form crosses, as to a
     ``--processes`` child."""
@@ -692,7 +692,7 @@ def _resolve(cfg: RunConfig, opts: ModelOptions,
 
 def wants_model(cfg: RunConfig) -> bool:
     """True when a service of the run needs the model (estimator or leakage)."""
-    from services import registry
+    from services.runtime import registry
 
     names = cfg.services or registry.selected(cfg)
     return "estimator" in names or "leakage" in names

@@ -25,11 +25,11 @@ import msgspec
 
 from pipeline.errors import ConfigError
 from pipeline.messages import Gains, LeakStatus, PlantSample, StateEstimate
-from services import keys
-from services.bus import Bus, Received, Subscription
-from services.clock import Clock
-from services.config import RunConfig
-from services.runtime import END_KIND, MAX_SLEEP_S, MIN_SLEEP_S, Service, worth_reporting
+from services.runtime.config import RunConfig
+from services.runtime.service import END_KIND, MAX_SLEEP_S, MIN_SLEEP_S, Service, worth_reporting
+from services.transport import keys
+from services.transport.bus import Bus, Received, Subscription
+from services.transport.clock import Clock
 
 LEAK_SOURCES = ("auto", "estimate", "leak", "none")
 POLL_SLICE_S = 0.05  # longest time inside one poll() [s]
@@ -172,7 +172,7 @@ class StreamService(Service, abc.ABC):
     has passed.
     """
 
-    shares_thread = True  # pump_once() says whether there was work (services.runtime)
+    shares_thread = True  # pump_once() says whether there was work (services.runtime.service)
     stop_wait_s = 10.0  # after a stop request, finish at the latest this much later [s]
     gone_grace_s = 2.0  # a producer whose token went without service.end (it crashed):
     #                     its stream counts as ended this long afterwards [s]
@@ -286,7 +286,7 @@ class StreamService(Service, abc.ABC):
 
     def pump_once(self) -> tuple[bool, bool]:
         """One pump, no waiting, for a runner that drives several services from one thread
-        (services.runtime.run_in_threads): (still running, had work). Calls
+        (services.runtime.service.run_in_threads): (still running, had work). Calls
         :meth:`between_polls` every POLL_SLICE_S."""
         now = self.clock.monotonic_ns()
         if now >= self._next_between_ns:

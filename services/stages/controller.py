@@ -5,7 +5,7 @@ Per tick ``t`` of the sample stream it joins, by ``t_ns``, the streams it waits 
 ``estimate(t)`` (or the detector's ``leak(t)``) for the leak compensation; then runs
 :func:`pipeline.control.step` and publishes one ``ControlCommand`` on
 ``hrsg/<unit>/command``, every tick, frozen ticks included. The join is deterministic
-(:class:`services.stream.TickJoin`): a tick waits until every stream it needs has
+(:class:`services.runtime.stream.TickJoin`): a tick waits until every stream it needs has
 delivered that tick, a later tick (that one is missing) or has ended, so the commands do
 not depend on timing, speed or process layout.
 
@@ -20,7 +20,7 @@ are published as Events of this service. A bad message (undecodable, out of orde
 secondary message for a tick that never came) is counted in ``dropped``, reported as
 ``message.rejected`` and skipped.
 
-The join and the loop are :class:`services.stream.JoinedService`'s (shared with the
+The join and the loop are :class:`services.runtime.stream.JoinedService`'s (shared with the
 gains, estimator, leak detector and model services).
 """
 
@@ -44,11 +44,17 @@ from pipeline.control import (
 from pipeline.control.controller import Mode
 from pipeline.errors import ConfigError
 from pipeline.messages import Gains, PlantSample, encode
-from services import keys
-from services.bus import Bus, Publisher
-from services.clock import Clock
-from services.config import RunConfig
-from services.stream import STREAMS, JoinedService, leak_of, positive_int, resolve_leak_source
+from services.runtime.config import RunConfig
+from services.runtime.stream import (
+    STREAMS,
+    JoinedService,
+    leak_of,
+    positive_int,
+    resolve_leak_source,
+)
+from services.transport import keys
+from services.transport.bus import Bus, Publisher
+from services.transport.clock import Clock
 
 ACTIVE_ENV = "HRSG_ALLOW_ACTIVE"  # must be "1" for mode = "active"
 
@@ -206,7 +212,7 @@ class ControllerService(JoinedService):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> ControllerService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return ControllerService(cfg, bus, clock)
 
 

@@ -4,7 +4,7 @@ Per PlantSample (in ``seq`` order) one :func:`pipeline.estimator.step` and one
 ``StateEstimate`` on ``hrsg/<unit>/estimate`` (DESIGN fields: ``x1``, ``x2``, ``leak_kg_s``,
 ``var``, ``nis``; plus ``nis_dof``, ``innovation``, ``rejected``, ``skipped``, ``inflated``,
 ``reinitialised``), every tick, ticks with no usable measurement included (predict only).
-The filter is configured from the run's model (:mod:`services.model_setup`: ``--model`` or
+The filter is configured from the run's model (:mod:`services.stages.model`: ``--model`` or
 identified from the first hours of the input); the same model reaches the leak detector.
 
 Events (``source = "estimator"``), all in plant time, none carrying wall time:
@@ -23,7 +23,7 @@ Events (``source = "estimator"``), all in plant time, none carrying wall time:
   restarted the filter from the measurements.
 
 Out-of-order or undecodable samples are counted in ``dropped``, reported as
-``message.rejected`` and skipped (:class:`services.stream.JoinedService`).
+``message.rejected`` and skipped (:class:`services.runtime.stream.JoinedService`).
 
 Options, ``[services.estimator]``::
 
@@ -42,11 +42,11 @@ from typing import Any
 from pipeline import estimator as est
 from pipeline.errors import ConfigError, InputError
 from pipeline.messages import PlantSample, Severity, encode
-from services import keys
-from services.bus import Bus, Publisher
-from services.clock import Clock
-from services.config import RunConfig
-from services.model_setup import NS, ModelService, RunModel
+from services.runtime.config import RunConfig
+from services.stages.model import NS, ModelService, RunModel
+from services.transport import keys
+from services.transport.bus import Bus, Publisher
+from services.transport.clock import Clock
 
 
 @dataclass(frozen=True)
@@ -256,5 +256,5 @@ class EstimatorService(ModelService):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> EstimatorService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return EstimatorService(cfg, bus, clock)

@@ -2,7 +2,7 @@
 
 Per tick ``t`` of the sample stream it joins, by ``t_ns``, the leak estimate of the same
 tick when the run has one (``estimate(t)`` from the estimator, or the leak detector's
-``leak(t)``; :func:`services.stream.resolve_leak_source`), runs one
+``leak(t)``; :func:`services.runtime.stream.resolve_leak_source`), runs one
 :func:`pipeline.pinn.online.step` (one Adam step every ``adapt_every`` ticks, weights
 projected to ``|theta| <= 1``) and publishes one ``Gains`` message on ``hrsg/<unit>/gains``
 (DESIGN fields plus ``weight_max_abs``, the loss terms, ``lyapunov_v``, ``frozen``), every
@@ -36,13 +36,13 @@ from typing import Any
 from pipeline.errors import ConfigError, InputError
 from pipeline.messages import Gains, PlantSample, encode
 from pipeline.signals import is_usable
-from services import keys
-from services.bus import Bus, Publisher
-from services.clock import Clock
-from services.config import RunConfig
-from services.stream import JoinedService, leak_of, positive_int, resolve_leak_source
+from services.runtime.config import RunConfig
+from services.runtime.stream import JoinedService, leak_of, positive_int, resolve_leak_source
+from services.transport import keys
+from services.transport.bus import Bus, Publisher
+from services.transport.clock import Clock
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CHECKPOINT = REPO / "recordings" / "models" / "pinn-small.pt"
 
 
@@ -184,12 +184,12 @@ class GainsService(JoinedService):
 
 
 def prewarm(cfg: RunConfig) -> None:
-    """Import torch and the PINN ahead of :func:`build` (services.registry.prewarm)."""
+    """Import torch and the PINN ahead of :func:`build` (services.runtime.registry.prewarm)."""
     import pipeline.pinn.online  # noqa: F401  (torch: about 1 s)
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> GainsService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return GainsService(cfg, bus, clock)
 
 

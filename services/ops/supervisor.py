@@ -12,7 +12,7 @@ own Zenoh session. The supervisor
   ``heartbeat_timeout_s``, or whose token has been gone that long, is hung: SIGKILL, then
   restarted like a crash. A hung subscriber stalls every reliable publisher (congestion
   control BLOCK), and a service blocked in a put cannot beat either: its pulse thread
-  (:class:`~services.runtime.Pulse`) then sends ``stalled`` heartbeats on a publisher that
+  (:class:`~services.runtime.service.Pulse`) then sends ``stalled`` heartbeats on a publisher that
   never blocks, and such a service counts as hung only after ``stall_timeout_s``
   (``supervisor.backpressure`` is reported once per stall); likewise, while no sample
   moves, a silent service counts as hung only when its process is stopped or after
@@ -62,18 +62,18 @@ import msgspec
 
 from pipeline.errors import ConfigError
 from pipeline.messages import Event, Heartbeat, Severity, encode
-from services import keys
-from services.bus import Bus, Publisher, Subscription, Token
-from services.clock import Clock
-from services.config import RunConfig, to_json
-from services.runtime import (
+from services.runtime.config import RunConfig, to_json
+from services.runtime.service import (
     REPLAY_END_KIND,
     StopControl,
     child_command,
     decode_event_head,
     worth_reporting,
 )
-from services.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
+from services.transport import keys
+from services.transport.bus import Bus, Publisher, Subscription, Token
+from services.transport.clock import Clock
+from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 
 log = logging.getLogger(__name__)
 
@@ -304,7 +304,7 @@ def resumed_replay(cfg: RunConfig, bus: Bus, clock: Clock) -> Any:
     ``ReplayOptions.first_seq`` existed name it): the replay with ``first_seq`` and
     ``first_raw_seq`` taken from ``services_cfg["_resume"]`` where the options leave them 0.
     :func:`restart_config` now sets the options themselves and registers no factory."""
-    from services.replay import ReplayService
+    from services.stages.replay import ReplayService
 
     resume = cfg.services_cfg.get(RESUME_KEY, {})
     rp = cfg.replay
@@ -322,7 +322,7 @@ def supervised_recorder(cfg: RunConfig, bus: Bus, clock: Clock) -> Any:
     The plain recorder keeps a vanished service as lost for good (right for a one-shot
     run, where nothing comes back), and would finish once every service had vanished once.
     """
-    from services.recorder import RecorderService
+    from services.stages.recorder import RecorderService
 
     class SupervisedRecorder(RecorderService):
         def _watch_liveliness(self) -> None:
@@ -542,7 +542,7 @@ class Supervisor:
         if c.name == "recorder" and "recorder" not in cfg.services_cfg.get("extra", {}):
             sc = dict(cfg.services_cfg)
             sc["extra"] = {**sc.get("extra", {}),
-                           "recorder": "services.supervisor:supervised_recorder"}
+                           "recorder": "services.ops.supervisor:supervised_recorder"}
             cfg = replace(cfg, services_cfg=sc)
         if c.attempt > 0:
             cfg = restart_config(cfg, c.name, c.attempt, self.last_sample,

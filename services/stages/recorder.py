@@ -28,12 +28,12 @@ import msgspec
 
 from pipeline import __version__
 from pipeline.errors import UsageError
-from services import keys
-from services.bus import Bus, Received, Subscription
-from services.clock import Clock
-from services.config import RunConfig, to_dict
-from services.mcap_store import Recording, RecordingHeader
-from services.runtime import END_KIND, Service
+from services.runtime.config import RunConfig, to_dict
+from services.runtime.service import END_KIND, Service
+from services.storage.mcap_store import Recording, RecordingHeader
+from services.transport import keys
+from services.transport.bus import Bus, Received, Subscription
+from services.transport.clock import Clock
 
 DRAIN_PER_POLL = 8192  # messages handled per poll() at most
 TRICKLE = 256  # a poll that took fewer messages than this drained a steady trickle: then
@@ -280,6 +280,6 @@ class RecorderService(Service):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> RecorderService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return RecorderService(cfg, bus, clock)
 

@@ -21,7 +21,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import msgspec
 
 from pipeline.errors import ConfigError, UsageError
-from services.zenoh_bus import ZenohOptions
+from services.transport.zenoh_bus import ZenohOptions
 
 
 @dataclass(frozen=True)

@@ -53,11 +53,11 @@ import numpy as np
 from pipeline.errors import ConfigError, HrsgError, InputError
 from pipeline.messages import ControlCommand, PlantSample, encode
 from pipeline.signals import is_usable
-from services import keys
-from services.bus import Bus, Publisher, Subscription
-from services.clock import Clock
-from services.config import RunConfig
-from services.stream import StreamService, positive_int
+from services.runtime.config import RunConfig
+from services.runtime.stream import StreamService, positive_int
+from services.transport import keys
+from services.transport.bus import Bus, Publisher, Subscription
+from services.transport.clock import Clock
 
 _command_dec = msgspec.json.Decoder(ControlCommand)
 
@@ -401,7 +401,7 @@ class PlantService(StreamService):
 
 def precompute(cfg: RunConfig, model: Any) -> Any:
     """The high-fidelity plant's steam tables (0.1 s to build, 0.3 s to import iapws and
-    scipy), ahead of :func:`build` (services.registry.precompute): None for a user's
+    scipy), ahead of :func:`build` (services.runtime.registry.precompute): None for a user's
     plant."""
     if not is_hifi(cfg.plant):
         return None
@@ -413,12 +413,12 @@ def precompute(cfg: RunConfig, model: Any) -> Any:
 
 
 def install(cfg: RunConfig, tables: Any) -> None:
-    """Cache :func:`precompute`'s tables (services.registry.install)."""
+    """Cache :func:`precompute`'s tables (services.runtime.registry.install)."""
     from pipeline.plant.steam import remember_steam_tables
 
     remember_steam_tables(tables)
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> PlantService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return PlantService(cfg, bus, clock)

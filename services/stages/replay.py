@@ -15,7 +15,7 @@ JSON ``{"op": "pause" | "resume" | "step" (n) | "seek" (t) | "rate" (speed | afa
 "status"}`` (or the same as selector parameters) and answers JSON.
 
 In twin mode (``--mode twin``) the ticks go to ``hrsg/<unit>/disturbance`` instead, and the
-plant service (:mod:`services.plant`) publishes ``sample`` in lock-step with the controller.
+plant service (:mod:`services.stages.plant`) publishes ``sample`` in lock-step with the controller.
 The replay then stays at most ``twin_ahead`` ticks ahead of the plant's samples (half the
 plant's read-ahead, ``[services.plant] max_pending_ticks``), so the plant never stops
 reading disturbances: a full queue would hold up the receiving thread of its link, and
@@ -46,13 +46,13 @@ from pipeline.errors import InputError, UsageError
 from pipeline.historian.types import Q_STALE, RawBatch, TickBatch
 from pipeline.messages import PlantSample, RawPoint, encode
 from pipeline.signals import QUALITIES
-from services import keys
-from services.bus import Bus, PendingQuery, Publisher, QueryInbox, Subscription
-from services.clock import Clock, PlayerClock
-from services.config import ReplayOptions, RunConfig, TimeSpec, format_t_ns, parse_time_spec
-from services.progress import ReplayProgress
-from services.runtime import REPLAY_END_KIND, Service
-from services.sources import OpenedSource, TickSource, open_source
+from services.runtime.config import ReplayOptions, RunConfig, TimeSpec, format_t_ns, parse_time_spec
+from services.runtime.service import REPLAY_END_KIND, Service
+from services.stages.progress import ReplayProgress
+from services.storage.sources import OpenedSource, TickSource, open_source
+from services.transport import keys
+from services.transport.bus import Bus, PendingQuery, Publisher, QueryInbox, Subscription
+from services.transport.clock import Clock, PlayerClock
 
 TICKS_PER_POLL = 2048  # ticks published per poll() at most (then heartbeat, control)
 POLL_SLICE_S = 0.05  # longest sleep inside one poll() [s]
@@ -696,7 +696,7 @@ class ReplayService(Service):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> ReplayService:
-    """Registry factory (services.registry)."""
+    """Registry factory (services.runtime.registry)."""
     return ReplayService(cfg, bus, clock)
 
 

@@ -3,7 +3,7 @@
 To plug a new service into both layouts (threads and ``--processes``) add ONE entry to
 :data:`REGISTRY`::
 
-    ServiceEntry("estimator", "services.estimator:build", always, order=20),
+    ServiceEntry("estimator", "services.stages.estimator:build", always, order=20),
 
 ``factory`` names a function ``build(cfg: RunConfig, bus: Bus, clock: Clock) -> Service``
 imported only when the service runs; ``wanted(cfg)`` says whether it takes part in a run
@@ -27,10 +27,10 @@ from typing import TYPE_CHECKING, Any
 from pipeline.errors import ConfigError
 
 if TYPE_CHECKING:
-    from services.bus import Bus
-    from services.clock import Clock
-    from services.config import RunConfig
-    from services.runtime import Service
+    from services.runtime.config import RunConfig
+    from services.runtime.service import Service
+    from services.transport.bus import Bus
+    from services.transport.clock import Clock
 
 
 def always(cfg: RunConfig) -> bool:
@@ -56,23 +56,23 @@ def _enabled(cfg: RunConfig, name: str) -> bool:
     return bool(cfg.services_cfg.get(name, {}).get("enabled", True))
 
 
-def wants_controller(cfg: RunConfig) -> bool:  # services.controller (issue 5)
+def wants_controller(cfg: RunConfig) -> bool:  # services.stages.controller (issue 5)
     return _enabled(cfg, "controller")
 
 
-def wants_gains(cfg: RunConfig) -> bool:  # services.gains: the PINN, for proposed only
+def wants_gains(cfg: RunConfig) -> bool:  # services.stages.gains: the PINN, for proposed only
     return cfg.controller == "proposed" and _enabled(cfg, "gains")
 
 
-def wants_plant(cfg: RunConfig) -> bool:  # services.plant: the closed-loop twin
+def wants_plant(cfg: RunConfig) -> bool:  # services.stages.plant: the closed-loop twin
     return cfg.mode == "twin" and _enabled(cfg, "plant")
 
 
-def wants_estimator(cfg: RunConfig) -> bool:  # services.estimator (issue 4)
+def wants_estimator(cfg: RunConfig) -> bool:  # services.stages.estimator (issue 4)
     return _enabled(cfg, "estimator")
 
 
-def wants_leakage(cfg: RunConfig) -> bool:  # services.leakage (issue 4)
+def wants_leakage(cfg: RunConfig) -> bool:  # services.stages.leakage (issue 4)
     return _enabled(cfg, "leakage")
 
 
@@ -85,14 +85,14 @@ class ServiceEntry:
 
 
 REGISTRY: list[ServiceEntry] = [
-    ServiceEntry("recorder", "services.recorder:build", has_record, order=0),
-    ServiceEntry("leakage", "services.leakage:build", wants_leakage, order=20),
-    ServiceEntry("estimator", "services.estimator:build", wants_estimator, order=25),
-    ServiceEntry("controller", "services.controller:build", wants_controller, order=30),
-    ServiceEntry("gains", "services.gains:build", wants_gains, order=35),
-    ServiceEntry("plant", "services.plant:build", wants_plant, order=90),
-    ServiceEntry("replay", "services.replay:build", has_replay, order=100),
-    ServiceEntry("tail", "services.tail:build", has_tail, order=100),  # live feed (ops)
+    ServiceEntry("recorder", "services.stages.recorder:build", has_record, order=0),
+    ServiceEntry("leakage", "services.stages.leakage:build", wants_leakage, order=20),
+    ServiceEntry("estimator", "services.stages.estimator:build", wants_estimator, order=25),
+    ServiceEntry("controller", "services.stages.controller:build", wants_controller, order=30),
+    ServiceEntry("gains", "services.stages.gains:build", wants_gains, order=35),
+    ServiceEntry("plant", "services.stages.plant:build", wants_plant, order=90),
+    ServiceEntry("replay", "services.stages.replay:build", has_replay, order=100),
+    ServiceEntry("tail", "services.stages.tail:build", has_tail, order=100),  # live feed (ops)
 ]
 
 
@@ -135,7 +135,7 @@ def prewarm(cfg: RunConfig) -> None:
     """Import what the services of ``cfg``'s run will need (each service's module, and
     whatever its optional ``prewarm(cfg)`` imports: torch for the gains service), ahead of
     building them: ``hrsg replay`` does it while its model is identified beside it
-    (services.model_setup.StartUp)."""
+    (services.stages.model.StartUp)."""
     for _, warm in _hooks(cfg, "prewarm"):
         warm(cfg)
 
@@ -155,7 +155,7 @@ def precompute(cfg: RunConfig, model: Any) -> dict[str, Any]:
     """What the services of ``cfg``'s run can compute before they start, without torch,
     by service: each module's optional ``precompute(cfg, model) -> picklable | None``
     (the high-fidelity plant's steam tables, the leak detector's CUSUM threshold).
-    ``model``: the run's :class:`services.model_setup.RunModel`, or None. ``hrsg replay``
+    ``model``: the run's :class:`services.stages.model.RunModel`, or None. ``hrsg replay``
     runs it in the worker that identifies the model, then :func:`install` here."""
     out: dict[str, Any] = {}
     for name, fn in _hooks(cfg, "precompute"):
