@@ -15,8 +15,9 @@ from typing import Any
 import msgspec
 
 from pipeline.messages import PlantSample, StateEstimate, encode
+from services.runtime import registry
 from services.runtime.config import RunConfig
-from services.runtime.service import Service, registry
+from services.runtime.service import Service
 from services.transport import keys
 from services.transport.bus import Bus, Publisher, Subscription
 from services.transport.clock import Clock

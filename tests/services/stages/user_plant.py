@@ -19,7 +19,7 @@ TAU_S = 60.0  # time constant [s]
 
 
 class FirstOrderPlant:
-    """Built with no arguments (``--plant tests.control_services.user_plant:FirstOrderPlant``)."""
+    """Built with no arguments (``--plant tests.services.stages.user_plant:FirstOrderPlant``)."""
 
     def __init__(self) -> None:
         self.calls: list[tuple[str, Any, dict[str, float], float]] = []

@@ -22,7 +22,7 @@ from services.stages.controller import ControllerService, with_controller_option
 from services.transport import keys
 from services.transport.bus import InMemoryBus
 from services.transport.clock import ManualClock
-from tests.control_services.helpers import (
+from tests.services.stages.join_helpers import (
     S_NS,
     T0_NS,
     Tap,

@@ -19,7 +19,7 @@ from services.transport import keys
 from services.transport.clock import WallClock
 from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port
 from tests.estimator.paper_sim import SimSpec, simulate
-from tests.estimator_services.helpers import run_config, samples, train_model
+from tests.services.stages.model_helpers import run_config, samples, train_model
 
 pytestmark = pytest.mark.zenoh
 

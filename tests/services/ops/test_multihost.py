@@ -27,7 +27,7 @@ from tests.reliability.helpers import Recorded, finish, site_services, write_sit
 from tests.services.export import write_export
 
 pytestmark = pytest.mark.zenoh
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 SITE = REPO / "recordings" / "site"
 HRSG = [sys.executable, "-m", "hrsg.cli"]
 

@@ -21,7 +21,7 @@ from services.stages.gains import DEFAULT_CHECKPOINT, GainsService, pinn_inputs,
 from services.transport import keys
 from services.transport.bus import InMemoryBus
 from services.transport.clock import ManualClock
-from tests.control_services.helpers import Tap, estimate, pump, put, replay_end
+from tests.services.stages.join_helpers import Tap, estimate, pump, put, replay_end
 
 
 def _run(cfg: RunConfig, smp: list[PlantSample], leaks: list[float] | None = None

@@ -22,7 +22,7 @@ from services.stages.model import RunModel
 from services.transport import keys
 from services.transport.bus import Reply
 from tests.estimator.paper_sim import SimSpec, simulate
-from tests.estimator_services.helpers import Harness, run_config, samples, train_model
+from tests.services.stages.model_helpers import Harness, run_config, samples, train_model
 
 NS = 10**9
 ONSET_S = 900.0
@@ -195,7 +195,7 @@ def test_acknowledge_shelve_unshelve_through_the_queryable(rm: RunModel, leak_si
 def test_warm_up_on_a_live_feed_without_a_model(leak_sim) -> None:  # type: ignore[no-untyped-def]
     """No model and no input file: both services buffer 12 minutes, identify the same model
     from them, and detect the leak that starts after."""
-    from tests.estimator_services.helpers import with_sensor_noise
+    from tests.services.stages.model_helpers import with_sensor_noise
 
     sim = with_sensor_noise(simulate(SimSpec(n=2400, seed=2, gt_amp_c=15.0, leak_kg_s=LEAK,
                                              leak_on_s=ONSET_S)), 2)

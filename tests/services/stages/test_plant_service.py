@@ -25,10 +25,10 @@ from services.stages.plant import (
 from services.transport import keys
 from services.transport.bus import InMemoryBus
 from services.transport.clock import ManualClock
-from tests.control_services import user_plant
-from tests.control_services.helpers import S_NS, T0_NS, Tap, pump, put, replay_end, sample
+from tests.services.stages import user_plant
+from tests.services.stages.join_helpers import S_NS, T0_NS, Tap, pump, put, replay_end, sample
 
-USER = "tests.control_services.user_plant:FirstOrderPlant"
+USER = "tests.services.stages.user_plant:FirstOrderPlant"
 
 
 def _cmd(t_ns: int, u: float, seq: int = 0) -> ControlCommand:
@@ -104,7 +104,7 @@ def test_default_plant_is_the_high_fidelity_one_driven_exactly() -> None:
 
 
 def test_a_plant_without_u_cmd_gets_the_applied_command_reported() -> None:
-    svc, bus, tap = _service(_twin_cfg("tests.control_services.user_plant:TemperatureOnlyPlant"))
+    svc, bus, tap = _service(_twin_cfg("tests.services.stages.user_plant:TemperatureOnlyPlant"))
     put(bus, keys.disturbance(), sample(0, u_cmd=2.5, m_spray=2.6))
     pump([svc])
     put(bus, keys.disturbance(), sample(1, u_cmd=9.0, m_spray=9.1))  # the old DCS's values
@@ -208,12 +208,12 @@ def test_bad_commands_and_disturbances_are_counted_and_skipped() -> None:
 
 def test_user_plant_loading_errors(tmp_path: Path) -> None:
     for spec, match in (("no_colon_here", "expected module:Class"),
-                        ("tests.control_services.nowhere:Plant", "cannot load"),
-                        ("tests.control_services.user_plant:Missing", "cannot load"),
-                        ("tests.control_services.user_plant:NeedsArguments", "no arguments")):
+                        ("tests.services.stages.nowhere:Plant", "cannot load"),
+                        ("tests.services.stages.user_plant:Missing", "cannot load"),
+                        ("tests.services.stages.user_plant:NeedsArguments", "no arguments")):
         with pytest.raises(ConfigError, match=match):
             load_plant(spec)
-    svc, bus, _ = _service(_twin_cfg("tests.control_services.user_plant:NotAPlant"))
+    svc, bus, _ = _service(_twin_cfg("tests.services.stages.user_plant:NotAPlant"))
     put(bus, keys.disturbance(), sample(0))
     pump([svc])
     put(bus, keys.disturbance(), sample(1))

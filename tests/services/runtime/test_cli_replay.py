@@ -164,11 +164,11 @@ def test_processes_slow_service_loses_nothing(export_1h: Export, tmp_path: Path)
 def test_real_plant_data_replays_every_tick(xinan_csv: Path, tmp_path: Path) -> None:
     """The Xin'an CFB boiler export (real DCS data, wide, 30 s): replay and recorder over
     Zenoh account for every tick and every used cell (the pipeline services on this file:
-    tests/estimator_services/test_replay_e2e.py)."""
+    tests/services/runtime/test_replay_e2e.py)."""
     from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
     from services.runtime.pipeline_run import run_replay
 
-    tags = Path(__file__).resolve().parents[2] / "recordings" / "tagmaps" / "xinan-cfb.toml"
+    tags = Path(__file__).resolve().parents[3] / "recordings" / "tagmaps" / "xinan-cfb.toml"
     out = tmp_path / "xinan.mcap"
     cfg = RunConfig(replay=ReplayOptions(file=str(xinan_csv), tags=str(tags), afap=True,
                                          progress=False),

@@ -23,7 +23,7 @@ from tests.services.export import Export, write_export
 from tests.services.fakes import pipeline_off_toml
 
 pytestmark = pytest.mark.zenoh
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 HRSG = [sys.executable, "-m", "hrsg.cli"]
 ZENOH_CLI = Path(sys.executable).with_name("zenoh")
 

@@ -17,7 +17,7 @@ from services.stages.estimator import build as build_estimator
 from services.stages.model import RunModel
 from services.transport import keys
 from tests.estimator.paper_sim import SimSpec, simulate
-from tests.estimator_services.helpers import Harness, finite, run_config, samples, train_model
+from tests.services.stages.model_helpers import Harness, finite, run_config, samples, train_model
 
 NS = 10**9
 

@@ -33,7 +33,7 @@ from services.stages.model import (
 )
 from tests.conftest import RECORDINGS
 from tests.estimator.paper_sim import SimSpec, simulate
-from tests.estimator_services.helpers import arrays, samples, train_model, with_sensor_noise
+from tests.services.stages.model_helpers import arrays, samples, train_model, with_sensor_noise
 
 DEMO = RECORDINGS / "demo" / "demo-leak-ramp6.csv"
 

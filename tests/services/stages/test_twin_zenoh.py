@@ -18,11 +18,11 @@ from services.runtime import registry
 from services.runtime.config import ReplayOptions, RunConfig
 from services.storage.mcap_store import iter_messages, topic_digests, verify
 from services.transport import keys
-from tests.control_services import user_plant
+from tests.services.stages import user_plant
 
 pytestmark = pytest.mark.zenoh
 
-USER = "tests.control_services.user_plant:FirstOrderPlant"
+USER = "tests.services.stages.user_plant:FirstOrderPlant"
 
 
 def _replay(*args: str) -> int:
