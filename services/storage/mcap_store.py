@@ -11,7 +11,8 @@ Read side: :func:`scan` walks a file with the stream reader and CRC validation a
 for everything (per-topic counts and first/last ``log_time``, schemas, metadata,
 attachments, whether the file ends properly); :func:`verify` compares that with the
 manifest; :func:`iter_messages` yields messages, also from a partial (killed) file;
-:func:`topic_digests` gives an order-independent payload digest per topic.
+:func:`topic_digests` gives an order-independent payload digest per topic,
+:func:`stream_digests` an ordered one per publisher stream.
 """
 
 from __future__ import annotations
@@ -609,20 +610,56 @@ def topic_digests(path: str | os.PathLike[str], exclude_streams: Iterable[str] =
     Every payload carries its ``t_ns`` and ``seq``, so the sorted multiset determines the
     stream; sorting removes the interleaving of several publishers on one key (events).
     Health topics are excluded by default: heartbeats carry wall time and their number
-    depends on how long the run took.
+    depends on how long the run took. :func:`stream_digests` keeps the order.
     """
+    out = {}
+    for topic, items in sorted(_payloads(path, exclude_streams).items()):
+        out[topic] = _digest(sorted(items))
+    return out
+
+
+def stream_digests(path: str | os.PathLike[str], exclude_streams: Iterable[str] = ("health",)
+                   ) -> dict[str, str]:
+    """SHA-256 per publisher stream over its payloads in the order they were recorded.
+
+    A stream is a topic, except on ``event``, where several services publish on one key in
+    an interleaving that depends on timing: there each source is a stream of its own
+    (``hrsg/u1/event@replay``, ``hrsg/u1/event@estimator``, ...), in its own order. Equal
+    digests mean the same messages in the same order on every stream; a reordering that
+    :func:`topic_digests` would not see shows here. Health topics excluded (wall time).
+    """
+    out = {}
+    streams: dict[str, list[bytes]] = {}
+    for topic, items in _payloads(path, exclude_streams).items():
+        if keys.stream_name(topic) != "event":
+            streams[topic] = items
+            continue
+        for item in items:
+            try:
+                source = str(json.loads(item).get("source", ""))
+            except (ValueError, AttributeError):
+                source = "?"
+            streams.setdefault(f"{topic}@{source}", []).append(item)
+    for name, items in sorted(streams.items()):
+        out[name] = _digest(items)
+    return out
+
+
+def _payloads(path: str | os.PathLike[str], exclude_streams: Iterable[str]
+              ) -> dict[str, list[bytes]]:
+    """Payloads per topic in file order, the excluded streams left out."""
     skip = set(exclude_streams)
     payloads: dict[str, list[bytes]] = {}
     for m in iter_messages(path):
         if keys.stream_name(m.topic) in skip:
             continue
         payloads.setdefault(m.topic, []).append(m.payload)
-    out = {}
-    for topic, items in sorted(payloads.items()):
-        h = hashlib.sha256()
-        for item in sorted(items):
-            h.update(len(item).to_bytes(8, "little"))
-            h.update(item)
-        out[topic] = h.hexdigest()
-    return out
+    return payloads
 
+
+def _digest(items: Iterable[bytes]) -> str:
+    h = hashlib.sha256()
+    for item in items:
+        h.update(len(item).to_bytes(8, "little"))
+        h.update(item)
+    return h.hexdigest()
