@@ -437,82 +437,98 @@ class CsvSource:
 
     def _parse_block(self, block: bytes, names: list[str], delim: str, needed: list[str],
                      first_line: int, last_unterminated: bool) -> tuple[Chunk, int]:
-        bad: list[int] = []
-        unnumbered: list[int] = []
-
-        def on_invalid(row: Any) -> str:
-            if row.number is None:
-                unnumbered.append(1)
-            else:
-                bad.append(int(row.number))
-            return "skip"
-
-        def parse(threads: bool) -> Any:
-            return pcsv.read_csv(
-                io.BytesIO(block),
-                read_options=pcsv.ReadOptions(
-                    use_threads=threads, column_names=names,
-                    block_size=(1 << 20) if threads else max(len(block) + 1, 1 << 16)),
-                parse_options=pcsv.ParseOptions(delimiter=delim, quote_char=False,
-                                                escape_char=False, newlines_in_values=False,
-                                                ignore_empty_lines=False,
-                                                invalid_row_handler=on_invalid),
-                convert_options=pcsv.ConvertOptions(
-                    include_columns=needed, column_types={c: pa.string() for c in needed},
-                    strings_can_be_null=False, quoted_strings_can_be_null=False,
-                    null_values=[], check_utf8=False),
-            )
-
-        try:
-            # Threaded first; pyarrow numbers invalid rows only when single-threaded, so a
-            # block with invalid rows is parsed again without threads.
-            table = parse(threads=self.threads and len(block) > (2 << 20))
-            if unnumbered:
-                bad, unnumbered = [], []
-                table = parse(threads=False)
-                if unnumbered:
-                    raise ValueError("invalid row without a number")
-            columns = {c: table.column(c).combine_chunks() for c in needed}
-            n_valid = table.num_rows
-        except (pa.ArrowInvalid, ValueError, UnicodeDecodeError):
-            columns, n_valid, bad = self._parse_block_slow(block, names, delim, needed)
-        total = n_valid + len(bad)
-        bad_rel = np.asarray(sorted(bad), dtype=np.int64)  # 1-based within the block
-        is_good = np.ones(total, dtype=bool)
-        if len(bad_rel):
-            is_good[bad_rel - 1] = False
-        lines = np.flatnonzero(is_good).astype(np.int64) + first_line
-        invalid = bad_rel - 1 + first_line
-        reasons = ["wrong_field_count"] * len(invalid)
-        if last_unterminated and len(bad_rel) and bad_rel[-1] == total:
-            reasons[-1] = "truncated_last_line"
-        return Chunk(columns, lines, invalid, reasons, self._stream.tell()), total
-
-    @staticmethod
-    def _parse_block_slow(block: bytes, names: list[str], delim: str,
-                          needed: list[str]) -> tuple[dict[str, Any], int, list[int]]:
-        """Pure-Python split with the same rules, for blocks pyarrow refuses."""
-        text = block.decode("utf-8", errors="replace")
-        rows = re.split(r"\r\n|\n|\r", text)
-        if rows and rows[-1] == "":
-            rows.pop()
-        idx = [names.index(c) for c in needed]
-        cols: list[list[str]] = [[] for _ in needed]
-        bad: list[int] = []
-        for i, row in enumerate(rows, start=1):
-            fields = row.split(delim)
-            if row == "":
-                fields = [""] * len(names)
-            if len(fields) != len(names):
-                bad.append(i)
-                continue
-            for j, k in enumerate(idx):
-                cols[j].append(fields[k])
-        return ({c: pa.array(v, type=pa.string()) for c, v in zip(needed, cols, strict=True)},
-                len(rows) - len(bad), bad)
+        return parse_csv_block(block, names, delim, needed, first_line,
+                               last_unterminated=last_unterminated,
+                               threads=self.threads and len(block) > (2 << 20),
+                               offset=self._stream.tell())
 
     def close(self) -> None:
         self._stream.close()
+
+
+def parse_csv_block(block: bytes, names: list[str], delim: str, needed: list[str],
+                    first_line: int, *, last_unterminated: bool = False, threads: bool = False,
+                    offset: int = 0) -> tuple[Chunk, int]:
+    """Whole lines of a CSV (``block``, UTF-8) -> (a :class:`Chunk` of the ``needed``
+    columns, the number of lines): one physical line is one row, no quoting, a line with
+    the wrong number of fields rejected (``wrong_field_count``; ``truncated_last_line`` for
+    an unterminated last line of the file). ``first_line``: the 1-based number of the
+    block's first line; ``offset``: the byte offset after the block (progress). The
+    reader's rule for every block of a file, and the live tail's for what a file grew by.
+    """
+    bad: list[int] = []
+    unnumbered: list[int] = []
+
+    def on_invalid(row: Any) -> str:
+        if row.number is None:
+            unnumbered.append(1)
+        else:
+            bad.append(int(row.number))
+        return "skip"
+
+    def parse(threads: bool) -> Any:
+        return pcsv.read_csv(
+            io.BytesIO(block),
+            read_options=pcsv.ReadOptions(
+                use_threads=threads, column_names=names,
+                block_size=(1 << 20) if threads else max(len(block) + 1, 1 << 16)),
+            parse_options=pcsv.ParseOptions(delimiter=delim, quote_char=False,
+                                            escape_char=False, newlines_in_values=False,
+                                            ignore_empty_lines=False,
+                                            invalid_row_handler=on_invalid),
+            convert_options=pcsv.ConvertOptions(
+                include_columns=needed, column_types={c: pa.string() for c in needed},
+                strings_can_be_null=False, quoted_strings_can_be_null=False,
+                null_values=[], check_utf8=False),
+        )
+
+    try:
+        # Threaded first; pyarrow numbers invalid rows only when single-threaded, so a
+        # block with invalid rows is parsed again without threads.
+        table = parse(threads=threads)
+        if unnumbered:
+            bad, unnumbered = [], []
+            table = parse(threads=False)
+            if unnumbered:
+                raise ValueError("invalid row without a number")
+        columns = {c: table.column(c).combine_chunks() for c in needed}
+        n_valid = table.num_rows
+    except (pa.ArrowInvalid, ValueError, UnicodeDecodeError):
+        columns, n_valid, bad = _parse_block_slow(block, names, delim, needed)
+    total = n_valid + len(bad)
+    bad_rel = np.asarray(sorted(bad), dtype=np.int64)  # 1-based within the block
+    is_good = np.ones(total, dtype=bool)
+    if len(bad_rel):
+        is_good[bad_rel - 1] = False
+    lines = np.flatnonzero(is_good).astype(np.int64) + first_line
+    invalid = bad_rel - 1 + first_line
+    reasons = ["wrong_field_count"] * len(invalid)
+    if last_unterminated and len(bad_rel) and bad_rel[-1] == total:
+        reasons[-1] = "truncated_last_line"
+    return Chunk(columns, lines, invalid, reasons, offset), total
+
+
+def _parse_block_slow(block: bytes, names: list[str], delim: str,
+                      needed: list[str]) -> tuple[dict[str, Any], int, list[int]]:
+    """Pure-Python split with the same rules, for blocks pyarrow refuses."""
+    text = block.decode("utf-8", errors="replace")
+    rows = re.split(r"\r\n|\n|\r", text)
+    if rows and rows[-1] == "":
+        rows.pop()
+    idx = [names.index(c) for c in needed]
+    cols: list[list[str]] = [[] for _ in needed]
+    bad: list[int] = []
+    for i, row in enumerate(rows, start=1):
+        fields = row.split(delim)
+        if row == "":
+            fields = [""] * len(names)
+        if len(fields) != len(names):
+            bad.append(i)
+            continue
+        for j, k in enumerate(idx):
+            cols[j].append(fields[k])
+    return ({c: pa.array(v, type=pa.string()) for c, v in zip(needed, cols, strict=True)},
+            len(rows) - len(bad), bad)
 
 
 def _name(d: str | None) -> str:

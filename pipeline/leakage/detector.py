@@ -300,10 +300,13 @@ class LeakOut:
         return s
 
 
-def init(cfg: LeakConfig) -> DetectorState:
-    """A detector waiting for its first tick; the threshold is derived here."""
+def init(cfg: LeakConfig, h: float | None = None) -> DetectorState:
+    """A detector waiting for its first tick. The CUSUM threshold is derived here
+    (``cfg.threshold()``), unless ``h`` [kg/s] gives the value it has for this ``cfg``
+    (computed elsewhere at start-up: the shell's start-up worker)."""
     n_buf = math.ceil(cfg.buffer_s / cfg.period_s) + 1
-    h = cfg.threshold()
+    if h is None:
+        h = cfg.threshold()
     clip = max(cfg.clip_sigmas * cfg.sigma_kg_s, cfg.min_leak_kg_s)
     if clip - cfg.nu >= h:  # one clipped spike would cross on its own (h small: quiet data)
         clip = cfg.nu + 0.5 * h

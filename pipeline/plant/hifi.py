@@ -159,14 +159,18 @@ class HifiPlant:
     [kg/s]; ``valve_pos``, ``u_cmd`` actuator position and last demand [kg/s].
     """
 
-    def __init__(self, params: HifiParams | None = None, seed: int | None = None) -> None:
+    def __init__(self, params: HifiParams | None = None, seed: int | None = None,
+                 tables: SteamTables | None = None) -> None:
         p = params or HifiParams()
         if seed is not None:
             p = p.with_(seed=seed)
         if p.n_segments < 1:
             raise ValueError("n_segments must be >= 1")
         self.params = p
-        self.tables: SteamTables = steam_tables(p.p_steam_bar, p.p_spray_bar)
+        if tables is None or (tables.p_bar, tables.p_water_bar) != (p.p_steam_bar,
+                                                                   p.p_spray_bar):
+            tables = steam_tables(p.p_steam_bar, p.p_spray_bar)  # ``tables``: built elsewhere
+        self.tables: SteamTables = tables
         self._vd = [float(v) for v in p.valve.demand]
         self._vq = [float(v) for v in p.valve.flow]
         self._h_sat = self.tables.h_steam(self.tables.T_sat_c)

@@ -1,0 +1,250 @@
+"""The model of a run from a window of ticks: identification, valve statistics, noise levels.
+
+Pure (arrays in, a :class:`WindowModel` out). The shell (``services.stages.model``) reads
+the window (the first ``fit_hours`` of the replay input, or of a live feed: :class:`WarmUp`)
+and turns the result into the run's model, which the estimator and the leak detector share.
+
+- :func:`identify`: the plant parameters (:func:`pipeline.identify.fit_ticks`) and the valve
+  curve (:func:`pipeline.leakage.fit_valve_curve`) of the window, or, for a model file, the
+  valve statistics of its curve on the window (:func:`valve_stats`);
+- :func:`noise_levels`: the measurement noise of the estimator's rows
+  (:func:`pipeline.estimator.measurement_noise_std`), floored at the archive's resolution.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline import estimator as est
+from pipeline import leakage
+from pipeline.errors import InputError
+from pipeline.identify.fit import FitOptions, NarxOptions, fit_ticks
+from pipeline.identify.modelfile import FittedModel
+from pipeline.leakage import ValveFit
+from pipeline.leakage.valvefit import DEFAULT_LAGS_S, lag_criterion, lagged_demand, long_run_std
+from pipeline.messages import PlantSample
+from pipeline.plant.model import PaperParams
+from pipeline.plant.valve import ValveCurve
+from pipeline.signals import QUALITIES, usable_codes
+
+NS = 1_000_000_000
+MEASURED = ("T_sh_out", "T_dsh_out", "m_spray")  # the estimator's measurement rows
+# Smallest measurement noise std kept [signal units]: a signal interpolated between sparse
+# historian points has almost no second difference, so its estimate needs a floor.
+NOISE_FLOOR = {"T_sh_out": 0.1, "T_dsh_out": 0.1, "m_spray": 0.01}
+
+
+@dataclass(frozen=True)
+class WindowModel:
+    """What a window of ticks says about the plant (:func:`identify`)."""
+
+    model: FittedModel  # plant parameters and valve curve (the valve alone, leak excluded)
+    valve_fit: ValveFit | None  # valve lag and residual scales of that curve; None: unknown
+    noise: dict[str, float]  # measurement noise std of T_sh_out [degC], T_dsh_out, m_spray
+    period_s: float  # tick period of the data [s]
+    source: str  # "fit" (identified), "file" (a model file's curve measured), "prior"
+    window: tuple[int, int, int] | None  # (first t_ns, last t_ns, ticks) of the data used
+    warnings: tuple[str, ...]  # what was assumed or could not be identified
+
+
+def _usable(quality: NDArray[np.int8], values: NDArray[np.float64]) -> NDArray[np.bool_]:
+    ok: NDArray[np.bool_] = usable_codes(quality) & np.isfinite(values)
+    return ok
+
+
+def period_of(t_ns: NDArray[np.int64], fallback_s: float = 1.0) -> float:
+    """Median tick spacing [s]."""
+    if len(t_ns) < 2:
+        return fallback_s
+    return float(np.median(np.diff(t_ns))) / NS
+
+
+def noise_levels(signals: Sequence[str], values: NDArray[np.float64],
+                 quality: NDArray[np.int8], deadbands: Mapping[str, float] | None = None
+                 ) -> dict[str, float]:
+    """Measurement noise std of the estimator's rows (:func:`est.measurement_noise_std`).
+
+    Floored at ``NOISE_FLOOR`` and at the archive's reconstruction error: a tag map's
+    ``deadband`` d bounds the error of the historian's interpolation, taken as uniform on
+    [-d, d] (std d / sqrt(3)).
+    """
+    col = {s: i for i, s in enumerate(signals)}
+    out: dict[str, float] = {}
+    for s in MEASURED:
+        if s not in col:
+            continue
+        j = col[s]
+        out[s] = est.measurement_noise_std(values[:, j], _usable(quality[:, j], values[:, j]),
+                                           floor=_floor(s, deadbands))
+    return out
+
+
+def _floor(signal: str, deadbands: Mapping[str, float] | None) -> float:
+    floor = NOISE_FLOOR[signal]
+    d = (deadbands or {}).get(signal)
+    if d is not None and d > 0:
+        floor = max(floor, d / math.sqrt(3.0))
+    return floor
+
+
+def valve_stats(curve: ValveCurve, u: NDArray[np.float64], m: NDArray[np.float64],
+                ok: NDArray[np.bool_], period_s: float) -> ValveFit:
+    """Lag and residual scales of a *given* valve curve on data (a model file's curve).
+
+    The lag is the one of :data:`DEFAULT_LAGS_S` with the smallest long-run residual scale
+    (:func:`pipeline.leakage.valvefit.lag_criterion`), as the fit chooses it;
+    ``zero_flow_kg_s`` the median residual (flow beyond the curve, >= 0), the scales those
+    of ``m - curve(lag(u)) - median``, as :func:`pipeline.leakage.fit_valve_curve` reports.
+    """
+    best: tuple[float, float, float, NDArray[np.float64]] | None = None
+    for tau in [t for t in DEFAULT_LAGS_S if t == 0.0 or t >= 0.5 * period_s] or [0.0]:
+        v = lagged_demand(np.where(np.isfinite(u), u, np.nan), period_s, tau)
+        sel = ok & np.isfinite(v)
+        if sel.sum() < 20:
+            continue
+        r = np.full(len(u), np.nan)
+        r[sel] = m[sel] - curve.flow_at(v[sel])
+        med = float(np.median(r[sel]))
+        scale = float(1.4826 * np.median(np.abs(r[sel] - med)))
+        crit = lag_criterion(r - med, sel, scale)
+        if best is None or crit < best[0] * (1.0 - 1e-6):
+            best = (crit, scale, tau, r)
+    if best is None:
+        raise InputError("valve statistics: fewer than 20 usable (u_cmd, m_spray) samples")
+    _, scale, tau, r = best
+    sel = np.isfinite(r)
+    med = float(np.median(r[sel]))
+    lr = long_run_std(r - med, sel)
+    lr = max(lr if math.isfinite(lr) else scale, scale)
+    us = u[sel]
+    lo, hi = float(np.min(us)), float(np.max(us))
+    return ValveFit(curve=curve, zero_flow_kg_s=max(med, 0.0),
+                    zero_flow_se_kg_s=lr / math.sqrt(max(int(sel.sum()), 1)), lag_s=float(tau),
+                    residual_std_kg_s=scale, residual_lr_std_kg_s=lr, n_used=int(sel.sum()),
+                    demand_min=lo, demand_max=hi,
+                    extrapolated=lo > 0.02 * max(abs(hi), 1e-12),
+                    knots=tuple(float(x) for x in curve.demand))
+
+
+def identify(
+    signals: Sequence[str], t_ns: NDArray[np.int64], values: NDArray[np.float64],
+    quality: NDArray[np.int8], *, origin: str, narx: bool = False,
+    standing_flow_is_fault: bool = True, deadbands: Mapping[str, float] | None = None,
+    model: FittedModel | None = None,
+) -> WindowModel:
+    """The model of a window of ticks: signals (k,), t_ns (n,), values (n, k), quality
+    (n, k) ``Q_*`` codes. With ``model`` (a loaded model file) only the valve statistics
+    and the noise are measured here; otherwise the plant is identified
+    (:func:`pipeline.identify.fit_ticks`, physics only unless ``narx``) and the valve
+    curve fitted on the same ticks (:func:`pipeline.leakage.fit_valve_curve`), which
+    replaces the model's valve, so model, estimator and detector hold one curve. When the
+    identification fails, the paper's defaults, with a warning. ``origin`` names the data
+    (for the fit report). Deterministic: the same ticks give the same model."""
+    sig = tuple(signals)
+    col = {s: i for i, s in enumerate(sig)}
+    warnings: list[str] = []
+    n = len(t_ns)
+    period = period_of(t_ns, model.period_s if model is not None else 1.0)
+    source = "file" if model is not None else "fit"
+    if model is None:
+        try:
+            res = fit_ticks(sig, t_ns, values, quality,
+                            FitOptions(narx=NarxOptions(enabled=narx)), source=origin)
+            model = res.model
+            warnings += [str(w) for w in res.report.get("warnings", [])]
+        except InputError as exc:
+            model = FittedModel(params=PaperParams(), period_s=period,
+                                meta={"source": origin, "identification": f"failed: {exc}"})
+            warnings.append(f"identification failed ({exc}): paper default parameters")
+            source = "prior"
+    vf: ValveFit | None = None
+    if "u_cmd" in col and "m_spray" in col and n:
+        u, m = values[:, col["u_cmd"]], values[:, col["m_spray"]]
+        ok = _usable(quality[:, col["u_cmd"]], u) & _usable(quality[:, col["m_spray"]], m)
+        try:
+            if source == "file" and model.valve is not None:
+                vf = valve_stats(model.valve, u, m, ok, period)
+            else:
+                vf = leakage.fit_valve_curve(u, m, ok, period_s=period)
+                model = replace(model, valve=vf.curve)  # one curve: file, estimator, detector
+        except InputError as exc:
+            warnings.append(f"valve: {exc}; the detector's defaults apply")
+    else:
+        warnings.append("valve: u_cmd or m_spray not measured; no valve statistics")
+    if vf is not None and standing_flow_is_fault and not vf.zero_flow_credible:
+        warnings.append(
+            f"valve: demand seen only from {vf.demand_min:.3g} to {vf.demand_max:.3g}: the "
+            f"flow at a shut valve ({vf.zero_flow_kg_s:.3f} kg/s) is an extrapolation, not "
+            "judged as a leak; the detector watches for change from the observed curve")
+    noise = noise_levels(sig, values, quality, deadbands)
+    if vf is not None and "m_spray" in noise:
+        # The estimator measures m_spray = valve(lag(u_cmd)) + f + noise: the meter's noise
+        # about the valve curve is the valve fit's residual (the second difference of the
+        # reading also holds the demand's own tick-to-tick moves).
+        noise["m_spray"] = max(vf.residual_std_kg_s, _floor("m_spray", deadbands))
+    window = (int(t_ns[0]), int(t_ns[-1]), n) if n else None
+    return WindowModel(model=model, valve_fit=vf, noise=noise, period_s=period,
+                       source=source, window=window, warnings=tuple(warnings))
+
+
+class WarmUp:
+    """Buffers the first ``hours`` of samples of a live feed, then identifies the model.
+
+    ``push(sample)`` returns the identified :class:`WindowModel` once, on the first sample
+    at least ``hours`` after the first one buffered; None before and after.
+    """
+
+    def __init__(self, hours: float, origin: str = "the live feed", *, narx: bool = False,
+                 standing_flow_is_fault: bool = True) -> None:
+        self.hours = hours
+        self.origin = origin
+        self.narx = narx
+        self.standing_flow_is_fault = standing_flow_is_fault
+        self.samples: list[PlantSample] = []
+        self.done = False
+
+    def push(self, sample: PlantSample) -> WindowModel | None:
+        if self.done:
+            return None
+        self.samples.append(sample)
+        if sample.t_ns - self.samples[0].t_ns < self.hours * 3600 * NS:
+            return None
+        self.done = True
+        wm = self.identify()
+        self.samples = []
+        return wm
+
+    def identify(self) -> WindowModel:
+        signals, t, v, q = samples_to_arrays(self.samples)
+        return identify(signals, t, v, q, origin=self.origin, narx=self.narx,
+                        standing_flow_is_fault=self.standing_flow_is_fault)
+
+
+def samples_to_arrays(samples: Sequence[PlantSample]
+                      ) -> tuple[tuple[str, ...], NDArray[np.int64], NDArray[np.float64],
+                                 NDArray[np.int8]]:
+    """PlantSamples -> (signals, t_ns (n,), values (n, k), quality codes (n, k))."""
+    names: dict[str, None] = {}
+    for s in samples:
+        for k in s.values:
+            names.setdefault(k, None)
+    sig = tuple(names)
+    col = {s: i for i, s in enumerate(sig)}
+    code = {q: i for i, q in enumerate(QUALITIES)}
+    n = len(samples)
+    t = np.empty(n, dtype=np.int64)
+    v = np.full((n, len(sig)), np.nan)
+    q = np.full((n, len(sig)), code["bad"], dtype=np.int8)
+    for i, s in enumerate(samples):
+        t[i] = s.t_ns
+        for k, x in s.values.items():
+            j = col[k]
+            if x is not None:
+                v[i, j] = x
+            q[i, j] = code.get(s.quality.get(k, "good"), code["bad"])
+    return sig, t, v, q
