@@ -11,7 +11,7 @@ from pipeline.errors import UsageError
 
 if TYPE_CHECKING:  # imported lazily: zenoh is not needed to parse arguments
     from services.runtime.config import RecordOptions
-    from services.transport.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_options import ZenohOptions
 
 ZENOH_MODES = ("peer", "client", "router")
 
@@ -65,7 +65,7 @@ def split_modes(args: argparse.Namespace) -> None:
 
 def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
     """The session options given on the command line (call :func:`split_modes` first)."""
-    from services.transport.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_options import ZenohOptions
 
     if not hasattr(args, "zenoh_mode"):
         split_modes(args)

@@ -44,6 +44,11 @@ def unit_all(unit: str = DEFAULT_UNIT) -> str:
     return f"{prefix(unit)}/**"
 
 
+def stream(unit: str, name: str) -> str:
+    """``hrsg/<unit>/<name>``: the key of a declared stream (services.runtime.topology)."""
+    return f"{prefix(unit)}/{check_service(name)}"
+
+
 def raw(unit: str = DEFAULT_UNIT) -> str:
     """``hrsg/<unit>/raw``: RawPoint, one historian row as read."""
     return f"{prefix(unit)}/raw"
