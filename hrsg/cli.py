@@ -1,7 +1,8 @@
 """Entry point of the ``hrsg`` console script.
 
-Exit status: 0 success; 2 bad input or usage (one line on stderr naming the file, line or
-tag, never a traceback); 130 interrupted.
+Exit status (services.runtime.exits): 0 success; 2 bad input or usage (one line on stderr
+naming the file, line or tag, never a traceback); 1 a failure that is not the input's
+(one line too); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -108,8 +109,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc: int = args._run(args)
         return rc
     except HrsgError as exc:
+        from services.runtime.exits import exit_status
+
         print(f"hrsg {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return exit_status(exc)  # 2: bad input or usage; 1: a failure of ours
     except FileNotFoundError as exc:
         print(f"hrsg {args.command}: error: {exc.filename}: no such file", file=sys.stderr)
         return 2

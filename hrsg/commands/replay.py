@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import TYPE_CHECKING
 
 from hrsg.options import (
     add_record_arguments,
@@ -14,9 +13,6 @@ from hrsg.options import (
     split_modes,
     zenoh_options,
 )
-
-if TYPE_CHECKING:
-    from services.runtime.config import RunConfig
 
 NAME = "replay"
 HELP = "replay a historian export (or an MCAP of an earlier run) through the pipeline"
@@ -49,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start paused; resume, step, seek or set the rate through the "
                    "queryable hrsg/<unit>/replay/control (see docs/replay.md)")
     add_record_arguments(p)
+    p.add_argument("--services", metavar="NAME[,NAME]", action="append", default=None,
+                   help="run only these services (repeatable or comma-separated), e.g. "
+                   "replay,recorder: the export recorded as raw and sample, no models")
     p.add_argument("--controller", choices=("proposed", "baseline", "ff"), default="proposed",
                    help="control law of the controller service (default proposed)")
     p.add_argument("--plant", metavar="module:Class",
@@ -69,6 +68,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p, pipeline_modes=("shadow", "twin"))
 
 
+def _names(items: list[str] | None) -> tuple[str, ...]:
+    names: list[str] = []
+    for item in items or ():
+        names += [n.strip() for n in item.split(",") if n.strip()]
+    return tuple(dict.fromkeys(names))
+
+
 def run(args: argparse.Namespace) -> int:
     from services.runtime.config import ReplayOptions, RunConfig
     from services.runtime.pipeline_run import run_replay
@@ -87,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         mode=args.pipeline_mode or "shadow",
         plant=args.plant,
         processes=args.processes,
+        select=_names(args.services),
         zenoh=zenoh_options(args),
         command_line=tuple(sys.argv),
     )
@@ -97,29 +104,9 @@ def run(args: argparse.Namespace) -> int:
         gains = {**cfg.services_cfg.get("gains", {}),
                  "checkpoint": str(Path(args.pinn_model).resolve())}
         cfg = replace(cfg, services_cfg={**cfg.services_cfg, "gains": gains})
-    cfg = _with_run_model(cfg, args, quiet)
-    _freeze_startup_objects()
-    summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)))
-    print(summary.format())
-    return 130 if summary.interrupted else 0
-
-
-def _freeze_startup_objects() -> None:
-    """What the start-up built (torch's and every other module, the model) lives as long
-    as the run: out of the cyclic collector's way, so that its full collections do not
-    scan 190,000 objects (80-90 ms each) while the stream runs. No collection first (it
-    would cost as much): what little start-up garbage is frozen with the rest stays until
-    the process exits. In the command only: a process that calls run_replay repeatedly
-    (the tests) keeps the collector as it is."""
-    import gc
-
-    gc.freeze()
-
-
-def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> RunConfig:
-    """The estimator's and leak detector's model, resolved once before the services start
-    (services.stages.model): --model, or identified from the first --fit-hours of FILE."""
-    from services.stages.model import prepare_run_model, with_model_options
+    from services.runtime.pipeline_run import start_up
+    from services.runtime.startup import freeze_startup_objects
+    from services.stages.model import with_model_options
 
     cfg = with_model_options(cfg, path=args.model, fit_hours=args.fit_hours)
 
@@ -127,19 +114,9 @@ def _with_run_model(cfg: RunConfig, args: argparse.Namespace, quiet: bool) -> Ru
         if not quiet:
             print(text, file=sys.stderr, flush=True)
 
-    from services.runtime import registry
-    from services.stages.model import StartUp
-
-    # Threads: the services' imports (torch) run here while a forked worker identifies the
-    # model, then derives what the services can without torch (steam tables, the CUSUM
-    # threshold); --processes: each child starts its own service.
-    startup = None if cfg.processes else StartUp(
-        meanwhile=lambda: registry.prewarm(cfg),
-        beside=lambda model: registry.precompute(cfg, model),
-        settle=lambda computed: registry.install(cfg, computed))
-    cfg, rm, secs = prepare_run_model(cfg, progress=say, startup=startup)
-    if rm is not None:
-        say(f"{rm.describe()}, in {secs:.1f} s")
-        for w in rm.warnings:
-            say(f"  model warning: {w}")
-    return cfg
+    cfg, prepared = start_up(cfg, progress=say)
+    freeze_startup_objects()
+    summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)),
+                         prepared=prepared)
+    print(summary.format())
+    return 130 if summary.interrupted else 0

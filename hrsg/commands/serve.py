@@ -12,10 +12,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hrsg.options import add_zenoh_arguments, override_zenoh, split_modes, zenoh_options
-from pipeline.errors import HrsgError, InputError, UsageError
+from pipeline.errors import HrsgError, UsageError
 
 if TYPE_CHECKING:
-    from services.transport.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_options import ZenohOptions
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _router(args: argparse.Namespace) -> int:
-    from services.runtime.service import StopControl, stop_on_signals
+    from services.runtime.stop import StopControl, stop_on_signals
     from services.transport.zenoh_bus import ZenohBus
 
     opts = zenoh_options(args)
@@ -93,10 +93,11 @@ def run(args: argparse.Namespace) -> int:
     split_modes(args)
     if args.service == "router":
         return _router(args)
-    from services.runtime import registry
+    from services.runtime import exits, registry
     from services.runtime.config import RunConfig, from_json, load_site_config
     from services.runtime.pipeline_run import prepare
-    from services.runtime.service import StopControl, run_in_threads, stop_on_signals
+    from services.runtime.stop import StopControl, stop_on_signals
+    from services.runtime.threads import run_in_threads
     from services.transport.clock import WallClock
     from services.transport.zenoh_bus import ZenohBus
 
@@ -130,12 +131,12 @@ def run(args: argparse.Namespace) -> int:
         if not as_child:
             raise
         _write_result(args.result, {"name": name, "status": "error"}, exc)
-        return 2
+        return exits.exit_status(exc)  # bad input 2 (never restarted), else 1
     exc2 = next(iter(outcome.exceptions.values()), None)
     _write_result(args.result, outcome.results[0], exc2)
     if exc2 is not None:
         if as_child:
-            return 2 if isinstance(exc2, InputError) else 1
+            return exits.exit_status(exc2)
         if isinstance(exc2, HrsgError):
             raise exc2
         raise RuntimeError(str(exc2))

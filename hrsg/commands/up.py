@@ -48,8 +48,9 @@ def run(args: argparse.Namespace) -> int:
     from services.ops.supervisor import run_supervised, supervisor_options
     from services.runtime import registry
     from services.runtime.config import load_site_config, new_run_id
+    from services.runtime.loader import check_run
     from services.runtime.pipeline_run import prepare
-    from services.runtime.service import StopControl, stop_on_signals
+    from services.runtime.stop import StopControl, stop_on_signals
     from services.stages.model import wants_model
     from services.stages.tail import resolve_site_paths
     from services.transport.clock import WallClock
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, unit=args.unit)
     only = _only(args)
     quiet = bool(getattr(args, "quiet", False))
+    check_run(cfg)  # the whole site configuration, before anything starts
     names = registry.selected(cfg)
     if "replay" in names and (not only or "replay" in only):
         # The run's model once, for every child (and every restart) of this supervisor,

@@ -32,6 +32,7 @@ ARL0 than targeted; see the tests).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -80,33 +81,15 @@ def arl0_ticks(false_alarms_per_day: float, period_s: float) -> float:
     return SECONDS_PER_DAY / (false_alarms_per_day * period_s)
 
 
-_Key = tuple[float, float, float, float | None]
-_THRESHOLDS: dict[_Key, float] = {}  # threshold's cache
-
-
+@functools.lru_cache(maxsize=256)
 def threshold(arl0: float, nu: float, sigma: float, sigma_lr: float | None = None) -> float:
     """CUSUM threshold ``h`` (kg/s) with in-control ARL ``arl0`` ticks (module docstring):
     the chain is evaluated with ``sigma_lr`` (default ``sigma``). Never below ``sigma``.
-    Cached per arguments (:func:`known_thresholds`, :func:`remember_thresholds`).
+    Memoised per arguments (a pure function: the same value whether remembered or not); a
+    threshold computed in another process is passed in, not planted here
+    (``detector.init(cfg, h=...)``).
     """
-    key = (arl0, nu, sigma, sigma_lr)
-    h = _THRESHOLDS.get(key)
-    if h is None:
-        if len(_THRESHOLDS) >= 256:
-            _THRESHOLDS.clear()
-        h = _THRESHOLDS[key] = _threshold(arl0, nu, sigma, sigma_lr)
-    return h
-
-
-def known_thresholds() -> dict[_Key, float]:
-    """The thresholds derived or remembered in this process, by their arguments."""
-    return dict(_THRESHOLDS)
-
-
-def remember_thresholds(known: dict[_Key, float]) -> None:
-    """Cache thresholds derived elsewhere (``hrsg replay``'s start-up worker process: the
-    same function of the same arguments, so the same values)."""
-    _THRESHOLDS.update(known)
+    return _threshold(arl0, nu, sigma, sigma_lr)
 
 
 def _threshold(arl0: float, nu: float, sigma: float, sigma_lr: float | None) -> float:

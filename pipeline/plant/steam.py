@@ -16,6 +16,7 @@ temperature in degC, pressure in bar.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -134,31 +135,20 @@ class SteamTables:
         return self.T_steam(h)
 
 
-_TABLES: dict[tuple[float, float], SteamTables] = {}  # steam_tables' cache
-
-
 def steam_tables(p_bar: float = 100.0, p_water_bar: float = 125.0) -> SteamTables:
-    """The IF97 tables of a pressure pair: built once (about 0.1 s, and 0.3 s to import
-    ``iapws`` and scipy the first time), then cached (:func:`remember_steam_tables`).
+    """The IF97 tables of a pressure pair (about 0.1 s to build, and 0.3 s to import
+    ``iapws`` and scipy the first time). Memoised per pressures (a pure function: the same
+    tables whether remembered or not); tables built in another process are passed in
+    (``HifiPlant(tables=...)``), not planted here.
 
     p_bar: steam pressure [bar]; p_water_bar: spray-water pressure [bar] (feed-pump side).
     """
-    key = (float(p_bar), float(p_water_bar))
-    tables = _TABLES.get(key)
-    if tables is None:
-        tables = _TABLES[key] = _build_tables(*key)
-    return tables
+    return _steam_tables(float(p_bar), float(p_water_bar))
 
 
-def cached_steam_tables() -> list[SteamTables]:
-    """The tables built or remembered in this process."""
-    return list(_TABLES.values())
-
-
-def remember_steam_tables(tables: SteamTables) -> None:
-    """Cache tables built elsewhere (``hrsg replay``'s start-up worker process: the same
-    function of the same pressures, so the same tables)."""
-    _TABLES[(float(tables.p_bar), float(tables.p_water_bar))] = tables
+@functools.lru_cache(maxsize=8)
+def _steam_tables(p_bar: float, p_water_bar: float) -> SteamTables:
+    return _build_tables(p_bar, p_water_bar)
 
 
 def _build_tables(p_bar: float, p_water_bar: float) -> SteamTables:

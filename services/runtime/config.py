@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 import tomllib
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timedelta
 from pathlib import Path
@@ -21,7 +22,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import msgspec
 
 from pipeline.errors import ConfigError, UsageError
-from services.transport.zenoh_bus import ZenohOptions
+from services.transport.zenoh_options import ZenohOptions
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,7 @@ class ReplayOptions:
 
     def __post_init__(self) -> None:
         if self.first_seq < 0 or self.first_raw_seq < 0:
-            raise ConfigError("[replay] first_seq and first_raw_seq must be >= 0")
+            raise ConfigError("first_seq and first_raw_seq must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -62,9 +63,58 @@ class RecordOptions:
     drain_timeout_s: float = 10.0  # after a stop request, wait this long for service.end [s]
 
 
+class ResumePoint(msgspec.Struct, frozen=True):
+    """Where a restarted sample source continues: just after the last sample the
+    supervisor saw, its numbering continued (services.ops.restart)."""
+
+    service: str  # the source restarted (replay, tail, ...)
+    after_t_ns: int  # t_ns of the last sample seen; the first tick published is later [ns]
+    next_seq: int  # seq of the first sample published
+    next_raw_seq: int = 0  # seq of the first raw row published
+
+
+class PreparedValve(msgspec.Struct, frozen=True):
+    """A ``pipeline.leakage.ValveFit`` in JSON form (``zero_flow_se_kg_s`` None = inf)."""
+
+    demand: tuple[float, ...]  # valve curve: demand [kg/s] ...
+    flow: tuple[float, ...]  # ... and flow through the valve [kg/s]
+    zero_flow_kg_s: float  # flow at a shut valve [kg/s]
+    zero_flow_se_kg_s: float | None  # its standard error [kg/s]; None: unknown (inf)
+    lag_s: float  # valve lag [s]
+    residual_std_kg_s: float  # residual scale about the curve [kg/s]
+    residual_lr_std_kg_s: float  # long-run residual scale [kg/s]
+    n_used: int  # samples of the fit
+    demand_min: float  # demand range seen [kg/s]
+    demand_max: float
+    extrapolated: bool  # the curve's zero end lies outside the demand seen
+    knots: tuple[float, ...]  # curve knots [kg/s]
+
+
+class PreparedModel(msgspec.Struct, frozen=True):
+    """The run's model (services.stages.model.RunModel) in JSON form, resolved once before
+    the services start, so threads, --processes children and restarts share it and the
+    MCAP's ``config`` metadata records it."""
+
+    toml: str  # the model file's text (pipeline.identify.model_to_toml)
+    source: str  # fit | file | prior
+    origin: str  # the file identified from, or the model file
+    period_s: float  # tick period of the data [s]
+    noise: dict[str, float]  # measurement noise std per measured signal [signal units]
+    window: tuple[int, int, int] | None  # (first t_ns, last t_ns, ticks) of the data used
+    warnings: tuple[str, ...] = ()  # what was assumed or could not be identified
+    standing_flow_is_fault: bool = True  # [services.model] standing_flow_is_fault
+    valve_fit: PreparedValve | None = None  # valve statistics; None: unknown
+
+
 @dataclass(frozen=True)
 class RunConfig:
-    """Everything a run needs, shared by every service of the run."""
+    """Everything a run needs, shared by every service of the run.
+
+    Options (what a user sets) and run state (what the shell resolved) are apart:
+    ``services_cfg`` holds the ``[services.NAME]`` tables as given, each loaded into its
+    typed struct by :func:`services.runtime.loader.options`; ``model`` and ``resume``
+    are what the start-up and the supervisor decided.
+    """
 
     unit: str = "u1"  # <unit> chunk of every key
     replay: ReplayOptions | None = None  # None: no replay service in this run
@@ -74,7 +124,8 @@ class RunConfig:
     plant: str | None = None  # module:Class of an external plant (twin mode)
     processes: bool = False  # one OS process per service instead of one thread each
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)  # session options
-    services: tuple[str, ...] = ()  # names of the services of this run (from the registry)
+    services: tuple[str, ...] = ()  # names of the services of this run (resolved)
+    select: tuple[str, ...] = ()  # --services: run only these; () = what the run wants
     heartbeat_period_s: float = 1.0  # Heartbeat period of every service (wall clock) [s]
     startup_timeout_s: float = 30.0  # startup barrier: wait this long for every token [s]
     run_id: str = ""  # unique id of the run (MCAP metadata)
@@ -83,6 +134,19 @@ class RunConfig:
     tagmap_text: str | None = None  # tag map TOML text as used (audit record)
     tagmap_path: str | None = None
     services_cfg: dict[str, dict[str, Any]] = field(default_factory=dict)  # [services.NAME]
+    extra: dict[str, str] = field(default_factory=dict)  # [services.extra] NAME = "mod:attr"
+    config_file: str | None = None  # the site file it was read from (error lines)
+    model: PreparedModel | None = None  # the run's model, prepared before the services start
+    resume: ResumePoint | None = None  # a restarted source: where it continues
+
+    def __post_init__(self) -> None:
+        # services_cfg["extra"] of earlier releases is the extra field now
+        sc = self.services_cfg
+        if isinstance(sc.get("extra"), Mapping):
+            object.__setattr__(self, "extra", {**{str(k): str(v) for k, v in
+                                                  sc["extra"].items()}, **self.extra})
+            object.__setattr__(self, "services_cfg",
+                               {k: v for k, v in sc.items() if k != "extra"})
 
 
 def new_run_id() -> str:
@@ -122,24 +186,15 @@ unit = "u1"
 """
 
 
-def _table(data: dict[str, Any], name: str, path: str) -> dict[str, Any] | None:
-    t = data.get(name)
-    if t is None:
-        return None
-    if not isinstance(t, dict):
-        raise ConfigError(f"[{name}] must be a table", file=path)
-    return t
-
-
-def _build(cls: type[Any], table: dict[str, Any], name: str, path: str) -> Any:
-    try:
-        return msgspec.convert(table, type=cls, strict=False)
-    except msgspec.ValidationError as exc:
-        raise ConfigError(f"[{name}]: {exc}", file=path) from None
-
-
 def load_site_config(path: str) -> RunConfig:
-    """A RunConfig from a site TOML file (tables: zenoh, replay, record, services.NAME)."""
+    """A RunConfig from a site TOML file (tables: zenoh, replay, record, services.NAME).
+
+    Every table is loaded into its typed struct here (:func:`services.runtime.loader.
+    load_config`: unknown keys refused, the file, line and key in the error); the
+    ``[services.NAME]`` tables are checked against their stages by
+    :func:`services.runtime.loader.check_run` (``hrsg up``, ``hrsg serve``)."""
+    from services.runtime.loader import load_config, locate
+
     try:
         with open(path, "rb") as f:
             data = tomllib.load(f)
@@ -150,35 +205,58 @@ def load_site_config(path: str) -> RunConfig:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"unknown keys {unknown}; expected a layout like:{_SITE_EXAMPLE}",
-                          file=path)
+                          file=path, line=locate(path, "", unknown[0]))
     base = Path(path).parent  # relative paths of the site file are relative to its folder
-    z = _table(data, "zenoh", path) or {}
-    z = {k: (tuple(v) if isinstance(v, list) else v) for k, v in z.items()}
+    z = dict(data.get("zenoh") or {})
     if isinstance(z.get("config_file"), str) and z["config_file"]:
         z["config_file"] = str(base / z["config_file"])
-    zenoh_opts = _build(ZenohOptions, z, "zenoh", path)
-    rp = _table(data, "replay", path)
-    rc = _table(data, "record", path)
-    sv = _table(data, "services", path) or {}
-    if rp is not None and "file" in rp:
+    zenoh_opts = load_config(ZenohOptions, z, "zenoh", file=path)
+    rp = data.get("replay")
+    rc = data.get("record")
+    sv = data.get("services") or {}
+    if isinstance(rp, dict) and "file" in rp:
         rp = dict(rp, file=str(base / rp["file"]))
         if rp.get("tags"):
             rp["tags"] = str(base / rp["tags"])
-    if rc is not None and "out" in rc:
+    if isinstance(rc, dict) and "out" in rc:
         rc = dict(rc, out=str(base / rc["out"]))
+    if not isinstance(sv, dict):
+        raise ConfigError("[services] must be a table of [services.NAME] tables", file=path)
+    tables = {k: v for k, v in sv.items() if k != "extra"}
+    bad = sorted(k for k, v in tables.items() if not isinstance(v, dict))
+    if bad:
+        raise ConfigError(f"[services] {bad[0]}: expected a table [services.{bad[0]}]",
+                          file=path, line=locate(path, "services", bad[0]))
+    extra = load_config(dict[str, str], sv.get("extra"), "services.extra", file=path)
+    top = load_config(_SiteTop, {k: data[k] for k in known - {"zenoh", "replay", "record",
+                                                              "services"} if k in data},
+                      "", file=path)
     return RunConfig(
-        unit=str(data.get("unit", "u1")),
-        replay=None if rp is None else _build(ReplayOptions, rp, "replay", path),
-        record=None if rc is None else _build(RecordOptions, rc, "record", path),
-        controller=str(data.get("controller", "proposed")),
-        mode=str(data.get("mode", "shadow")),
-        plant=data.get("plant"),
+        unit=top.unit,
+        replay=None if rp is None else load_config(ReplayOptions, rp, "replay", file=path),
+        record=None if rc is None else load_config(RecordOptions, rc, "record", file=path),
+        controller=top.controller,
+        mode=top.mode,
+        plant=top.plant,
         zenoh=zenoh_opts,
-        heartbeat_period_s=float(data.get("heartbeat_period_s", 1.0)),
-        startup_timeout_s=float(data.get("startup_timeout_s", 30.0)),
-        services_cfg={k: dict(v) for k, v in sv.items() if isinstance(v, dict)},
+        heartbeat_period_s=top.heartbeat_period_s,
+        startup_timeout_s=top.startup_timeout_s,
+        services_cfg={k: dict(v) for k, v in tables.items()},
+        extra=extra,
+        config_file=path,
         run_id=new_run_id(),
     )
+
+
+class _SiteTop(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The top-level keys of a site file."""
+
+    unit: str = "u1"  # <unit> chunk of every key
+    controller: str = "proposed"  # proposed | baseline | ff
+    mode: str = "shadow"  # shadow | twin
+    plant: str | None = None  # module:Class of an external plant (twin)
+    heartbeat_period_s: float = 1.0  # [s]
+    startup_timeout_s: float = 30.0  # [s]
 
 
 # ---------------------------------------------------------------------------------------

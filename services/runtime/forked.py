@@ -29,7 +29,7 @@ import signal
 import sys
 import threading
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
 log = logging.getLogger(__name__)
@@ -72,17 +72,35 @@ def _child(work: Callable[[Say], Any], w: int) -> None:
         os._exit(code)  # no atexit handlers, no flushing of the parent's buffers
 
 
+@contextlib.contextmanager
+def frozen_during() -> Iterator[None]:
+    """The objects that exist now out of the cyclic collector's sight while inside
+    (``gc.freeze``): a collection in either process of a fork would write to every
+    object's header, and so copy every page the two share (copy-on-write). On the way out
+    the freeze is undone, unless something was frozen already when it began (a command's
+    :func:`services.runtime.startup.freeze_startup_objects`): then it stays, since
+    ``gc.unfreeze`` cannot tell the two apart."""
+    before = gc.get_freeze_count()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        if before == 0:
+            gc.unfreeze()
+
+
 def run_beside(work: Callable[[Say], T], meanwhile: Callable[[], None] | None = None,
                progress: Say | None = None) -> T:
     """``work`` in a forked worker, ``meanwhile()`` here; ``work``'s value (module
     docstring). Call only when :func:`can_fork` is true. The cyclic collector ignores the
-    objects that exist at the fork until the worker has ended (``gc.freeze``, undone on
-    return, with any freeze of the caller's): its collections would write to every
-    object, and so copy every page the two processes share."""
+    objects that exist at the fork until the worker has ended (:func:`frozen_during`)."""
+    with frozen_during():
+        return _run_beside(work, meanwhile, progress)
+
+
+def _run_beside(work: Callable[[Say], T], meanwhile: Callable[[], None] | None,
+                progress: Say | None) -> T:
     r, w = os.pipe()
-    # Out of the collector's sight until the worker is done: a collection in either process
-    # would write to every object's header, copying each shared page (copy-on-write).
-    gc.freeze()
     pid = os.fork()
     if pid == 0:  # pragma: no cover - the child ends in os._exit
         os.close(r)
@@ -111,7 +129,6 @@ def run_beside(work: Callable[[Say], T], meanwhile: Callable[[], None] | None = 
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         _, status = os.waitpid(pid, 0)
-        gc.unfreeze()
     if got is None:
         how = f"signal {-os.waitstatus_to_exitcode(status)}" \
             if os.WIFSIGNALED(status) else f"status {os.waitstatus_to_exitcode(status)}"

@@ -17,21 +17,18 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from pipeline.errors import HrsgError, InputError
-from services.runtime import registry
+from services.runtime import exits, registry
 from services.runtime.config import RunConfig, new_run_id
-from services.runtime.service import (
-    Service,
-    StopControl,
-    run_in_processes,
-    run_in_threads,
-    stop_on_signals,
-)
+from services.runtime.loader import check_run
+from services.runtime.processes import run_in_processes
+from services.runtime.service import Service
+from services.runtime.stop import StopControl, stop_on_signals
+from services.runtime.threads import run_in_threads
 from services.stages.replay import ReplayService
 from services.storage.mcap_store import manifest_path
 from services.storage.sources import OpenedSource, open_source
 from services.transport.bus import Bus
 from services.transport.clock import Clock, WallClock
-from services.transport.zenoh_bus import ZenohBus
 
 
 class ServiceFailedError(HrsgError):
@@ -111,6 +108,7 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool =
     ``hrsg replay``; ``progress`` gets its lines. ``model=False`` leaves it to the
     services (``hrsg serve NAME``: one service per process, which resolves it itself
     only when it needs it)."""
+    check_run(cfg)  # every options table, before anything starts
     names = registry.selected(cfg)
     if not names:
         raise InputError("nothing to run: no replay file and no recording")
@@ -124,7 +122,7 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool =
                       else cfg.input_sha256,
                       tagmap_text=None if tm is None else tm.text,
                       tagmap_path=None if tm is None else tm.path)
-    if model and not _model_prepared(cfg):
+    if model and cfg.model is None:
         from services.stages.model import prepare_run_model  # numpy, scipy: only when run
 
         cfg, rm, secs = prepare_run_model(cfg, progress)
@@ -133,17 +131,41 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool =
     return cfg, source
 
 
-def _model_prepared(cfg: RunConfig) -> bool:
-    t = cfg.services_cfg.get("model")
-    return isinstance(t, dict) and t.get("prepared") is not None
+def start_up(cfg: RunConfig, progress: Callable[[str], None] | None = None
+             ) -> tuple[RunConfig, dict[str, Any]]:
+    """``hrsg replay``'s start-up: the run's model once (:func:`services.stages.model.
+    prepare_run_model`) and, in threads, what the services can prepare beside it
+    (:mod:`services.runtime.startup`): their imports here (torch) while a forked worker
+    identifies the model, then in that worker what they can compute without torch (steam
+    tables, the CUSUM threshold). Returns ``(cfg with the model, prepared)``, ``prepared``
+    for :func:`run_replay`; ``--processes``: each child starts its own service."""
+    from services.runtime.startup import StartUp
+    from services.stages.model import prepare_run_model
+
+    check_run(cfg)
+    prepared: dict[str, Any] = {}
+    names = cfg.services or registry.selected(cfg)
+    run = replace(cfg, services=names)
+    startup = None if cfg.processes else StartUp(
+        meanwhile=lambda: registry.prewarm(run),
+        beside=lambda model: registry.precompute(run, model),
+        settle=prepared.update)
+    cfg, rm, secs = prepare_run_model(run, progress=progress, startup=startup)
+    if rm is not None and progress is not None:
+        progress(f"{rm.describe()}, in {secs:.1f} s")
+        for w in rm.warnings:
+            progress(f"  model warning: {w}")
+    return cfg, prepared
 
 
 def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus | None = None,
                clock: Clock | None = None, stop: StopControl | None = None,
-               quiet: bool = False, verbose: int = 0) -> RunSummary:
+               quiet: bool = False, verbose: int = 0,
+               prepared: dict[str, Any] | None = None) -> RunSummary:
     """Run the pipeline on ``cfg``; returns when the replay has ended and all is recorded.
 
-    ``source``, ``bus`` and ``clock`` are injected by tests (threads layout only).
+    ``source``, ``bus`` and ``clock`` are injected by tests (threads layout only);
+    ``prepared``: what :func:`start_up` prepared for the services, by name.
     """
     cfg, source = prepare(cfg, source)
     stop = stop or StopControl()
@@ -157,13 +179,17 @@ def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus |
         results, errors, wall_s = out.results, out.errors, out.wall_s
         exc: BaseException | None = None
         for name, kind in out.error_types.items():
-            if kind in ("InputError", "ConfigError", "UsageError"):
+            if kind in exits.BAD_INPUT_NAMES:
                 exc = InputError(errors[name])
                 break
     else:
         clock = clock or WallClock()
         own_bus = bus is None
-        the_bus: Bus = ZenohBus.open(cfg.zenoh) if bus is None else bus
+        if bus is None:
+            from services.transport.zenoh_bus import ZenohBus
+
+            bus = ZenohBus.open(cfg.zenoh)
+        the_bus: Bus = bus
         try:
             services: list[Service] = []
             for name in cfg.services:
@@ -171,7 +197,7 @@ def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus |
                 if name == "replay" and source is not None:
                     svc = ReplayService(cfg, the_bus, clock, source=source)
                 else:
-                    svc = registry.build(name, cfg, the_bus, clock)
+                    svc = registry.build(name, cfg, the_bus, clock, prepared)
                 services.append(svc)
             with stop_on_signals(stop.signal):
                 outcome = run_in_threads(the_bus, services, stop=stop,

@@ -1,30 +1,20 @@
-"""The services ``hrsg replay`` and ``hrsg serve`` know, and when each takes part in a run.
+"""Building the services of a run from the declared topology (:mod:`services.runtime.topology`).
 
-To plug a new service into both layouts (threads and ``--processes``) add ONE entry to
-:data:`REGISTRY`::
-
-    ServiceEntry("estimator", "services.stages.estimator:build", always, order=20),
-
-``factory`` names a function ``build(cfg: RunConfig, bus: Bus, clock: Clock) -> Service``
-imported only when the service runs; ``wanted(cfg)`` says whether it takes part in a run
-(e.g. ``lambda cfg: cfg.mode == "twin"`` for the plant); ``order`` is the start order
-(lower first: consumers before producers; the replay starts last). The recorder waits for
-``service.end`` from every other service of the run, so a service must call
-``Service.finish()`` once it has processed the last tick (docs/internals.md).
-
-A run may add services of its own without editing this file:
-``RunConfig.services_cfg["extra"] = {"NAME": "module:function"}`` (site TOML
-``[services.extra]``), used by tests and site-specific tools.
+``hrsg replay`` (threads and ``--processes``), ``hrsg serve NAME``, ``hrsg up`` and the
+tests all build services here: :func:`selected` says which take part in a run, in start
+order; :func:`build` imports a stage's factory only when the stage runs, and hands it what
+the start-up prepared for it (:mod:`services.runtime.startup`). A service must call
+``Service.finish()`` once it has processed the last tick: the recorder waits for every
+other service of the run (docs/internals.md, "Write a new service").
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import ConfigError
+from services.runtime.topology import PIPELINE, load_object, topology_of
 
 if TYPE_CHECKING:
     from services.runtime.config import RunConfig
@@ -32,149 +22,66 @@ if TYPE_CHECKING:
     from services.transport.bus import Bus
     from services.transport.clock import Clock
 
-
-def always(cfg: RunConfig) -> bool:
-    return True
-
-
-def has_replay(cfg: RunConfig) -> bool:
-    return cfg.replay is not None
-
-
-def has_record(cfg: RunConfig) -> bool:
-    return cfg.record is not None
-
-
-def has_tail(cfg: RunConfig) -> bool:
-    """A live tail source: ``[services.tail]`` with a file (services/tail.py)."""
-    t = cfg.services_cfg.get("tail") or {}
-    return "file" in t and t.get("enabled", True) is not False
-
-
-def _enabled(cfg: RunConfig, name: str) -> bool:
-    """``[services.NAME] enabled = false`` leaves a registered service out of a run."""
-    return bool(cfg.services_cfg.get(name, {}).get("enabled", True))
-
-
-def wants_controller(cfg: RunConfig) -> bool:  # services.stages.controller (issue 5)
-    return _enabled(cfg, "controller")
-
-
-def wants_gains(cfg: RunConfig) -> bool:  # services.stages.gains: the PINN, for proposed only
-    return cfg.controller == "proposed" and _enabled(cfg, "gains")
-
-
-def wants_plant(cfg: RunConfig) -> bool:  # services.stages.plant: the closed-loop twin
-    return cfg.mode == "twin" and _enabled(cfg, "plant")
-
-
-def wants_estimator(cfg: RunConfig) -> bool:  # services.stages.estimator (issue 4)
-    return _enabled(cfg, "estimator")
-
-
-def wants_leakage(cfg: RunConfig) -> bool:  # services.stages.leakage (issue 4)
-    return _enabled(cfg, "leakage")
-
-
-@dataclass(frozen=True)
-class ServiceEntry:
-    name: str  # service name: key chunk of hrsg/<unit>/health/<name>, `hrsg serve NAME`
-    factory: str  # "module:function"; function(cfg, bus, clock) -> Service
-    wanted: Callable[[RunConfig], bool]  # takes part in this run?
-    order: int  # start order, lower first
-
-
-REGISTRY: list[ServiceEntry] = [
-    ServiceEntry("recorder", "services.stages.recorder:build", has_record, order=0),
-    ServiceEntry("leakage", "services.stages.leakage:build", wants_leakage, order=20),
-    ServiceEntry("estimator", "services.stages.estimator:build", wants_estimator, order=25),
-    ServiceEntry("controller", "services.stages.controller:build", wants_controller, order=30),
-    ServiceEntry("gains", "services.stages.gains:build", wants_gains, order=35),
-    ServiceEntry("plant", "services.stages.plant:build", wants_plant, order=90),
-    ServiceEntry("replay", "services.stages.replay:build", has_replay, order=100),
-    ServiceEntry("tail", "services.stages.tail:build", has_tail, order=100),  # live feed (ops)
-]
-
-
-def _extra(cfg: RunConfig) -> dict[str, str]:
-    extra = cfg.services_cfg.get("extra", {})
-    return {str(k): str(v) for k, v in extra.items()}
+Factory = Callable[..., "Service"]
 
 
 def names() -> list[str]:
-    """Every registered service name."""
-    return [e.name for e in REGISTRY]
+    """Every declared service name."""
+    return PIPELINE.names()
 
 
 def selected(cfg: RunConfig) -> tuple[str, ...]:
     """Names of the services that take part in ``cfg``'s run, in start order."""
-    chosen = [(e.order, e.name) for e in REGISTRY if e.wanted(cfg)]
-    chosen += [(50, name) for name in _extra(cfg)]
-    return tuple(name for _, name in sorted(chosen))
+    return topology_of(cfg).run_stages(cfg)
 
 
-def factory_of(name: str, cfg: RunConfig) -> Callable[[RunConfig, Bus, Clock], Service]:
-    spec = _extra(cfg).get(name)
-    if spec is None:
-        for e in REGISTRY:
-            if e.name == name:
-                spec = e.factory
-                break
-    if spec is None:
-        raise ConfigError(f"unknown service {name!r}; known: {', '.join(names())}")
-    module, _, func = spec.partition(":")
-    try:
-        fn: Callable[[RunConfig, Bus, Clock], Service] = getattr(
-            importlib.import_module(module), func)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"service {name!r}: cannot load {spec}: {exc}") from None
-    return fn
+def factory_of(name: str, cfg: RunConfig) -> Factory:
+    """The ``build`` function of service ``name`` (imported now)."""
+    st = topology_of(cfg).stage(name)
+    fn = load_object(st.factory, f"service {name!r}")
+    if not callable(fn):
+        raise ConfigError(f"service {name!r}: {st.factory} is not a function")
+    factory: Factory = fn
+    return factory
+
+
+def build(name: str, cfg: RunConfig, bus: Bus, clock: Clock,
+          prepared: Mapping[str, Any] | None = None) -> Service:
+    """Build the named service for ``cfg``'s run. ``prepared``: what the start-up computed
+    for the run's stages by name (:func:`precompute`); a stage that declares ``prepare``
+    gets its value as ``build(cfg, bus, clock, prepared=value)`` (None: build it itself)."""
+    st = topology_of(cfg).stage(name)
+    fn = factory_of(name, cfg)
+    if st.prepare is not None:
+        svc = fn(cfg, bus, clock, prepared=(prepared or {}).get(name))
+    else:
+        svc = fn(cfg, bus, clock)
+    svc.name = name
+    return svc
 
 
 def prewarm(cfg: RunConfig) -> None:
-    """Import what the services of ``cfg``'s run will need (each service's module, and
-    whatever its optional ``prewarm(cfg)`` imports: torch for the gains service), ahead of
-    building them: ``hrsg replay`` does it while its model is identified beside it
-    (services.stages.model.StartUp)."""
-    for _, warm in _hooks(cfg, "prewarm"):
-        warm(cfg)
-
-
-def _hooks(cfg: RunConfig, hook: str) -> list[tuple[str, Callable[..., Any]]]:
-    import sys
-
-    out = []
+    """Import what the services of ``cfg``'s run will need, ahead of building them: each
+    one's module and its declared ``prewarm(cfg)`` (torch, for the gains)."""
+    topo = topology_of(cfg)
     for name in cfg.services or selected(cfg):
-        fn = getattr(sys.modules.get(factory_of(name, cfg).__module__), hook, None)
-        if callable(fn):
-            out.append((name, fn))
-    return out
+        st = topo.stage(name)
+        factory_of(name, cfg)
+        if st.prewarm is not None:
+            load_object(st.prewarm, f"service {name!r} prewarm")(cfg)
 
 
 def precompute(cfg: RunConfig, model: Any) -> dict[str, Any]:
-    """What the services of ``cfg``'s run can compute before they start, without torch,
-    by service: each module's optional ``precompute(cfg, model) -> picklable | None``
-    (the high-fidelity plant's steam tables, the leak detector's CUSUM threshold).
-    ``model``: the run's :class:`services.stages.model.RunModel`, or None. ``hrsg replay``
-    runs it in the worker that identifies the model, then :func:`install` here."""
+    """What the services of ``cfg``'s run can compute before they start, without torch:
+    each declared ``prepare(cfg, model) -> picklable | None``, by service (the plant's
+    steam tables, the leak detector's CUSUM threshold). ``model``: the run's
+    :class:`services.stages.model.RunModel`, or None. Handed to :func:`build`."""
+    topo = topology_of(cfg)
     out: dict[str, Any] = {}
-    for name, fn in _hooks(cfg, "precompute"):
-        value = fn(cfg, model)
-        if value is not None:
-            out[name] = value
+    for name in cfg.services or selected(cfg):
+        st = topo.stage(name)
+        if st.prepare is not None:
+            value = load_object(st.prepare, f"service {name!r} prepare")(cfg, model)
+            if value is not None:
+                out[name] = value
     return out
-
-
-def install(cfg: RunConfig, computed: dict[str, Any]) -> None:
-    """Hand :func:`precompute`'s results to the services' modules (``install(cfg, value)``),
-    before they are built."""
-    for name, fn in _hooks(cfg, "install"):
-        if name in computed:
-            fn(cfg, computed[name])
-
-
-def build(name: str, cfg: RunConfig, bus: Bus, clock: Clock) -> Service:
-    """Build the named service for ``cfg``'s run."""
-    svc = factory_of(name, cfg)(cfg, bus, clock)
-    svc.name = name
-    return svc

@@ -1,17 +1,17 @@
 """Stream services: the deterministic ``t_ns`` join and the loop every stream service shares.
 
 * :class:`TickJoin`: joins the sample stream with the secondary streams a service waits for
-  (``gains``, ``estimate``, ``leak``: :data:`STREAMS`); a tick is handed out once every
-  stream has delivered it, a later tick or its end, so the result depends only on the
-  streams' contents, never on timing, speed or process layout.
-* :class:`StreamService`: the event and liveliness watch, the adaptive poll loop
-  (:func:`poll_loop`) and the end of the run, for the controller, gains and plant services.
+  (``gains``, ``estimate``, ``leak``: any stream of the topology); a tick is handed out
+  once every stream has delivered it, a later tick or its end, so the result depends only
+  on the streams' contents, never on timing, speed or process layout.
+* :class:`StreamService`: the end-of-stream watch (:class:`~services.runtime.liveness.
+  Liveness`), the adaptive poll loop (:func:`poll_loop`) and the end of the run, for the
+  controller, gains and plant services.
 * :class:`JoinedService`: a StreamService that subscribes to the samples and its
   secondary streams, joins them with a TickJoin and calls ``on_tick`` per joined tick;
   bad messages are counted, reported (``message.rejected``) and skipped, sample ``seq``
   gaps reported (``input.gap``), a run that ends short reported (``service.incomplete``).
-* Options shared by the joined services: :func:`resolve_leak_source`, :func:`leak_of`,
-  :func:`positive_int`.
+* Options shared by the joined services: :func:`resolve_leak_source`, :func:`leak_of`.
 """
 
 from __future__ import annotations
@@ -24,9 +24,11 @@ from typing import Any
 import msgspec
 
 from pipeline.errors import ConfigError
-from pipeline.messages import Gains, LeakStatus, PlantSample, StateEstimate
+from pipeline.messages import PlantSample
 from services.runtime.config import RunConfig
-from services.runtime.service import END_KIND, MAX_SLEEP_S, MIN_SLEEP_S, Service, worth_reporting
+from services.runtime.liveness import Liveness
+from services.runtime.service import MAX_SLEEP_S, MIN_SLEEP_S, Service, worth_reporting
+from services.runtime.topology import Topology, topology_of
 from services.transport import keys
 from services.transport.bus import Bus, Received, Subscription
 from services.transport.clock import Clock
@@ -36,13 +38,6 @@ POLL_SLICE_S = 0.05  # longest time inside one poll() [s]
 INCOMPLETE_KIND = "service.incomplete"  # Event.kind: finished without the last ticks
 INPUT_GAP_KIND = "input.gap"  # Event.kind: a joined service missed samples (seq gap)
 INPUT_GAP_EVENTS_IN_FULL = 10  # gaps reported one by one, then every 100th
-
-# Secondary streams a service may join with a sample: key, message type, producing service.
-STREAMS: dict[str, tuple[Any, type[Any], str]] = {
-    "gains": (keys.gains, Gains, "gains"),
-    "estimate": (keys.estimate, StateEstimate, "estimator"),
-    "leak": (keys.leak, LeakStatus, "leakage"),
-}
 
 _sample_dec = msgspec.json.Decoder(PlantSample)
 
@@ -73,14 +68,6 @@ def leak_of(source: str, got: Mapping[str, Any]) -> float | None:
         return 0.0
     msg = got.get(source)
     return None if msg is None else float(msg.leak_kg_s)
-
-
-def positive_int(table: Mapping[str, Any], service: str, key: str, default: int) -> int:
-    """An integer option >= 1 of ``[services.SERVICE]``; ConfigError otherwise."""
-    v = table.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise ConfigError(f"[services.{service}] {key} must be an integer >= 1, not {v!r}")
-    return v
 
 
 # ---------------------------------------------------------------------------------------
@@ -161,40 +148,48 @@ class TickJoin:
 
 
 class StreamService(Service, abc.ABC):
-    """Base of the controller, gains and plant services: the event and liveliness watch,
-    the adaptive poll loop and the end of the run.
+    """Base of the controller, gains and plant services: the end-of-stream watch, the
+    adaptive poll loop and the end of the run.
 
     Subclasses implement :meth:`setup_io`, :meth:`close_io` and :meth:`pump` (take what has
     arrived, handle it, return True if there was work) and set ``done_seq`` to the seq of
     the last tick handled. The service finishes (``service.end``) once the last tick the
-    replay announced has been handled; after a stop request, once the replay has announced
-    its end or has gone (crashed), or there is no replay in the run, or ``stop_wait_s``
+    source announced has been handled; after a stop request, once the source has announced
+    its end or has gone (crashed), or there is no source in the run, or ``stop_wait_s``
     has passed.
     """
 
-    shares_thread = True  # pump_once() says whether there was work (services.runtime.service)
+    shares_thread = True  # pump_once() says whether there was work (services.runtime)
     stop_wait_s = 10.0  # after a stop request, finish at the latest this much later [s]
     gone_grace_s = 2.0  # a producer whose token went without service.end (it crashed):
     #                     its stream counts as ended this long afterwards [s]
-    gone_quiet_s = 60.0  # the replay's token has been gone this long (longer than a
+    gone_quiet_s = 60.0  # the source's token has been gone this long (longer than a
     #                      supervisor's longest restart backoff, 30 s) without its replay.end
     #                      reaching here, and nothing has come for end_quiet_s: finish [s]
-    end_quiet_s = 10.0  # the replay has ended and nothing has arrived for this long: the
+    end_quiet_s = 10.0  # the source has ended and nothing has arrived for this long: the
     #                     ticks still awaited were lost on the way; finish, saying so [s]
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
         super().__init__(cfg, bus, clock)
+        self.topology: Topology = topology_of(cfg)
+        self.sources = self.topology.sources() & set(cfg.services)  # the run's sources
         self.done_seq = -1  # seq of the last tick handled
-        self.gone: set[str] = set()  # services whose token went away
-        self.ended_services: set[str] = set()  # services that published service.end
-        self._gone_at: dict[str, int] = {}  # token lost at (clock ns), per service
-        self._event_sub: Subscription | None = None
-        self._live_sub: Subscription | None = None
+        self.liveness: Liveness | None = None  # the end-of-stream watch (setup)
         self._stop_seen_ns: int | None = None
         self._last_work_ns: int | None = None  # when pump() last had work (clock ns)
         self._next_between_ns = 0  # pump_once: next between_polls() (clock ns)
         self._last_seq = -1  # seq of the last sample-stream tick accepted (take_sample)
         self._last_t: int | None = None  # its t_ns
+
+    @property
+    def gone(self) -> set[str]:
+        """Services whose token went away and has not come back."""
+        return set() if self.liveness is None else self.liveness.gone
+
+    @property
+    def ended_services(self) -> set[str]:
+        """Services that published ``service.end``."""
+        return set() if self.liveness is None else self.liveness.ended
 
     def take_sample(self, r: Received) -> PlantSample | None:
         """A message of a PlantSample stream (samples, or the twin's disturbances) decoded
@@ -214,8 +209,7 @@ class StreamService(Service, abc.ABC):
 
     def setup(self) -> None:
         self.setup_io()
-        self._event_sub = self.bus.subscribe(keys.event(self.unit), capacity=65536)
-        self._live_sub = self.bus.subscribe_liveliness(keys.health_all(self.unit))
+        self.liveness = Liveness(self.bus, self.unit, self.clock)
 
     def setup_io(self) -> None:
         """Declare publishers and data subscribers (subclasses)."""
@@ -224,9 +218,8 @@ class StreamService(Service, abc.ABC):
         """Close what :meth:`setup_io` opened (subclasses)."""
 
     def teardown(self) -> None:
-        for sub in (self._event_sub, self._live_sub):
-            if sub is not None:
-                sub.close()
+        if self.liveness is not None:
+            self.liveness.close()
         self.close_io()
 
     @abc.abstractmethod
@@ -234,14 +227,14 @@ class StreamService(Service, abc.ABC):
         """Take what has arrived and handle it; True if there was any work (subclasses)."""
 
     def _source_done(self) -> bool:
-        """The replay has ended here: its ``service.end`` arrived or its token is gone."""
-        return "replay" in self.ended_services or "replay" in self.gone
+        """A source of the run has ended here: its ``service.end`` arrived or its token is
+        gone."""
+        live = self.liveness
+        return live is not None and any(s in live.ended or s in live.gone for s in self.sources)
 
-    def _gone_for(self, name: str, seconds: float) -> bool:
-        """``name``'s token went at least ``seconds`` ago and has not come back."""
-        at = self._gone_at.get(name)
-        return name in self.gone and at is not None \
-            and self.clock.monotonic_ns() - at >= seconds * 1e9
+    def _source_gone_for(self, seconds: float) -> bool:
+        live = self.liveness
+        return live is not None and any(live.gone_for(s, seconds) for s in self.sources)
 
     def _quiet_for(self, seconds: float) -> bool:
         last = self._last_work_ns
@@ -253,28 +246,13 @@ class StreamService(Service, abc.ABC):
         everything they sent before it has arrived), or lost their token without it at
         least ``gone_grace_s`` ago (a crash; a token's loss may overtake data in flight,
         so it is not taken at once)."""
-        assert self._event_sub is not None and self._live_sub is not None
-        out: set[str] = set()
-        while (e := self._event_sub.try_recv()) is not None:
-            head = self.note_event(e.payload)
-            if head is not None and head.kind == END_KIND and head.source:
-                self.ended_services.add(head.source)
-                out.add(head.source)
-        now = self.clock.monotonic_ns()
-        while (lv := self._live_sub.try_recv()) is not None:
-            name = keys.service_of_health(lv.key)
-            if name is None:
-                continue
-            if lv.kind == "delete":
-                self.gone.add(name)
-                self._gone_at.setdefault(name, now)
-            else:
-                self.gone.discard(name)
-                self._gone_at.pop(name, None)
-        for name, at in self._gone_at.items():
-            if name not in self.ended_services and now - at >= self.gone_grace_s * 1e9:
-                out.add(name)
-        return out
+        live = self.liveness
+        assert live is not None
+        live.update()
+        end = live.stream_end
+        if end is not None:
+            self.replay_end = (end.last_seq, end.last_t_ns)
+        return live.finished(self.gone_grace_s)
 
     def poll(self, timeout_s: float) -> bool:
         self.between_polls()
@@ -286,7 +264,7 @@ class StreamService(Service, abc.ABC):
 
     def pump_once(self) -> tuple[bool, bool]:
         """One pump, no waiting, for a runner that drives several services from one thread
-        (services.runtime.service.run_in_threads): (still running, had work). Calls
+        (services.runtime.threads.run_in_threads): (still running, had work). Calls
         :meth:`between_polls` every POLL_SLICE_S."""
         now = self.clock.monotonic_ns()
         if now >= self._next_between_ns:
@@ -312,12 +290,12 @@ class StreamService(Service, abc.ABC):
             self.finish()
             return True
         if (end is not None and self._source_done() and self._quiet_for(self.end_quiet_s)) \
-                or (end is None and self._gone_for("replay", self.gone_quiet_s)
+                or (end is None and self._source_gone_for(self.gone_quiet_s)
                     and self._quiet_for(self.end_quiet_s)):
-            # The replay has ended, and what this service still waits for has not come:
+            # The source has ended, and what this service still waits for has not come:
             # lost on the way (a link closed under backpressure, a producer that died).
             # Waiting longer would hang the run; finish and say how far it got.
-            # Without replay.end (lost with the link that carried it), the replay's token
+            # Without replay.end (lost with the link that carried it), the source's token
             # has gone: it has exited, and nothing it sent is still coming.
             if end is not None:
                 missing: int | None = end[0] - self.done_seq
@@ -338,7 +316,9 @@ class StreamService(Service, abc.ABC):
             now = self.clock.monotonic_ns()
             if self._stop_seen_ns is None:
                 self._stop_seen_ns = now
-            if (end is not None or "replay" not in self.cfg.services or "replay" in self.gone
+            live = self.liveness
+            if (end is not None or not self.sources
+                    or (live is not None and bool(self.sources & live.gone))
                     or now - self._stop_seen_ns >= self.stop_wait_s * 1e9):
                 self.finish()
                 return True
@@ -365,21 +345,27 @@ class JoinedService(StreamService):
         self.input_missing = 0  # samples this service never got (seq gaps) [ticks]
         self.input_gaps = 0  # seq gaps seen on the sample stream
         self._last_sec_t: dict[str, int] = {}
-        self._producers: dict[str, str] = {}  # producing service -> stream
+        self._producers: dict[str, list[str]] = {}  # producing service -> its joined streams
+        self._types: dict[str, type[Any]] = {}  # joined stream -> message type
 
     # --- lifecycle ------------------------------------------------------------------
     def setup_io(self) -> None:
         self.join = TickJoin(self.streams)
         self.missing = {s: 0 for s in self.streams}
-        self._producers = {STREAMS[s][2]: s for s in self.streams}
+        topo = self.topology
+        self._producers = {}
+        for s in self.streams:
+            self._types[s] = topo.stream(s).message
+            for name in topo.producers(s):
+                self._producers.setdefault(name, []).append(s)
         self.setup_outputs()
         for s in self.streams:
-            self._subs[s] = self.bus.subscribe(STREAMS[s][0](self.unit))
+            self._subs[s] = self.bus.subscribe(keys.stream(self.unit, s))
         self._sample_sub = self.bus.subscribe(keys.sample(self.unit))
 
     def upstream(self) -> set[str]:
-        # the producers of the streams it joins, and the twin's plant (samples)
-        return {STREAMS[s][2] for s in self.streams} | {"plant"}
+        """The producers of the samples and of the streams it joins (the flow order)."""
+        return self.topology.upstream(self.name, ("sample", *self.streams))
 
     def setup_outputs(self) -> None:
         """Declare publishers (subclasses)."""
@@ -429,9 +415,9 @@ class JoinedService(StreamService):
         """Take what has arrived and handle the ticks that are ready; True if any work."""
         worked = False
         assert self._sample_sub is not None
-        ended = [self._producers[n] for n in self.watch() if n in self._producers]
+        ended = [s for n in self.watch() for s in self._producers.get(n, ())]
         for s, sub in self._subs.items():
-            typ = STREAMS[s][1]
+            typ = self._types[s]
             while (r := sub.try_recv()) is not None:
                 worked = True
                 try:
@@ -472,7 +458,7 @@ class JoinedService(StreamService):
             worked = True
             t, smp, got, orphans = j
             for s, ts, _ in orphans:
-                self.reject(STREAMS[s][0](self.unit), f"no sample at t_ns {ts}", ts)
+                self.reject(keys.stream(self.unit, s), f"no sample at t_ns {ts}", ts)
             for s, m in got.items():
                 if m is None:
                     self.missing[s] += 1

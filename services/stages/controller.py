@@ -27,9 +27,10 @@ gains, estimator, leak detector and model services).
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import replace
 from typing import Any
+
+import msgspec
 
 from pipeline.control import (
     CONTROLLER_KINDS,
@@ -45,13 +46,9 @@ from pipeline.control.controller import Mode
 from pipeline.errors import ConfigError
 from pipeline.messages import Gains, PlantSample, encode
 from services.runtime.config import RunConfig
-from services.runtime.stream import (
-    STREAMS,
-    JoinedService,
-    leak_of,
-    positive_int,
-    resolve_leak_source,
-)
+from services.runtime.loader import Options, options
+from services.runtime.stream import LEAK_SOURCES, JoinedService, leak_of, resolve_leak_source
+from services.runtime.topology import PIPELINE
 from services.transport import keys
 from services.transport.bus import Bus, Publisher
 from services.transport.clock import Clock
@@ -59,60 +56,56 @@ from services.transport.clock import Clock
 ACTIVE_ENV = "HRSG_ALLOW_ACTIVE"  # must be "1" for mode = "active"
 
 
-def _table(cfg: RunConfig, name: str) -> dict[str, Any]:
-    t = cfg.services_cfg.get(name, {})
-    if not isinstance(t, Mapping):
-        raise ConfigError(f"[services.{name}] must be a table")
-    return dict(t)
-
-
-@dataclass(frozen=True)
-class ControllerServiceOptions:
+class ControllerServiceOptions(Options, frozen=True):
     """``[services.controller]`` of a site TOML (or ``RunConfig.services_cfg``)."""
 
     mode: str = "shadow"  # output mode outside twin runs: shadow | active (needs the env flag)
     leak_source: str = "auto"  # auto | estimate | leak | none (module docstring)
     wait_for: tuple[str, ...] | None = None  # streams joined per tick; None = wait_streams()
     max_pending_ticks: int = 256  # samples read ahead of the join at most [ticks]
-    law: ControllerConfig = field(default_factory=ControllerConfig)  # [services.controller.law]
+    law_table: dict[str, Any] = msgspec.field(default_factory=dict, name="law")  # law fields
 
-    @classmethod
-    def from_run(cls, cfg: RunConfig) -> ControllerServiceOptions:
-        t = _table(cfg, "controller")
-        known = {f.name for f in fields(cls)} | {"enabled"}
-        unknown = sorted(set(t) - known)
-        if unknown:
-            raise ConfigError(f"[services.controller]: unknown option(s) {', '.join(unknown)}")
+    def __post_init__(self) -> None:
+        if self.mode not in ("shadow", "active"):
+            raise ValueError(f"mode must be shadow or active, not {self.mode!r}")
+        if self.leak_source not in LEAK_SOURCES:
+            raise ValueError(f"leak_source must be one of {', '.join(LEAK_SOURCES)}, "
+                             f"not {self.leak_source!r}")
+        if self.max_pending_ticks < 1:
+            raise ValueError("max_pending_ticks must be >= 1")
+        known = [s.name for s in PIPELINE.streams]
+        bad = [s for s in self.wait_for or () if s not in known]
+        if bad:
+            raise ValueError(f"wait_for: unknown stream(s) {', '.join(bad)}; known: "
+                             f"{', '.join(known)}")
+
+    def law(self, controller: str) -> ControllerConfig:
+        """``[services.controller.law]`` as the control law of a run of ``controller``."""
+        law_t = dict(self.law_table)
+        if law_t.setdefault("controller", controller) != controller:
+            raise ConfigError(f"[services.controller.law] controller = "
+                              f"{law_t['controller']!r} disagrees with the run's controller "
+                              f"{controller!r} (set it once, top-level or --controller)")
+        try:
+            return ControllerConfig.from_dict(law_t)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"[services.controller.law]: {exc}") from None
+
+    def check(self, cfg: RunConfig) -> None:
+        """What depends on the run: its controller, the environment flag of active mode."""
         if cfg.controller not in CONTROLLER_KINDS:
             raise ConfigError(f"controller must be one of {', '.join(CONTROLLER_KINDS)}, "
                               f"not {cfg.controller!r}")
-        law_t = dict(t.get("law", {}))
-        if law_t.setdefault("controller", cfg.controller) != cfg.controller:
-            raise ConfigError(f"[services.controller.law] controller = "
-                              f"{law_t['controller']!r} disagrees with the run's controller "
-                              f"{cfg.controller!r} (set it once, top-level or --controller)")
-        try:
-            law = ControllerConfig.from_dict(law_t)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"[services.controller.law]: {exc}") from None
-        mode = str(t.get("mode", "shadow"))
-        if mode not in ("shadow", "active"):
-            raise ConfigError(f"[services.controller] mode must be shadow or active, not {mode!r}")
-        if mode == "active" and os.environ.get(ACTIVE_ENV) != "1":
+        self.law(cfg.controller)
+        if self.mode == "active" and os.environ.get(ACTIVE_ENV) != "1":
             raise ConfigError(f"[services.controller] mode = \"active\" also needs the "
                               f"environment flag {ACTIVE_ENV}=1 (active only labels the "
                               "output; nothing is written to a DCS)")
-        wait = t.get("wait_for")
-        wait_t = None if wait is None else tuple(str(s) for s in wait)
-        if wait_t is not None:
-            bad = [s for s in wait_t if s not in STREAMS]
-            if bad:
-                raise ConfigError(f"[services.controller] wait_for: unknown stream(s) "
-                                  f"{', '.join(bad)}; known: {', '.join(STREAMS)}")
-        opts = cls(mode=mode, leak_source=str(t.get("leak_source", "auto")), wait_for=wait_t,
-                   max_pending_ticks=positive_int(t, "controller", "max_pending_ticks", 256),
-                   law=law)
-        resolve_leak_source(cfg, opts.leak_source)  # validates
+
+    @classmethod
+    def from_run(cls, cfg: RunConfig) -> ControllerServiceOptions:
+        opts = options(cfg, "controller", cls)
+        opts.check(cfg)
         return opts
 
 
@@ -182,7 +175,7 @@ class ControllerService(JoinedService):
             raise ConfigError(f"leak_source {self.leak_source} is not in wait_for")
         self.max_pending = max(1, self.opts.max_pending_ticks)
         self.mode = run_mode(cfg, self.opts)
-        self.core = ControllerCore(self.opts.law, self.mode)
+        self.core = ControllerCore(self.opts.law(cfg.controller), self.mode)
         self.frozen_ticks = 0
         self._seq = 0
         self._pub: Publisher | None = None
@@ -212,7 +205,7 @@ class ControllerService(JoinedService):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> ControllerService:
-    """Registry factory (services.runtime.registry)."""
+    """Factory of the stage (services.runtime.topology)."""
     return ControllerService(cfg, bus, clock)
 
 

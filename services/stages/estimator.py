@@ -35,52 +35,41 @@ Options, ``[services.estimator]``::
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
 from typing import Any
 
+import msgspec
+
 from pipeline import estimator as est
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import InputError
+from pipeline.identify.window import NS
 from pipeline.messages import PlantSample, Severity, encode
 from services.runtime.config import RunConfig
-from services.stages.model import NS, ModelService, RunModel
+from services.runtime.loader import Options, options, overrides
+from services.stages.model import ModelService, RunModel
 from services.transport import keys
 from services.transport.bus import Bus, Publisher
 from services.transport.clock import Clock
 
 
-@dataclass(frozen=True)
-class EstimatorOptions:
+class EstimatorOptions(Options, frozen=True):
     """``[services.estimator]`` of a site TOML (or ``RunConfig.services_cfg``)."""
 
     reject_summary_s: float = 900.0  # one summary of gate rejections per this plant time [s]
     inflate_event_min_s: float = 60.0  # least spacing of estimate.inflated per row [s]
     max_pending_ticks: int = 256  # samples read ahead at most [ticks]
-    filter: Mapping[str, Any] = field(default_factory=dict)  # EstimatorConfig overrides
+    filter: dict[str, Any] = msgspec.field(default_factory=dict)  # EstimatorConfig overrides
+
+    def __post_init__(self) -> None:
+        if not (self.reject_summary_s > 0 and self.inflate_event_min_s >= 0):
+            raise ValueError("reject_summary_s must be > 0 and inflate_event_min_s >= 0")
+        if self.max_pending_ticks < 1:
+            raise ValueError("max_pending_ticks must be >= 1")
+        overrides(est.EstimatorConfig, self.filter, "services.estimator.filter",
+                  skip=("params", "valve"))  # names and types checked here
 
     @classmethod
     def from_run(cls, cfg: RunConfig) -> EstimatorOptions:
-        t = cfg.services_cfg.get("estimator", {})
-        if not isinstance(t, Mapping):
-            raise ConfigError("[services.estimator] must be a table")
-        known = {f.name for f in fields(cls)} | {"enabled"}
-        unknown = sorted(set(t) - known)
-        if unknown:
-            raise ConfigError(f"[services.estimator]: unknown option(s) {', '.join(unknown)}")
-        flt = t.get("filter", {})
-        if not isinstance(flt, Mapping):
-            raise ConfigError("[services.estimator.filter] must be a table")
-        try:
-            opts = cls(reject_summary_s=float(t.get("reject_summary_s", 900.0)),
-                       inflate_event_min_s=float(t.get("inflate_event_min_s", 60.0)),
-                       max_pending_ticks=int(t.get("max_pending_ticks", 256)),
-                       filter=dict(flt))
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"[services.estimator]: {exc}") from None
-        if not (opts.reject_summary_s > 0 and opts.inflate_event_min_s >= 0):
-            raise ConfigError("[services.estimator] reject_summary_s must be > 0 and "
-                              "inflate_event_min_s >= 0")
-        return opts
+        return options(cfg, "estimator", cls)
 
 
 Ev = tuple[str, Severity, str, dict[str, Any]]  # kind, severity, text, data of one event
@@ -256,5 +245,5 @@ class EstimatorService(ModelService):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> EstimatorService:
-    """Registry factory (services.runtime.registry)."""
+    """Factory of the stage (services.runtime.topology)."""
     return EstimatorService(cfg, bus, clock)

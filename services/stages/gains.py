@@ -29,7 +29,7 @@ Runs only with ``--controller proposed`` (registry).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,8 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.messages import Gains, PlantSample, encode
 from pipeline.signals import is_usable
 from services.runtime.config import RunConfig
-from services.runtime.stream import JoinedService, leak_of, positive_int, resolve_leak_source
+from services.runtime.loader import Options, options
+from services.runtime.stream import LEAK_SOURCES, JoinedService, leak_of, resolve_leak_source
 from services.transport import keys
 from services.transport.bus import Bus, Publisher
 from services.transport.clock import Clock
@@ -46,36 +47,30 @@ REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CHECKPOINT = REPO / "recordings" / "models" / "pinn-small.pt"
 
 
-@dataclass(frozen=True)
-class GainsOptions:
+class GainsOptions(Options, frozen=True):
     """``[services.gains]`` of a site TOML (or ``RunConfig.services_cfg``)."""
 
-    checkpoint: str | None = str(DEFAULT_CHECKPOINT)  # PINN checkpoint; None = untrained net
+    checkpoint: str | None = str(DEFAULT_CHECKPOINT)  # PINN checkpoint; "none" = untrained
     leak_source: str = "auto"  # auto | estimate | leak | none
     max_pending_ticks: int = 256  # samples read ahead of the join at most [ticks]
-    pinn: Mapping[str, Any] | None = None  # PinnConfig fields overriding the checkpoint's
+    pinn: dict[str, Any] | None = None  # PinnConfig fields overriding the checkpoint's
+
+    def __post_init__(self) -> None:
+        if self.leak_source not in LEAK_SOURCES:
+            raise ValueError(f"leak_source must be one of {', '.join(LEAK_SOURCES)}, "
+                             f"not {self.leak_source!r}")
+        if self.max_pending_ticks < 1:
+            raise ValueError("max_pending_ticks must be >= 1")
+
+    @property
+    def checkpoint_file(self) -> str | None:
+        """The checkpoint to load; None for an untrained network (``"none"`` or ``""``)."""
+        ck = self.checkpoint
+        return None if ck is None or ck.lower() in ("", "none") else ck
 
     @classmethod
     def from_run(cls, cfg: RunConfig) -> GainsOptions:
-        t = cfg.services_cfg.get("gains", {})
-        if not isinstance(t, Mapping):
-            raise ConfigError("[services.gains] must be a table")
-        known = {f.name for f in fields(cls)} | {"enabled"}
-        unknown = sorted(set(t) - known)
-        if unknown:
-            raise ConfigError(f"[services.gains]: unknown option(s) {', '.join(unknown)}")
-        ck = t.get("checkpoint", str(DEFAULT_CHECKPOINT))
-        if ck is not None and str(ck).lower() in ("", "none"):
-            ck = None
-        pinn = t.get("pinn")
-        if pinn is not None and not isinstance(pinn, Mapping):
-            raise ConfigError("[services.gains.pinn] must be a table")
-        opts = cls(checkpoint=None if ck is None else str(ck),
-                   leak_source=str(t.get("leak_source", "auto")),
-                   max_pending_ticks=positive_int(t, "gains", "max_pending_ticks", 256),
-                   pinn=None if pinn is None else dict(pinn))
-        resolve_leak_source(cfg, opts.leak_source)  # validates
-        return opts
+        return options(cfg, "gains", cls)
 
 
 def pinn_inputs(sample: PlantSample, leak_kg_s: float | None) -> Any:
@@ -149,7 +144,7 @@ class GainsService(JoinedService):
         self.leak_source = resolve_leak_source(cfg, self.opts.leak_source)
         self.streams = () if self.leak_source == "none" else (self.leak_source,)
         self.max_pending = max(1, self.opts.max_pending_ticks)
-        self.core = GainsCore(self.opts.checkpoint, self.opts.pinn)
+        self.core = GainsCore(self.opts.checkpoint_file, self.opts.pinn)
         self._seq = 0
         self.adapt_steps = 0
         self.frozen_ticks = 0
@@ -179,7 +174,7 @@ class GainsService(JoinedService):
         r = super().result()
         r.update(gains=self._seq, adapt_steps=self.adapt_steps, frozen_ticks=self.frozen_ticks,
                  max_weight_abs=self.max_weight_abs, leak_source=self.leak_source,
-                 checkpoint=self.opts.checkpoint)
+                 checkpoint=self.opts.checkpoint_file)
         return r
 
 
@@ -189,7 +184,7 @@ def prewarm(cfg: RunConfig) -> None:
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> GainsService:
-    """Registry factory (services.runtime.registry)."""
+    """Factory of the stage (services.runtime.topology)."""
     return GainsService(cfg, bus, clock)
 
 

@@ -44,15 +44,19 @@ import json
 import math
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from typing import Any
 
+import msgspec
+
 from pipeline import leakage
-from pipeline.errors import ConfigError, InputError
-from pipeline.leakage import cusum
+from pipeline.errors import InputError
+from pipeline.identify.window import NS
+from pipeline.leakage import AlarmConfig, LeakConfig, cusum
 from pipeline.messages import LeakStatus, PlantSample, StateEstimate, encode
 from services.runtime.config import RunConfig
-from services.stages.model import NS, ModelService, RunModel
+from services.runtime.loader import Options, options, overrides
+from services.stages.model import ModelService, RunModel
 from services.transport import keys
 from services.transport.bus import Bus, PendingQuery, Publisher, QueryInbox
 from services.transport.clock import Clock
@@ -62,28 +66,28 @@ MAX_TEXT = 200  # longest user / note kept [characters]
 MAX_QUEUED = 64  # commands waiting for the next tick at most
 
 
-@dataclass(frozen=True)
-class LeakageOptions:
+class LeakageOptions(Options, frozen=True):
     """``[services.leakage]`` of a site TOML (or ``RunConfig.services_cfg``)."""
 
     use_estimate: bool = True  # join the estimator's leak estimate when the estimator runs
     max_pending_ticks: int = 256  # samples read ahead of the join at most [ticks]
-    detector: Mapping[str, Any] = field(default_factory=dict)  # LeakConfig overrides
+    detector: dict[str, Any] = msgspec.field(default_factory=dict)  # LeakConfig overrides
+
+    def __post_init__(self) -> None:
+        if self.max_pending_ticks < 1:
+            raise ValueError("max_pending_ticks must be >= 1")
+        det = dict(self.detector)
+        alarm = det.pop("alarm", None)
+        overrides(LeakConfig, det, "services.leakage.detector",
+                  skip=("valve", "params"))  # names and types checked here
+        if alarm is not None:
+            if not isinstance(alarm, dict):
+                raise ValueError("[services.leakage.detector.alarm] must be a table")
+            overrides(AlarmConfig, alarm, "services.leakage.detector.alarm")
 
     @classmethod
     def from_run(cls, cfg: RunConfig) -> LeakageOptions:
-        t = cfg.services_cfg.get("leakage", {})
-        if not isinstance(t, Mapping):
-            raise ConfigError("[services.leakage] must be a table")
-        known = {f.name for f in fields(cls)} | {"enabled"}
-        unknown = sorted(set(t) - known)
-        if unknown:
-            raise ConfigError(f"[services.leakage]: unknown option(s) {', '.join(unknown)}")
-        det = t.get("detector", {})
-        if not isinstance(det, Mapping):
-            raise ConfigError("[services.leakage.detector] must be a table")
-        return cls(use_estimate=bool(t.get("use_estimate", True)),
-                   max_pending_ticks=int(t.get("max_pending_ticks", 256)), detector=dict(det))
+        return options(cfg, "leakage", cls)
 
 
 @dataclass(frozen=True)
@@ -123,8 +127,10 @@ class LeakageService(ModelService):
 
     name = "leakage"
 
-    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock) -> None:
+    def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock,
+                 prepared: PreparedThreshold | None = None) -> None:
         super().__init__(cfg, bus, clock)
+        self.prepared = prepared  # the start-up's CUSUM threshold (prepare)
         self.opts = LeakageOptions.from_run(cfg)
         self.streams = ("estimate",) if (self.opts.use_estimate
                                           and "estimator" in cfg.services) else ()
@@ -142,7 +148,9 @@ class LeakageService(ModelService):
 
     def configure(self, rm: RunModel) -> None:
         self.lcfg = rm.leak_config(self.opts.detector)
-        self.state = leakage.init(self.lcfg)  # derives the CUSUM threshold (once)
+        p = self.prepared
+        h = p.h if p is not None and p.key == threshold_key(self.lcfg) else None
+        self.state = leakage.init(self.lcfg, h=h)  # derives the CUSUM threshold unless given
 
     def setup_outputs(self) -> None:
         self._pub = self.bus.publisher(keys.leak(self.unit))
@@ -316,20 +324,31 @@ def _json(obj: Any) -> bytes:
     return json.dumps(obj).encode()
 
 
-def precompute(cfg: RunConfig, model: RunModel | None) -> Any:
-    """The CUSUM threshold of the run's detector (scipy: 0.3-0.5 s to import), ahead of
-    :func:`build` (services.runtime.registry.precompute); None without a model yet (live feed)."""
+@dataclass(frozen=True)
+class PreparedThreshold:
+    """The CUSUM threshold of a detector configuration, computed at start-up."""
+
+    key: tuple[float, float, float, float]  # threshold_key() of the configuration
+    h: float  # the threshold [kg/s]
+
+
+def threshold_key(lcfg: LeakConfig) -> tuple[float, float, float, float]:
+    """What the CUSUM threshold depends on: (ARL0 [ticks], drift, sigma, long-run sigma)."""
+    return (cusum.arl0_ticks(lcfg.false_alarms_per_day, lcfg.period_s), lcfg.nu,
+            lcfg.sigma_kg_s, lcfg.sigma_lr)
+
+
+def prepare(cfg: RunConfig, model: RunModel | None) -> PreparedThreshold | None:
+    """The CUSUM threshold of the run's detector (scipy: 0.3-0.5 s to import), computed at
+    start-up beside the model's identification (services.runtime.startup) and handed to
+    :func:`build`; None without a model yet (live feed)."""
     if model is None:
         return None
-    model.leak_config(LeakageOptions.from_run(cfg).detector).threshold()
-    return cusum.known_thresholds()
+    lcfg = model.leak_config(LeakageOptions.from_run(cfg).detector)
+    return PreparedThreshold(threshold_key(lcfg), lcfg.threshold())
 
 
-def install(cfg: RunConfig, thresholds: Any) -> None:
-    """Cache :func:`precompute`'s thresholds (services.runtime.registry.install)."""
-    cusum.remember_thresholds(thresholds)
-
-
-def build(cfg: RunConfig, bus: Bus, clock: Clock) -> LeakageService:
-    """Registry factory (services.runtime.registry)."""
-    return LeakageService(cfg, bus, clock)
+def build(cfg: RunConfig, bus: Bus, clock: Clock,
+          prepared: PreparedThreshold | None = None) -> LeakageService:
+    """Factory of the stage (services.runtime.topology); ``prepared``: :func:`prepare`'s."""
+    return LeakageService(cfg, bus, clock, prepared)

@@ -43,7 +43,7 @@ import importlib
 import math
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -54,7 +54,8 @@ from pipeline.errors import ConfigError, HrsgError, InputError
 from pipeline.messages import ControlCommand, PlantSample, encode
 from pipeline.signals import is_usable
 from services.runtime.config import RunConfig
-from services.runtime.stream import StreamService, positive_int
+from services.runtime.loader import Options, options
+from services.runtime.stream import StreamService
 from services.transport import keys
 from services.transport.bus import Bus, Publisher, Subscription
 from services.transport.clock import Clock
@@ -74,26 +75,20 @@ class PlantError(HrsgError):
     """The plant model failed (its exception, or a result that is not a dict of numbers)."""
 
 
-@dataclass(frozen=True)
-class PlantOptions:
+class PlantOptions(Options, frozen=True):
     """``[services.plant]`` of a site TOML (or ``RunConfig.services_cfg``)."""
 
     truth: bool = True  # take the true leak from FILE.truth.csv beside the replayed file
     truth_file: str | None = None  # an explicit truth file instead [CSV: t_ns, leak_kg_s]
     max_pending_ticks: int = 256  # disturbance ticks read ahead at most [ticks]
 
+    def __post_init__(self) -> None:
+        if self.max_pending_ticks < 1:
+            raise ValueError("max_pending_ticks must be >= 1")
+
     @classmethod
     def from_run(cls, cfg: RunConfig) -> PlantOptions:
-        t = cfg.services_cfg.get("plant", {})
-        if not isinstance(t, Mapping):
-            raise ConfigError("[services.plant] must be a table")
-        known = {f.name for f in fields(cls)} | {"enabled"}
-        unknown = sorted(set(t) - known)
-        if unknown:
-            raise ConfigError(f"[services.plant]: unknown option(s) {', '.join(unknown)}")
-        tf = t.get("truth_file")
-        return cls(truth=bool(t.get("truth", True)), truth_file=None if tf is None else str(tf),
-                   max_pending_ticks=positive_int(t, "plant", "max_pending_ticks", 256))
+        return options(cfg, "plant", cls)
 
 
 # ---------------------------------------------------------------------------------------
@@ -105,13 +100,14 @@ def is_hifi(spec: str | None) -> bool:
     return spec is None or spec in ("", "hifi")
 
 
-def load_plant(spec: str | None) -> PlantModel:
+def load_plant(spec: str | None, tables: Any = None) -> PlantModel:
     """The plant named by ``--plant`` (module docstring); ConfigError when it cannot be
-    built."""
+    built. ``tables``: the high-fidelity plant's steam tables, built at start-up
+    (:func:`prepare`); None: it builds them."""
     if spec is None or is_hifi(spec):
         from pipeline.plant.hifi import HifiPlant
 
-        return HifiPlant()
+        return HifiPlant(tables=tables)
     if Path(spec).is_file():
         try:
             from pipeline.identify.twin import FittedPlant
@@ -319,10 +315,10 @@ class PlantService(StreamService):
     name = "plant"
 
     def __init__(self, cfg: RunConfig, bus: Bus, clock: Clock,
-                 plant: PlantModel | None = None) -> None:
+                 plant: PlantModel | None = None, tables: Any = None) -> None:
         super().__init__(cfg, bus, clock)
         self.opts = PlantOptions.from_run(cfg)
-        self.twin = TwinCore(plant if plant is not None else load_plant(cfg.plant),
+        self.twin = TwinCore(plant if plant is not None else load_plant(cfg.plant, tables),
                              truth_for(cfg, self.opts))
         self.max_pending = max(1, self.opts.max_pending_ticks)
         self._pending: deque[PlantSample] = deque()  # disturbance ticks read, not simulated
@@ -399,10 +395,10 @@ class PlantService(StreamService):
         return worked
 
 
-def precompute(cfg: RunConfig, model: Any) -> Any:
+def prepare(cfg: RunConfig, model: Any) -> Any:
     """The high-fidelity plant's steam tables (0.1 s to build, 0.3 s to import iapws and
-    scipy), ahead of :func:`build` (services.runtime.registry.precompute): None for a user's
-    plant."""
+    scipy), computed at start-up beside the model's identification
+    (services.runtime.startup) and handed to :func:`build`: None for a user's plant."""
     if not is_hifi(cfg.plant):
         return None
     from pipeline.plant.hifi import HifiParams
@@ -412,13 +408,7 @@ def precompute(cfg: RunConfig, model: Any) -> Any:
     return steam_tables(p.p_steam_bar, p.p_spray_bar)
 
 
-def install(cfg: RunConfig, tables: Any) -> None:
-    """Cache :func:`precompute`'s tables (services.runtime.registry.install)."""
-    from pipeline.plant.steam import remember_steam_tables
-
-    remember_steam_tables(tables)
-
-
-def build(cfg: RunConfig, bus: Bus, clock: Clock) -> PlantService:
-    """Registry factory (services.runtime.registry)."""
-    return PlantService(cfg, bus, clock)
+def build(cfg: RunConfig, bus: Bus, clock: Clock, prepared: Any = None) -> PlantService:
+    """Factory of the ``plant`` stage (services.runtime.topology); ``prepared``: the steam
+    tables of :func:`prepare`."""
+    return PlantService(cfg, bus, clock, tables=prepared)

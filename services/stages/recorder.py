@@ -14,9 +14,10 @@
   attachments. Chunks are closed at least every ``flush_period_s`` of wall time, so a
   SIGKILL loses at most about that much. Split by size or recorded duration on request.
 - Finishes when every other service of the run has published ``service.end`` (or lost its
-  liveliness token), or after a stop request once that is done or ``drain_timeout_s``
-  passed; then writes the summary and the audit manifest beside each file. A service whose
-  token comes back (restarted under ``hrsg up``) is no longer counted as lost.
+  liveliness token: :class:`~services.runtime.liveness.Liveness`, fed the events it
+  records), or after a stop request once that is done or ``drain_timeout_s`` passed; then
+  writes the summary and the audit manifest beside each file. A service whose token comes
+  back (restarted under ``hrsg up``) is no longer counted as lost.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ import msgspec
 from pipeline import __version__
 from pipeline.errors import UsageError
 from services.runtime.config import RunConfig, to_dict
-from services.runtime.service import END_KIND, Service
+from services.runtime.liveness import Liveness
+from services.runtime.service import Service
 from services.storage.mcap_store import Recording, RecordingHeader
 from services.transport import keys
 from services.transport.bus import Bus, Received, Subscription
@@ -75,13 +77,10 @@ class RecorderService(Service):
         if cfg.record is None:
             raise UsageError("the recorder needs [record] options (an output file)")
         self.opts = cfg.record
-        self.expected = set(cfg.services) - {self.name}
-        self.ended_services: set[str] = set()
-        self.lost_services: set[str] = set()
-        self._alive: set[str] = set()
+        self.expected = set(cfg.services) - {self.name}  # every other service of the run
+        self.liveness: Liveness | None = None  # fed the events it records (setup)
         self._recording: Recording | None = None
         self._sub: Subscription | None = None
-        self._live: Subscription | None = None
         self._kinds: dict[str, int] = {}  # key -> 0 plain, 1 event, 2 health
         self._last_log_ns = 0
         self._flush_period_ns = round(self.opts.flush_period_s * 1e9)
@@ -107,14 +106,15 @@ class RecorderService(Service):
             chunk_size_bytes=o.chunk_size_bytes, compression=o.compression,
             manifest=o.manifest, run_id=cfg.run_id)
         self._next_flush_ns = self.clock.monotonic_ns() + self._flush_period_ns
-        self._live = self.bus.subscribe_liveliness(keys.health_all(self.unit))
+        self.liveness = Liveness(self.bus, self.unit, self.clock, events=False)
         self._sub = self.bus.subscribe(keys.ALL, capacity=8192)
 
     # --- the loop -------------------------------------------------------------------
     def poll(self, timeout_s: float) -> bool:
         sub = self._sub
         assert sub is not None and self._recording is not None
-        self._watch_liveliness()
+        assert self.liveness is not None
+        self.liveness.update()
         r = sub.recv(min(timeout_s, 0.05))
         if r is not None:
             # The hot loop: one Python frame per message, locals only.
@@ -176,9 +176,19 @@ class RecorderService(Service):
         return kind
 
     def _on_event(self, payload: bytes) -> None:
-        head = self.note_event(payload)
-        if head is not None and head.kind == END_KIND:
-            self.ended_services.add(head.source)
+        assert self.liveness is not None
+        self.liveness.note_event(payload)  # service.end of the others
+
+    @property
+    def ended_services(self) -> set[str]:
+        """Services that published ``service.end``."""
+        return set() if self.liveness is None else self.liveness.ended
+
+    @property
+    def lost_services(self) -> set[str]:
+        """Expected services whose token went without ``service.end`` and has not come
+        back (restarted under ``hrsg up``)."""
+        return set() if self.liveness is None else self.liveness.lost() & self.expected
 
     def _write(self, r: Received) -> None:
         """One message outside the hot loop (teardown drain)."""
@@ -207,23 +217,6 @@ class RecorderService(Service):
         elif kind == 0 and t > self.last_t_ns:
             self.last_t_ns = t
 
-    def _watch_liveliness(self) -> None:
-        live = self._live
-        if live is None:
-            return
-        r = live.try_recv()
-        while r is not None:
-            name = keys.service_of_health(r.key)
-            if name is not None:
-                if r.kind == "put":
-                    self._alive.add(name)
-                    self.lost_services.discard(name)  # it came back (restarted)
-                elif name in self._alive:
-                    self._alive.discard(name)
-                    if name in self.expected and name not in self.ended_services:
-                        self.lost_services.add(name)
-            r = live.try_recv()
-
     def _maybe_flush(self) -> None:
         now = self.clock.monotonic_ns()
         if now >= self._next_flush_ns:
@@ -241,8 +234,9 @@ class RecorderService(Service):
             return True
         if not self.expected:
             return False  # recording a live system: until stopped
-        self.lost_services -= self.ended_services
-        if not self.expected <= (self.ended_services | self.lost_services):
+        live = self.liveness
+        assert live is not None
+        if not live.settled(self.expected):
             return False
         if self.lost_services:
             if self._quiet_until_ns is None:
@@ -262,8 +256,8 @@ class RecorderService(Service):
                 n += 1
                 r = sub.try_recv()
             sub.close()
-        if self._live is not None:
-            self._live.close()
+        if self.liveness is not None:
+            self.liveness.close()
         if self._recording is not None:
             self._recording.close()
         self._finished_mono_ns = self.clock.monotonic_ns()
@@ -280,6 +274,6 @@ class RecorderService(Service):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> RecorderService:
-    """Registry factory (services.runtime.registry)."""
+    """Factory of the stage (services.runtime.topology)."""
     return RecorderService(cfg, bus, clock)
 

@@ -47,7 +47,7 @@ from pipeline.historian.types import Q_STALE, RawBatch, TickBatch
 from pipeline.messages import PlantSample, RawPoint, encode
 from pipeline.signals import QUALITIES
 from services.runtime.config import ReplayOptions, RunConfig, TimeSpec, format_t_ns, parse_time_spec
-from services.runtime.service import REPLAY_END_KIND, Service
+from services.runtime.source import SampleSource, resumed
 from services.stages.progress import ReplayProgress
 from services.storage.sources import OpenedSource, TickSource, open_source
 from services.transport import keys
@@ -194,7 +194,7 @@ def _percentile(values: array[float], q: float) -> float | None:
     return float(np.percentile(np.frombuffer(values, dtype=np.float64), q))
 
 
-class ReplayService(Service):
+class ReplayService(SampleSource):
     """Publishes ``raw`` and ``sample`` from a tick source, paced by the injected clock."""
 
     name = "replay"
@@ -205,7 +205,7 @@ class ReplayService(Service):
         super().__init__(cfg, bus, clock)
         if cfg.replay is None:
             raise UsageError("the replay service needs [replay] options (a file to play)")
-        self.opts: ReplayOptions = cfg.replay
+        self.opts: ReplayOptions = resumed(cfg.replay, cfg.resume, self.name)
         if not self.opts.afap and not self.opts.speed > 0:
             raise UsageError(f"--speed must be > 0, not {self.opts.speed}")
         self.source = source or open_source(self.opts.file, self.opts.tags, cfg.unit)
@@ -258,8 +258,11 @@ class ReplayService(Service):
         self._control: QueryInbox | None = None
         self._plant_sub: Subscription | None = None  # twin: the plant's samples
         self._plant_seq = -1  # twin: seq of the last plant sample seen
-        plant_opts = cfg.services_cfg.get("plant", {})
-        self.twin_ahead = max(1, int(plant_opts.get("max_pending_ticks", 256)) // 2)
+        self.twin_ahead = 128  # twin: ticks ahead of the plant's samples, at most
+        if cfg.mode == "twin":
+            from services.stages.plant import PlantOptions
+
+            self.twin_ahead = max(1, PlantOptions.from_run(cfg).max_pending_ticks // 2)
 
     # --- lifecycle ------------------------------------------------------------------
     def setup(self) -> None:
@@ -575,10 +578,10 @@ class ReplayService(Service):
                                 "passes": self._pass_no + 1, "interrupted": interrupted}
         if self._seq0 or self._raw_seq0:  # a resumed stream: where this replay took over
             data.update(first_seq=self._seq0, first_raw_seq=self._raw_seq0)
-        self.publish_event(REPLAY_END_KIND, f"replay ended after {self._ticks()} ticks"
-                           + (" (interrupted)" if interrupted else ""), t, "info", data)
         self.progress.close(self._last_t_ns)
-        self.finish(t, {"ticks": self._ticks(), "raw_rows": self._raw_rows()})
+        self.end_stream(t, f"replay ended after {self._ticks()} ticks"
+                        + (" (interrupted)" if interrupted else ""), data,
+                        {"ticks": self._ticks(), "raw_rows": self._raw_rows()})
 
     def _ticks(self) -> int:
         """Samples this replay published (seq runs from first_seq)."""
@@ -696,7 +699,7 @@ class ReplayService(Service):
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> ReplayService:
-    """Registry factory (services.runtime.registry)."""
+    """Factory of the stage (services.runtime.topology)."""
     return ReplayService(cfg, bus, clock)
 
 

@@ -43,31 +43,33 @@ Wide files: duplicates are resolved per signal, not per line. Spike flags
 
 from __future__ import annotations
 
-import io
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import numpy as np
-import pyarrow as pa
-import pyarrow.csv as pcsv
-from numpy.typing import NDArray
 
 from pipeline.errors import ConfigError, InputError
-from pipeline.historian.resample import StuckState, flag_stuck, resample
+from pipeline.historian.follow import (  # noqa: F401  (SignalBuffer, TickOut: re-exported)
+    Capture,
+    LineFollower,
+    SignalBuffer,
+    TailResampler,
+    TickOut,
+    parse_lines,
+)
 from pipeline.historian.scan import Scanner
-from pipeline.historian.sources import Chunk, CsvSource, Layout, resolve_layout, sniff
-from pipeline.historian.spill import RECORD
+from pipeline.historian.sources import CsvSource, Layout, resolve_layout, sniff
 from pipeline.historian.tagmap import default_tagmap_for, load_tagmap, zone_for
 from pipeline.historian.timestamps import Localizer
-from pipeline.historian.types import Q_BAD, Accounting, TagMap
+from pipeline.historian.types import Accounting, TagMap
 from pipeline.messages import PlantSample, RawPoint, encode
-from pipeline.signals import QUALITIES, SIGNALS, Resample
+from pipeline.signals import QUALITIES, SIGNALS
 from services.runtime.config import RunConfig
-from services.runtime.service import REPLAY_END_KIND, Service
+from services.runtime.loader import Options, options
+from services.runtime.source import SampleSource
 from services.transport import keys
 from services.transport.bus import Bus, Publisher
 from services.transport.clock import Clock
@@ -77,8 +79,7 @@ LATE_EVENTS_IN_FULL = 10
 _QNAMES = np.array(QUALITIES, dtype=object)
 
 
-@dataclass(frozen=True)
-class TailOptions:
+class TailOptions(Options, frozen=True):
     """``[services.tail]`` of a site TOML."""
 
     file: str  # the growing export (long or wide CSV, UTF-8)
@@ -92,331 +93,19 @@ class TailOptions:
     max_ticks_per_poll: int = 4096  # ticks published per poll() at most
     lookback_bytes: int = 8 << 20  # start = "end": read at most this much history [bytes]
 
+    def __post_init__(self) -> None:
+        if self.start not in ("end", "beginning"):
+            raise ValueError(f"start must be end or beginning, not {self.start!r}")
+        if self.poll_s <= 0 or self.idle_grace_s < 0 or self.watermark_lag_s < 0:
+            raise ValueError("poll_s > 0, idle_grace_s >= 0 and watermark_lag_s >= 0 "
+                             "required")
+
     @classmethod
     def from_run(cls, cfg: RunConfig) -> TailOptions:
-        t = dict(cfg.services_cfg.get(NAME, {}))
-        known = {f.name for f in fields(cls)} | {"enabled"}
-        unknown = sorted(set(t) - known)
-        if unknown:
-            raise ConfigError(f"[services.tail]: unknown option(s) {', '.join(unknown)}")
-        if "file" not in t:
-            raise ConfigError("[services.tail] needs file = \"PATH\" (the growing export)")
-        t.pop("enabled", None)
-        try:
-            opts = msgspec.convert(t, type=cls, strict=False)
-        except msgspec.ValidationError as exc:
-            raise ConfigError(f"[services.tail]: {exc}") from None
-        if opts.start not in ("end", "beginning"):
-            raise ConfigError(f"[services.tail] start must be end or beginning, not "
-                              f"{opts.start!r}")
-        if opts.poll_s <= 0 or opts.idle_grace_s < 0 or opts.watermark_lag_s < 0:
-            raise ConfigError("[services.tail]: poll_s > 0, idle_grace_s >= 0 and "
-                              "watermark_lag_s >= 0 required")
-        return opts
-
-
-# ---------------------------------------------------------------------------------------
-# Reading complete lines of a growing file
-
-
-class LineFollower:
-    """Complete lines appended to a file since the last call, across rotation.
-
-    ``read()`` returns ``(data, rotated)``: the bytes of whole lines (ending in ``\\n``)
-    added since the last call, and whether the file was replaced or truncated first (then
-    ``data`` is from the new file's start). A trailing partial line waits for its newline.
-    """
-
-    def __init__(self, path: str, start_offset: int = 0) -> None:
-        self.path = path
-        self.offset = start_offset  # bytes consumed (whole lines) of the current file
-        self._ino: int | None = None
-        self._partial = b""
-
-    def read(self, max_bytes: int = 64 << 20) -> tuple[bytes, bool]:
-        try:
-            st = os.stat(self.path)
-        except FileNotFoundError:
-            return b"", False
-        rotated = False
-        if self._ino is not None and (st.st_ino != self._ino or
-                                      st.st_size < self.offset + len(self._partial)):
-            rotated = True
-            self.offset = 0
-            self._partial = b""
-        self._ino = st.st_ino
-        pos = self.offset + len(self._partial)
-        if st.st_size <= pos:
-            return b"", rotated
-        with open(self.path, "rb") as f:
-            f.seek(pos)
-            more = f.read(min(st.st_size - pos, max_bytes))
-        buf = self._partial + more
-        cut = buf.rfind(b"\n")
-        if cut < 0:
-            self._partial = buf
-            return b"", rotated
-        data, self._partial = buf[:cut + 1], buf[cut + 1:]
-        self.offset += len(data)
-        return data, rotated
-
-    @property
-    def growing(self) -> int:
-        """Bytes consumed so far, partial line included (what "growth" is measured on)."""
-        return self.offset + len(self._partial)
-
-
-def parse_block(block: bytes, names: list[str], delim: str, needed: list[str],
-                first_line: int) -> Chunk:
-    """Whole lines -> a :class:`Chunk`, by the reader's CSV rules (no quoting; a line with
-    the wrong number of fields is rejected ``wrong_field_count``). ``first_line`` is the
-    1-based line number of the block's first line."""
-    text = block.decode("utf-8", errors="replace")
-    lines = text.split("\n")
-    if lines and lines[-1] == "":
-        lines.pop()
-    idx = [names.index(c) for c in needed]
-    cols: list[list[str]] = [[] for _ in needed]
-    good: list[int] = []
-    bad: list[int] = []
-    n_names = len(names)
-    for i, row in enumerate(lines):
-        row = row.rstrip("\r")
-        fields_ = row.split(delim) if row else [""] * n_names
-        if len(fields_) != n_names:
-            bad.append(first_line + i)
-            continue
-        good.append(first_line + i)
-        for j, k in enumerate(idx):
-            cols[j].append(fields_[k].strip().strip("\"'").strip())
-    return Chunk({c: pa.array(v, type=pa.string()) for c, v in zip(needed, cols, strict=True)},
-                 np.asarray(good, dtype=np.int64), np.asarray(bad, dtype=np.int64),
-                 ["wrong_field_count"] * len(bad), 0)
-
-
-def parse_block_fast(block: bytes, names: list[str], delim: str, needed: list[str],
-                     first_line: int) -> Chunk:
-    """:func:`parse_block` through pyarrow for big blocks (the initial catch-up)."""
-    bad_rel: list[int] = []
-    failed = [False]
-
-    def on_invalid(row: Any) -> str:
-        if row.number is None:
-            failed[0] = True
-        else:
-            bad_rel.append(int(row.number))
-        return "skip"
-
-    try:
-        table = pcsv.read_csv(
-            io.BytesIO(block),
-            read_options=pcsv.ReadOptions(use_threads=False, column_names=names,
-                                          block_size=max(len(block) + 1, 1 << 16)),
-            parse_options=pcsv.ParseOptions(delimiter=delim, quote_char=False,
-                                            escape_char=False, newlines_in_values=False,
-                                            ignore_empty_lines=False,
-                                            invalid_row_handler=on_invalid),
-            convert_options=pcsv.ConvertOptions(
-                include_columns=needed, column_types={c: pa.string() for c in needed},
-                strings_can_be_null=False, quoted_strings_can_be_null=False, null_values=[],
-                check_utf8=False))
-    except (pa.ArrowInvalid, ValueError, UnicodeDecodeError):
-        return parse_block(block, names, delim, needed, first_line)
-    if failed[0]:
-        return parse_block(block, names, delim, needed, first_line)
-    total = table.num_rows + len(bad_rel)
-    ok = np.ones(total, dtype=bool)
-    rel = np.asarray(sorted(bad_rel), dtype=np.int64)
-    if len(rel):
-        ok[rel - 1] = False
-    columns = {c: pc_strip(table.column(c).combine_chunks()) for c in needed}
-    return Chunk(columns, np.flatnonzero(ok).astype(np.int64) + first_line, rel - 1 + first_line,
-                 ["wrong_field_count"] * len(rel), 0)
-
-
-def pc_strip(arr: Any) -> Any:
-    import pyarrow.compute as pc
-
-    return pc.utf8_trim(arr, characters=" \t\"'")
-
-
-class _Capture:
-    """Stands in for a spill stream inside :class:`Scanner`: keeps the records in memory."""
-
-    def __init__(self) -> None:
-        self.parts: list[NDArray[np.void]] = []
-        self.out_of_order = 0
-
-    def append(self, recs: NDArray[np.void]) -> None:
-        if len(recs):
-            self.parts.append(recs)
-
-    def take(self) -> NDArray[np.void]:
-        if not self.parts:
-            return np.zeros(0, dtype=RECORD)
-        out = self.parts[0] if len(self.parts) == 1 else np.concatenate(self.parts)
-        self.parts = []
-        return out
-
-    def finish(self) -> None:
-        pass
-
-    def close(self) -> None:
-        self.parts = []
-
-
-# ---------------------------------------------------------------------------------------
-# Incremental resampling (pure: records and a watermark in, ticks out)
-
-
-@dataclass
-class SignalBuffer:
-    """Records of one signal not yet behind the published ticks, plus the last one before."""
-
-    hold: bool  # zero-order hold (commands, setpoints) or linear
-    recs: NDArray[np.void] = field(default_factory=lambda: np.zeros(0, dtype=RECORD))
-    stuck: StuckState = field(default_factory=StuckState)
-    raw_from: int = 0  # recs[raw_from:] not yet published on the raw stream
-
-
-@dataclass
-class TickOut:
-    """Ticks ready to publish and the raw rows that go before each."""
-
-    t_ns: NDArray[np.int64]  # (n,)
-    values: NDArray[np.float64]  # (n, k) NaN = null
-    quality: NDArray[np.int8]  # (n, k)
-    raw: NDArray[np.void]  # RECORD rows, time-ordered
-    raw_signal: NDArray[np.int16]  # signal index of each raw row
-    raw_end: list[int]  # raw[:raw_end[i]] go out before tick i
-
-
-class TailResampler:
-    """The reader's resampling rules, applied as records arrive (module docstring).
-
-    ``push(s, recs)`` adds records of signal ``s`` (canonical units, RECORD dtype);
-    ``ready(watermark_ns, final)`` returns the ticks now determined (all remaining ones up
-    to the last record when ``final``). Records at or before the last published tick are
-    late: returned by ``push`` as a count, never used.
-    """
-
-    def __init__(self, signals: tuple[str, ...], period_ns: int, max_gap_ns: int,
-                 stuck_after_ns: int, first_tick_ns: int | None = None) -> None:
-        self.signals = signals
-        self.P = period_ns
-        self.G = max_gap_ns
-        self.stuck_after_ns = stuck_after_ns
-        self.bufs = [SignalBuffer(SIGNALS[s].resample == Resample.HOLD) for s in signals]
-        self.next_tick: int | None = first_tick_ns  # next tick to publish [UTC ns]
-        self.published_upto: int | None = None  # last tick published [UTC ns]
-        self.t_max: int | None = None  # latest record time [UTC ns]
-        self.duplicates = 0
-
-    def push(self, s: int, recs: NDArray[np.void]) -> int:
-        """Add records of signal ``s``; returns how many were late (and dropped)."""
-        if len(recs) == 0:
-            return 0
-        late = 0
-        if self.published_upto is not None:
-            keep = recs["t"] > self.published_upto
-            late = int(len(recs) - np.count_nonzero(keep))
-            recs = recs[keep]
-            if len(recs) == 0:
-                return late
-        b = self.bufs[s]
-        recs = recs[np.lexsort((recs["line"], recs["t"]))]
-        if not b.hold and len(recs):
-            after = len(b.recs) == 0 or recs["t"][0] > b.recs["t"][-1]
-            if after:  # in order: continue the stuck-value run
-                q, _, b.stuck = flag_stuck(recs["t"], recs["raw"], recs["qual"], b.stuck,
-                                           self.stuck_after_ns)
-                recs["qual"] = q
-        merged = recs if len(b.recs) == 0 else np.concatenate([b.recs, recs])
-        if len(b.recs) and recs["t"][0] <= b.recs["t"][-1]:
-            order = np.lexsort((merged["line"], merged["t"]))
-            merged = merged[order]
-        t = merged["t"]
-        dup = np.zeros(len(merged), dtype=bool)
-        dup[:-1] = t[:-1] == t[1:]  # the later row (higher line) wins
-        n_dup = int(np.count_nonzero(dup))
-        if n_dup:
-            pub_pos = b.raw_from
-            # a duplicate of an already-published raw row keeps the published one's place
-            kept_before = int(np.count_nonzero(~dup[:pub_pos]))
-            merged = merged[~dup]
-            b.raw_from = kept_before
-            self.duplicates += n_dup
-        b.recs = merged
-        tl = int(merged["t"][-1])
-        self.t_max = tl if self.t_max is None else max(self.t_max, tl)
-        return late
-
-    def horizon(self, watermark_ns: int) -> int:
-        """Latest time up to which every signal's ticks are determined [UTC ns]."""
-        h = None
-        for b in self.bufs:
-            if len(b.recs) == 0:
-                hs = watermark_ns - 1
-            else:
-                tl = int(b.recs["t"][-1])
-                bad = int(b.recs["qual"][-1]) == Q_BAD or bool(np.isnan(b.recs["value"][-1]))
-                hs = max(tl, watermark_ns - 1) if (bad or watermark_ns - tl > self.G) else tl
-            h = hs if h is None else min(h, hs)
-        return watermark_ns - 1 if h is None else h
-
-    def ready(self, watermark_ns: int, final: bool = False, max_ticks: int = 4096
-              ) -> TickOut | None:
-        """The ticks determined now, at most ``max_ticks`` (None when there are none).
-
-        The grid starts at the first whole period at or after the earliest record."""
-        if self.next_tick is None:
-            firsts = [int(b.recs["t"][0]) for b in self.bufs if len(b.recs)]
-            if not firsts:
-                return None
-            self.next_tick = -(-min(firsts) // self.P) * self.P
-        if final:
-            if self.t_max is None:
-                return None
-            hz = self.t_max
-        else:
-            hz = self.horizon(watermark_ns)
-        last = (hz // self.P) * self.P
-        if last < self.next_tick:
-            return None
-        end_of_data = final and last == (hz // self.P) * self.P
-        last = min(last, self.next_tick + (max_ticks - 1) * self.P)
-        end_of_data = end_of_data and last == (hz // self.P) * self.P
-        ticks = np.arange(self.next_tick, last + 1, self.P, dtype=np.int64)
-        k = len(self.bufs)
-        values = np.full((len(ticks), k), np.nan)
-        quality = np.zeros((len(ticks), k), dtype=np.int8)
-        parts: list[NDArray[np.void]] = []
-        sigs: list[NDArray[np.int16]] = []
-        for s, b in enumerate(self.bufs):
-            r = b.recs
-            v, q = resample(r["t"], r["value"], r["qual"], ticks, hold=b.hold,
-                            max_gap_ns=self.G)
-            values[:, s] = v
-            quality[:, s] = q
-            upto = len(r) if end_of_data else int(np.searchsorted(r["t"], last, side="right"))
-            if upto > b.raw_from:
-                parts.append(r[b.raw_from:upto])
-                sigs.append(np.full(upto - b.raw_from, s, dtype=np.int16))
-            keep = max(upto - 1, 0)  # the last record at or before `last` anchors later ticks
-            b.recs = r[keep:]
-            b.raw_from = max(upto - keep, 0)
-        if parts:
-            raw = np.concatenate(parts)
-            rs = np.concatenate(sigs)
-            order = np.lexsort((raw["line"], raw["t"]))
-            raw, rs = raw[order], rs[order]
-        else:
-            raw, rs = np.zeros(0, dtype=RECORD), np.zeros(0, dtype=np.int16)
-        raw_end = np.searchsorted(raw["t"], ticks, side="right").tolist()
-        raw_end[-1] = len(raw)  # rows before the first tick go with it
-        self.next_tick = last + self.P
-        self.published_upto = last
-        return TickOut(ticks, values, quality, raw, rs, raw_end)
+        if "file" not in cfg.services_cfg.get(NAME, {}):
+            raise ConfigError("[services.tail] needs file = \"PATH\" (the growing export)",
+                              file=cfg.config_file)
+        return options(cfg, NAME, cls)
 
 
 # ---------------------------------------------------------------------------------------
@@ -433,7 +122,7 @@ class TailStats:
     reads: int = 0
 
 
-class TailService(Service):
+class TailService(SampleSource):
     """Follows ``[services.tail] file`` and publishes ``raw`` and ``sample`` (``source="tail"``)."""
 
     name = NAME
@@ -454,19 +143,19 @@ class TailService(Service):
         self.period_ns = round(src.period_s * 1e9)
         self.acc = Accounting(file=self.path)
         self.stats = TailStats()
-        resume = cfg.services_cfg.get("_resume", {})
         self._resume_t: int | None = None
         self._seq = 0
-        if resume.get("service") == NAME:
-            self._resume_t = int(resume["after_t_ns"])
-            self._seq = int(resume.get("next_seq", 0))
+        if self.resume is not None:
+            self._resume_t = self.resume.after_t_ns
+            self._seq = self.resume.next_seq
         self._raw_seq = 0
         self._follower: LineFollower | None = None
         self._scanner: Scanner | None = None
-        self._captures: list[_Capture] = []
+        self._captures: list[Capture] = []
         self._layout: Layout | None = None
         self._names: list[str] = []
         self._delim = ","
+        self._newline = b"\n"
         self._next_line = 1
         self.resampler: TailResampler | None = None
         self.signals: tuple[str, ...] = ()
@@ -523,6 +212,7 @@ class TailService(Service):
             csv.close()
         self._names = header.columns
         self._delim = header.delimiter
+        self._newline = header.newline
         self._layout = resolve_layout(header.columns, self.tagmap, "csv", self.path)
         lay = self._layout
         if lay.kind == "wide":
@@ -534,7 +224,7 @@ class TailService(Service):
         sc = Scanner(self.tagmap, lay, mapped, self.acc, loc, self.tagmap.source.decimal)
         for st in sc.streams:
             st.close()
-        self._captures = [_Capture() for _ in mapped]
+        self._captures = [Capture() for _ in mapped]
         sc.streams = self._captures  # type: ignore[assignment]
         if sc.rows is not None:
             sc.rows.close()
@@ -568,7 +258,7 @@ class TailService(Service):
                 self._next_line = 0  # line numbers unknown from here on
         self.resampler = TailResampler(mapped, self.period_ns, round(src.max_gap_s * 1e9),
                                        round(src.stuck_after_s * 1e9), first_tick)
-        self._follower = LineFollower(self.path, start_at)
+        self._follower = LineFollower(self.path, start_at, self._newline)
         if self._resume_t is not None or self.opts.start == "end":
             self._catch_up(self._resume_t)
         self.publish_event("tail.start", f"tail: following {self.path} ({lay.kind}, "
@@ -677,9 +367,8 @@ class TailService(Service):
             self._skip_header = False
             if not data:
                 return
-        n_lines = data.count(b"\n")
-        parse = parse_block_fast if len(data) > (256 << 10) else parse_block
-        chunk = parse(data, self._names, self._delim, lay.needed, max(self._next_line, 1))
+        n_lines = data.count(self._newline)
+        chunk = parse_lines(data, self._names, self._delim, lay.needed, self._next_line)
         self._next_line = self._next_line + n_lines if self._next_line else 0
         self._scanner.feed(chunk)
         for s, cap in enumerate(self._captures):
@@ -756,13 +445,13 @@ class TailService(Service):
         data = {"last_seq": self._seq - 1, "last_t_ns": t, "ticks": self.stats.ticks,
                 "raw_rows": self._raw_seq, "interrupted": interrupted,
                 "late_rows": self.stats.late_rows, "source": NAME}
-        self.publish_event(REPLAY_END_KIND, f"tail ended after {self.stats.ticks} ticks"
-                           + (" (interrupted)" if interrupted else ""), t, "info", data)
-        self.finish(t, {"ticks": self.stats.ticks, "raw_rows": self._raw_seq})
+        self.end_stream(t, f"tail ended after {self.stats.ticks} ticks"
+                        + (" (interrupted)" if interrupted else ""), data,
+                        {"ticks": self.stats.ticks, "raw_rows": self._raw_seq})
 
 
 def build(cfg: RunConfig, bus: Bus, clock: Clock) -> TailService:
-    """Registry factory (services.runtime.registry)."""
+    """Factory of the stage (services.runtime.topology)."""
     return TailService(cfg, bus, clock)
 
 

@@ -17,11 +17,13 @@ from typing import Any, Protocol
 
 import msgspec
 import numpy as np
+from numpy.typing import NDArray
 
 from pipeline.errors import InputError
 from pipeline.historian.types import Accounting, RawBatch, TagMap, TickBatch
 from pipeline.messages import PlantSample, RawPoint
 from pipeline.signals import QUALITIES
+from services.runtime.config import ReplayOptions, parse_time_spec
 from services.storage.mcap_store import is_mcap, iter_messages, quick_summary
 from services.transport import keys
 
@@ -222,3 +224,81 @@ def open_source(file: str, tags: str | None, unit: str) -> OpenedSource:
 
     return OpenedSource(factory, "historian", tagmap, tagmap.source.timezone,
                         hints=hints, dispose=dispose)
+
+
+# ---------------------------------------------------------------------------------------
+# The first hours of an input, as arrays
+
+
+@dataclass
+class Window:
+    """The first hours of a replay input as arrays: signals (k,), t_ns (n,), values (n, k)
+    [canonical units, NaN = null], quality (n, k) Q_* codes, the tag map's deadbands."""
+
+    signals: tuple[str, ...]
+    t_ns: NDArray[np.int64]
+    values: NDArray[np.float64]
+    quality: NDArray[np.int8]
+    deadbands: dict[str, float] = field(default_factory=dict)
+
+
+def read_window(replay: ReplayOptions, unit: str, hours: float) -> Window:
+    """The first ``hours`` of the replay input from ``--start`` (through the replay's own
+    tick sources: historian files and hrsg MCAP recordings alike): what the run's model is
+    identified from (services.stages.model)."""
+    opened = open_source(replay.file, replay.tags, unit)
+    tm: TagMap | None = opened.tagmap
+    deadbands = {} if tm is None else {s: float(m.deadband) for s, m in tm.signals.items()
+                                       if m.deadband is not None}
+    src = opened.open()
+    t_l: list[NDArray[np.int64]] = []
+    v_l: list[NDArray[np.float64]] = []
+    q_l: list[NDArray[np.int8]] = []
+    sig: tuple[str, ...] = ()
+    lo: int | None = None
+    hi: int | None = None
+    try:
+        for b in src.iter_batches(max_ticks=4096):
+            if not len(b.t_ns):
+                continue
+            if lo is None:
+                lo = int(b.t_ns[0])
+                if replay.start:
+                    lo = parse_time_spec(replay.start, opened.timezone).resolve(lo)
+                hi = lo + round(hours * 3600e9)
+            assert hi is not None
+            if sig and b.signals != sig:  # an MCAP input may grow signals: align columns
+                b_vals, b_q = _align(b.signals, b.values, b.quality, sig)
+            else:
+                sig = b.signals
+                b_vals, b_q = b.values, b.quality
+            a = int(np.searchsorted(b.t_ns, lo, side="left"))
+            z = int(np.searchsorted(b.t_ns, hi, side="right"))
+            if z > a:
+                t_l.append(b.t_ns[a:z])
+                v_l.append(b_vals[a:z])
+                q_l.append(b_q[a:z])
+            if z < len(b.t_ns):
+                break
+    finally:
+        close = getattr(src, "close", None)
+        if close is not None:
+            close()
+        opened.close()
+    if not t_l:
+        return Window(sig, np.zeros(0, np.int64), np.zeros((0, len(sig))),
+                      np.zeros((0, len(sig)), np.int8), deadbands)
+    return Window(sig, np.concatenate(t_l), np.concatenate(v_l), np.concatenate(q_l),
+                  deadbands)
+
+
+def _align(signals: tuple[str, ...], values: NDArray[np.float64], quality: NDArray[np.int8],
+           want: tuple[str, ...]) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+    col = {s: i for i, s in enumerate(signals)}
+    v = np.full((len(values), len(want)), np.nan)
+    q = np.full((len(values), len(want)), QUALITIES.index("bad"), dtype=np.int8)
+    for j, s in enumerate(want):
+        if s in col:
+            v[:, j] = values[:, col[s]]
+            q[:, j] = quality[:, col[s]]
+    return v, q

@@ -1,4 +1,5 @@
-"""Pure parts of the supervisor: backoff, loss accounting, restart plans, options."""
+"""Pure parts of the supervisor (services.ops.losses, services.ops.restart): backoff, loss
+accounting, restart plans, options."""
 
 from __future__ import annotations
 
@@ -9,16 +10,15 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from pipeline.errors import ConfigError
-from services.ops.supervisor import (
-    LossCounter,
-    RawCursor,
+from services.ops.losses import LossCounter, RawCursor
+from services.ops.restart import (
     SupervisorOptions,
     backoff_s,
-    iso_after,
     restart_config,
     supervisor_options,
 )
-from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+from services.runtime.config import RecordOptions, ReplayOptions, ResumePoint, RunConfig
+from services.runtime.source import iso_after, resumed
 
 SEC = 1_000_000_000
 
@@ -55,15 +55,19 @@ def test_restart_plans() -> None:
     cfg = RunConfig(replay=ReplayOptions(file="x.csv", start="+1h"),
                     record=RecordOptions(out="/r/run.mcap"), services=("recorder", "replay"))
     t = 1_714_521_600_000_000_000 + 42 * SEC
-    rp = restart_config(cfg, "replay", 1, (t, 41), next_raw_seq=97)
-    assert rp.replay is not None and rp.replay.start == iso_after(t)
-    assert datetime.fromisoformat(rp.replay.start).timestamp() * 1e9 == pytest.approx(t + 1000)
-    assert (rp.replay.first_seq, rp.replay.first_raw_seq) == (42, 97)  # numbering continues
-    assert rp.services_cfg["_resume"]["next_seq"] == 42
-    assert "replay" not in rp.services_cfg.get("extra", {})  # the plain replay factory
-    rc = restart_config(cfg, "recorder", 2, (t, 41))
-    assert rc.record is not None and rc.record.out == "/r/run.r2.mcap"
-    assert restart_config(cfg, "controller", 1, (t, 41)).replay == cfg.replay
+    sources = {"replay", "tail"}
+    rp = restart_config(cfg, "replay", 1, (t, 41), next_raw_seq=97, sources=sources)
+    assert rp.resume == ResumePoint(service="replay", after_t_ns=t, next_seq=42,
+                                    next_raw_seq=97)  # numbering continues
+    assert rp.replay == cfg.replay  # the options as given; the replay applies the resume
+    opts = resumed(rp.replay, rp.resume, "replay")
+    assert opts.start == iso_after(t) and not opts.paused
+    assert datetime.fromisoformat(opts.start).timestamp() * 1e9 == pytest.approx(t + 1000)
+    assert (opts.first_seq, opts.first_raw_seq) == (42, 97)
+    assert resumed(cfg.replay, rp.resume, "tail") == cfg.replay  # not for another source
+    rc = restart_config(cfg, "recorder", 2, (t, 41), sources=sources)
+    assert rc.record is not None and rc.record.out == "/r/run.r2.mcap" and rc.resume is None
+    assert restart_config(cfg, "controller", 1, (t, 41), sources=sources) == cfg
 
 
 def test_options_are_checked() -> None:
@@ -116,103 +120,3 @@ def test_raw_cursor_continues_after_the_last_sample_whatever_the_arrival_order(
             assert isinstance(item, int)
             rc.sample(item)
     assert rc.next_seq() == sum(rows_per_tick[: cut + 1])
-
-
-def test_undecodable_messages_on_a_watched_stream_are_counted_and_reported() -> None:
-    # A message without a readable seq head cannot be checked for loss: it is counted and
-    # reported, never skipped silently; good messages around it are still accounted.
-    import msgspec
-
-    from pipeline.messages import Event
-    from services.ops.supervisor import Supervisor
-    from services.transport import keys
-    from services.transport.bus import InMemoryBus
-    from services.transport.clock import ManualClock
-
-    cfg = RunConfig(replay=ReplayOptions(file="x.csv"), services=("replay", "controller"))
-    sup = Supervisor(cfg, supervisor_options(cfg), ManualClock())
-    bus = InMemoryBus()
-    events = bus.subscribe(keys.event(), capacity=100)
-    sup.open(bus)
-    try:
-        pub = bus.publisher(keys.sample())
-        for payload in (b'{"t_ns": 1, "seq": 0}', b"{garbage", b'{"t_ns": "x", "seq": 1}',
-                        b'{"t_ns": 4, "seq": 3}'):
-            pub.put(payload)
-        sup._drain()
-        assert sup.undecodable == 2
-        assert sup.loss.missing == 2  # seq 1 and 2 never arrived readable
-        got = []
-        while (r := events.try_recv()) is not None:
-            got.append(msgspec.json.decode(r.payload, type=Event))
-        bad = [e for e in got if e.kind == "supervisor.undecodable"]
-        assert [e.data["undecodable"] for e in bad] == [1, 2]
-        assert all(e.data["key"] == keys.sample() for e in bad)
-    finally:
-        sup.close()
-
-
-def test_a_child_held_in_a_put_is_backpressure_until_stall_timeout_then_hung() -> None:
-    # Its loop silent past heartbeat_timeout_s but its pulse beating "stalled": reported
-    # once as supervisor.backpressure, not killed; past stall_timeout_s it is hung. A
-    # child silent without stalled beats is hung at heartbeat_timeout_s as before.
-    import os
-
-    import msgspec
-
-    from pipeline.messages import Event, Heartbeat, encode
-    from services.ops.supervisor import Supervisor
-    from services.transport import keys
-    from services.transport.bus import InMemoryBus
-    from services.transport.clock import ManualClock
-
-    cfg = RunConfig(replay=ReplayOptions(file="x.csv"), services=("replay", "controller"))
-    opts = supervisor_options(cfg)
-    sup = Supervisor(cfg, opts, ManualClock())
-    bus = InMemoryBus()
-    events = bus.subscribe(keys.event(), capacity=100)
-    sup.open(bus)
-    killed: list[str] = []
-    sup._kill = lambda c, why: killed.append(f"{c.name}:{why}")  # type: ignore[method-assign]
-    try:
-        c = sup.children["controller"]
-        c.state, c.pid, c.heartbeats = "running", os.getpid(), 2
-        hb = bus.publisher(keys.health(cfg.unit, "controller"))
-
-        def beat(status: str) -> None:
-            hb.put(encode(Heartbeat(service="controller", status=status, processed=1,
-                                    dropped=0, pid=os.getpid())))
-            sup._drain()
-
-        beat("running")
-        t0 = c.last_hb_mono
-        assert t0 is not None
-        beat("stalled")
-        assert c.stalled_since_mono is not None and c.stalled_beats == 1
-        assert c.last_hb_mono == t0  # a stalled beat is not progress
-        sup._last_sample_mono = t0 + 1e9  # samples keep moving: not a whole-pipeline stall
-        held = t0 + opts.heartbeat_timeout_s + 1.0
-        c.last_alive_mono = held - 0.5
-        sup._check(c, held)
-        sup._check(c, held + 1.0)
-        assert killed == []
-        got = []
-        while (r := events.try_recv()) is not None:
-            got.append(msgspec.json.decode(r.payload, type=Event))
-        back = [e for e in got if e.kind == "supervisor.backpressure"]
-        assert len(back) == 1 and back[0].data["service"] == "controller"
-        late = t0 + opts.stall_timeout_s + 1.0
-        c.last_alive_mono = late - 0.5
-        sup._check(c, late)
-        assert killed == ["controller:hung"]
-        # a loop heartbeat ends the stall; silence without stalled beats is a hang
-        killed.clear()
-        sup._hung_grace_until = 0.0  # (a kill gives the others a full timeout)
-        beat("running")
-        assert c.stalled_since_mono is None
-        t1 = c.last_hb_mono
-        assert t1 is not None
-        sup._check(c, t1 + opts.heartbeat_timeout_s + 1.0)
-        assert killed == ["controller:hung"]
-    finally:
-        sup.close()

@@ -224,24 +224,25 @@ def test_run_replay_resolves_the_model_once_before_the_services(export_1h: Expor
     ready, src = prepare(cfg)
     assert src is not None
     src.close()
-    table = ready.services_cfg["model"]["prepared"]
-    rm = RunModel.from_table(table)
+    prepared = ready.model
+    assert prepared is not None
+    rm = RunModel.from_prepared(prepared)
     assert rm.window is not None and rm.window[2] == 0.25 * 3600 + 1  # first 0.25 h, 1 s
     assert (tmp_path / "m.model.toml").read_text() == rm.toml  # beside the recording
     again, src = prepare(ready)  # prepared once: kept as it is
     assert src is not None
     src.close()
-    assert again.services_cfg["model"]["prepared"] is table
+    assert again.model is prepared
     off, src = prepare(cfg, model=False)  # hrsg serve NAME: the service resolves it
     assert src is not None
     src.close()
-    assert "prepared" not in off.services_cfg.get("model", {})
+    assert off.model is None
     assert resolve(replace(off, services=ready.services)).sha256 == rm.sha256  # same model
     summary = run_replay(cfg, quiet=True)
     by = {r["name"]: r for r in summary.results}
     assert by["estimator"]["model_sha256"] == rm.sha256
     run_cfg = json.loads(_run_metadata(tmp_path / "m.mcap")["config"])
-    assert run_cfg["services_cfg"]["model"]["prepared"]["toml"] == rm.toml  # recorded
+    assert run_cfg["model"]["toml"] == rm.toml  # recorded
 
 
 def _run_metadata(path: Path) -> dict[str, str]:

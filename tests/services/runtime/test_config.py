@@ -60,7 +60,7 @@ def test_command_line_endpoints_keep_the_sites_transport_policy() -> None:
     # hrsg up/serve --listen/--connect replace the site's endpoints as a set, but the site's
     # block_close_s (a batch run's "never close a link held by backpressure") stays.
     from hrsg.options import override_zenoh
-    from services.transport.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_options import ZenohOptions
 
     site = ZenohOptions(connect=("tcp/10.0.0.5:7447",), block_close_s=120.0)
     assert override_zenoh(site, ZenohOptions()) is site

@@ -13,7 +13,8 @@ import pytest
 
 from pipeline.messages import Heartbeat
 from services.runtime.config import RunConfig
-from services.runtime.service import Pulse, Service
+from services.runtime.service import Service
+from services.runtime.threads import Pulse
 from services.transport.bus import Bus, InMemoryBus
 from services.transport.clock import WallClock
 from services.transport.zenoh_bus import ZenohBus, ZenohOptions, free_tcp_port

@@ -75,7 +75,7 @@ def test_demo_replay_confirms_the_leak_and_analyze_reports_its_delay(tmp_path: P
                                                                      rel=0.05)
     meta = scan(out).metadata["hrsg.run"]
     cfg = json.loads(meta["config"])
-    assert cfg["services_cfg"]["model"]["prepared"]["toml"] == text
+    assert cfg["model"]["toml"] == text
     assert {"estimator", "leakage"} <= set(meta["services"].split(","))
     ests = _decode(out, keys.estimate(), StateEstimate)
     assert all(math.isfinite(e.x1) and math.isfinite(e.leak_kg_s) for e in ests)

@@ -12,8 +12,10 @@ import pytest
 from pipeline.errors import InputError
 from pipeline.messages import Event, encode
 from services.runtime.config import RunConfig
-from services.runtime.service import Service, flow_order, run_in_threads
+from services.runtime.service import Service
 from services.runtime.stream import StreamService
+from services.runtime.threads import run_in_threads
+from services.runtime.topology import flow_order
 from services.transport import keys
 from services.transport.bus import Bus, InMemoryBus, Publisher, Subscription
 from services.transport.clock import Clock, WallClock

@@ -59,9 +59,8 @@ def samples(sim: Sim, first_seq: int = 0) -> list[PlantSample]:
 def run_config(rm: RunModel | None, services: Sequence[str] = ("estimator", "leakage"),
                **services_cfg: dict[str, Any]) -> RunConfig:
     sc: dict[str, dict[str, Any]] = {k: dict(v) for k, v in services_cfg.items()}
-    if rm is not None:
-        sc["model"] = {**sc.get("model", {}), "prepared": rm.to_table()}
-    return RunConfig(services=("replay", *services), services_cfg=sc)
+    return RunConfig(services=("replay", *services), services_cfg=sc,
+                     model=None if rm is None else rm.to_prepared())
 
 
 @dataclass

@@ -340,7 +340,7 @@ def test_config_errors_are_one_line_config_errors() -> None:
         ({"law": {"kp": 1.0, "kd": 2.0}}, "unknown controller option"),
         ({"colour": "red"}, "unknown option"),
         ({"law": {"controller": "ff"}}, "disagrees with the run's controller"),
-        ({"max_pending_ticks": 0}, "integer >= 1"),
+        ({"max_pending_ticks": 0}, "max_pending_ticks must be >= 1"),
     ):
         with pytest.raises(ConfigError, match=match):
             ControllerService(with_controller_options(base, **opts), InMemoryBus(),

@@ -18,17 +18,17 @@ from pipeline.leakage.valvefit import lagged_demand
 from pipeline.plant.model import PaperParams
 from pipeline.plant.valve import ValveCurve
 from services.runtime.config import RecordOptions, ReplayOptions, RunConfig, from_json, to_json
+from services.runtime.startup import StartUp
 from services.stages.model import (
     ModelOptions,
     RunModel,
-    StartUp,
-    WarmUp,
     identify_window,
     model_file_for,
     prepare_run_model,
     resolve,
     samples_to_arrays,
     valve_stats,
+    warm_up,
     with_model_options,
 )
 from tests.conftest import RECORDINGS
@@ -58,12 +58,12 @@ def test_identified_model_is_the_simulated_plant_and_deterministic(rm: RunModel)
     assert rm.noise["T_sh_out"] == pytest.approx(0.3, rel=0.15)
     assert rm.noise["m_spray"] == pytest.approx(0.05, rel=0.15)
     again = train_model()
-    assert again.toml == rm.toml and again.sha256 == rm.sha256 and again.to_table() == \
-        rm.to_table()
+    assert again.toml == rm.toml and again.sha256 == rm.sha256 and again.to_prepared() == \
+        rm.to_prepared()
 
 
 def test_prepared_model_crosses_the_process_boundary_unchanged(rm: RunModel) -> None:
-    cfg = RunConfig(services_cfg={"model": {"prepared": rm.to_table()}})
+    cfg = RunConfig(model=rm.to_prepared())
     back = resolve(from_json(to_json(cfg)))  # what a --processes child reads
     assert back is not None and back.sha256 == rm.sha256
     assert back.estimator_config() == rm.estimator_config()
@@ -120,8 +120,8 @@ def test_prepare_identifies_once_writes_the_model_beside_the_recording(tmp_path:
     path = model_file_for(cfg)
     assert path == tmp_path / "run.model.toml" and path.read_text() == rm.toml
     assert load_model(path).params == rm.model.params
-    assert cfg.services_cfg["model"]["prepared"]["toml"] == rm.toml
-    # A second resolution of the same run reads the prepared table: no second fit.
+    assert cfg.model is not None and cfg.model.toml == rm.toml
+    # A second resolution of the same run reads the prepared model: no second fit.
     again = resolve(cfg)
     assert again is not None and again.sha256 == rm.sha256
     # --start moves the window.
@@ -166,17 +166,18 @@ def test_no_readable_input_means_warm_up_or_the_model_file(rm: RunModel, tmp_pat
 def test_warm_up_identifies_from_the_first_window_of_samples() -> None:
     sim = with_sensor_noise(simulate(SimSpec(n=1500, seed=4, gt_amp_c=15.0)), 4)
     ss = samples(sim)
-    w = WarmUp(ModelOptions(fit_hours=1200 / 3600))
+    w = warm_up(ModelOptions(fit_hours=1200 / 3600))
     got = [w.push(s) for s in ss]
     k = next(i for i, g in enumerate(got) if g is not None)
     assert ss[k].t_ns - ss[0].t_ns == 1200 * 10**9  # the first sample a window after
     assert all(g is None for g in got[k + 1:]) and w.done
-    rm = got[k]
-    assert rm is not None and rm.source == "fit"
+    wm = got[k]
+    assert wm is not None and wm.source == "fit"
+    rm = RunModel.of_window(wm, w.origin, True)
     sig, t, V, Q = samples_to_arrays(ss[: k + 1])
     direct = identify_window(sig, t, V, Q, ModelOptions(fit_hours=1200 / 3600),
                              origin="the live feed")
-    assert direct.sha256 == rm.sha256
+    assert direct.sha256 == rm.sha256 and direct.to_prepared() == rm.to_prepared()
     assert np.array_equal(t, sim.t_ns[: k + 1])
     assert all(math.isclose(V[i, sig.index("T_sh_out")], sim.values["T_sh_out"][i])
                for i in range(0, k + 1, 97))
@@ -197,7 +198,7 @@ def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
     """``prepare_run_model(startup=StartUp(meanwhile=...))``: the fit runs in a forked
     worker while ``meanwhile`` runs here; the model, its file and the progress lines are
     those of the fit in this process."""
-    import services.stages.model as ms
+    import services.runtime.startup as ms
     from services.runtime.forked import can_fork
 
     forks: list[int] = []
@@ -218,8 +219,8 @@ def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
         startup=StartUp(meanwhile=lambda: calls.append(os.getpid())))
     assert calls == [os.getpid()] and forks == ([1] if can_fork() else [])
     assert rm1 is not None and rm2 is not None and secs > 0
-    assert rm2.to_table() == rm1.to_table() and rm2.sha256 == rm1.sha256
-    assert cfg2.services_cfg["model"] == cfg1.services_cfg["model"]
+    assert rm2.to_prepared() == rm1.to_prepared() and rm2.sha256 == rm1.sha256
+    assert cfg2.model == cfg1.model
     assert lines == inline_lines and lines[0].startswith("identifying the model from")
     assert model_file_for(cfg2).read_text() == rm1.toml  # type: ignore[union-attr]
     # [services.model] worker = false keeps the fit here.
@@ -231,11 +232,16 @@ def test_identification_beside_the_start_up_gives_the_same_model(tmp_path: Path,
 
 
 def test_an_error_of_the_worker_is_the_error_of_the_command(tmp_path: Path) -> None:
+    from services.runtime.forked import can_fork
+
     cfg = _demo_cfg(tmp_path, path=str(tmp_path / "missing.toml"))
     calls: list[int] = []
     with pytest.raises(InputError, match=r"missing\.toml: model file not found") as ei:
         prepare_run_model(cfg, startup=StartUp(meanwhile=lambda: calls.append(1)))
-    assert ei.value.file == str(tmp_path / "missing.toml") and calls == [1]
+    # in the worker, the command's own start-up ran meanwhile; without one (another thread
+    # of this test process running) the fit ran here first, and failed before it
+    assert ei.value.file == str(tmp_path / "missing.toml") and calls == ([1] if can_fork()
+                                                                          else [])
 
 
 def test_startup_work_beside_the_fit_runs_in_the_worker_and_settles_here(tmp_path: Path

@@ -124,7 +124,7 @@ def test_resumed_replay_continues_both_seq_streams() -> None:
     """A replay restarted after tick k (start just after it, first_seq = k + 1,
     first_raw_seq = the raw rows of ticks 0..k, as the supervisor plans it) gives the rest
     of the uninterrupted stream, message for message."""
-    from services.ops.supervisor import iso_after
+    from services.runtime.source import iso_after
 
     spec = SynthSpec(ticks=600, raw_per_tick=1.7)
     reader = SynthReader(spec)

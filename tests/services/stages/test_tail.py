@@ -25,8 +25,8 @@ from pipeline.historian.spill import RECORD
 from pipeline.historian.types import Q_BAD, Q_GOOD, Q_STALE
 from pipeline.messages import Event, PlantSample, RawPoint
 from pipeline.signals import QUALITIES
-from services.runtime.config import RunConfig
-from services.runtime.service import run_in_threads
+from services.runtime.config import ResumePoint, RunConfig
+from services.runtime.threads import run_in_threads
 from services.stages.tail import LineFollower, TailOptions, TailResampler, TailService
 from services.transport import keys
 from services.transport.bus import InMemoryBus
@@ -143,9 +143,8 @@ def test_resume_continues_seq_after_the_last_tick(tmp_path: Path) -> None:
     ts, vals, _, _ = _reader_ticks(ex.csv, ex.tags)
     k = 50
     cfg = _cfg(ex.csv, ex.tags, start="beginning", idle_grace_s=1000.0, stop_after_idle_s=0.2)
-    cfg = RunConfig(services=("tail",), services_cfg={
-        **cfg.services_cfg, "_resume": {"service": "tail", "after_t_ns": ts[k],
-                                        "next_seq": 1000}})
+    cfg = RunConfig(services=("tail",), services_cfg=cfg.services_cfg,
+                    resume=ResumePoint(service="tail", after_t_ns=ts[k], next_seq=1000))
     samples, raws, _, _ = _run_tail(cfg)
     assert samples[0].t_ns == ts[k + 1] and samples[0].seq == 1000
     assert [s.values for s in samples] == vals[k + 1:]

@@ -12,7 +12,8 @@ import msgspec
 import pytest
 
 from pipeline.messages import Event, LeakStatus, StateEstimate, encode
-from services.runtime.service import REPLAY_END_KIND, ThreadsOutcome, run_in_threads
+from services.runtime.service import REPLAY_END_KIND
+from services.runtime.threads import ThreadsOutcome, run_in_threads
 from services.stages.estimator import build as build_estimator
 from services.stages.leakage import build as build_leakage
 from services.transport import keys
