@@ -380,8 +380,19 @@ def analyze(
     if events is not None:
         cols = [c for c in ("t_ns", "source", "kind", "severity", "text") if c in events.columns]
         events = events[cols]
+    notes += _not_computed(k, str(ctx["run"].get("services", "")))
     return Analysis(label=label or PurePath(run.path).name, kpis=k, context=ctx, series=series,
                     events=events, notes=notes, run=run)
+
+
+def _not_computed(k: dict[str, Any], services: str) -> list[str]:
+    """One note naming the KPIs that are null, and the services the recording ran (its
+    ``hrsg.run`` metadata), so a run without some services says what it cannot score."""
+    null = [info.label for key, info in kpi.KPI_INFO.items() if key in k and k[key] is None]
+    if not null:
+        return []
+    ran = f" (the recording ran {services.replace(',', ', ')})" if services else ""
+    return [f"not computed{ran}: {', '.join(dict.fromkeys(null))}"]
 
 
 @dataclass(frozen=True)

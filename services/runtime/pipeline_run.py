@@ -24,6 +24,7 @@ from services.runtime.processes import run_in_processes
 from services.runtime.service import Service
 from services.runtime.stop import StopControl, stop_on_signals
 from services.runtime.threads import run_in_threads
+from services.runtime.topology import topology_of
 from services.stages.replay import ReplayService
 from services.storage.mcap_store import manifest_path
 from services.storage.sources import OpenedSource, open_source
@@ -212,13 +213,17 @@ def run_replay(cfg: RunConfig, *, source: OpenedSource | None = None, bus: Bus |
         if isinstance(exc, HrsgError):
             raise exc
         raise ServiceFailedError(f"service {name} failed: {text}")
-    return summarize(results, wall_s, cfg.processes, stop.soft.is_set())
+    sources = topology_of(cfg).sources()
+    main = next((n for n in cfg.services if n in sources), "replay")
+    return summarize(results, wall_s, cfg.processes, stop.soft.is_set(), main)
 
 
 def summarize(results: list[dict[str, Any]], wall_s: float, processes: bool,
-              stopped: bool) -> RunSummary:
+              stopped: bool, source: str = "replay") -> RunSummary:
+    """The summary of a run from its services' results; ``source``: the sample source
+    whose counts (ticks, raw rows, plant time, pacing) it reports."""
     by = {r.get("name"): r for r in results}
-    rp = by.get("replay", {})
+    rp = by.get(source, {})
     rec = by.get("recorder")
     topics: dict[str, int] = dict(rec.get("topics", {})) if rec else {}
     if rec is None:

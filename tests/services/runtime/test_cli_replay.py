@@ -13,7 +13,14 @@ import pytest
 from hrsg.cli import main
 from pipeline.historian import inspect_file, load_tagmap
 from pipeline.messages import Event, PlantSample, RawPoint
-from services.storage.mcap_store import iter_messages, manifest_path, topic_digests, verify
+from services.storage.mcap_store import (
+    iter_messages,
+    manifest_path,
+    scan,
+    stream_digests,
+    topic_digests,
+    verify,
+)
 from services.transport import keys
 from tests.services.export import Export, write_export
 from tests.services.fakes import pipeline_off
@@ -32,6 +39,9 @@ def _replay(args: list[str], capsys: pytest.CaptureFixture[str] | None = None) -
     return main(["-q", "replay", *args])
 
 
+RECORD_ONLY = ["--services", "replay,recorder"]  # what these tests check: no models
+
+
 def _streams(path: Path) -> tuple[list[PlantSample], list[RawPoint], list[Event]]:
     s, r, e = [], [], []
     for m in iter_messages(path):
@@ -46,8 +56,11 @@ def _streams(path: Path) -> tuple[list[PlantSample], list[RawPoint], list[Event]
 
 def test_every_tick_once_and_every_used_row(export_1h: Export, tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """A record-only replay (``--services replay,recorder``): every tick once, every used
+    row once, nothing else recorded; the recording says which services ran and the
+    analysis which KPIs it cannot compute, without failing."""
     out = tmp_path / "run.mcap"
-    assert _replay([str(export_1h.csv), "--afap", "--record", str(out)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--record", str(out), *RECORD_ONLY]) == 0
     summary = capsys.readouterr().out
     assert f"{export_1h.ticks:,} ticks" in summary and str(out) in summary
     acc = inspect_file(export_1h.csv, load_tagmap(export_1h.tags))  # the reader's own count
@@ -63,22 +76,38 @@ def test_every_tick_once_and_every_used_row(export_1h: Export, tmp_path: Path,
     # the replay's own last events (the other services end after it, in any order)
     assert [e.kind for e in ev if e.source == "replay"][-2:] == ["replay.end", "service.end"]
     assert verify(out).ok
+    rec = scan(out)
+    assert {keys.stream_name(t) for t, n in rec.topics.items() if n} == {
+        "raw", "sample", "event", "health"}
+    assert rec.metadata["hrsg.run"]["services"] == "recorder,replay"
+    capsys.readouterr()
+    assert main(["analyze", str(out), "--json", str(tmp_path / "k.json")]) == 0
+    kpis = json.loads((tmp_path / "k.json").read_text())
+    note = next(n for n in kpis["notes"] if n.startswith("not computed"))
+    assert "the recording ran recorder, replay" in note and "leak detection delay" in note
+    assert kpis["leak_detection_delay_s"] is None and kpis["rmse_c"] is not None
 
 
 def test_same_file_same_payloads_whatever_speed_or_layout(export_1h: Export,
                                                           tmp_path: Path) -> None:
+    """The whole pipeline on the same window: as fast as possible in threads and in one
+    process per service, paced at 60x and at 5x: every stream the same messages in the same
+    order (ordered digests per publisher stream; health excluded, it holds wall time)."""
     runs = {
         "threads-afap": ["--afap"],
         "processes-afap": ["--afap", "--processes"],
-        "threads-paced": ["--speed", "20000"],
+        "threads-speed-60": ["--speed", "60"],
+        "threads-speed-5": ["--speed", "5"],
     }
     digests = {}
     for name, extra in runs.items():
         out = tmp_path / f"{name}.mcap"
-        assert _replay([str(export_1h.csv), "--end", "+30m", "--record", str(out), *extra]) == 0
-        digests[name] = topic_digests(out)  # health topics excluded (wall time inside)
+        assert _replay([str(export_1h.csv), "--end", "+40s", "--fit-hours", "0.2",
+                        "--record", str(out), *extra]) == 0
+        digests[name] = stream_digests(out)
     base = digests["threads-afap"]
-    assert set(base) >= {keys.sample(), keys.raw(), keys.event()}
+    assert {keys.sample(), keys.raw(), keys.command(), keys.gains(), keys.estimate(),
+            keys.leak(), f"{keys.event()}@replay", f"{keys.event()}@estimator"} <= set(base)
     for name, d in digests.items():
         assert d == base, name
 
@@ -86,7 +115,8 @@ def test_same_file_same_payloads_whatever_speed_or_layout(export_1h: Export,
 def test_corrupt_and_truncated_mcap_one_line_exit_2(export_1h: Export, tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     good = tmp_path / "good.mcap"
-    assert _replay([str(export_1h.csv), "--afap", "--end", "+20m", "--record", str(good)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--end", "+20m", "--record", str(good),
+                    *RECORD_ONLY]) == 0
     capsys.readouterr()
     data = good.read_bytes()
     trunc = tmp_path / "trunc.mcap"
@@ -98,7 +128,8 @@ def test_corrupt_and_truncated_mcap_one_line_exit_2(export_1h: Export, tmp_path:
     notmcap = tmp_path / "not.mcap"
     notmcap.write_bytes(b"hello")
     for path in (trunc, flipped):
-        for argv in (["verify", str(path)], ["replay", str(path), "--afap"]):
+        for argv in (["verify", str(path)], ["replay", str(path), "--afap", "--services",
+                                              "replay"]):
             rc = main(["-q", *argv])
             err = capsys.readouterr().err.strip().splitlines()
             assert rc == 2, (argv, err)
@@ -113,7 +144,8 @@ def test_corrupt_and_truncated_mcap_one_line_exit_2(export_1h: Export, tmp_path:
 def test_mcap_info_summarises(export_1h: Export, tmp_path: Path,
                               capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "i.mcap"
-    assert _replay([str(export_1h.csv), "--afap", "--end", "+10m", "--record", str(out)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--end", "+10m", "--record", str(out),
+                    *RECORD_ONLY]) == 0
     capsys.readouterr()
     assert main(["mcap", "info", str(out), "--json", "--digests"]) == 0
     info = json.loads(capsys.readouterr().out)
@@ -131,8 +163,9 @@ def test_replay_of_an_mcap_recording_gives_the_same_samples(export_1h: Export,
                                                             tmp_path: Path) -> None:
     first = tmp_path / "first.mcap"
     again = tmp_path / "again.mcap"
-    assert _replay([str(export_1h.csv), "--afap", "--end", "+30m", "--record", str(first)]) == 0
-    assert _replay([str(first), "--afap", "--record", str(again)]) == 0
+    assert _replay([str(export_1h.csv), "--afap", "--end", "+30m", "--record", str(first),
+                    *RECORD_ONLY]) == 0
+    assert _replay([str(first), "--afap", "--record", str(again), *RECORD_ONLY]) == 0
     d1, d2 = topic_digests(first), topic_digests(again)
     assert d1[keys.sample()] == d2[keys.sample()] and d1[keys.raw()] == d2[keys.raw()]
     assert manifest_path(again).exists()
@@ -193,7 +226,7 @@ def test_real_plant_data_replays_every_tick(xinan_csv: Path, tmp_path: Path) -> 
 def test_split_by_recorded_duration(export_1h: Export, tmp_path: Path) -> None:
     out = tmp_path / "split.mcap"
     assert _replay([str(export_1h.csv), "--afap", "--record", str(out),
-                    "--split-duration", "15m"]) == 0
+                    "--split-duration", "15m", *RECORD_ONLY]) == 0
     files = sorted(tmp_path.glob("split-*.mcap"))
     assert len(files) >= 4
     seqs: list[int] = []
@@ -262,7 +295,8 @@ def test_a_window_outside_the_file_is_a_one_line_error(export_1h: Export, tmp_pa
     # the file's span, not an empty run that looks like a success.
     out = tmp_path / "none.mcap"
     for window in (["--start", "+2h"], ["--end", "2000-01-01T00:00:00Z"]):
-        rc = _replay([str(export_1h.csv), "--afap", *window, "--record", str(out)])
+        rc = _replay([str(export_1h.csv), "--afap", *window, "--record", str(out),
+                      *RECORD_ONLY])
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2, (window, err)
         assert len(err) == 1 and "holds no tick" in err[0] and "spans" in err[0], err

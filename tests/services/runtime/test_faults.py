@@ -75,7 +75,7 @@ def test_sigkill_loses_at_most_about_2_s(export_30m: Export, tmp_path: Path) -> 
     speed = 20.0  # ticks (plant seconds) per wall second
     bus, sub = _observer(port)
     p = _spawn(["replay", str(export_30m.csv), "--speed", str(speed), "--record", str(out),
-                "--listen", f"tcp/127.0.0.1:{port}"])
+                "--listen", f"tcp/127.0.0.1:{port}", "--services", "replay,recorder"])
     try:
         # wait for the stream, let it run 3 s, then kill it without warning
         first = -1
@@ -108,7 +108,7 @@ def test_stop_signal_finishes_the_recording(export_30m: Export, tmp_path: Path, 
     bus, sub = _observer(port)
     extra = ["--processes"] if layout == "processes" else []
     p = _spawn(["replay", str(export_30m.csv), "--speed", "50", "--record", str(out),
-                "--listen", f"tcp/127.0.0.1:{port}", *extra])
+                "--listen", f"tcp/127.0.0.1:{port}", "--fit-hours", "0.1", *extra])
     try:
         seen = -1
         t_end = time.monotonic() + 60
@@ -136,7 +136,7 @@ def test_independent_zenoh_client_sees_live_samples(export_30m: Export, tmp_path
     ep = f"tcp/127.0.0.1:{port}"
     # The replay starts paused, so the outside client can join before the first tick.
     rp = _spawn(["replay", str(export_30m.csv), "--speed", "200", "--end", "+5m", "--paused",
-                 "--listen", ep])
+                 "--listen", ep, "--services", "replay"])
     out_file = tmp_path / "zenoh-cli.txt"
     cli = None
     ctl = ZenohBus.open(ZenohOptions(connect=(ep,), listen=()))
