@@ -177,7 +177,6 @@ def _service_run(path: Path, tags: str | None, out: Path, processes: bool, with_
         sc.update(estimator=off, leakage=off)
     cfg = RunConfig(replay=ReplayOptions(file=str(path), tags=tags, afap=True, progress=False),
                     record=RecordOptions(out=str(out)), processes=processes, services_cfg=sc)
-    model_setup._cache.clear()  # time a real identification, not the in-process cache
     cfg, _, fit_s = model_setup.prepare_run_model(cfg)
     return run_replay(cfg, quiet=True), fit_s
 

@@ -35,7 +35,6 @@ import json
 import math
 from array import array
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,12 +42,13 @@ import msgspec
 import numpy as np
 
 from pipeline.errors import InputError, UsageError
-from pipeline.historian.types import Q_STALE, RawBatch, TickBatch
+from pipeline.historian.types import Q_STALE
 from pipeline.messages import PlantSample, RawPoint, encode
 from pipeline.signals import QUALITIES
 from services.runtime.config import ReplayOptions, RunConfig, TimeSpec, format_t_ns, parse_time_spec
 from services.runtime.source import SampleSource, resumed
 from services.stages.progress import ReplayProgress
+from services.storage.passes import Pass, Tick
 from services.storage.sources import OpenedSource, TickSource, open_source
 from services.transport import keys
 from services.transport.bus import Bus, PendingQuery, Publisher, QueryInbox, Subscription
@@ -70,122 +70,6 @@ class _SeqHead(msgspec.Struct, forbid_unknown_fields=False):
 
 
 _seq_head = msgspec.json.Decoder(_SeqHead)
-
-
-@dataclass(slots=True)
-class _Tick:
-    t_ns: int  # published time (file time + pass shift) [UTC ns]
-    file_t_ns: int  # time in the file [UTC ns]
-    values: list[float | None]  # canonical units, None = null; column order of ``signals``
-    quality: list[int]  # Q_* codes
-    qnames: list[str]  # quality names
-    signals: tuple[str, ...]
-    raw_lo: int  # this tick's raw rows are rows raw_lo..raw_hi-1 of the pass's batch lists
-    raw_hi: int
-
-
-class _Pass:
-    """One pass over the source: ticks in order within [lo, hi], each with its raw rows."""
-
-    def __init__(self, source: TickSource, shift_ns: int, batch_ticks: int,
-                 lo_ns: int | None, hi_ns: int | None) -> None:
-        self.source = source
-        self.shift_ns = shift_ns
-        self.lo_ns = lo_ns  # file time of the first tick to play, None = from the start
-        self.hi_ns = hi_ns  # file time of the last tick to play, None = to the end
-        self._it = source.iter_batches(batch_ticks)
-        self._i = 0
-        self._n = 0
-        self._ts: list[int] = []
-        self._vals: list[list[float | None]] = []
-        self._quals: list[list[int]] = []
-        self._qnames: list[list[str]] = []
-        self._raw_end: list[int] = []
-        self._raw_pos = 0
-        self.signals: tuple[str, ...] = ()
-        # raw rows of the current batch, as Python lists
-        self.raw_t: list[int] = []
-        self.raw_sig: list[str] = []  # signal name per raw row
-        self.raw_val: list[float | None] = []  # None where NaN
-        self.raw_rv: list[float | None] = []
-        self.raw_status: list[str] = []
-        self.raw_line: list[int] = []
-        self.raw_text: list[str | None] = []
-        self.first_file_t_ns: int | None = None  # first tick of the file
-        self.published = 0  # ticks published in this pass
-        self.last_file_t_ns: int | None = None  # file time of the last tick read
-        self.done = False
-
-    def _load(self, b: TickBatch) -> None:
-        """Turn a batch into Python lists once (vectorised), so a tick costs dict(zip())."""
-        self.signals = tuple(b.signals)
-        self._ts = b.t_ns.tolist()
-        v = b.values
-        nan = np.isnan(v)
-        # JSON has no NaN: null. Rows without NaN stay plain floats (the common case).
-        self._vals = (np.where(nan, None, v).tolist() if nan.any()  # type: ignore[call-overload]
-                      else v.tolist())
-        self._quals = b.quality.tolist()
-        self._qnames = _QNAMES[b.quality].tolist()
-        raw: RawBatch = b.raw
-        self._raw_end = np.searchsorted(raw.t_ns, b.t_ns, side="right").tolist()
-        self.raw_t = raw.t_ns.tolist()
-        names = np.array(self.signals, dtype=object)
-        self.raw_sig = names[raw.signal].tolist()
-        rv = raw.value
-        self.raw_val = np.where(np.isnan(rv), None, rv).tolist()  # type: ignore[call-overload]
-        rr = raw.raw_value
-        self.raw_rv = np.where(np.isnan(rr), None, rr).tolist()  # type: ignore[call-overload]
-        self.raw_status = list(raw.status)
-        self.raw_line = raw.line.tolist()
-        text = getattr(raw, "text", None)
-        self.raw_text = list(text) if text is not None else [None] * len(self.raw_t)
-        self._raw_pos = 0
-        self._i = 0
-        self._n = len(self._ts)
-        if self.first_file_t_ns is None and self._n:
-            self.first_file_t_ns = self._ts[0]
-
-    def peek_first(self) -> int | None:
-        """File time of the first tick (loads the first batch if needed)."""
-        if self.first_file_t_ns is None and not self.done:
-            b = next(self._it, None)
-            if b is None:
-                self.done = True
-            else:
-                self._load(b)
-        return self.first_file_t_ns
-
-    def close(self) -> None:
-        """Release the source (a historian reader removes its spill files)."""
-        self.done = True
-        close = getattr(self.source, "close", None)
-        if close is not None:
-            close()
-
-    def next(self) -> _Tick | None:
-        while not self.done:
-            if self._i >= self._n:
-                b = next(self._it, None)
-                if b is None:
-                    self.done = True
-                    return None
-                self._load(b)
-                continue
-            i = self._i
-            self._i = i + 1
-            t = self._ts[i]
-            self.last_file_t_ns = t
-            lo, hi = self._raw_pos, self._raw_end[i]
-            self._raw_pos = hi
-            if self.lo_ns is not None and t < self.lo_ns:
-                continue  # before the window (or a forward seek): skipped, raw rows too
-            if self.hi_ns is not None and t > self.hi_ns:
-                self.done = True
-                return None
-            return _Tick(t + self.shift_ns, t, self._vals[i], self._quals[i], self._qnames[i],
-                         self.signals, lo, hi)
-        return None
 
 
 def _percentile(values: array[float], q: float) -> float | None:
@@ -228,8 +112,8 @@ class ReplayService(SampleSource):
         if self.opts.paused:
             self._paused = True
             self._pc.pause()
-        self._pending: _Tick | None = None
-        self._pass: _Pass | None = None
+        self._pending: Tick | None = None
+        self._pass: Pass | None = None
         self._pass_no = 0
         self._anchored = False
         self._finished = False
@@ -369,7 +253,7 @@ class ReplayService(SampleSource):
             self._plant_seq = max(self._plant_seq, seq)
         return self._seq - self._plant_seq <= self.twin_ahead
 
-    def _next_tick(self) -> _Tick | None:
+    def _next_tick(self) -> Tick | None:
         while True:
             p = self._pass
             if p is None:
@@ -395,7 +279,7 @@ class ReplayService(SampleSource):
                                + self._period(), "info",
                                {"pass": self._pass_no, "shift_ns": shift})
 
-    def _check_window_not_empty(self, p: _Pass) -> None:
+    def _check_window_not_empty(self, p: Pass) -> None:
         """A --start/--end window that holds no tick of the file is a usage error (exit 2,
         with the file's span), not an empty run."""
         if (p.published or self._pass_no or self._window_first_file_t is not None
@@ -413,9 +297,9 @@ class ReplayService(SampleSource):
             + (f" (window {'-' if lo is None else format_t_ns(lo)} to "
                f"{'-' if hi is None else format_t_ns(hi)})"))
 
-    def _new_pass(self, shift_ns: int, lo_ns: int | None = None) -> _Pass:
+    def _new_pass(self, shift_ns: int, lo_ns: int | None = None) -> Pass:
         src = self.source.open()
-        p = _Pass(src, shift_ns, self.opts.batch_ticks, None, None)
+        p = Pass(src, shift_ns, self.opts.batch_ticks, None, None)
         first = p.peek_first()
         if first is None:
             return p
@@ -434,7 +318,7 @@ class ReplayService(SampleSource):
         return self._period_ns or 1_000_000_000
 
     # --- publishing -----------------------------------------------------------------
-    def _publish(self, tick: _Tick) -> None:
+    def _publish(self, tick: Tick) -> None:
         assert self._pass is not None and self._sample_pub is not None
         p = self._pass
         t = tick.t_ns
@@ -469,7 +353,7 @@ class ReplayService(SampleSource):
         self._prev_file_t = tick.file_t_ns
         self.progress.update(t)
 
-    def _begin(self, tick: _Tick) -> None:
+    def _begin(self, tick: Tick) -> None:
         """First tick of the run: anchor the clock, announce the start."""
         self._first_t_ns = tick.t_ns
         self._window_first_file_t = tick.file_t_ns
@@ -491,7 +375,7 @@ class ReplayService(SampleSource):
              "signals": list(tick.signals), "first_t_ns": tick.t_ns,
              "window": [lo, hi], "loop": self.opts.loop})
 
-    def _track_gaps(self, tick: _Tick) -> None:
+    def _track_gaps(self, tick: Tick) -> None:
         """Gap and stale-run events, one per run, emitted when the run ends."""
         t = tick.t_ns
         prev = self._prev_file_t
@@ -544,7 +428,7 @@ class ReplayService(SampleSource):
                                "in this pass; the rest are not reported", t_ns, "info",
                                {"limit": self.opts.max_events_per_pass})
 
-    def _report_rejected(self, p: _Pass) -> None:
+    def _report_rejected(self, p: Pass) -> None:
         if self._rejected_reported:
             return
         self._rejected_reported = True
