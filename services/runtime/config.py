@@ -3,8 +3,10 @@
 A :class:`RunConfig` is resolved once (from the command line by ``hrsg replay``, or from a
 site TOML by ``hrsg serve``), recorded in the MCAP metadata, and handed to every service;
 ``--processes`` passes it to each child as JSON (:func:`to_json` / :func:`from_json`).
-Later services read their own options from ``RunConfig.services_cfg[NAME]`` (a TOML table
-``[services.NAME]`` of the site file) or from the shared fields (controller, mode, plant).
+Services read their own options from ``RunConfig.services_cfg[NAME]`` (a TOML table
+``[services.NAME]`` of the site file) through the typed loader
+(:func:`services.runtime.loader.options`), and the shared fields (controller, mode,
+plant); the run state the shell resolves is apart: ``model`` and ``resume``.
 """
 
 from __future__ import annotations

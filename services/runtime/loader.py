@@ -94,6 +94,8 @@ def check_run(cfg: RunConfig) -> None:
             raise ConfigError(f"[services.{name}]: no such service; known: "
                               f"{', '.join(sorted(known))}", file=cfg.config_file,
                               line=locate(cfg.config_file, f"services.{name}", None))
+        if cfg.services_cfg[name].get("enabled", True) is False:
+            continue  # a stage turned off: it does not run, its other options may be unset
         spec = TABLES.get(name)
         if spec is None:
             st = topo.stage(name)

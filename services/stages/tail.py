@@ -31,7 +31,7 @@ the reader.
 Start: ``start = "end"`` (default) publishes ticks from the end of what is in the file when
 the tail starts (the rows before anchor the first ticks); ``"beginning"`` replays the file
 first. A restart under the supervisor resumes after the last sample published, ``seq``
-continued (``services_cfg["_resume"]``). A rotated or truncated file (new inode, or
+continued (``RunConfig.resume``). A rotated or truncated file (new inode, or
 shorter than what was read) is read from its start (``tail.rotated``); ticks it repeats are
 late. ``stop_after_idle_s`` ends the stream (``replay.end``, as the replay does) once the
 file has not grown that long, for batch use and tests; otherwise it runs until stopped.

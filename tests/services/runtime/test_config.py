@@ -67,3 +67,33 @@ def test_command_line_endpoints_keep_the_sites_transport_policy() -> None:
     got = override_zenoh(site, ZenohOptions(listen=("tcp/127.0.0.1:7000",)))
     assert got.listen == ("tcp/127.0.0.1:7000",) and got.connect == ()
     assert got.block_close_s == 120.0
+
+
+def test_every_table_is_typed_and_a_typo_names_file_line_and_key(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """One loader for every options table: unknown keys and wrong types are refused with
+    the file, the line and the key, and `hrsg up` refuses them before anything starts."""
+    from hrsg.cli import main
+    from services.runtime.loader import check_run
+
+    site = tmp_path / "site.toml"
+    cases = {
+        '[replay]\nfile = "x.csv"\nsped = 2\n': r"site.toml:3: \[replay\] sped: unknown option",
+        '[replay]\nfile = "x.csv"\n\n[services.estimator]\nreject_summary_s = "soon"\n':
+            r"site.toml:5: \[services.estimator\] reject_summary_s: Expected `float`",
+        '[replay]\nfile = "x.csv"\n[services.leakage.detector]\nmin_leak_kg_s = 0.5\nbogus = 1\n':
+            r"site.toml:5: \[services.leakage.detector\] bogus: unknown option",
+        '[replay]\nfile = "x.csv"\n[services.estimatr]\n':
+            r"site.toml:3: \[services.estimatr\]: no such service",
+        '[replay]\nfile = "x.csv"\n[services.supervisor]\nbackoff_factor = 0.5\n':
+            r"\[services.supervisor\]: backoff_factor must be >= 1",
+    }
+    for text, match in cases.items():
+        site.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            check_run(load_site_config(str(site)))
+        assert main(["up", "--config", str(site)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "Traceback" not in err[0], err
+    site.write_text('[services.tail]\nenabled = false\n[services.model]\nfit_hours = 2\n')
+    check_run(load_site_config(str(site)))  # a stage turned off needs no other option
