@@ -267,6 +267,19 @@ class RunModel:
                    warnings=tuple(p.warnings), standing_flow_is_fault=p.standing_flow_is_fault,
                    toml=p.toml)
 
+    def to_table(self) -> dict[str, Any]:
+        """The JSON form as plain builtins (what ``RunConfig.model`` holds, as a dict)."""
+        table: dict[str, Any] = msgspec.to_builtins(self.to_prepared())
+        return table
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, Any]) -> RunModel:
+        """:meth:`to_table`'s inverse; ConfigError when it is malformed."""
+        try:
+            return cls.from_prepared(msgspec.convert(dict(t), type=PreparedModel))
+        except msgspec.ValidationError as exc:
+            raise ConfigError(f"prepared model is malformed: {exc}") from None
+
     @classmethod
     def of_window(cls, wm: WindowModel, origin: str, standing_flow_is_fault: bool
                   ) -> RunModel:
@@ -496,3 +509,13 @@ class ModelService(JoinedService):
         rm = RunModel.of_window(wm, self.warmup.origin, self.model_opts.standing_flow_is_fault)
         self.run_model = rm
         return rm
+
+
+def __getattr__(name: str) -> Any:
+    """``Window`` of earlier releases: :class:`services.storage.sources.Window` (lazily:
+    storage loads mcap, which the stream services do not need)."""
+    if name == "Window":
+        from services.storage.sources import Window
+
+        return Window
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -45,3 +45,15 @@ def test_the_shell_loads_no_native_zenoh_binding_unless_it_opens_a_session() -> 
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == ";", f"imported (stream modules; all modules): {out}"
+
+
+def test_the_names_of_the_former_runtime_module_import_from_its_package() -> None:
+    import services.runtime as rt
+
+    for name, sub in rt.FORMER.items():
+        assert getattr(rt, name) is getattr(importlib.import_module(f"services.runtime.{sub}"),
+                                            name), name
+    from services.model_setup import Window  # type: ignore[attr-defined]
+    from services.storage.sources import Window as W
+
+    assert Window is W
