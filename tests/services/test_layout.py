@@ -54,6 +54,7 @@ def test_the_names_of_the_former_runtime_module_import_from_its_package() -> Non
         assert getattr(rt, name) is getattr(importlib.import_module(f"services.runtime.{sub}"),
                                             name), name
     from services.model_setup import Window  # type: ignore[attr-defined]
-    from services.storage.sources import Window as W
 
-    assert Window is W
+    from services.storage.sources import Window as StorageWindow
+
+    assert Window is StorageWindow
