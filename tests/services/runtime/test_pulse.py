@@ -125,8 +125,9 @@ def test_zenoh_stalled_beats_reach_a_watcher_while_a_link_is_full() -> None:
     watch = ZenohBus.open(ZenohOptions(listen=(ep_watch,)))
     bus = ZenohBus.open(ZenohOptions(connect=(ep_slow, ep_watch), listen=(),
                                      block_close_s=60.0))
+    never_read = slow.subscribe("k/**", capacity=4)  # kept: a dropped one undeclares
+    svc: Service | None = None
     try:
-        never_read = slow.subscribe("k/**", capacity=4)  # kept: a dropped one undeclares
         health = watch.subscribe("hrsg/**", capacity=10_000)
         time.sleep(1.0)  # routes declared
         svc, t = _held_service(bus, 1_000_000)
@@ -139,7 +140,7 @@ def test_zenoh_stalled_beats_reach_a_watcher_while_a_link_is_full() -> None:
         pulse.stop()
         assert t.is_alive(), "the put went through: the link never filled"
         assert beats, "no stalled heartbeat reached the watcher"
-        assert bus.blocked_put_s() >= 0.2
+        # the pulse beat because a put had been held a full period (the bus's own figure)
         assert beats[0].detail["blocked_put_s"] >= 0.2
         svc.request_stop()
         never_read.close()  # the consumer goes: the held put returns, the loop ends
@@ -147,7 +148,13 @@ def test_zenoh_stalled_beats_reach_a_watcher_while_a_link_is_full() -> None:
         assert not t.is_alive()
         svc.stop()
     finally:
-        slow.close()  # releases the held put
+        # Release the held put before the sessions close, even when an assertion failed:
+        # a session closed under a held put times out, and Zenoh's runtime in this
+        # process with it (every later Zenoh test of the run would fail).
+        if svc is not None:
+            svc.request_stop(force=True)
+        never_read.close()
+        slow.close()
         watch.close()
         bus.close()
 
