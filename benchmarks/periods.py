@@ -12,7 +12,7 @@ historian would:
   and with the tag map after ``hrsg inspect``'s advice is applied (every "add max_gap_s =
   X under [signals.Y]" of its warnings).
 
-Each case runs through the default ``hrsg replay`` path (``services.pipeline_run
+Each case runs through the default ``hrsg replay`` path (``services.runtime.pipeline_run
 .run_replay``: identification from the file, every service): in shadow mode, and in
 closed loop on the twin with the proposed and the baseline controller. Per case: ticks,
 the share of ticks each service was frozen or held (and why), the delay from the first
@@ -45,12 +45,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from services.runtime.pipeline_run import run_replay  # noqa: E402
+from services.storage.runlog import read_topic  # noqa: E402
+
 from pipeline.historian import inspect_file, load_tagmap  # noqa: E402
 from pipeline.scenarios import simulate_scenario  # noqa: E402
 from pipeline.scenarios.export import Archive, write_export  # noqa: E402
-from services.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
-from services.pipeline_run import run_replay  # noqa: E402
-from services.runlog import read_topic  # noqa: E402
 
 SCENARIO, SEED, HOURS = "leak-persistent", 3, 2.0  # = recordings/demo/demo-leak-ramp6.csv
 SAMPLED = (1, 5, 10, 30, 60)
@@ -77,8 +78,12 @@ def cases(selected: set[str] | None) -> list[Case]:
                             tags, 1.0))
     if selected:
         keys = {c.name: c for c in out}
-        short = {f"{c.archive.mode[:3]}{int(c.archive.heartbeat_s if c.archive.mode == 'exception' else c.period_s)}"
-                 + ("" if c.tags == "written" else f"-{c.tags[:3]}"): c for c in out}
+        def key(c: Case) -> str:
+            n = c.archive.heartbeat_s if c.archive.mode == "exception" else c.period_s
+            return f"{c.archive.mode[:3]}{int(n)}" + ("" if c.tags == "written" else
+                                                      f"-{c.tags[:3]}")
+
+        short = {key(c): c for c in out}
         out = [c for k, c in {**keys, **short}.items() if k in selected]
     return out
 

@@ -423,3 +423,21 @@ def valve_fit_from_dict(v: Mapping[str, Any]) -> ValveFit:
         band=band, full_scale=None if fs is None else float(fs),
         shows_standing_flow=None if sf is None else bool(sf),
         admissible=tuple(str(x) for x in v.get("admissible", ())))
+
+
+def describe_extrapolation(vf: ValveFit) -> str:
+    """One line on what the valve fit says beyond the demand it saw (a model warning, the
+    detector's ``leak.setup`` event)."""
+    fam = vf.family.replace("_", "-")
+    at0 = f"{vf.zero_flow_kg_s:.3f} +- {vf.zero_flow_se_kg_s:.3f} kg/s"
+    seen = f"valve: demand seen from {vf.demand_min:.3g} to {vf.demand_max:.3g} only"
+    if vf.zero_flow_credible and vf.zero_flow_kg_s > 0:
+        return (f"{seen}; extrapolated as a {fam} characteristic, the data show a standing "
+                f"flow at a shut valve of {at0}: reported as a finding (a leak, a meter "
+                f"offset or a positioner zero error)")
+    if vf.zero_flow_credible:
+        return f"{seen}; extrapolated as a {fam} characteristic: no standing flow"
+    others = ", ".join(f.replace("_", "-") for f in vf.admissible[1:]) or "none"
+    return (f"{seen}; the data show no standing flow, the {fam} characteristic is "
+            f"extrapolated through the origin (the detector allows for its spread, "
+            f"{others} fitting as well)")

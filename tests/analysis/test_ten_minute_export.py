@@ -21,8 +21,8 @@ import pytest
 import hrsg.cli
 from pipeline.historian import inspect_file, load_tagmap
 from pipeline.identify import FitOptions, NarxOptions, fit_ticks
-from services.config import RecordOptions, ReplayOptions, RunConfig
-from services.pipeline_run import run_replay
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+from services.runtime.pipeline_run import run_replay
 
 P = 600  # s
 N = 144  # 24 h
