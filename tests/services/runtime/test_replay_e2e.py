@@ -129,11 +129,13 @@ def test_real_xinan_data_standing_flow_reported_as_a_suspected_leak(xinan_csv: P
     assert "confirmed" not in states
     sus = [x for x in ls if x.state == "suspected"]
     assert len(sus) / len(ls) > 0.9
-    assert {x.cause for x in sus} <= {"leak", "meter_offset"}
-    size = [x.leak_kg_s if x.cause == "leak" else x.meter_offset_kg_s for x in sus]
+    # no DSH temperatures: water or meter offset cannot be told, the cause is unresolved
+    assert {x.cause for x in sus} == {"unresolved"}
+    assert all(x.candidates == ["leak", "positioner_zero", "meter_offset"] for x in sus)
+    size = [x.leak_kg_s for x in sus]
     # The meter's reading at the lowest openings is ~1.8 t/h (0.49 kg/s); the tag map's
     # own least-squares intercept is 1.74 t/h (0.48 kg/s).
-    assert 0.3 <= float(np.median(size)) <= 0.7
+    assert 0.3 <= float(np.median(size)) <= 0.6
     assert all(not x.cause_resolved for x in sus)
     ready = next(e for e in _decode(out, keys.event(), Event) if e.kind == "model.ready")
     assert any("T_dsh_out not measured" in w for w in ready.data["warnings"])
