@@ -22,14 +22,20 @@ Disturbances handed to the plant: every historian value of the tick that is a fi
 number of usable quality (good, substituted; others are left out, and a plant holds its
 last value for a missing key: DESIGN section 4), plus ``leak_kg_s``, the true leak, from
 ``FILE.truth.csv`` beside the replayed file when there is one (linear between its rows,
-held beyond them; ``[services.plant] truth = false`` turns it off).
+held beyond them; ``[services.plant] truth = false`` turns it off), and
+``meter_offset_kg_s``, the true offset of the spray flow meter, where that file has the
+column (a ``meter-offset`` scenario, a random plant's offset case).
 
 Which plant (``--plant``, ``RunConfig.plant``):
 
 - none: our high-fidelity plant, :class:`pipeline.plant.hifi.HifiPlant`;
 - ``module:Class``: a user's class, built with no arguments, DESIGN section 4's protocol
   (``reset(first) -> measured``, ``step(u_kg_s, disturbances, dt_s) -> measured``);
-- a model file written by ``hrsg fit`` (a path that exists): ``FittedPlant.from_file``.
+- a high-fidelity plant file (a path that exists, ``format = "hrsg-plant"``:
+  :mod:`pipeline.plant.paramfile`, e.g. the ``FILE.plant.toml`` that ``benchmarks/unseen.py``
+  writes beside a random plant's export): :class:`HifiPlant` with those parameters;
+- a model file written by ``hrsg fit`` (any other path that exists):
+  ``FittedPlant.from_file``.
 
 A bad message (undecodable, out of order, a command for a tick not simulated or already
 used) is counted in ``dropped``, reported as ``message.rejected`` and skipped.
@@ -113,6 +119,12 @@ def load_plant(spec: str | None) -> PlantModel:
 
         return HifiPlant()
     if Path(spec).is_file():
+        from pipeline.plant import paramfile
+
+        if paramfile.is_plant_file(spec):
+            from pipeline.plant.hifi import HifiPlant
+
+            return HifiPlant(paramfile.load(spec))
         try:
             from pipeline.identify.twin import FittedPlant
         except ImportError as exc:
@@ -140,39 +152,62 @@ def load_plant(spec: str | None) -> PlantModel:
     return plant  # type: ignore[no-any-return]
 
 
+def _interp(t: list[int], f: list[float], t_ns: int) -> float:
+    """Linear between rows, held beyond them."""
+    i = bisect.bisect_right(t, t_ns)
+    if i == 0:
+        return f[0]
+    if i == len(t):
+        return f[-1]
+    t0, t1 = t[i - 1], t[i]
+    return f[i - 1] + (f[i] - f[i - 1]) * ((t_ns - t0) / (t1 - t0))
+
+
 @dataclass(frozen=True)
 class LeakTruth:
-    """The true leak of a simulated file, by time: linear between rows, held beyond."""
+    """The true leak of a simulated file, by time: linear between rows, held beyond; and the
+    true offset of its spray flow meter where the file has one (``meter_offset_kg_s``)."""
 
     t_ns: np.ndarray  # (n,) int64, increasing [UTC ns]
     leak_kg_s: np.ndarray  # (n,) float64 [kg/s]
+    offset_t_ns: np.ndarray | None = None  # (m,) int64, increasing [UTC ns]; None: no column
+    offset_kg_s: np.ndarray | None = None  # (m,) float64, meter reading minus true flow [kg/s]
 
     def __post_init__(self) -> None:
         # Python lists for the per-tick lookup (bisect: ~1 us; np.interp on scalars
         # converts the whole time array each call).
         object.__setattr__(self, "_t", [int(x) for x in self.t_ns])
         object.__setattr__(self, "_f", [float(x) for x in self.leak_kg_s])
+        ot, ob = self.offset_t_ns, self.offset_kg_s
+        has = ot is not None and ob is not None and len(ot) > 0
+        object.__setattr__(self, "_to", [int(x) for x in ot] if has and ot is not None
+                           else None)
+        object.__setattr__(self, "_fo", [float(x) for x in ob] if has and ob is not None
+                           else None)
 
     def at(self, t_ns: int) -> float:
-        t: list[int] = self._t  # type: ignore[attr-defined]
-        f: list[float] = self._f  # type: ignore[attr-defined]
-        i = bisect.bisect_right(t, t_ns)
-        if i == 0:
-            return f[0]
-        if i == len(t):
-            return f[-1]
-        t0, t1 = t[i - 1], t[i]
-        return f[i - 1] + (f[i] - f[i - 1]) * ((t_ns - t0) / (t1 - t0))
+        return _interp(self._t, self._f, t_ns)  # type: ignore[attr-defined]
+
+    def offset_at(self, t_ns: int) -> float | None:
+        """The meter offset at ``t_ns`` [kg/s]; None when the truth has none."""
+        to: list[int] | None = self._to  # type: ignore[attr-defined]
+        if to is None:
+            return None
+        return _interp(to, self._fo, t_ns)  # type: ignore[attr-defined]
 
     @classmethod
     def read(cls, path: str | Path) -> LeakTruth:
-        """From a truth CSV (columns ``t_ns``, ``leak_kg_s``; any others ignored); rows
-        whose two cells are not numbers are skipped, as ``pandas.to_numeric(errors=
-        "coerce")`` would (read with :mod:`csv`: pandas costs 0.2-0.5 s to import at the
-        twin's start). InputError when unusable."""
+        """From a truth CSV (columns ``t_ns``, ``leak_kg_s``, optionally
+        ``meter_offset_kg_s``; any others ignored); rows whose cells are not numbers are
+        skipped, per column, as ``pandas.to_numeric(errors="coerce")`` would (read with
+        :mod:`csv`: pandas costs 0.2-0.5 s to import at the twin's start). InputError when
+        unusable."""
         p = str(path)
         t_l: list[int] = []
         f_l: list[float] = []
+        to_l: list[int] = []
+        fo_l: list[float] = []
+        jo: int | None = None
         try:
             with open(p, newline="", encoding="utf-8-sig") as fh:
                 rows = csv.reader(fh)
@@ -182,12 +217,20 @@ class LeakTruth:
                     raise InputError("not a truth file: it needs the columns t_ns and "
                                      f"leak_kg_s (header: {','.join(cols) or 'none'})", file=p)
                 it, jf = cols.index("t_ns"), cols.index("leak_kg_s")
+                if "meter_offset_kg_s" in cols:
+                    jo = cols.index("meter_offset_kg_s")
                 for row in rows:
                     t = _int_cell(row[it]) if it < len(row) else None
+                    if t is None:
+                        continue
                     f = _float_cell(row[jf]) if jf < len(row) else None
-                    if t is not None and f is not None:
+                    if f is not None:
                         t_l.append(t)
                         f_l.append(f)
+                    b = _float_cell(row[jo]) if jo is not None and jo < len(row) else None
+                    if b is not None:
+                        to_l.append(t)
+                        fo_l.append(b)
         except FileNotFoundError:
             raise InputError("no such truth file", file=p) from None
         except (OSError, UnicodeDecodeError, csv.Error) as exc:
@@ -196,7 +239,12 @@ class LeakTruth:
             raise InputError("truth file has no usable leak_kg_s rows", file=p)
         tt = np.array(t_l, dtype=np.int64)
         order = np.argsort(tt, kind="stable")
-        return cls(tt[order], np.maximum(np.array(f_l, dtype=np.float64)[order], 0.0))
+        ot = ob = None
+        if jo is not None and to_l:
+            ot = np.array(to_l, dtype=np.int64)
+            oo = np.argsort(ot, kind="stable")
+            ot, ob = ot[oo], np.array(fo_l, dtype=np.float64)[oo]
+        return cls(tt[order], np.maximum(np.array(f_l, dtype=np.float64)[order], 0.0), ot, ob)
 
 
 def _float_cell(text: str) -> float | None:
@@ -271,6 +319,9 @@ class TwinCore:
         dist = disturbances_of(d)
         if self.truth is not None:
             dist["leak_kg_s"] = self.truth.at(d.t_ns)
+            b = self.truth.offset_at(d.t_ns)
+            if b is not None:
+                dist["meter_offset_kg_s"] = b
         return dist
 
     def _call(self, t_ns: int, where: str, *args: Any) -> dict[str, float]:
@@ -401,14 +452,23 @@ class PlantService(StreamService):
 
 def precompute(cfg: RunConfig, model: Any) -> Any:
     """The high-fidelity plant's steam tables (0.1 s to build, 0.3 s to import iapws and
-    scipy), ahead of :func:`build` (services.registry.precompute): None for a user's
-    plant."""
-    if not is_hifi(cfg.plant):
-        return None
+    scipy), ahead of :func:`build` (services.registry.precompute), at the pressures of a
+    plant file where ``--plant`` names one: None for a user's plant."""
     from pipeline.plant.hifi import HifiParams
     from pipeline.plant.steam import steam_tables
 
-    p = HifiParams()
+    if is_hifi(cfg.plant):
+        p = HifiParams()
+    else:
+        from pipeline.plant import paramfile
+
+        if cfg.plant is None or not Path(cfg.plant).is_file() or not paramfile.is_plant_file(
+                cfg.plant):
+            return None
+        try:
+            p = paramfile.load(cfg.plant)
+        except HrsgError:
+            return None  # the plant service reports it when it loads the file
     return steam_tables(p.p_steam_bar, p.p_spray_bar)
 
 

@@ -53,8 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="control law of the controller service (default proposed)")
     p.add_argument("--plant", metavar="module:Class",
                    help="plant of --mode twin: a user's class built with no arguments "
-                   "(DESIGN section 4), or a model file from hrsg fit; default: the "
-                   "high-fidelity plant")
+                   "(DESIGN section 4), a high-fidelity plant file (format = "
+                   "\"hrsg-plant\", e.g. FILE.plant.toml), or a model file from hrsg fit; "
+                   "default: the high-fidelity plant")
     p.add_argument("--pinn-model", metavar="MODEL.pt",
                    help="PINN checkpoint of the gains service (hrsg train; default "
                    "recordings/models/pinn-small.pt)")

@@ -18,15 +18,17 @@ Signal path, one tick of ``dt_s`` with the inputs held (all lags integrated exac
     x1 = T(h_out), the SH outlet; thermocouples: first-order lags; flow meter: lag.
 
 Measured (returned by :meth:`HifiPlant.step`): ``T_sh_out``, ``T_dsh_out``, ``m_spray``
-(= meter(q_v + f) + noise: the leak passes the meter), ``u_cmd`` (the demand received), and
-``p_steam``. Noise is white Gaussian from a seeded ``numpy.random.Generator``.
+(= meter(q_v + f) + b + noise: the leak passes the meter; b the meter's own offset, a
+calibration or zero error, 0 unless the disturbances say otherwise), ``u_cmd`` (the demand
+received), and ``p_steam``. Noise is white Gaussian from a seeded ``numpy.random.Generator``.
 
 The plant follows DESIGN section 4's external-plant protocol: built with no arguments,
 ``reset(first) -> measured``, ``step(u_kg_s, disturbances, dt_s) -> measured``, dicts by
 canonical signal name. ``disturbances`` may carry ``T_gt``, ``m_steam``, ``T_dsh_in``,
-``T_spray``, ``P_gt`` (canonical) and ``leak_kg_s`` (the true leak), ``m_gas_kg_s``
-(exhaust flow); a missing or NaN entry holds its previous value. :attr:`HifiPlant.truth`
-gives the true states.
+``T_spray``, ``P_gt`` (canonical) and ``leak_kg_s`` (the true leak), ``meter_offset_kg_s``
+(the true offset of the spray flow meter: what it reads above the water that passes it),
+``m_gas_kg_s`` (exhaust flow); a missing or NaN entry holds its previous value.
+:attr:`HifiPlant.truth` gives the true states.
 
 Defaults (65 kg/s, 100 bar, 600 degC exhaust, 423 degC DSH inlet, 165 degC spray water) put
 the SH outlet at 517 degC with about 2.5 kg/s of spray demand; the measured response to
@@ -126,6 +128,7 @@ class PlantTruth:
     T_spray: float  # spray-water temperature [degC]
     q_gas_kw: float  # heat from gas to metal, final SH [kW]
     q_steam_kw: float  # heat from metal to steam, final SH [kW]
+    meter_offset_kg_s: float = 0.0  # spray flow meter offset: reading minus true flow [kg/s]
 
 
 @dataclass
@@ -156,7 +159,8 @@ class HifiPlant:
     Plain attributes, read-only for callers (what :attr:`truth` packs, without building
     it; the scenario runner reads them every tick): ``x1``, ``x2`` true SH and DSH outlet
     temperatures [degC]; ``leak``, ``q_valve``, ``w`` leak, valve flow and total water
-    [kg/s]; ``valve_pos``, ``u_cmd`` actuator position and last demand [kg/s].
+    [kg/s]; ``valve_pos``, ``u_cmd`` actuator position and last demand [kg/s];
+    ``meter_offset`` the spray flow meter's offset [kg/s].
     """
 
     def __init__(self, params: HifiParams | None = None, seed: int | None = None) -> None:
@@ -222,6 +226,9 @@ class HifiPlant:
         v = dist.get("leak_kg_s")
         if v is not None and v == v:
             self.leak = max(float(v), 0.0)
+        v = dist.get("meter_offset_kg_s")
+        if v is not None and v == v:
+            self.meter_offset = float(v)
         g = self._gas_flow(dist)
         if g is not None and g > 1.0:
             self.m_gas = g
@@ -231,8 +238,9 @@ class HifiPlant:
         """Start at the steady state of the first tick's values (DESIGN section 4).
 
         ``first`` may carry the disturbances (see module docstring), ``u_cmd`` (the spray
-        demand held before the start, kg/s) and ``leak_kg_s``; anything missing takes the
-        nominal value. Noise restarts from the seed, so a reset run repeats exactly.
+        demand held before the start, kg/s), ``leak_kg_s`` and ``meter_offset_kg_s``;
+        anything missing takes the nominal value (no leak, no offset). Noise restarts from
+        the seed, so a reset run repeats exactly.
         """
         p = self.params
         self.T_gt = p.T_gt0_c
@@ -242,6 +250,7 @@ class HifiPlant:
         self.p_steam = p.p_steam_bar
         self.m_gas = p.gas_ref_kg_s
         self.leak = 0.0
+        self.meter_offset = 0.0  # spray flow meter offset [kg/s] (a sensor fault)
         self._take(first)
         u0 = first.get("u_cmd", 0.0)
         u0 = 0.0 if u0 is None or u0 != u0 else min(max(float(u0), 0.0), p.u_max_kg_s)
@@ -408,14 +417,14 @@ class HifiPlant:
             return {
                 "T_sh_out": self.tc_sh + s * p.noise_T_sh_c * nz.next(),
                 "T_dsh_out": self.tc_dsh + s * p.noise_T_dsh_c * nz.next(),
-                "m_spray": self.meter + s * p.noise_spray_kg_s * nz.next(),
+                "m_spray": self.meter + self.meter_offset + s * p.noise_spray_kg_s * nz.next(),
                 "u_cmd": self.u_cmd,
                 "p_steam": self.p_steam + s * p.noise_p_bar * nz.next(),
             }
         return {
             "T_sh_out": self.tc_sh,
             "T_dsh_out": self.tc_dsh,
-            "m_spray": self.meter,
+            "m_spray": self.meter + self.meter_offset,
             "u_cmd": self.u_cmd,
             "p_steam": self.p_steam,
         }
@@ -440,4 +449,5 @@ class HifiPlant:
             T_spray=self.T_spray,
             q_gas_kw=self.q_g,
             q_steam_kw=self.q_s,
+            meter_offset_kg_s=self.meter_offset,
         )

@@ -16,6 +16,8 @@ a detection benchmark can run many seeds of one scenario.
 | normal-day | 24 | a day of load following from midnight, no fault |
 | sensor-faults | 2 | load following, no leak; bad-quality bursts, a frozen spray flow |
 | | | meter (~20 min), spikes, a 5-minute gap |
+| meter-offset | 4 | load following, no leak; from 30-60 % of the run the spray flow |
+| | | meter reads a constant offset of 0.25-0.4 kg/s, either sign |
 | training | 120 | PINN pretraining mix: ramps of 1-10 MW/min both ways, setpoint |
 | | | changes, leak episodes |
 """
@@ -95,6 +97,7 @@ class _Parts:
     faults: tuple[SensorFault, ...]
     start_ns: int
     notes: dict[str, float]
+    meter_offset: NDArray[np.float64] | None = None  # (n,) flow meter offset [kg/s]
 
 
 Builder = Callable[[np.random.Generator, int], _Parts]
@@ -256,6 +259,20 @@ def _sensor_faults(rng: np.random.Generator, n: int) -> _Parts:
                   local_start_ns(2025, 6, 14, 10), notes)
 
 
+def _meter_offset(rng: np.random.Generator, n: int) -> _Parts:
+    # A healthy plant whose spray flow meter gains a constant offset (a zero shift of the
+    # DP transmitter, a re-ranging error): the meter reads b above the water through it.
+    P = _following(rng, n, 135.0, 165.0)
+    T = n * PERIOD_S
+    t_on = rng.uniform(0.3, 0.6) * T
+    b = rng.uniform(0.25, 0.4) * float(rng.choice([-1.0, 1.0]))
+    t = np.arange(n) * PERIOD_S
+    offset = np.where(t >= t_on, b, 0.0)
+    notes = {"meter_offset_kg_s": b, "meter_offset_onset_s": t_on}
+    return _Parts(P, _const(n, T_SP_C), np.zeros(n), (), local_start_ns(2025, 6, 15, 6),
+                  notes, meter_offset=offset)
+
+
 def _training(rng: np.random.Generator, n: int) -> _Parts:
     T = n * PERIOD_S
     P0 = rng.uniform(110.0, 160.0)
@@ -307,6 +324,9 @@ SCENARIOS: dict[str, ScenarioInfo] = {
         ScenarioInfo("sensor-faults", 2.0,
                      "bad-quality bursts, frozen flow meter, spikes, a 5-minute gap; no leak",
                      _sensor_faults),
+        ScenarioInfo("meter-offset", 4.0,
+                     "load following, no leak; the spray flow meter reads a constant offset "
+                     "of 0.25-0.4 kg/s (either sign) from 30-60 % of the run", _meter_offset),
         ScenarioInfo("training", 120.0,
                      "ramps of 1-10 MW/min both ways, setpoint changes, leak episodes",
                      _training),
@@ -337,4 +357,5 @@ def build_spec(name: str, hours: float | None = None, seed: int = 0) -> Scenario
         name=name, seed=seed, hours=h, start_ns=parts.start_ns, period_s=PERIOD_S,
         P_gt=parts.P_gt, T_sp=parts.T_sp, leak_kg_s=parts.leak, faults=parts.faults,
         description=info.description, notes={k: float(v) for k, v in parts.notes.items()},
+        meter_offset_kg_s=parts.meter_offset,
     )

@@ -19,7 +19,8 @@
 * ``FILE.tags.toml``: the tag map (DESIGN section 6; ``max_gap_s = 90`` > compression max
   time, so the reader tells a real gap from compression).
 * ``FILE.truth.csv``: ``t_ns`` and ``spec.TRUTH_COLUMNS`` every tick (or every
-  ``truth_every`` ticks), plus ``sensor_fault``: the historian faults active at that tick.
+  ``truth_every`` ticks), those of ``spec.OPTIONAL_TRUTH_COLUMNS`` the run has (a meter
+  offset), plus ``sensor_fault``: the historian faults active at that tick.
 
 Same result, same arguments: byte-identical files.
 """
@@ -37,7 +38,7 @@ from numpy.typing import NDArray
 from pipeline.errors import InputError
 from pipeline.scenarios.catalog import PLANT_ZONE
 from pipeline.scenarios.compress import Deadband, compress
-from pipeline.scenarios.spec import TRUTH_COLUMNS, SimResult
+from pipeline.scenarios.spec import OPTIONAL_TRUTH_COLUMNS, TRUTH_COLUMNS, SimResult
 from pipeline.scenarios.tags import DIGITAL_STATES, TAGS, TagSpec
 
 FORMATS = ("long", "wide", "parquet")
@@ -286,13 +287,14 @@ def tagmap_text(
 
 
 def write_truth(path: Path, result: SimResult, view: HistorianView, every: int = 1) -> None:
-    """FILE.truth.csv: ``t_ns``, TRUTH_COLUMNS (4 decimals, shortest form), ``sensor_fault``."""
+    """FILE.truth.csv: ``t_ns``, TRUTH_COLUMNS (4 decimals, shortest form), the optional
+    columns the result has (OPTIONAL_TRUTH_COLUMNS), ``sensor_fault``."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
     sel = slice(None, None, every)
     cols: dict[str, object] = {"t_ns": pa.array(result.t_ns[sel], type=pa.int64())}
-    for c in TRUTH_COLUMNS:
+    for c in (*TRUTH_COLUMNS, *(c for c in OPTIONAL_TRUTH_COLUMNS if c in result.truth)):
         cols[c] = pa.array(np.round(result.truth[c][sel], 4) + 0.0, type=pa.float64())
     cols["sensor_fault"] = pa.array(view.labels[sel], type=pa.string())
     with open(path, "wb") as fh:

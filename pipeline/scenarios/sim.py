@@ -6,6 +6,7 @@ Per 1 s tick ``k`` (time ``t_k``)::
     u_k = DCS cascade PI(m_k["T_sh_out"], m_k["T_dsh_out"], T_sp[k])
     GT/HRSG chain advanced over [t_k, t_k+1) at load P_gt[k]
     m_k+1 = plant.step(u_k, boundary conditions at t_k+1, leak[k+1], dt)
+            (and the meter offset of t_k+1, where the scenario has one)
 
 The run starts in steady state at the first tick's load with the spray demand that holds
 the SH outlet at its setpoint (zero when even a shut valve leaves it below: low load).
@@ -105,15 +106,20 @@ def run(
     P = spec.P_gt
     sp = spec.T_sp
     leak = spec.leak_kg_s
+    offset = spec.meter_offset_kg_s  # None: a healthy meter (nothing passed to the plant)
     gs = gt.initial_state(gp, float(P[0]))
     first = _boundary(gt.outputs(gp, gs, float(P[0])))
     u0 = steady_spray(plant, first, float(sp[0]), float(leak[0]))
-    m = plant.reset({**first, "u_cmd": u0, "leak_kg_s": float(leak[0])})
+    start = {**first, "u_cmd": u0, "leak_kg_s": float(leak[0])}
+    if offset is not None:
+        start["meter_offset_kg_s"] = float(offset[0])
+    m = plant.reset(start)
     c = dcs.initial_state(cfg, m["T_sh_out"], m["T_dsh_out"], u0, float(sp[0]))
 
     # array('d'): appends as fast as a list, 8 bytes a value, and numpy views it in place
     # (a 120 h run stays small).
     cols: dict[str, array[float]] = {k: array("d") for k in TRUTH_COLUMNS}
+    off_col: array[float] = array("d")
     meas: dict[str, array[float]] = {
         k: array("d") for k in ("T_sh_out", "T_dsh_out", "m_spray", "p_steam")
     }
@@ -149,6 +155,8 @@ def run(
         cols["valve_pos_kg_s"].append(plant.valve_pos)
         cols["m_gas_kg_s"].append(bnd["m_gas_kg_s"])
         cols["p_steam"].append(bnd["p_steam"])
+        if offset is not None:
+            off_col.append(plant.meter_offset)
         d_p.append(out.p)
         d_i.append(out.i)
         d_sat.append(1.0 if out.saturated else 0.0)
@@ -157,11 +165,15 @@ def run(
         gs, go = gt.step(gp, gs, float(P[k]), dt)
         bnd = _boundary(go)
         bnd["leak_kg_s"] = float(leak[k + 1] if k + 1 < n else leak[k])
+        if offset is not None:
+            bnd["meter_offset_kg_s"] = float(offset[k + 1] if k + 1 < n else offset[k])
         m = plant.step(u, bnd, dt)
         if progress is not None and (k % step_every == 0 or k == n - 1):
             progress(k + 1, n)
 
     truth = {k: np.frombuffer(v, dtype=np.float64) for k, v in cols.items()}
+    if offset is not None:
+        truth["meter_offset_kg_s"] = np.frombuffer(off_col, dtype=np.float64)
     measured = {k: np.frombuffer(v, dtype=np.float64) for k, v in meas.items()}
     measured["u_cmd"] = truth["u_cmd_kg_s"].copy()
     measured["T_sp"] = truth["T_sp"].copy()

@@ -45,6 +45,9 @@ class ScenarioSpec:
     faults: tuple[SensorFault, ...] = ()  # historian-side sensor faults
     description: str = ""  # one line
     notes: dict[str, float] = field(default_factory=dict)  # seeded choices (leak size, ...)
+    # (n,) true offset of the spray flow meter (reading minus the water through it) [kg/s];
+    # None = a healthy meter (and no meter_offset_kg_s column in the truth file)
+    meter_offset_kg_s: NDArray[np.float64] | None = None
 
     @property
     def n(self) -> int:
@@ -71,19 +74,25 @@ TRUTH_COLUMNS: tuple[str, ...] = (
     "p_steam",  # HP steam pressure [bar]
 )
 
+# Columns written after TRUTH_COLUMNS only when the run has them (then before sensor_fault).
+OPTIONAL_TRUTH_COLUMNS: tuple[str, ...] = (
+    "meter_offset_kg_s",  # true spray flow meter offset, reading minus true flow [kg/s]
+)
+
 
 @dataclass
 class SimResult:
     """A simulated run: true values, the measurements as sensors gave them, DCS internals.
 
-    All arrays are (n,) on the tick grid ``t_ns``. ``measured`` holds every canonical signal
-    the export writes (noise and sensor lags included, historian faults not: those are
-    applied by the writer from ``spec.faults``).
+    All arrays are (n,) on the tick grid ``t_ns``. ``truth`` holds TRUTH_COLUMNS and those
+    of OPTIONAL_TRUTH_COLUMNS the run has. ``measured`` holds every canonical signal the
+    export writes (noise, sensor lags and a meter offset included, historian faults not:
+    those are applied by the writer from ``spec.faults``).
     """
 
     spec: ScenarioSpec
     t_ns: NDArray[np.int64]  # (n,) UTC ns
-    truth: dict[str, NDArray[np.float64]]  # TRUTH_COLUMNS -> (n,)
+    truth: dict[str, NDArray[np.float64]]  # TRUTH_COLUMNS (+ optional ones) -> (n,)
     measured: dict[str, NDArray[np.float64]]  # canonical signal -> (n,)
     dcs: dict[str, NDArray[np.float64]]  # p, i, saturated (0/1), tracking (0/1) -> (n,)
 

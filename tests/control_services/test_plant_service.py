@@ -150,6 +150,39 @@ def test_true_leak_from_the_truth_file(tmp_path: Path) -> None:
     assert off.twin.truth is None
 
 
+def test_meter_offset_from_the_truth_file_reaches_the_plant(tmp_path: Path) -> None:
+    # A truth file with meter_offset_kg_s (hrsg simulate --scenario meter-offset): the twin's
+    # plant gets the offset with the leak, so its meter reads the same as the export's did.
+    from pipeline.plant import paramfile
+    from pipeline.plant.hifi import HifiParams
+
+    csv = tmp_path / "x.csv"
+    csv.write_text("")
+    (tmp_path / "x.csv.truth.csv").write_text(
+        "t_ns,leak_kg_s,meter_offset_kg_s,sensor_fault\n" + "".join(
+            f"{T0_NS + k * S_NS},0,{0.3 if k >= 4 else 0},\n" for k in range(8)))
+    plant_file = tmp_path / "x.csv.plant.toml"
+    paramfile.write(plant_file, HifiParams(noise_scale=0.0))
+    svc, bus, tap = _service(_twin_cfg(str(plant_file), replay=ReplayOptions(file=str(csv))))
+    assert isinstance(svc.twin.plant, HifiPlant)
+    assert svc.twin.truth is not None and svc.twin.truth.offset_at(T0_NS + 5 * S_NS) == 0.3
+    for k in range(8):
+        put(bus, keys.disturbance(), sample(k))
+        if k:
+            put(bus, keys.command(), _cmd(T0_NS + (k - 1) * S_NS, 2.0, k - 1))
+        pump([svc])
+    got = tap.samples()
+    ref = HifiPlant(HifiParams(noise_scale=0.0))
+    want = [ref.reset(disturbances_of(sample(0)) | {"leak_kg_s": 0.0,
+                                                     "meter_offset_kg_s": 0.0})]
+    for k in range(1, 8):
+        d = disturbances_of(sample(k)) | {"leak_kg_s": 0.0,
+                                          "meter_offset_kg_s": 0.3 if k >= 4 else 0.0}
+        want.append(ref.step(2.0, d, 1.0))
+    assert [s.values["m_spray"] for s in got] == [w["m_spray"] for w in want]
+    assert got[-1].values["m_spray"] - ref.truth.spray_kg_s == pytest.approx(0.3, abs=0.05)
+
+
 def test_leak_truth_reader_rejects_what_is_not_a_truth_file(tmp_path: Path) -> None:
     from pipeline.errors import InputError
 

@@ -15,7 +15,7 @@ from pipeline.scenarios.tags import DIGITAL_STATES
 
 NAMES = (
     "ramp-3mw", "ramp-6mw", "leak-persistent", "leak-onset", "leak-growing", "normal-day",
-    "sensor-faults", "training",
+    "sensor-faults", "meter-offset", "training",
 )
 
 
