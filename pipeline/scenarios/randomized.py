@@ -222,19 +222,8 @@ class Case:
                        heartbeat_s=self.heartbeat_s)
 
     def up_ramps(self) -> list[tuple[float, float, float, float]]:
-        """Load increases of the profile: (start s, end s, rate MW/min, size MW)."""
-        out: list[tuple[float, float, float, float]] = []
-        level = self.base_load_mw
-        ordered = sorted(self.moves)
-        for j, (t0, target, rate) in enumerate(ordered):
-            t_next = ordered[j + 1][0] if j + 1 < len(ordered) else math.inf
-            dur = abs(target - level) / rate * 60.0
-            reached = target if t0 + dur <= t_next else level + math.copysign(
-                rate / 60.0 * (t_next - t0), target - level)
-            if reached > level:
-                out.append((t0, min(t0 + dur, t_next), rate, reached - level))
-            level = reached
-        return out
+        """Load increases of the profile (:func:`up_ramps`)."""
+        return up_ramps(self.base_load_mw, self.moves)
 
     def spec(self) -> ScenarioSpec:
         """The input profiles on the 1 s tick grid."""
@@ -279,6 +268,25 @@ class Case:
         d = asdict(self)
         d["moves"] = [list(m) for m in self.moves]
         return d
+
+
+def up_ramps(base_load_mw: float, moves: tuple[Move, ...]
+             ) -> list[tuple[float, float, float, float]]:
+    """Load increases of ``catalog.load_profile(n, base_load_mw, moves)`` (AGC wander
+    aside): (start s, end s, rate MW/min, size MW); a move cut short by the next one ends
+    there."""
+    out: list[tuple[float, float, float, float]] = []
+    level = base_load_mw
+    ordered = sorted(moves)
+    for j, (t0, target, rate) in enumerate(ordered):
+        t_next = ordered[j + 1][0] if j + 1 < len(ordered) else math.inf
+        dur = abs(target - level) / rate * 60.0
+        reached = target if t0 + dur <= t_next else level + math.copysign(
+            rate / 60.0 * (t_next - t0), target - level)
+        if reached > level:
+            out.append((t0, min(t0 + dur, t_next), rate, reached - level))
+        level = reached
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -420,7 +428,10 @@ def _moves(rng: np.random.Generator, band: str, P0: float, T_s: float
         target = min(P0 + dP, 200.0)
         hold = _u(rng, (1200.0, 5400.0))
         back = t + dP / rate * 60.0 + hold
-        moves += [(t, target, rate), (back, P0, float(rng.choice(other)))]
+        back_rate = float(rng.choice(other))
+        moves.append((t, target, rate))
+        if back < T_s:  # (a return after the end would change nothing)
+            moves.append((back, P0, back_rate))
         t = back + dP / 3.0 * 60.0 + _u(rng, (3600.0, 7200.0))
         if t > T_s - 1800.0:
             break
