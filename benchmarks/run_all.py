@@ -342,7 +342,7 @@ def main() -> int:
     print("\nother benchmarks (headline figures; run them on their own):")
     for cmd in ("benchmarks/replay.py", "benchmarks/historian.py", "benchmarks/pinn_step.py",
                 "benchmarks/estimator_leak.py", "benchmarks/closed_loop.py",
-                "benchmarks/leak_eval.py", "benchmarks/fit.py"):
+                "benchmarks/leak_eval.py", "benchmarks/fit.py", "benchmarks/unseen.py"):
         if (REPO / cmd).exists():
             print(f"  .venv/bin/python {cmd}")
     return 0

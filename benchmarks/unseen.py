@@ -46,8 +46,10 @@ offset); ``--cases KIND`` walks the seeds from ``--first-seed`` and keeps N of t
 - meter offset reported: cause ``meter_offset`` on at least half of the ticks from 600 s
   after the offset's onset to the end; never confirmed: no ``confirmed`` tick at all (the
   case has no leak);
-- RMSE of ``T_sh_out - T_sp`` over the whole run, proposed vs baseline: reduction
-  ``1 - proposed / baseline`` per plant;
+- RMSE of ``T_sh_out - T_sp`` where spray can act (every tick but those with the
+  controller's valve shut and the outlet below setpoint, which no spray can lift: a shut
+  band, a leak through a shut valve; ``benchmarks/control_eval.py``'s RMSE*), proposed vs
+  baseline: reduction ``1 - proposed / baseline`` per plant; the whole run's as info;
 - peak overshoot at 6 MW/min: ``max(0, T_sh_out - T_sp)`` from the start of each 6 MW/min
   up-ramp to 20 min after its end, the largest per case, over the cases that have one;
 - valve travel ``sum |du|`` and reversals (0.05 kg/s hysteresis) of the controller's
@@ -93,11 +95,14 @@ from pipeline.scenarios import randomized  # noqa: E402
 N_ISSUE = 100
 HEALTHY_HOURS_GOAL = 200.0
 HH_C = 523.0
-# Cost model of one case on this machine (2 cores, shared), for the estimate printed before
-# a run: seconds per simulated hour, per exported tick (shadow + both twins), and fixed.
-COST_SIM_S_PER_H = 1.2
-COST_S_PER_TICK = 0.006
-COST_FIXED_S = 12.0
+# Cost model of one case, fitted on a --plants 10 run on this machine (2 cores, shared by
+# several sessions, 2 jobs), for the estimate printed before a run: simulation and export
+# per simulated hour, and per pipeline run (shadow, twin proposed, twin baseline) a fixed
+# part plus a part per exported tick.
+COST_SIM_S_PER_H = 0.95
+COST_RUN_FIXED_S = 8.0
+COST_RUN_S_PER_TICK = 0.0023
+COST_CASE_FIXED_S = 2.0
 # Mean run length of each kind [h] (randomized's ranges: a leak's onset in or after the
 # 6 h window, the run 1-2 h longer, at least 3 h).
 EXPECTED_HOURS = {"leak-large": 6.5, "leak-small": 6.5, "healthy": 8.0, "meter-offset": 5.8,
@@ -111,9 +116,9 @@ EXPECTED_HOURS = {"leak-large": 6.5, "leak-small": 6.5, "healthy": 8.0, "meter-o
 def seeds_for(n: int, first: int, kind: str | None) -> list[int]:
     """``n`` seeds from ``first`` (only those of ``kind`` when given), inside one range."""
     if n < 1:
-        raise SystemExit("error: --plants must be >= 1")
+        raise ValueError("--plants must be >= 1")
     if first < 0 or (randomized.TUNING_SEEDS.stop <= first < randomized.FIRST_REPORTING_SEED):
-        raise SystemExit(f"error: --first-seed {first}: seeds {randomized.TUNING_SEEDS.stop:,}"
+        raise ValueError(f"--first-seed {first}: seeds {randomized.TUNING_SEEDS.stop:,}"
                          f"-{randomized.FIRST_REPORTING_SEED - 1:,} are reserved (tune below "
                          f"{randomized.TUNING_SEEDS.stop:,}, report from "
                          f"{randomized.FIRST_REPORTING_SEED:,})")
@@ -124,7 +129,7 @@ def seeds_for(n: int, first: int, kind: str | None) -> list[int]:
             out.append(s)
         s += 1
     if first < randomized.TUNING_SEEDS.stop and out[-1] >= randomized.TUNING_SEEDS.stop:
-        raise SystemExit(f"error: {n} cases from seed {first} run past the tuning seeds "
+        raise ValueError(f"{n} cases from seed {first} run past the tuning seeds "
                          f"(< {randomized.TUNING_SEEDS.stop:,})")
     return out
 
@@ -219,18 +224,23 @@ def score_twin(c: randomized.Case, mcap: Path, truth: Path) -> dict[str, Any]:
 
     a = analyze(read_run(mcap), truth=read_truth(truth))
     k = a.kpis
-    T, sp = a.series.get("T_sh_out"), a.series.get("T_sp")
+    T, sp, u = a.series.get("T_sh_out"), a.series.get("T_sp"), a.series.get("u_adv")
     over: float | None = None
+    rmse_act: float | None = None
     if T is not None and sp is not None:
         ts = (T.t_ns - c.start_ns) / 1e9
         e = T.y - sp.y
+        if u is not None:  # where spray can act: not shut with the outlet below setpoint
+            act = np.isfinite(e) & ~((u.y <= 1e-6) & (e < 0))
+            rmse_act = float(np.sqrt(np.mean(e[act] ** 2))) if act.any() else None
         for t0, t1, rate, _ in c.up_ramps():
             if abs(rate - 6.0) > 1e-9:
                 continue
             w = (ts >= t0) & (ts <= t1 + 1200.0) & np.isfinite(e)
             if w.any():
                 over = max(over or 0.0, max(0.0, float(np.max(e[w]))))
-    return {"rmse_c": k.get("rmse_c"), "peak_temp_c": k.get("peak_temp_c"),
+    return {"rmse_c": k.get("rmse_c"), "rmse_act_c": rmse_act,
+            "peak_temp_c": k.get("peak_temp_c"),
             "peak_overshoot_c": k.get("peak_overshoot_c"),
             "time_above_hh_s": k.get("time_above_hh_s"),
             "travel_kg_s": k.get("valve_travel_kg"), "reversals": k.get("valve_reversals"),
@@ -480,15 +490,24 @@ def control_goals(rs: list[dict[str, Any]]) -> tuple[list[Goal], list[str]]:
         if n_all:
             goals.append(Goal("closed loop on the twin", "no twin run completed", None, 0))
         return goals, info
-    red = [1.0 - p["rmse_c"] / b["rmse_c"] for p, b in pairs if p["rmse_c"] is not None
-           and b["rmse_c"]]
-    red += [-math.inf] * (n_all - len(red))  # a plant whose twin did not run: no reduction
+    def reductions(key: str) -> list[float]:
+        red = [1.0 - p[key] / b[key] for p, b in pairs if p.get(key) is not None
+               and b.get(key)]
+        return red + [-math.inf] * (n_all - len(red))  # a twin that did not run: none
+
+    red = reductions("rmse_act_c")
+    red_all = reductions("rmse_c")
     med = statistics.median(red)
-    goals.append(Goal("RMSE >= 65 % lower than baseline in the median", _pct(med), med >= 0.65,
-                      n_all))
+    goals.append(Goal("RMSE >= 65 % lower than baseline in the median (where spray can act)",
+                      _pct(med), med >= 0.65, n_all))
     share40 = sum(1 for x in red if x >= 0.40) / len(red)
-    goals.append(Goal("RMSE >= 40 % lower in >= 90 % of plants", _pct(share40),
-                      share40 >= 0.90, n_all))
+    goals.append(Goal("RMSE >= 40 % lower in >= 90 % of plants (where spray can act)",
+                      _pct(share40), share40 >= 0.90, n_all))
+    info.append("  info    where spray can act: every tick but those with the valve shut and "
+                "the outlet below setpoint (no spray can lift it), as benchmarks/"
+                "control_eval.py's RMSE*; over the whole run: median "
+                f"{_pct(statistics.median(red_all))}, >= 40 % lower in "
+                f"{_pct(sum(1 for x in red_all if x >= 0.40) / len(red_all))} of plants")
     over = [p["overshoot_6mw_c"] for p, _ in pairs if p["overshoot_6mw_c"] is not None]
     over_b = [b["overshoot_6mw_c"] for _, b in pairs if b["overshoot_6mw_c"] is not None]
     if over:
@@ -525,8 +544,8 @@ def control_goals(rs: list[dict[str, Any]]) -> tuple[list[Goal], list[str]]:
     rm_p = [p["rmse_c"] for p, _ in pairs if p["rmse_c"] is not None]
     rm_b = [b["rmse_c"] for _, b in pairs if b["rmse_c"] is not None]
     info.append(f"  info    RMSE median proposed {statistics.median(rm_p):.2f} degC, baseline "
-                f"{statistics.median(rm_b):.2f} degC; reduction p10 {_pct(_p(red, 10))}, "
-                f"worst {_pct(min(red))}")
+                f"{statistics.median(rm_b):.2f} degC (whole run); reduction where spray can "
+                f"act: p10 {_pct(_p(red, 10))}, worst {_pct(min(red))}")
     return goals, info
 
 
@@ -559,9 +578,11 @@ def case_line(r: dict[str, Any]) -> str:
     if p and b and p["rmse_c"] is not None and b["rmse_c"]:
         tr = (p["travel_kg_s"] / b["travel_kg_s"]) if b["travel_kg_s"] else math.nan
         o = p["overshoot_6mw_c"]
+        pa, ba = p.get("rmse_act_c"), b.get("rmse_act_c")
+        act = (f", where spray acts {pa:.2f} vs {ba:.2f} ({_pct(1 - pa / ba)} lower)"
+               if pa is not None and ba else "")
         s += (f" | twin RMSE {p['rmse_c']:.2f} vs {b['rmse_c']:.2f} (sim DCS "
-              f"{r.get('sim_rmse_c', math.nan):.2f}) "
-              f"({_pct(1 - p['rmse_c'] / b['rmse_c'])} lower), travel x{tr:.2f}, peak "
+              f"{r.get('sim_rmse_c', math.nan):.2f}){act}, travel x{tr:.2f}, peak "
               f"{p['peak_temp_c']:.1f}" + (f", overshoot@6 {o:.2f}" if o is not None else ""))
     band = r.get("band_kg_s")
     if band:
@@ -631,7 +652,8 @@ def estimate_s(seeds: Sequence[int], jobs: int, shadow: bool, twin: bool) -> flo
         hours = EXPECTED_HOURS[randomized.kind_of(s)]
         runs = (1 if shadow else 0) + (2 if twin else 0)
         ticks = hours * 3600.0 * mean_ticks_per_s
-        total += COST_FIXED_S + COST_SIM_S_PER_H * hours + COST_S_PER_TICK * ticks * runs / 3
+        total += (COST_CASE_FIXED_S + COST_SIM_S_PER_H * hours
+                  + runs * (COST_RUN_FIXED_S + COST_RUN_S_PER_TICK * ticks))
     return total / max(jobs, 1)
 
 
@@ -670,7 +692,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-twin", action="store_true", help="leak detection only")
     ap.add_argument("--no-shadow", action="store_true", help="closed loop only")
     a = ap.parse_args(argv)
-    seeds = seeds_for(a.plants, a.first_seed, a.cases)
+    try:
+        seeds = seeds_for(a.plants, a.first_seed, a.cases)
+    except ValueError as exc:
+        ap.error(str(exc))  # exit status 2
     if a.jobs < 1:
         ap.error("--jobs must be >= 1")
     jobs = min(a.jobs, len(seeds))

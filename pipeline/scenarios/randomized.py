@@ -48,9 +48,12 @@ of 0.1-0.7 kg/s and an offset, onsets independent; 1 in 10).
   base load 115-165 MW, demand held there 0.8-5.5 kg/s (not shut);
 - load ramps: at least one up-ramp of 15-30 MW per case, at 6 MW/min in half the cases,
   else 3, 4 or 5; other moves 3-6 MW/min;
-- leak onset: inside the first 6 h (``hrsg replay``'s default identification window) in
-  half the leak cases (0.25-5.5 h), else 6.25-8 h; a 0-60 s rise;
-- offset onset: ``meter-offset`` from the start in 1 in 5, else as a leak's; a step;
+- leak onset, stratified so that any ten seeds hold both: inside the first 6 h (``hrsg
+  replay``'s default identification window, 0.25-5.5 h) for the first leak of each size
+  (``seed % 10`` = 0, 2), after it (6.25-8 h) for the second (4, 6), either at random for
+  the leak with an offset (7); a 0-60 s rise;
+- offset onset: ``meter-offset`` at 3 from the start (2 in 5) or inside the window, at 9
+  after it; the leak with an offset's either; a step;
 - run length: healthy 6-10 h; others the last onset + 1-2 h, at least 3 h;
 - export: period 1, 2, 3, 5, 10, 15, 20 or 30 s; archive compressed, exception or
   sampled; heartbeat 30, 60, 120 or 300 s.
@@ -60,6 +63,9 @@ setpoint (517 degC, so 523 degC is the high-high limit), the reference flows at 
 UAs hold and the GT map's reference load (only their products with the varied UAs and
 flows count), and the boundary values a plant uses when given none (the simulation and the
 twin always give them).
+
+The band, the load and the faults are drawn first (stream 0), the plant after them (stream
+4), so the documented shares hold whatever the plant draws that are refused.
 
 **The operating point.** The exhaust cooling ahead of the final SH
 (``gas_duct_loss_c``: other heating surfaces, a bypass; negative = duct firing) is solved
@@ -101,6 +107,8 @@ FIRST_REPORTING_SEED = 10_000  # report on seeds from here; 1,000-9,999 reserved
 KINDS = ("leak-large", "leak-small", "healthy", "meter-offset", "leak-offset")
 KIND_CYCLE = ("leak-large", "healthy", "leak-small", "meter-offset", "leak-large", "healthy",
               "leak-small", "leak-offset", "healthy", "meter-offset")  # kind of seed % 10
+EARLY_POSITIONS = (0, 2, 3)  # seed % 10: the fault starts inside the identification window
+LATE_POSITIONS = (4, 6, 9)  # ... after it (7, leak + offset: either, at random)
 VALVE_FAMILIES = ("linear", "equal-percentage", "quick-opening")
 BANDS = ("shut", "narrow", "wide")
 PERIODS_S = (1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0, 30.0)
@@ -447,20 +455,23 @@ def case(seed: int) -> Case:
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     kind = kind_of(seed)
+    pos = seed % len(KIND_CYCLE)
+    # The case's choices come from stream 0, the plant draws from stream 4: what the case
+    # is (band, load, faults, profile) does not depend on how many plants were drawn.
     rng = np.random.default_rng(stream_seed(NAME, seed, 0))
+    band = str(rng.choice(BANDS, p=[0.25, 0.45, 0.30]))
+    P0 = _u(rng, BASE_LOAD_MW)
+    if band == "shut":
+        demand, margin = 0.0, _u(rng, SHUT_MARGIN_C)
+    else:
+        demand, margin = _u(rng, DEMAND_KG_S), 0.0
+    prng = np.random.default_rng(stream_seed(NAME, seed, 4))
     attempt = 0
     while attempt < MAX_ATTEMPTS:
         attempt += 1
-        plant, valve = _draw_plant(rng)
+        plant, valve = _draw_plant(prng)
         gp = _gt_for(plant)
-        band = str(rng.choice(BANDS, p=[0.25, 0.45, 0.30]))
-        P0 = _u(rng, BASE_LOAD_MW)
-        if band == "shut":
-            demand, margin = 0.0, _u(rng, SHUT_MARGIN_C)
-            loss = _solve_duct_loss(plant, gp, P0, 0.0, T_SP_C - margin)
-        else:
-            demand, margin = _u(rng, DEMAND_KG_S), 0.0
-            loss = _solve_duct_loss(plant, gp, P0, demand, T_SP_C)
+        loss = _solve_duct_loss(plant, gp, P0, demand, T_SP_C - margin)
         if loss is None or not DUCT_LOSS_C[0] <= loss <= DUCT_LOSS_C[1]:
             continue
         plant = plant.with_(gas_duct_loss_c=loss)
@@ -468,17 +479,23 @@ def case(seed: int) -> Case:
             break
     else:  # pragma: no cover - never on the seeds tried
         raise RuntimeError(f"case {seed}: no runnable plant in {MAX_ATTEMPTS} draws")
-    # Faults and length.
+    # Faults, stratified over each ten seeds (module docstring), and the length.
     leak_kg_s, leak_on, rise = 0.0, None, 0.0
     off_kg_s, off_on = 0.0, None
     if kind in LEAK_KG_S:
         leak_kg_s = _u(rng, LEAK_KG_S[kind])
-        leak_on = _onset_h(rng) * 3600.0
+        when = _u(rng, EARLY_ONSET_H) if pos in EARLY_POSITIONS else (
+            _u(rng, LATE_ONSET_H) if pos in LATE_POSITIONS else _onset_h(rng))
+        leak_on = when * 3600.0
         rise = _u(rng, (0.0, 60.0))
     if kind in ("meter-offset", "leak-offset"):
         off_kg_s = _u(rng, OFFSET_KG_S) * float(rng.choice([-1.0, 1.0]))
-        off_on = (0.0 if kind == "meter-offset" and rng.uniform() < 0.2
-                  else _onset_h(rng) * 3600.0)
+        if pos in EARLY_POSITIONS:
+            off_on = 0.0 if rng.uniform() < 0.4 else _u(rng, EARLY_ONSET_H) * 3600.0
+        elif pos in LATE_POSITIONS:
+            off_on = _u(rng, LATE_ONSET_H) * 3600.0
+        else:
+            off_on = _onset_h(rng) * 3600.0
     if kind == "healthy":
         hours = _u(rng, HEALTHY_H)
     else:
