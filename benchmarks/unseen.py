@@ -56,6 +56,10 @@ offset); ``--cases KIND`` walks the seeds from ``--first-seed`` and keeps N of t
   command, per plant; ratio proposed / baseline;
 - max temperature: the highest SH outlet of any twin run.
 
+The leak goals count the two leak kinds (``leak-large``, ``leak-small``); a leak with a meter
+offset is reported beside them (info), as are the false alarms in the leak-free hours of the
+fault cases and each offset sign.
+
 Each goal line prints PASS or FAIL with its figure and sample (``[n = ...]``); TOO FEW
 where the figure meets the goal but the sample is smaller than the goal asks (200 healthy
 hours). With N < 100 the header says the sample is not the issue's. ``--verbose``: one line
@@ -565,13 +569,14 @@ def case_line(r: dict[str, Any]) -> str:
                   f"{' (and before onset)' if lk.get('confirmed_before_onset') else ''}"
                   f", size {lk.get('size_kg_s', 0):.2f} ({_pct(lk.get('size_err'))})")
     if r.get("offset_onset_s") is not None:
+        no_leak = r.get("leak_onset_s") is None  # confirmed is then a false leak alarm
         s += f" offset {r['offset_kg_s']:+.2f}@{r['offset_onset_s'] / 3600:.2f}h"
         if lk is not None:
             first = lk.get("offset_first_s")
             s += (f" meter_offset on {_pct(lk.get('offset_share'))} (first "
                   f"{'never' if first is None else f'+{first:.0f} s'}), unresolved "
                   f"{_pct(lk.get('unresolved_share'))}"
-                  f"{', CONFIRMED' if lk.get('offset_confirmed') else ''}")
+                  f"{', CONFIRMED' if lk.get('offset_confirmed') and no_leak else ''}")
     if lk is not None:
         s += f" FA {lk['false_alarms']} in {lk['leak_free_h']:.1f} h"
     p, b = r.get("twin_proposed"), r.get("twin_baseline")
