@@ -45,13 +45,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
-from services.runtime.pipeline_run import run_replay  # noqa: E402
-from services.storage.runlog import read_topic  # noqa: E402
-
 from pipeline.historian import inspect_file, load_tagmap  # noqa: E402
 from pipeline.scenarios import simulate_scenario  # noqa: E402
 from pipeline.scenarios.export import Archive, write_export  # noqa: E402
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from services.runtime.pipeline_run import run_replay  # noqa: E402
+from services.storage.runlog import read_topic  # noqa: E402
 
 SCENARIO, SEED, HOURS = "leak-persistent", 3, 2.0  # = recordings/demo/demo-leak-ramp6.csv
 SAMPLED = (1, 5, 10, 30, 60)
