@@ -67,7 +67,7 @@ def tags_of_unit() -> list[tuple[str, str, str, float]]:
 async def serve(port: int, units: int, seconds: float, report: Path) -> None:
     from asyncua import Server, ua
 
-    from services.opcua_common import quiet_asyncua
+    from services.transport.opcua import quiet_asyncua
 
     quiet_asyncua()
     srv = Server()
@@ -123,12 +123,13 @@ def run_sources(port: int, units: int, seconds: float, pub_ms: float, tmp: Path,
     import psutil
 
     from pipeline.messages import PlantSample
-    from services import keys
-    from services.bus import InMemoryBus
-    from services.clock import WallClock
-    from services.config import RunConfig
-    from services.opcua_source import OpcuaSource
-    from services.runtime import StopControl, run_in_threads
+    from services.runtime.config import RunConfig
+    from services.runtime.stop import StopControl
+    from services.runtime.threads import run_in_threads
+    from services.stages.opcua import OpcuaSource
+    from services.transport import keys
+    from services.transport.bus import InMemoryBus
+    from services.transport.clock import WallClock
 
     bus = InMemoryBus()
     services = []
@@ -214,7 +215,7 @@ def main() -> int:
 def one_run(a: argparse.Namespace, shared: bool, items: int) -> None:
     import psutil
 
-    from services.zenoh_bus import free_tcp_port
+    from services.transport.zenoh_bus import free_tcp_port
 
     port = free_tcp_port()
     with tempfile.TemporaryDirectory() as d:

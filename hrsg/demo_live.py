@@ -58,12 +58,12 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     dcs_port, hmi_port = _free_port(), _free_port()
     tags = (SITE / "unit1-opcua.tags.toml").read_text().replace(
-        "opc.tcp://127.0.0.1:4840/", f"opc.tcp://127.0.0.1:{dcs_port}/")
+        "opc.tcp://127.0.0.1:4840/", f"opc.tcp://127.0.0.1:{dcs_port}/").replace(
+        'model = "unit1.model.toml"', f'model = "{SITE / "unit1.model.toml"}"')
     (out / "unit1-opcua.tags.toml").write_text(tags)
     site = (SITE / "site-opcua.toml").read_text()
     local_tags = (out / "unit1-opcua.tags.toml").resolve()
     site = site.replace('tags = "unit1-opcua.tags.toml"', f'tags = "{local_tags}"')
-    site = site.replace('path = "unit1.model.toml"', f'path = "{SITE / "unit1.model.toml"}"')
     site = site.replace("opc.tcp://127.0.0.1:4841/", f"opc.tcp://127.0.0.1:{hmi_port}/")
     mcap = (RUNS / "demo-live.mcap").resolve()
     site = site.replace('out = "../../runs/site-opcua.mcap"', f'out = "{mcap}"')

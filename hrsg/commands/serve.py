@@ -12,10 +12,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hrsg.options import add_zenoh_arguments, override_zenoh, split_modes, zenoh_options
-from pipeline.errors import HrsgError, InputError, UsageError
+from pipeline.errors import HrsgError, UsageError
 
 if TYPE_CHECKING:
-    from services.zenoh_bus import ZenohOptions
+    from services.transport.zenoh_options import ZenohOptions
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +27,8 @@ DESCRIPTION = (
     "waits until every service the site configuration implies is up (liveliness tokens "
     "hrsg/<unit>/health/*) before it starts, and stops cleanly on Ctrl-C or SIGTERM. "
     "'hrsg serve router' runs a Zenoh router (a Python session in router mode) for "
-    "multi-host deployments where no zenohd runs."
+    "multi-host deployments where no zenohd runs. 'hrsg serve dcs-sim' runs a simulated "
+    "DCS behind an OPC UA server (docs/deployment.md)."
 )
 
 ROUTER_DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -36,19 +37,19 @@ ROUTER_DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("service", metavar="SERVICE",
                    help="service name (replay, recorder, and those registered later) or "
-                   "'router'")
+                   "'router' or 'dcs-sim'")
     p.add_argument("--config", metavar="site.toml", help="site configuration")
     p.add_argument("--spec", metavar="RUN.json", help=argparse.SUPPRESS)  # process runner
     p.add_argument("--result", metavar="OUT.json", help=argparse.SUPPRESS)  # process runner
     add_zenoh_arguments(p)
-    from services import dcs_sim
+    from services.ops import dcs_sim  # light: its heavy imports wait for a simulator
 
     dcs_sim.add_arguments(p)  # hrsg serve dcs-sim: a simulated DCS (OPC UA server)
 
 
 def _router(args: argparse.Namespace) -> int:
-    from services.runtime import StopControl, stop_on_signals
-    from services.zenoh_bus import ZenohBus
+    from services.runtime.stop import StopControl, stop_on_signals
+    from services.transport.zenoh_bus import ZenohBus
 
     opts = zenoh_options(args)
     # --listen wins; else a --zenoh-config file's endpoints stand as written; else the
@@ -70,7 +71,7 @@ def _router(args: argparse.Namespace) -> int:
 
 def _listen_of(opts: ZenohOptions) -> str:
     """The listen endpoints a Zenoh configuration file sets (for the start-up line)."""
-    from services.zenoh_bus import make_config
+    from services.transport.zenoh_bus import make_config
 
     try:
         value = json.loads(make_config(opts).get_json("listen/endpoints"))
@@ -97,15 +98,16 @@ def run(args: argparse.Namespace) -> int:
     if args.service == "router":
         return _router(args)
     if args.service == "dcs-sim":
-        from services import dcs_sim
+        from services.ops import dcs_sim
 
         return dcs_sim.serve(args)
-    from services import registry
-    from services.clock import WallClock
-    from services.config import RunConfig, from_json, load_site_config
-    from services.pipeline_run import prepare
-    from services.runtime import StopControl, run_in_threads, stop_on_signals
-    from services.zenoh_bus import ZenohBus
+    from services.runtime import exits, registry
+    from services.runtime.config import RunConfig, from_json, load_site_config
+    from services.runtime.pipeline_run import prepare
+    from services.runtime.stop import StopControl, stop_on_signals
+    from services.runtime.threads import run_in_threads
+    from services.transport.clock import WallClock
+    from services.transport.zenoh_bus import ZenohBus
 
     name = args.service
     as_child = args.spec is not None
@@ -114,11 +116,6 @@ def run(args: argparse.Namespace) -> int:
             cfg = from_json(Path(args.spec).read_bytes())
         else:
             cfg = load_site_config(args.config) if args.config else RunConfig(unit=args.unit)
-            if args.config:
-                from services import opcua_out, opcua_source
-
-                cfg = opcua_out.resolve_site_paths(
-                    opcua_source.resolve_site_paths(cfg, args.config), args.config)
             cfg = replace(cfg, zenoh=override_zenoh(cfg.zenoh, zenoh_options(args)))
             # one service here: it resolves the run's model itself if it needs one
             cfg, _ = prepare(replace(cfg, command_line=tuple(sys.argv)), model=False)
@@ -142,12 +139,12 @@ def run(args: argparse.Namespace) -> int:
         if not as_child:
             raise
         _write_result(args.result, {"name": name, "status": "error"}, exc)
-        return 2
+        return exits.exit_status(exc)  # bad input 2 (never restarted), else 1
     exc2 = next(iter(outcome.exceptions.values()), None)
     _write_result(args.result, outcome.results[0], exc2)
     if exc2 is not None:
         if as_child:
-            return 2 if isinstance(exc2, InputError) else 1
+            return exits.exit_status(exc2)
         if isinstance(exc2, HrsgError):
             raise exc2
         raise RuntimeError(str(exc2))

@@ -5,21 +5,18 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import replace
-from typing import TYPE_CHECKING
 
 from hrsg.options import add_zenoh_arguments, override_zenoh, split_modes, zenoh_options
 from pipeline.errors import UsageError
 
-if TYPE_CHECKING:
-    from services.config import RunConfig
-
 NAME = "up"
 HELP = "run every service of a site configuration as supervised processes (shadow mode)"
 DESCRIPTION = (
-    "Start every service the site configuration implies (a source: [replay] or the live tail "
-    "[services.tail]; the pipeline services; the recorder with [record]) each in its own "
-    "process, under a supervisor that restarts a crashed or hung service with exponential "
-    "backoff and reports every restart as an Event (hrsg/<unit>/event, source supervisor). "
+    "Start every service the site configuration implies (a source: [replay], the live tail "
+    "[services.tail] or the OPC UA source [services.opcua]; the pipeline services; the "
+    "recorder with [record]) each in its own process, under a supervisor that restarts a "
+    "crashed or hung service with exponential backoff and reports every restart as an "
+    "Event (hrsg/<unit>/event, source supervisor). "
     "--only runs a subset on this host (multi-host deployments: docs/deployment.md). "
     "Ctrl-C or SIGTERM stops everything cleanly (the recording is finished). Nothing is "
     "written to a DCS: the controller's output is advisory unless [services.controller] "
@@ -44,47 +41,36 @@ def _only(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
-def _model_path(cfg: RunConfig, site_file: str) -> RunConfig:
-    """``[services.model] path`` relative to the site file, as every other site path."""
-    from pathlib import Path
-
-    m = cfg.services_cfg.get("model") or {}
-    p = m.get("path")
-    if not p or Path(str(p)).is_absolute():
-        return cfg
-    sc = dict(cfg.services_cfg)
-    sc["model"] = {**m, "path": str(Path(site_file).resolve().parent / str(p))}
-    return replace(cfg, services_cfg=sc)
-
-
 def _say(text: str) -> None:
     print(f"hrsg up: {text}", file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
-    from services import opcua_out, opcua_source, registry
-    from services.clock import WallClock
-    from services.config import load_site_config, new_run_id
-    from services.model_setup import wants_model
-    from services.pipeline_run import prepare
-    from services.runtime import StopControl, stop_on_signals
-    from services.supervisor import run_supervised, supervisor_options
-    from services.tail import resolve_site_paths
+    from services.ops.supervisor import run_supervised, supervisor_options
+    from services.runtime import registry
+    from services.runtime.config import load_site_config, new_run_id
+    from services.runtime.loader import check_run
+    from services.runtime.pipeline_run import prepare
+    from services.runtime.stop import StopControl, stop_on_signals
+    from services.runtime.topology import topology_of
+    from services.stages.model import wants_model
+    from services.stages.tail import resolve_site_paths
+    from services.transport.clock import WallClock
 
     split_modes(args)
     cfg = resolve_site_paths(load_site_config(args.config), args.config)
-    cfg = opcua_out.resolve_site_paths(opcua_source.resolve_site_paths(cfg, args.config),
-                                       args.config)
-    cfg = _model_path(cfg, args.config)
     cfg = replace(cfg, zenoh=override_zenoh(cfg.zenoh, zenoh_options(args)))
     if args.unit != "u1" or not cfg.unit:
         cfg = replace(cfg, unit=args.unit)
     only = _only(args)
     quiet = bool(getattr(args, "quiet", False))
+    check_run(cfg)  # the whole site configuration, before anything starts
     names = registry.selected(cfg)
-    if "replay" in names and (not only or "replay" in only):
+    sources = topology_of(cfg).sources()
+    if any(n in sources and (not only or n in only) for n in names):
         # The run's model once, for every child (and every restart) of this supervisor,
-        # when one of its services needs it (services.model_setup).
+        # when one of its services needs it (services.stages.model): from the replay's
+        # input, --model, or the unit model a live source's tag map names.
         model = wants_model(replace(cfg, services=only or names))
         cfg, source = prepare(replace(cfg, command_line=tuple(sys.argv)), model=model,
                               progress=None if quiet else _say)
@@ -96,8 +82,7 @@ def run(args: argparse.Namespace) -> int:
     if not cfg.services:
         raise UsageError("nothing to run: the site configuration names no source ([replay], "
                          "[services.tail] or [services.opcua]) and no recording ([record])")
-    if "opcua" in cfg.services and (not only or "opcua" in only):
-        opcua_source.check(cfg)  # bad OPC UA configuration: one line and exit 2, here
+    registry.preflight(cfg, only)  # a live source's own check (OPC UA: connect once)
     opts = supervisor_options(cfg, only)
     stop = StopControl()
     verbose = int(getattr(args, "verbose", 0))

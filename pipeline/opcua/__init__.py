@@ -11,6 +11,7 @@
   units, with OPC UA status codes and the scenario's faults), served by ``hrsg serve
   dcs-sim``.
 
-The shell (asyncua client and servers) is in ``services/opcua_source.py``,
-``services/opcua_out.py`` and ``services/dcs_sim.py``.
+The shell (asyncua client and servers) is in ``services/stages/opcua.py`` (the source),
+``services/stages/opcua_out.py`` (the advisory server), ``services/ops/dcs_sim.py`` and
+``services/transport/opcua.py`` (what they share).
 """

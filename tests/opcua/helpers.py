@@ -13,8 +13,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from services.dcs_sim import write_tagmap
-from services.zenoh_bus import free_tcp_port
+from services.ops.dcs_sim import write_tagmap
+from services.transport.zenoh_bus import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "recordings" / "site" / "unit1.model.toml"
@@ -71,8 +71,10 @@ def sim(port: int, *args: str, log: Path | None = None) -> Iterator[subprocess.P
 
 
 def tagmap(path: Path, port: int, **source: Any) -> Path:
+    """The simulator's OPC UA tag map, naming the unit's reference model (``[unit] model``:
+    the estimator and the detector take it from there, as a site does)."""
     src = {"sampling_interval_ms": 50.0, "publishing_interval_ms": 50.0, **source}
-    write_tagmap(endpoint(port), path, **src)
+    write_tagmap(endpoint(port), path, unit_model=MODEL, **src)
     return path
 
 
@@ -86,7 +88,6 @@ def site(tmp: Path, tags: Path, out_port: int | None = None, record: bool = True
              "startup_timeout_s = 120.0", "heartbeat_period_s = 0.5", "",
              "[services.opcua]"]
     lines += [f"{k} = {_toml(v)}" for k, v in o.items()]
-    lines += ["", "[services.model]", f'path = "{MODEL}"']
     if out_port is not None:
         lines += ["", "[services.opcua_out]", f'endpoint = "{endpoint(out_port)}"']
     if record:

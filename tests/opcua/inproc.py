@@ -15,14 +15,15 @@ import numpy as np
 from pipeline.messages import Event, PlantSample, RawPoint
 from pipeline.opcua.dcs import DcsTable
 from pipeline.scenarios.tags import TAGS
-from services import keys
-from services.bus import InMemoryBus
-from services.clock import WallClock
-from services.config import RunConfig
-from services.dcs_sim import DcsSim, DcsSimOptions
-from services.opcua_common import LoopThread
-from services.opcua_source import OpcuaSource
-from services.runtime import StopControl, run_in_threads
+from services.ops.dcs_sim import DcsSim, DcsSimOptions
+from services.runtime.config import RunConfig
+from services.runtime.stop import StopControl
+from services.runtime.threads import run_in_threads
+from services.stages.opcua import OpcuaSource
+from services.transport import keys
+from services.transport.bus import InMemoryBus
+from services.transport.clock import WallClock
+from services.transport.opcua import LoopThread
 
 SEC = 1_000_000_000
 T0 = 1_750_000_000 * SEC

@@ -18,12 +18,12 @@ from typing import Any
 import pytest
 
 from pipeline.errors import InputError
-from services.bus import InMemoryBus
-from services.clock import WallClock
-from services.dcs_sim import write_tagmap
-from services.opcua_common import make_certificate
-from services.opcua_source import OpcuaSource
-from services.zenoh_bus import free_tcp_port
+from services.ops.dcs_sim import write_tagmap
+from services.stages.opcua import OpcuaSource
+from services.transport.bus import InMemoryBus
+from services.transport.clock import WallClock
+from services.transport.opcua import make_certificate
+from services.transport.zenoh_bus import free_tcp_port
 from tests.opcua.inproc import SEC, T0, Dcs, Run, source_cfg, table
 
 REPO = Path(__file__).resolve().parents[2]

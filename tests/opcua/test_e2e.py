@@ -66,7 +66,7 @@ def test_leak_onset_through_opcua_and_hrsg_up(tmp_path: Path) -> None:
     assert all(m["source"] == "opcua" for m in samples)
 
     # the values are the simulator's: the same scenario computed here
-    from services.dcs_sim import DcsSimOptions, build_dcs
+    from services.ops.dcs_sim import DcsSimOptions, build_dcs
 
     table = build_dcs(DcsSimOptions(scenario="leak-onset", hours=HOURS,
                                     leak_onset_s=ONSET_S))
@@ -87,6 +87,9 @@ def test_leak_onset_through_opcua_and_hrsg_up(tmp_path: Path) -> None:
     assert len(commands & set(t.tolist())) >= 0.99 * len(t)
     kinds = [m["kind"] for m in msgs["hrsg/u1/event"]]
     assert "opcua.start" in kinds and "replay.end" in kinds
+    # the model is the unit's reference model, named by the OPC UA tag map ([unit] model)
+    ready = [m["data"] for m in msgs["hrsg/u1/event"] if m["kind"] == "model.ready"]
+    assert ready and all(d["source"] == "file" and d["origin"] == str(h.MODEL) for d in ready)
     print(f"end to end: {len(samples)} ticks, leak confirmed "
           f"{(confirmed[0] - onset_ns) / 1e9:.0f} s after onset, {wall:.1f} s wall")
 

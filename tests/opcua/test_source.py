@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from pipeline.scenarios.tags import TAGS
-from services.dcs_sim import write_tagmap
-from services.zenoh_bus import free_tcp_port
+from services.ops.dcs_sim import write_tagmap
+from services.transport.zenoh_bus import free_tcp_port
 from tests.opcua.inproc import SEC, T0, Dcs, Run, source_cfg, table
 
 
