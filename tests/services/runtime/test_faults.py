@@ -131,6 +131,17 @@ def test_stop_signal_finishes_the_recording(export_30m: Export, tmp_path: Path, 
     assert n == end.data["ticks"] >= seen + 1  # everything published was recorded
 
 
+def readme_zenoh_example() -> list[str]:
+    """The zenoh-cli command of the README's "Watching from outside", as argv."""
+    import re
+    import shlex
+
+    text = (Path(__file__).resolve().parents[3] / "README.md").read_text()
+    m = re.search(r"`(zenoh --connect [^`]+ subscribe [^`]+)`", text)
+    assert m, "the README's zenoh-cli example is gone"
+    return shlex.split(m.group(1))
+
+
 def test_independent_zenoh_client_sees_live_samples(export_30m: Export, tmp_path: Path) -> None:
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -146,10 +157,13 @@ def test_independent_zenoh_client_sees_live_samples(export_30m: Export, tmp_path
         while not status and time.monotonic() < t_end:
             status = ctl.get(keys.replay_control(), payload=b'{"op": "status"}', timeout_s=0.5)
         assert status, "replay control queryable never answered"
+        # The README's own example line, on this test's endpoint, isolated from other
+        # sessions (no scouting, no listening) and printing keys beside the values.
+        args = readme_zenoh_example()
+        args[args.index("--connect") + 1] = ep
         cli = subprocess.Popen(  # output to a file: a full pipe would stall its callbacks
-            [str(ZENOH_CLI), "--connect", ep, "--cfg", "scouting/multicast/enabled:false",
-             "--cfg", "listen/endpoints:[]", "subscribe", "-k", "hrsg/**", "--decoder", "text",
-             "--line", "{key} {value}"],
+            [str(ZENOH_CLI), "--cfg", "scouting/multicast/enabled:false",
+             "--cfg", "listen/endpoints:[]", *args[1:], "--line", "{key} {value}"],
             stdout=out_file.open("w"), stderr=subprocess.DEVNULL, text=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1"})  # each line as it is printed
         # The client's subscriber is in place once the paused replay's heartbeats (every
