@@ -47,8 +47,10 @@ test: lint typecheck unit
 soak: setup system-deps
 	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider
 
+# The whole table (under 10 minutes): prints it and writes docs/benchmarks.md and the
+# README's figures. BENCH_ARGS adds options (e.g. --repo ../main-checkout for ratios).
 bench: setup
-	$(BIN)/python benchmarks/run_all.py
+	$(BIN)/python benchmarks/run_all.py --write $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .ruff_cache .pytest_cache .hypothesis

@@ -54,6 +54,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import runs  # noqa: E402
 from pipeline import kpi  # noqa: E402
 from pipeline.control import ControllerConfig  # noqa: E402
 from pipeline.messages import ControlCommand, Gains, PlantSample, StateEstimate  # noqa: E402
@@ -323,13 +324,13 @@ def print_table(res: Results, title: str, paper: bool = True) -> None:
     print(head)
     print("-" * len(head))
     last = None
-    for (sc, c), runs in res.items():
+    for (sc, c), done in res.items():
         if last is not None and sc != last:
             print()
         last = sc
-        line = f"{sc:{w}s} {c:8s} {len(runs):2d} "
+        line = f"{sc:{w}s} {c:8s} {len(done):2d} "
         for key, _, nd, pc, agg in COLS:
-            line += _cell(agg([r[key] for r in runs]), nd, 8) + " "
+            line += _cell(agg([r[key] for r in done]), nd, 8) + " "
             if pc and paper:
                 line += _cell(paper_value(sc, c, key), 1, 6) + " "
         print(line)
@@ -375,11 +376,20 @@ def goal_lines(res: Results) -> list[str]:
 # The real path
 
 
+DECLARED: dict[str, tuple[str, ...]] = {"twin": runs.TWIN}  # the real path's command
+
+
+def declared_runs(file: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    from benchmarks.twin_wall import twin_argv
+
+    return {"twin": twin_argv(file, Path("twin.mcap"), ROOT)}
+
+
 def zenoh_check(path: Path, folder: Path) -> list[str]:
     """``hrsg replay PATH --mode twin --controller proposed --afap --record`` as a
     subprocess; its wall time; then its streams against the pure-core twin."""
-    from twin_wall import timed_twin  # benchmarks/, beside this script
-
+    from benchmarks.twin_wall import timed_twin
     from services.storage.mcap_store import iter_messages
 
     out = folder / "twin.mcap"

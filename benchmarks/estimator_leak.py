@@ -34,6 +34,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from benchmarks import runs  # noqa: E402
 from pipeline import estimator as est  # noqa: E402
 from pipeline import leakage  # noqa: E402
 from pipeline.signals import QUALITIES  # noqa: E402
@@ -165,18 +166,30 @@ def filterpy_reference(ticks: list[Tick], n: int) -> float:
     return total / n / 1000.0
 
 
+DECLARED: dict[str, tuple[str, ...]] = {
+    "record-only": runs.RECORD_ONLY,
+    "with ours": (*runs.RECORD_ONLY, "estimator", "leakage"),
+}
+
+
+def declared_runs(path: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {"record-only": _service_config(path, None, Path("x.mcap"), False, False),
+            "with ours": _service_config(path, None, Path("x.mcap"), False, True)}
+
+
+def _service_config(path: Path, tags: str | None, out: Path, processes: bool, with_ours: bool
+                    ) -> Any:
+    return runs.run_config(path, DECLARED["with ours" if with_ours else "record-only"],
+                           out=out, tags=tags, processes=processes)
+
+
 def _service_run(path: Path, tags: str | None, out: Path, processes: bool, with_ours: bool
                  ) -> tuple[Any, float]:
-    from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
     from services.runtime.pipeline_run import run_replay
     from services.stages import model as model_setup
 
-    off = {"enabled": False}
-    sc: dict[str, dict[str, Any]] = {"gains": off, "controller": off}
-    if not with_ours:
-        sc.update(estimator=off, leakage=off)
-    cfg = RunConfig(replay=ReplayOptions(file=str(path), tags=tags, afap=True, progress=False),
-                    record=RecordOptions(out=str(out)), processes=processes, services_cfg=sc)
+    cfg = _service_config(path, tags, out, processes, with_ours)
     cfg, _, fit_s = model_setup.prepare_run_model(cfg)
     return run_replay(cfg, quiet=True), fit_s
 

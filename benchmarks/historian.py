@@ -130,6 +130,7 @@ def main() -> int:
     ap.add_argument("--multipliers", default="1,2,4")
     ap.add_argument("--order", choices=("grouped", "time"), default="grouped",
                     help="rows grouped tag by tag (PI style) or time-ordered")
+    ap.add_argument("--json", type=Path, help="also write the figures to this file")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -139,6 +140,7 @@ def main() -> int:
           f"rows {args.order}; read + resample at 1 s (python {sys.version.split()[0]})")
     print(f"{'hours':>6} {'rows':>10} {'MB':>7} {'s':>7} {'rows/s':>10} {'scan s':>7} "
           f"{'peak RSS MB':>12} {'above imports MB':>17}")
+    figures: list[dict[str, float]] = []
     with tempfile.TemporaryDirectory(prefix="hrsg-bench-") as d:
         for m in (float(x) for x in args.multipliers.split(",")):
             hours = args.hours * m
@@ -153,7 +155,11 @@ def main() -> int:
                   f"{n / r['seconds']:>10,.0f} {r['scan_seconds']:>7.2f} "
                   f"{r['peak_rss'] / 2**20:>12.1f} "
                   f"{(r['peak_rss'] - r['rss_after_imports']) / 2**20:>17.1f}")
+            figures.append({"hours": hours, "rows": n, "rows_per_s": n / r["seconds"],
+                            "peak_mb": r["peak_rss"] / 2**20})
             path.unlink()
+    if args.json:
+        args.json.write_text(json.dumps({"runs": figures}))
     print("goal: >= 500,000 rows/s; peak memory flat across lengths")
     return 0
 

@@ -45,10 +45,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import runs  # noqa: E402
 from pipeline.historian import inspect_file, load_tagmap  # noqa: E402
 from pipeline.scenarios import simulate_scenario  # noqa: E402
 from pipeline.scenarios.export import Archive, write_export  # noqa: E402
-from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from services.runtime.config import RunConfig  # noqa: E402
 from services.runtime.pipeline_run import run_replay  # noqa: E402
 from services.storage.runlog import read_topic  # noqa: E402
 
@@ -127,11 +128,24 @@ def twin_kpis(mcap: Path) -> dict[str, float]:
             "travel_kg_s": float(np.nansum(np.abs(np.diff(u))))}
 
 
+DECLARED: dict[str, tuple[str, ...]] = {"shadow": runs.FULL, "twin": runs.TWIN}
+
+
+def declared_runs(export: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    tags = Path(f"{export}.tags.toml")
+    return {m: replay_config(export, tags, Path("x.mcap"), m) for m in DECLARED}
+
+
+def replay_config(export: Path, tags: Path, out: Path, mode: str = "shadow",
+                  controller: str = "proposed") -> RunConfig:
+    return runs.run_config(export, DECLARED[mode], out=out, tags=str(tags), mode=mode,
+                           controller=controller)
+
+
 def replay(export: Path, tags: Path, out: Path, mode: str = "shadow",
            controller: str = "proposed") -> tuple[Any, float]:
-    cfg = RunConfig(replay=ReplayOptions(file=str(export), tags=str(tags), afap=True,
-                                         progress=False),
-                    record=RecordOptions(out=str(out)), mode=mode, controller=controller)
+    cfg = replay_config(export, tags, out, mode, controller)
     t0 = time.perf_counter()
     summary = run_replay(cfg, quiet=True)
     return summary, time.perf_counter() - t0

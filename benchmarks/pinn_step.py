@@ -57,6 +57,7 @@ def main() -> int:
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     ap.add_argument("--adapt-every", type=int, default=None)
     ap.add_argument("--ticks", type=int, default=2400)
+    ap.add_argument("--json", type=Path, help="also write the figures to this file")
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.model.exists():
@@ -150,6 +151,12 @@ def main() -> int:
          f"(ratio {total[1] / 300:.2f})")
     print(f"  end-to-end online step over {n} ticks ({st2.steps - steps0} adaptations): "
           f"{e2e_wall:.1f} us wall, {e2e_cpu:.1f} us CPU per tick")
+    if a.json:
+        import json
+
+        a.json.write_text(json.dumps({
+            "total_wall_us": total[0], "total_cpu_us": total[1], "amortised_wall_us": amort[0],
+            "controller_wall_us": ctrl[0], "adapt_wall_us": adapt[0], "adapt_every": N}))
     return 0
 
 

@@ -2,8 +2,10 @@
 
 1. A 24 h, 1 s historian export (``hrsg simulate --scenario normal-day``: PI-style exception
    reporting, about 1.8 raw rows per tick), made once and cached in runs/bench/.
-2. ``hrsg replay --afap --record`` on it, threads in one process (one Zenoh session), and
-   with ``--processes`` (one process per service, loopback Zenoh through a router session):
+2. ``hrsg replay --afap --record --services replay,recorder`` on it (record-only: the
+   replay and the recorder, no models; the services named, never the default of the day),
+   threads in one process (one Zenoh session), and with ``--processes`` (one process per
+   service, loopback Zenoh through a router session):
    real-time factor = plant seconds / wall seconds from the first tick published to the
    recording finished (the reader's first pass and process start-up are reported apart).
 3. The same messages written straight to MCAP with no Zenoh in between (the replay
@@ -28,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +39,8 @@ sys.path.insert(0, str(REPO))
 
 import msgspec  # noqa: E402
 
-from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from benchmarks import runs  # noqa: E402
+from services.runtime.config import RunConfig  # noqa: E402
 from services.runtime.pipeline_run import RunSummary, run_replay  # noqa: E402
 from services.stages.replay import ReplayService  # noqa: E402
 from services.storage.mcap_store import Recording, RecordingHeader  # noqa: E402
@@ -131,9 +135,24 @@ class _DirectBus:
         pass
 
 
+DECLARED: dict[str, tuple[str, ...]] = {
+    "direct": runs.REPLAY_ONLY,  # the replay service alone, its publishers writing the MCAP
+    "record-only": runs.RECORD_ONLY,  # replay and recorder over Zenoh
+}
+
+
+def declared_runs(path: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {"direct": direct_config(path), "record-only": pipeline_config(path, Path("x.mcap"),
+                                                                          False)}
+
+
+def direct_config(path: Path) -> RunConfig:
+    return replace(runs.run_config(path, DECLARED["direct"]), heartbeat_period_s=1.0)
+
+
 def direct(path: Path, out: Path) -> dict[str, Any]:
-    cfg = RunConfig(replay=ReplayOptions(file=str(path), afap=True, progress=False),
-                    services=("replay",), heartbeat_period_s=1.0)
+    cfg = direct_config(path)
     t0 = time.monotonic()
     rec = Recording(str(out), RecordingHeader({"run_id": "direct"}))
     bus = _DirectBus(rec)
@@ -151,14 +170,17 @@ def direct(path: Path, out: Path) -> dict[str, Any]:
             "messages": n, "ticks": r["ticks"]}
 
 
+def pipeline_config(path: Path, out: Path, processes: bool, speed: float | None = None,
+                    end: str | None = None) -> RunConfig:
+    """Replay and recorder over Zenoh (record-only: no models)."""
+    return runs.run_config(path, DECLARED["record-only"], out=out, processes=processes,
+                           afap=speed is None, speed=speed or 1.0, end=end,
+                           command_line=("benchmarks/replay.py",))
+
+
 def pipeline(path: Path, out: Path, processes: bool, speed: float | None = None,
              end: str | None = None) -> RunSummary:
-    cfg = RunConfig(
-        replay=ReplayOptions(file=str(path), afap=speed is None, speed=speed or 1.0, end=end,
-                             progress=False),
-        record=RecordOptions(out=str(out)), processes=processes,
-        command_line=("benchmarks/replay.py",))
-    return run_replay(cfg, quiet=True)
+    return run_replay(pipeline_config(path, out, processes, speed, end), quiet=True)
 
 
 def recv_cost(seconds: float) -> None:
@@ -233,11 +255,12 @@ def main() -> int:
               f"{base['messages'] / base['stream_s']:,.0f} msg/s")
         layouts = [False] if args.skip_processes else [False, True]
         for processes in layouts:
-            runs = [pipeline(path, d / f"p{int(processes)}-{i}.mcap", processes)
-                    for i in range(args.repeat)]
-            s = min(runs, key=lambda x: x.stream_wall_s)
+            done = [pipeline(path, d / f"p{int(processes)}-{i}.mcap", processes)
+                     for i in range(args.repeat)]
+            s = min(done, key=lambda x: x.stream_wall_s)
             n = sum(s.topics.values())
-            name = "--processes            " if processes else "threads (one session)  "
+            name = ("record-only, --processes" if processes else
+                    "record-only, threads    ")
             print(f"{name}   : {s.stream_wall_s:6.2f} s stream "
                   f"({s.realtime_factor:>9,.0f}x real time), {n / s.stream_wall_s:,.0f} msg/s; "
                   f"whole run {s.wall_s:.2f} s ({s.sim_s / s.wall_s:,.0f}x); "

@@ -1,42 +1,46 @@
-"""The whole pipeline's figures in one table (issue 6): speed, latency, bus cost, memory.
+"""The benchmark table (issues 6, 20): every figure against a reference of the same run.
 
-1. Real-time factor of the full pipeline (every registered service: online PINN adaptation
-   included when the gains service is installed) on a 1 s ``normal-day`` export, with
-   recording, as fast as possible: threads in one process, and ``--processes``.
-   RTF = plant seconds / wall seconds from the first tick published to the recording
-   finished (``services.runtime.pipeline_run.RunSummary``).
-2. End-to-end latency at 1x and 10x: an observer on the run's Zenoh session timestamps each
-   ``sample`` and the ``command`` of the same ``t_ns`` on arrival (wall clock, one process
-   clock): latency = command received - sample received; p50 and p99.
-3. Pipeline / loop ratio: ticks per second of the Zenoh pipeline (threads) over ticks per
-   second of the same core steps called in one Python loop on the same ticks: the cores
-   of the services that ran (estimator, leak detector, online PINN with its Adam steps,
-   controller), configured by the services themselves (built, never started), fed the
-   samples the run recorded and each other's outputs exactly as the services join them
-   (leak detector <- estimate; gains <- the estimate's leak; controller <- gains and the
-   estimate's leak). Only the core steps are timed; reading the samples and encoding the
-   outputs are not. The loop's outputs are then encoded and checked against the recorded
-   ``estimate``, ``leak``, ``gains`` and ``command`` streams, message for message: the
-   loop did the services' work, no more, no less.
-4. Peak memory: largest resident set of the run (threads: this process; processes: the sum
-   over the children, sampled every 0.2 s).
-5. The 2 h closed-loop twin: ``hrsg replay recordings/demo/demo-leak-ramp6.csv --mode twin
-   --controller proposed --afap --record ...`` as a subprocess, whole command and streaming.
+``make bench`` runs this with ``--write``: the table is printed and written to
+``docs/benchmarks.md`` (its history section kept) and the README's figures (the headline
+rows). Every run names its services (``DECLARED``, built by ``declared_runs``; checked by
+``tests/test_benchmarks.py``), never the default of the day. Rows, on a 24 h 1 s
+``normal-day`` export (made once, cached in runs/bench/):
 
-Goals: RTF >= 1000x (24 h of 1 s data in <= 90 s) on the 2-core machine; p99 latency at
-1x <= 20 ms; pipeline/loop ratio >= 0.5; twin <= 10 s. The model is resolved once before
-the runs (``prepare_run_model``, as ``hrsg replay`` does). Prints figures and which
-services ran; asserts nothing. Other benchmarks' headline figures are listed as commands
-at the end.
+1. The full pipeline (replay, estimator, leak detector, online PINN gains, controller,
+   recorder) as fast as possible, threads in one process and ``--processes``: real-time
+   factor = plant seconds / wall seconds from the first tick published to the recording
+   finished (``services.runtime.pipeline_run.RunSummary``); peak memory (threads: this
+   process; processes: the children summed, sampled every 0.2 s).
+2. The same cores alone in one Python loop (the reference for 1): the services are built
+   from the run's config, never started, and their cores stepped on the samples the run
+   recorded, fed each other's outputs as the services join them; only the core steps are
+   timed. The loop's outputs are checked against the recorded streams, message for
+   message. Pipeline / loop ratio: ticks/s over Zenoh / ticks/s of the loop.
+3. Record-only (``--services replay,recorder``): real-time factor and its ratio to 1; the
+   MCAP checked by ``hrsg verify`` and its topics read back with the mcap library.
+4. The replay straight to MCAP with no Zenoh in between (the reference for 3: the bus).
+5. Latency sample -> command at 1x and 10x: an observer on the run's Zenoh session stamps
+   each ``sample`` and the ``command`` of the same ``t_ns`` on arrival; p50, p99, max.
+6. The 2 h closed-loop twin (``recordings/demo``) as an ``hrsg replay`` subprocess, the
+   whole command; with ``--repo MAIN`` three runs interleaved with that checkout's.
+7. The historian reader (``benchmarks/historian.py --hours 24 --multipliers 1,2``) and the
+   PINN step (``benchmarks/pinn_step.py``), from their own scripts' ``--json``.
 
-    .venv/bin/python benchmarks/run_all.py            # 24 h input (a few minutes)
-    .venv/bin/python benchmarks/run_all.py --hours 2 --latency-s 20 --skip-processes
+Goals: full pipeline >= 1000x (24 h in <= 90 s); pipeline/loop >= 0.5; record-only >=
+20,000x and >= 10x the full pipeline, raw and sample only, verified; p99 latency at 1x <=
+20 ms; twin <= 10 s; reader >= 500,000 rows/s; PINN + controller <= 300 us per tick. Prints
+figures and whether each goal is met; asserts nothing.
+
+    make bench                                          # the whole table, written
+    .venv/bin/python benchmarks/run_all.py --hours 2 --latency-s 5 --skip-processes
+    make bench BENCH_ARGS="--repo ../main-checkout"     # with today's main in the same run
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import re
 import subprocess
 import sys
@@ -53,9 +57,11 @@ import msgspec  # noqa: E402
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
+from benchmarks import runs  # noqa: E402
 from benchmarks.replay import make_input  # noqa: E402
+from benchmarks.table import Row, commit_of, console, goal, header, write_docs, write_readme  # noqa: E402
 from services.runtime import registry  # noqa: E402
-from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from services.runtime.config import RecordOptions, RunConfig  # noqa: E402
 from services.runtime.pipeline_run import RunSummary, run_replay  # noqa: E402
 from services.stages.model import prepare_run_model  # noqa: E402
 from services.transport import keys  # noqa: E402
@@ -99,11 +105,34 @@ class PeakRss:
         self._t.join()
 
 
+DECLARED: dict[str, tuple[str, ...]] = {
+    "full pipeline": runs.FULL,
+    "record-only": runs.RECORD_ONLY,
+    "latency": runs.PIPELINE,
+    "twin": runs.TWIN,
+}
+
+
+def declared_runs(csv: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    out_dir = REPO / "runs" / "bench"
+    return {"full pipeline": full_config(csv),
+            "record-only": runs.run_config(csv, DECLARED["record-only"],
+                                           out=out_dir / "record-only.mcap"),
+            "latency": latency_config(csv, 1.0, 1.0, 7447),
+            "twin": twin_argv(TWIN_INPUT, out_dir)}
+
+
+def full_config(csv: Path) -> RunConfig:
+    """The full pipeline with recording on ``csv``."""
+    return runs.run_config(csv, DECLARED["full pipeline"],
+                           out=REPO / "runs" / "bench" / "bench.mcap")
+
+
 def run_config(csv: Path) -> RunConfig:
-    """The benchmark's run: every registered service on ``csv``, the model resolved once
-    (as ``hrsg replay`` does), so threads, processes and the loop share it."""
-    cfg = RunConfig(replay=ReplayOptions(file=str(csv), afap=True, progress=False),
-                    record=RecordOptions(out=str(REPO / "runs" / "bench" / "bench.mcap")))
+    """The benchmark's run: the full pipeline on ``csv``, the model resolved once (as
+    ``hrsg replay`` does), so threads, processes and the loop share it."""
+    cfg = full_config(csv)
     cfg = replace(cfg, services=registry.selected(cfg))  # the model goes to bench.model.toml
     cfg, _, _ = prepare_run_model(cfg)
     return cfg
@@ -117,11 +146,15 @@ def full_run(cfg: RunConfig, processes: bool, out_dir: Path) -> tuple[RunSummary
     return s, mem.peak
 
 
+def twin_argv(path: Path, out_dir: Path) -> list[str]:
+    return runs.replay_argv(path, DECLARED["twin"], "--mode", "twin", "--controller",
+                            "proposed", "--afap", "--record", str(out_dir / "twin.mcap"))
+
+
 def twin_command(path: Path, out_dir: Path) -> tuple[float, float | None, str]:
     """``hrsg replay PATH --mode twin --controller proposed --afap --record`` as a
     subprocess: (whole command [s], streaming [s] from its summary line, the line)."""
-    cmd = [sys.executable, "-m", "hrsg.cli", "-q", "replay", str(path), "--mode", "twin",
-           "--controller", "proposed", "--afap", "--record", str(out_dir / "twin.mcap")]
+    cmd = twin_argv(path, out_dir)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0
@@ -130,12 +163,16 @@ def twin_command(path: Path, out_dir: Path) -> tuple[float, float | None, str]:
     return wall, float(m.group(1)) if m and p.returncode == 0 else None, first
 
 
+def latency_config(csv: Path, speed: float, seconds: float, port: int) -> RunConfig:
+    cfg = runs.run_config(csv, DECLARED["latency"], afap=False, speed=speed,
+                          end=f"+{seconds * speed:g}s")
+    return replace(cfg, zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+
+
 def latency(csv: Path, speed: float, seconds: float) -> dict[str, Any]:
     """Observer on the run's session: sample received -> command received, by t_ns."""
     port = free_tcp_port()
-    cfg = RunConfig(replay=ReplayOptions(file=str(csv), speed=speed, end=f"+{seconds * speed:g}s",
-                                         progress=False),
-                    zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+    cfg = latency_config(csv, speed, seconds, port)
     obs = ZenohBus.open(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), listen=()))
     s_sub = obs.subscribe(keys.sample(), capacity=100_000)
     c_sub = obs.subscribe(keys.command(), capacity=100_000)
@@ -254,7 +291,8 @@ def core_loop(cfg: RunConfig, recording: Path) -> CoreLoop:
         if g_svc is not None:
             lk = leak_of(g_svc.leak_source, got)  # type: ignore[attr-defined]
             a = pc()
-            gm = g_svc.core.step(s, lk).message(seqs["gains"])  # type: ignore[attr-defined]
+            gm = g_svc.core.step(s, lk, got.get("estimate")).message(  # type: ignore[attr-defined]
+                seqs["gains"])
             spent["gains"] += pc() - a
             got["gains"] = gm
             emit("gains", gm)
@@ -278,6 +316,45 @@ def core_loop(cfg: RunConfig, recording: Path) -> CoreLoop:
                     {k: v for k, v in seqs.items() if v})
 
 
+def record_only(csv: Path, out_dir: Path) -> tuple[RunSummary, str, list[str]]:
+    """The record-only replay of ``csv``: its summary, ``hrsg verify``'s line and the topics
+    of its MCAP read back with the mcap library (an independent reader)."""
+    from mcap.reader import make_reader
+
+    out = out_dir / "record-only.mcap"
+    s = run_replay(runs.run_config(csv, DECLARED["record-only"], out=out), quiet=True)
+    p = subprocess.run([sys.executable, "-m", "hrsg.cli", "verify", str(out)], cwd=REPO,
+                       capture_output=True, text=True, check=False)
+    verify = (p.stdout.strip().splitlines() or [p.stderr.strip()])[0]
+    if p.returncode != 0:
+        verify = f"FAILED ({p.returncode}): {verify}"
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+        topics = sorted({c.topic for c in summary.channels.values()}) if summary else []
+    return s, verify, topics
+
+
+def _json_of(cmd: list[str]) -> dict[str, Any] | None:
+    """Run a benchmark script that writes ``--json FILE``; its figures (None: it failed)."""
+    import json
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="hrsg-bench-") as d:
+        out = Path(d) / "figures.json"
+        p = subprocess.run([sys.executable, *cmd, "--json", str(out)], cwd=REPO,
+                           capture_output=True, text=True, check=False)
+        if p.returncode != 0 or not out.exists():
+            print(f"  {' '.join(cmd)} failed ({p.returncode}): {p.stderr.strip()[-300:]}",
+                  flush=True)
+            return None
+        figures: dict[str, Any] = json.loads(out.read_text())
+        return figures
+
+
+def _ratio(a: float, b: float) -> str:
+    return f"{a / b:.2f}" if b else "n/a"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--hours", type=float, default=24.0, help="input length (default 24 h)")
@@ -286,67 +363,192 @@ def main() -> int:
     ap.add_argument("--skip-processes", action="store_true")
     ap.add_argument("--skip-twin", action="store_true",
                     help="skip the 2 h closed-loop twin command (recordings/demo)")
+    ap.add_argument("--skip-others", action="store_true",
+                    help="skip the historian reader and PINN step benchmarks")
+    ap.add_argument("--repo", type=Path,
+                    help="another checkout (today's main): its twin command and its full "
+                    "pipeline command in the same run, for ratios")
+    ap.add_argument("--write", action="store_true",
+                    help="write docs/benchmarks.md and the README's figures (make bench)")
     args = ap.parse_args()
+    t_start = time.perf_counter()
+    load0 = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     csv = make_input(args.hours)
     out_dir = REPO / "runs" / "bench"
     cfg = run_config(csv)
-    services = cfg.services
-    print(f"input {csv.name}: {args.hours:g} h at 1 s; services: {', '.join(services)}",
+    h = f"{args.hours:g} h"
+    name = f"runs/bench/{csv.name}"
+    print(f"input {csv.name}: {h} at 1 s; full pipeline: {', '.join(cfg.services)}",
           flush=True)
-    rows: list[tuple[str, str, str]] = []
+    rows: list[Row] = []
+
+    def add(row: Row) -> None:
+        rows.append(row)
+        print(f"  {row.what}: {row.figure}  {row.reference}", flush=True)
+
+    full_cmd = (f"hrsg replay {name} --afap --record OUT.mcap --services "
+                f"{','.join(DECLARED['full pipeline'])}")
     th, th_mem = full_run(cfg, False, out_dir)
-    rows.append(("full pipeline, threads: real-time factor", f"{th.realtime_factor:,.0f}x",
-                 f"{th.sim_s / 3600:.1f} h in {th.stream_wall_s:.1f} s (goal >= 1000x)"))
-    rows.append(("  peak memory (this process)", f"{th_mem / 1e6:,.0f} MB", ""))
-    if not args.skip_processes:
-        pr, pr_mem = full_run(cfg, True, out_dir)
-        rows.append(("full pipeline, --processes: real-time factor",
-                     f"{pr.realtime_factor:,.0f}x",
-                     f"{pr.stream_wall_s:.1f} s streaming, {pr.wall_s:.1f} s with start-up"))
-        rows.append(("  peak memory (all children)", f"{pr_mem / 1e6:,.0f} MB", ""))
+    add(Row(f"full pipeline, {h} of 1 s data, threads", f"{th.realtime_factor:,.0f}x real time",
+            f"{th.sim_s / 3600:.1f} h in {th.stream_wall_s:.1f} s of streaming",
+            goal(th.realtime_factor >= 1000, ">= 1000x"), full_cmd, headline=True))
     loop = core_loop(cfg, Path(th.files[0]))
     loop_rate = loop.ticks / loop.wall_s
     pipe_rate = th.ticks / th.stream_wall_s
-    rows.append(("core steps in one loop", f"{loop_rate:,.0f} ticks/s",
-                 f"{', '.join(loop.names) or 'none'} on {loop.ticks:,} ticks, "
-                 f"{loop.adapt_steps} PINN Adam steps"))
-    rows.append(("  per core", ", ".join(f"{n} {1e6 * t / max(loop.ticks, 1):.0f}"
-                                         for n, t in loop.per_core_s.items()) + " us/tick", ""))
-    rows.append(("  loop outputs = recorded streams",
-                 "yes" if loop.same and all(loop.same.values()) else "NO",
-                 ", ".join(f"{k} {'same' if v else 'DIFFER'} ({loop.counts[k]:,})"
-                           for k, v in loop.same.items())))
-    rows.append(("pipeline / loop ratio", f"{pipe_rate / loop_rate:.2f}",
-                 f"{pipe_rate:,.0f} ticks/s over Zenoh with recording (goal >= 0.5)"))
-    if not args.skip_twin and TWIN_INPUT.exists():
-        wall, stream, line = twin_command(TWIN_INPUT, out_dir)
-        rows.append(("2 h closed-loop twin (hrsg replay --mode twin)", f"{wall:.1f} s",
-                     f"whole command; streaming {stream if stream is not None else '?'} s "
-                     f"(goal <= 10 s){'' if stream is not None else ': ' + line}"))
-    if "controller" in services:
+    add(Row("the same cores alone, in one Python loop", f"{loop_rate:,.0f} ticks/s",
+            ", ".join(f"{n} {1e6 * t / max(loop.ticks, 1):.0f}"
+                      for n, t in loop.per_core_s.items()) + " us/tick; "
+            f"{loop.adapt_steps} PINN Adam steps; outputs "
+            + ("= the recorded streams" if loop.same and all(loop.same.values()) else
+               "DIFFER from the recorded streams: "
+               + ", ".join(k for k, v in loop.same.items() if not v)),
+            "", "benchmarks/run_all.py (core_loop)"))
+    add(Row("pipeline / cores-alone ratio", f"{pipe_rate / loop_rate:.2f}",
+            f"{pipe_rate:,.0f} ticks/s over Zenoh with recording / {loop_rate:,.0f} ticks/s",
+            goal(pipe_rate / loop_rate >= 0.5, ">= 0.5"), "benchmarks/run_all.py",
+            headline=True))
+    add(Row("  peak memory, threads (this process)", f"{th_mem / 1e6:,.0f} MB", "", "",
+            full_cmd))
+    if not args.skip_processes:
+        pr, pr_mem = full_run(cfg, True, out_dir)
+        add(Row(f"full pipeline, {h}, --processes", f"{pr.realtime_factor:,.0f}x real time",
+                f"{pr.stream_wall_s:.1f} s streaming, {pr.wall_s:.1f} s with start-up; "
+                f"threads / processes {_ratio(th.realtime_factor, pr.realtime_factor)}",
+                goal(pr.realtime_factor >= 1000, ">= 1000x"), full_cmd + " --processes",
+                headline=True))
+        add(Row("  peak memory, --processes (all children)", f"{pr_mem / 1e6:,.0f} MB", "",
+                "", full_cmd + " --processes"))
+    ro, verify, topics = record_only(csv, out_dir)
+    ratio = ro.realtime_factor / th.realtime_factor
+    data = [t.rsplit("/", 1)[-1] for t in topics]
+    only = {"raw", "sample"} <= set(data) and not set(data) - {"raw", "sample", "event",
+                                                               "replay"}
+    add(Row(f"record-only replay, {h} (replay, recorder)",
+            f"{ro.realtime_factor:,.0f}x real time",
+            f"{ratio:.1f}x the full pipeline's speed; {ro.sim_s / 3600:.1f} h in "
+            f"{ro.stream_wall_s:.1f} s; hrsg verify: {verify.split(': ', 1)[-1]}; topics "
+            f"{', '.join(topics)}{'' if only else ' (NOT raw and sample only)'}",
+            goal(ro.realtime_factor >= 20000 and ratio >= 10 and only
+                 and "OK" in verify, ">= 20,000x and >= 10x the full pipeline"),
+            f"hrsg replay {name} --afap --record OUT.mcap --services "
+            f"{','.join(DECLARED['record-only'])}", headline=True))
+    from benchmarks.replay import direct
+
+    d = direct(csv, out_dir / "direct.mcap")
+    d_rtf = d["sim_s"] / d["stream_s"]
+    add(Row(f"replay straight to MCAP, {h} (no Zenoh)", f"{d_rtf:,.0f}x real time",
+            f"record-only over Zenoh / this: {ro.realtime_factor / d_rtf:.2f} (what the bus "
+            f"costs; 1.0 = nothing)", "", "benchmarks/replay.py (direct)"))
+    if "controller" in cfg.services:
         for speed in (1.0, 10.0):
             lat = latency(csv, speed, args.latency_s)
             if lat["p50_ms"] is None:
-                rows.append((f"latency at {speed:g}x", "n/a", "no command joined"))
+                add(Row(f"latency sample -> command at {speed:g}x", "n/a",
+                        "no command joined", "", "benchmarks/run_all.py"))
                 continue
-            rows.append((f"latency sample -> command at {speed:g}x",
-                         f"p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms",
-                         f"max {lat['max_ms']:.1f} ms over {lat['joined']} ticks"
-                         + (" (goal p99 <= 20 ms)" if speed == 1.0 else "")))
-    else:
-        rows.append(("latency sample -> command", "n/a", "no controller service registered"))
-    w = max(len(r[0]) for r in rows)
-    v = max(len(r[1]) for r in rows)
+            add(Row(f"latency sample -> command at {speed:g}x",
+                    f"p99 {lat['p99_ms']:.2f} ms", f"p50 {lat['p50_ms']:.2f} ms, max "
+                    f"{lat['max_ms']:.1f} ms over {lat['joined']} ticks (an observer on the "
+                    "run's session stamps each sample and its command on arrival)",
+                    goal(lat["p99_ms"] <= 20, "p99 <= 20 ms") if speed == 1.0 else "",
+                    f"hrsg replay {name} --speed {speed:g} --services "
+                    f"{','.join(DECLARED['latency'])}",
+                    headline=speed == 1.0))
+    if not args.skip_twin and TWIN_INPUT.exists():
+        twin_rows(args.repo, out_dir, add)
+    if not args.skip_others:
+        other_rows(add)
+    wall = time.perf_counter() - t_start
     print()
-    for a, b, c in rows:
-        print(f"{a:<{w}}  {b:>{v}}  {c}")
-    print("\nother benchmarks (headline figures; run them on their own):")
-    for cmd in ("benchmarks/replay.py", "benchmarks/historian.py", "benchmarks/pinn_step.py",
-                "benchmarks/estimator_leak.py", "benchmarks/closed_loop.py",
-                "benchmarks/leak_eval.py", "benchmarks/fit.py", "benchmarks/unseen.py"):
-        if (REPO / cmd).exists():
-            print(f"  .venv/bin/python {cmd}")
+    print(console(rows))
+    head = header(time.strftime("%Y-%m-%d"), commit_of(REPO), load0, wall,
+                  "benchmarks/run_all.py" + "".join(f" {a}" for a in sys.argv[1:]))
+    print("\n" + head)
+    if args.write:
+        write_docs(REPO / "docs" / "benchmarks.md", rows, head, OTHERS)
+        write_readme(REPO / "README.md", rows, head)
+        print("wrote docs/benchmarks.md and the README's figures")
     return 0
+
+
+def twin_rows(repo: Path | None, out_dir: Path, add: Any) -> None:
+    """The 2 h twin's whole command; with ``repo``, interleaved with that checkout's."""
+    import statistics
+
+    cmd = ("hrsg replay recordings/demo/demo-leak-ramp6.csv --mode twin --controller proposed "
+           f"--afap --record OUT.mcap --services {','.join(DECLARED['twin'])}")
+    ours: list[float] = []
+    theirs: list[float] = []
+    streams: list[float] = []
+    for _ in range(3 if repo is not None else 1):
+        wall, stream, line = twin_command(TWIN_INPUT, out_dir)
+        if stream is None:
+            add(Row("2 h closed-loop twin, whole command", "failed", line, "", cmd))
+            return
+        ours.append(wall)
+        streams.append(stream)
+        if repo is not None:
+            theirs.append(twin_of(repo, out_dir))
+    med = statistics.median(ours)
+    ref = f"streaming {statistics.median(streams):.1f} s"
+    if theirs:
+        ref_med = statistics.median(theirs)
+        ref += (f"; {repo.name if repo else ''} (main) in the same runs: median "
+                f"{ref_med:.1f} s, main / this {ref_med / med:.2f}")
+    add(Row("2 h closed-loop twin, whole command" + (f" (median of {len(ours)})"
+                                                      if len(ours) > 1 else ""),
+            f"{med:.1f} s", ref, goal(med <= 10, "<= 10 s"), cmd, headline=True))
+
+
+def twin_of(repo: Path, out_dir: Path) -> float:
+    """The twin command run from checkout ``repo`` (its own venv when it has one)."""
+    py = repo / ".venv" / "bin" / "python"
+    python = str(py) if py.exists() else sys.executable
+    argv = runs.replay_argv(TWIN_INPUT, DECLARED["twin"], "--mode", "twin", "--controller",
+                            "proposed", "--afap", "--record", str(out_dir / "twin-ref.mcap"),
+                            python=python, repo=repo)
+    t0 = time.perf_counter()
+    p = subprocess.run(argv, cwd=repo, capture_output=True, text=True, check=False)
+    if p.returncode != 0:
+        raise SystemExit(f"{repo}: {' '.join(argv[2:])} failed: {p.stderr.strip()[-500:]}")
+    return time.perf_counter() - t0
+
+
+def other_rows(add: Any) -> None:
+    """The historian reader and the PINN step, from their own scripts (``--json``)."""
+    hist = _json_of(["benchmarks/historian.py", "--hours", "24", "--multipliers", "1,2"])
+    if hist is not None:
+        a, b = hist["runs"][0], hist["runs"][-1]
+        add(Row("historian reader, 24 h long export", f"{a['rows_per_s']:,.0f} rows/s",
+                f"{a['rows']:,} rows; peak memory {a['peak_mb']:.0f} MB, 48 h "
+                f"{b['peak_mb']:.0f} MB (ratio {b['peak_mb'] / a['peak_mb']:.2f}: flat in "
+                f"file length)", goal(a["rows_per_s"] >= 500_000, ">= 500,000 rows/s"),
+                "benchmarks/historian.py --hours 24 --multipliers 1,2", headline=True))
+    pinn = _json_of(["benchmarks/pinn_step.py"])
+    if pinn is not None:
+        add(Row("PINN online step + controller, per tick", f"{pinn['total_wall_us']:.0f} us",
+                f"PINN amortised {pinn['amortised_wall_us']:.0f} us, controller "
+                f"{pinn['controller_wall_us']:.0f} us; CPU {pinn['total_cpu_us']:.0f} us",
+                goal(pinn["total_wall_us"] <= 300, "<= 300 us"), "benchmarks/pinn_step.py"))
+
+
+OTHERS: list[tuple[str, str]] = [
+    ("benchmarks/twin_wall.py --runs N --repo OTHER",
+     "the 2 h closed-loop twin's whole command, this checkout against others, interleaved"),
+    ("benchmarks/same_streams.py --repo OTHER",
+     "whether two checkouts record the same streams on the demo's three replays"),
+    ("benchmarks/tricks.py", "each speed trick of the shell with and without"),
+    ("benchmarks/replay.py [--hours H]",
+     "replay and recorder: direct to MCAP, record-only threads and --processes, pacing "
+     "jitter, receive latency"),
+    ("benchmarks/estimator_leak.py", "estimator and leak detector cores, per tick"),
+    ("benchmarks/periods.py", "leak detection and control at sampling periods 1 s to 60 s "
+     "and exception archives"),
+    ("benchmarks/unseen.py --plants N --first-seed 10000",
+     "random plants the model was not tuned on: leak detection, offsets, control"),
+    ("benchmarks/leak_eval.py, control_eval.py, fit.py, closed_loop.py",
+     "detection, control and identification figures on the simulator"),
+]
 
 
 if __name__ == "__main__":

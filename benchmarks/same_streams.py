@@ -25,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import runs  # noqa: E402
 from services.storage.mcap_store import stream_digests  # noqa: E402
 
 DEMO = ROOT / "recordings" / "demo" / "demo-leak-ramp6.csv"
@@ -35,15 +36,30 @@ CASES: dict[str, list[str]] = {
 }
 
 
+DECLARED: dict[str, tuple[str, ...]] = {
+    "shadow": runs.FULL, "twin-baseline": runs.TWIN, "twin-proposed": runs.TWIN}
+
+
+def declared_runs(file: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {case: argv(ROOT, case, file, Path("x.mcap")) for case in CASES}
+
+
 def python_of(repo: Path) -> str:
     own = repo / ".venv" / "bin" / "python"
     return str(own) if own.exists() else sys.executable
 
 
+def argv(repo: Path, case: str, file: Path, out: Path) -> list[str]:
+    """The case's command from ``repo`` (``--services`` when its replay takes it; an older
+    checkout runs every service it has)."""
+    return runs.replay_argv(file, DECLARED[case], *CASES[case], "--afap", "--record", str(out),
+                            python=python_of(repo), repo=repo)
+
+
 def record(repo: Path, case: str, file: Path, out: Path) -> float:
     """Run one case from ``repo``; its wall time [s]."""
-    cmd = [python_of(repo), "-m", "hrsg.cli", "-q", "replay", str(file), *CASES[case],
-           "--afap", "--record", str(out)]
+    cmd = argv(repo, case, file, out)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0

@@ -31,6 +31,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 DEMO = ROOT / "recordings" / "demo" / "demo-leak-ramp6.csv"
 
+from benchmarks import runs  # noqa: E402
+
 
 def mcap_us_per_message(fast: bool, n: int = 100_000) -> float:
     from services.storage.mcap_store import McapSink
@@ -45,12 +47,20 @@ def mcap_us_per_message(fast: bool, n: int = 100_000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
+DECLARED: dict[str, tuple[str, ...]] = {"start-up": runs.PIPELINE}  # a shadow run's
+
+
+def declared_runs(file: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {"start-up": runs.run_config(file, DECLARED["start-up"], afap=False)}
+
+
 _PREPARE = """
 import sys, time
-from services.runtime.config import ReplayOptions, RunConfig
+from benchmarks.tricks import declared_runs
 from services.runtime.startup import StartUp
 from services.stages.model import prepare_run_model, with_model_options
-cfg = with_model_options(RunConfig(replay=ReplayOptions(file=sys.argv[1])),
+cfg = with_model_options(declared_runs(sys.argv[1])["start-up"],
                          worker=sys.argv[2] == "worker")
 t0 = time.perf_counter()
 prepare_run_model(cfg, startup=StartUp(meanwhile=lambda: __import__("pipeline.pinn.online")))

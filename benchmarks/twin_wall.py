@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/twin_wall.py [--runs 8] [--file FILE] [--repo DIR ...]
 
-Runs ``hrsg replay FILE --mode twin --controller proposed --afap --record OUT.mcap`` as a
+Runs ``hrsg replay FILE --mode twin --controller proposed --afap --record OUT.mcap
+--services replay,estimator,leakage,gains,controller,recorder,plant`` as a
 subprocess (``python -m hrsg.cli``, as ``benchmarks/control_eval.py`` does) ``--runs``
 times and prints the whole command's wall time (process start to exit: imports, model
 identification, torch, the stream, the recording closed) and the stream time the command
@@ -26,8 +27,34 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks import runs  # noqa: E402
+
 DEMO = ROOT / "recordings" / "demo" / "demo-leak-ramp6.csv"
 GOAL_S = 10.0
+
+
+DECLARED: dict[str, tuple[str, ...]] = {"twin": runs.TWIN}
+
+
+def declared_runs(file: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {"twin": twin_argv(file, Path("twin.mcap"), ROOT)}
+
+
+def python_of(repo: Path) -> str:
+    """A checkout's own ``.venv/bin/python`` when it has one, else this interpreter."""
+    own = repo / ".venv" / "bin" / "python"
+    return str(own) if repo != ROOT and own.exists() else sys.executable
+
+
+def twin_argv(file: Path, out: Path, repo: Path) -> list[str]:
+    """The command, with ``--services`` when ``repo``'s replay takes it (an older checkout
+    runs every service it has, which is the twin's whole set)."""
+    return runs.replay_argv(file, DECLARED["twin"], "--mode", "twin", "--controller",
+                            "proposed", "--afap", "--record", str(out),
+                            python=python_of(repo), repo=repo)
 
 
 def timed_twin(repo: Path, file: Path, out: Path
@@ -35,8 +62,7 @@ def timed_twin(repo: Path, file: Path, out: Path
     """``hrsg replay FILE --mode twin --controller proposed --afap --record OUT`` from the
     checkout ``repo``: (the finished process, its wall time [s], the stream time [s] its
     summary line reports). ``benchmarks/control_eval.py`` times the real path with it."""
-    cmd = [sys.executable, "-m", "hrsg.cli", "-q", "replay", str(file), "--mode", "twin",
-           "--controller", "proposed", "--afap", "--record", str(out)]
+    cmd = twin_argv(file, out, repo)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0

@@ -93,6 +93,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from benchmarks import runs  # noqa: E402
 from pipeline.scenarios import randomized  # noqa: E402
 
 # Goals of the issue's "Must show" list.
@@ -277,11 +278,40 @@ def evaluate(job: Job) -> dict[str, Any]:
     return res
 
 
+DECLARED: dict[str, tuple[str, ...]] = {"shadow": runs.FULL, "twin": runs.TWIN}
+
+
+def declared_runs(csv: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    shadow = shadow_config(csv, Path("shadow.mcap"))
+    return {"shadow": shadow,
+            "twin": twin_config(shadow, Path(f"{csv}.plant.toml"), "proposed", Path("t.mcap"))}
+
+
+def shadow_config(csv: Path, out: Path) -> Any:
+    """The shadow run on the case's export (the model identified from its first 6 h)."""
+    return runs.run_config(csv, DECLARED["shadow"], out=out, command_line=(
+        "hrsg", "replay", csv.name, "--afap", "--record", out.name,
+        *runs.cli_services(DECLARED["shadow"])))
+
+
+def twin_config(prepared: Any, plant_file: Path, ctrl: str, out: Path) -> Any:
+    """The closed loop on the case's own plant, with the model the shadow run prepared."""
+    from services.runtime.config import RecordOptions
+
+    csv = Path(prepared.replay.file)
+    cfg = replace(prepared, mode="twin", plant=str(plant_file), controller=ctrl,
+                  record=RecordOptions(out=str(out)), run_id="",
+                  command_line=("hrsg", "replay", csv.name, "--afap", "--mode", "twin",
+                                "--plant", plant_file.name, "--controller", ctrl,
+                                "--record", out.name, *runs.cli_services(DECLARED["twin"])))
+    return runs.with_services(cfg, DECLARED["twin"])
+
+
 def _evaluate(job: Job, folder: Path, res: dict[str, Any]) -> None:
     from pipeline.errors import HrsgError
     from pipeline.plant import paramfile
     from pipeline.scenarios.export import write_export
-    from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
     from services.runtime.pipeline_run import prepare, run_replay
     from services.storage.runlog import read_run
 
@@ -310,10 +340,7 @@ def _evaluate(job: Job, folder: Path, res: dict[str, Any]) -> None:
     res["sim_s"] = time.perf_counter() - t0
     truth = Path(f"{csv}.truth.csv")
 
-    base = RunConfig(replay=ReplayOptions(file=str(csv), afap=True, progress=False),
-                     record=RecordOptions(out=str(folder / "shadow.mcap")),
-                     command_line=("hrsg", "replay", csv.name, "--afap", "--record",
-                                   "shadow.mcap"))
+    base = shadow_config(csv, folder / "shadow.mcap")
     try:  # the model once, as hrsg replay resolves it (identified from the first 6 h)
         prepared, source = prepare(base)
     except HrsgError as exc:
@@ -342,11 +369,7 @@ def _evaluate(job: Job, folder: Path, res: dict[str, Any]) -> None:
         for ctrl in ("proposed", "baseline"):
             t1 = time.perf_counter()
             out = folder / f"twin-{ctrl}.mcap"
-            cfg = replace(prepared, mode="twin", plant=str(plant_file), controller=ctrl,
-                          record=RecordOptions(out=str(out)), run_id="", services=(),
-                          command_line=("hrsg", "replay", csv.name, "--afap", "--mode", "twin",
-                                        "--plant", plant_file.name, "--controller", ctrl,
-                                        "--record", out.name))
+            cfg = twin_config(prepared, plant_file, ctrl, out)
             try:
                 run_replay(cfg, quiet=True)
                 res[f"twin_{ctrl}"] = score_twin(c, out, truth)

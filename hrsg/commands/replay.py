@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from hrsg.options import (
     add_record_arguments,
@@ -13,6 +14,9 @@ from hrsg.options import (
     split_modes,
     zenoh_options,
 )
+
+if TYPE_CHECKING:
+    from services.runtime.config import RunConfig
 
 NAME = "replay"
 HELP = "replay a historian export (or an MCAP of an earlier run) through the pipeline"
@@ -76,9 +80,10 @@ def _names(items: list[str] | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
-def run(args: argparse.Namespace) -> int:
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The run that ``hrsg replay ARGS`` asks for, before start-up resolves its model (the
+    benchmarks' tests build their commands' runs with it)."""
     from services.runtime.config import ReplayOptions, RunConfig
-    from services.runtime.pipeline_run import run_replay
 
     split_modes(args)
     quiet = bool(getattr(args, "quiet", False))
@@ -105,6 +110,14 @@ def run(args: argparse.Namespace) -> int:
         gains = {**cfg.services_cfg.get("gains", {}),
                  "checkpoint": str(Path(args.pinn_model).resolve())}
         cfg = replace(cfg, services_cfg={**cfg.services_cfg, "gains": gains})
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.runtime.pipeline_run import run_replay
+
+    quiet = bool(getattr(args, "quiet", False))
+    cfg = config_from_args(args)
     from services.runtime.pipeline_run import start_up
     from services.runtime.startup import freeze_startup_objects
     from services.stages.model import with_model_options
