@@ -397,7 +397,7 @@ def _not_computed(k: dict[str, Any], services: str) -> list[str]:
     if not null:
         return []
     ran = f" (the recording ran {services.replace(',', ', ')})" if services else ""
-    return [f"not computed{ran}: {', '.join(dict.fromkeys(null))}"]
+    return [f"not computed{ran}: {'; '.join(dict.fromkeys(null))}"]
 
 
 @dataclass(frozen=True)
