@@ -473,8 +473,13 @@ def _pretty(v: Any) -> str:
         return s
 
 
-def render_report(analyses: Sequence[Analysis], title: str | None = None) -> str:
-    """The report page (str): one analysis, or two (or more) compared with the first."""
+def render_report(analyses: Sequence[Analysis], title: str | None = None,
+                  plotly_js: str | None = None) -> str:
+    """The report page (str): one analysis, or two (or more) compared with the first.
+
+    ``plotly_js``: None inlines the plotly.js bundle (self-contained page); else the
+    (relative) URL of the bundle written once beside many reports (:func:`plotly_bundle`;
+    ``hrsg fleet`` does so: a 4.6 MB bundle per task report would dominate the output)."""
     if not analyses:
         raise ValueError("render_report needs at least one analysis")
     many = len(analyses) > 1
@@ -499,7 +504,8 @@ def render_report(analyses: Sequence[Analysis], title: str | None = None) -> str
         f"<title>{_e(title)}</title>",
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<style>{CSS}</style>",
-        f'<script type="text/javascript">{get_plotlyjs()}</script>',
+        f'<script type="text/javascript">{get_plotlyjs()}</script>' if plotly_js is None
+        else f'<script type="text/javascript" src="{_e(plotly_js)}"></script>',
         "</head><body>",
         f"<header><h1>{_e(title)}</h1><div class=\"sub\">{_e(sub)}"
         f"{' · run ' + _e(run_id) if run_id else ''}</div></header><main>",
@@ -530,3 +536,9 @@ def render_report(analyses: Sequence[Analysis], title: str | None = None) -> str
         "</footer></body></html>"
     )
     return "\n".join(p for p in parts if p)
+
+
+def plotly_bundle() -> str:
+    """The plotly.js bundle that :func:`render_report` inlines (for ``plotly_js``)."""
+    js: str = get_plotlyjs()
+    return js
