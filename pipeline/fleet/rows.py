@@ -4,7 +4,8 @@ what-if savings (``DIR/fleet.parquet``, DESIGN section 6).
 Columns (:func:`columns`), in this order, every one present in every row (None = not
 computable, or the task failed):
 
-- ``unit``, ``start_ns``, ``end_ns`` (the period, UTC ns, end exclusive), ``task`` (its
+- ``unit``, ``start``, ``end`` (the period, end exclusive; UTC ns here, timestamps in
+  Parquet), ``task`` (its
   key), ``status`` (``ok`` | ``failed``), ``error`` (the one-line error), ``ticks`` (ticks
   of the period in the first run);
 - per run label ``L`` (``shadow``, ``twin_proposed``, ``twin_baseline``, ...): ``L_ticks``,
@@ -13,7 +14,7 @@ computable, or the task failed):
   frozen);
 - leak findings of the first run that has a leak detector (shadow, normally):
   ``leak_state`` (worst state reached), ``leak_cause`` (most frequent cause while not
-  normal), ``leak_confirmed_s``, ``leak_first_confirmed_ns``, ``leak_kg_s`` (mean estimate
+  normal), ``leak_confirmed_s``, ``leak_first_confirmed``, ``leak_kg_s`` (mean estimate
   while confirmed), ``leak_max_kg_s``, ``leak_water_kg`` (estimated water passed while
   confirmed with cause ``leak``: the evidence the report ranks by),
   ``leak_meter_offset_kg_s`` (mean meter-offset estimate while the cause said so);
@@ -34,13 +35,13 @@ from numpy.typing import NDArray
 
 from pipeline.kpi import KPI_INFO
 
-BASE_COLUMNS = ("unit", "start_ns", "end_ns", "task", "status", "error", "ticks")
+BASE_COLUMNS = ("unit", "start", "end", "task", "status", "error", "ticks")
 RUN_EXTRA = ("ticks", "gains_frozen_frac", "control_frozen_frac")
-LEAK_COLUMNS = ("leak_state", "leak_cause", "leak_confirmed_s", "leak_first_confirmed_ns",
+LEAK_COLUMNS = ("leak_state", "leak_cause", "leak_confirmed_s", "leak_first_confirmed",
                 "leak_kg_s", "leak_max_kg_s", "leak_water_kg", "leak_meter_offset_kg_s")
 SAVINGS_COLUMNS = ("savings_spray_kg", "savings_alarm_min", "savings_rmse_c")
 STRING_COLUMNS = frozenset({"unit", "task", "status", "error", "leak_state", "leak_cause"})
-INT_COLUMNS = frozenset({"start_ns", "end_ns", "leak_first_confirmed_ns"})
+TIME_COLUMNS = frozenset({"start", "end", "leak_first_confirmed"})  # UTC ns in rows
 STATE_ORDER = ("normal", "suspected", "confirmed")
 
 
@@ -62,11 +63,11 @@ def columns(labels: Sequence[str]) -> tuple[str, ...]:
 
 
 def column_kind(name: str) -> str:
-    """``str``, ``int`` or ``float``: the Parquet type of a column."""
+    """``str``, ``time`` (UTC ns; a timestamp in Parquet) or ``float``."""
     if name in STRING_COLUMNS:
         return "str"
-    if name in INT_COLUMNS:
-        return "int"
+    if name in TIME_COLUMNS:
+        return "time"
     return "float"
 
 
@@ -147,7 +148,7 @@ def task_row(labels: Sequence[str], unit: str, start_ns: int, end_ns: int, key: 
              runs: Sequence[RunResult]) -> dict[str, Any]:
     """The dataset row of a task that completed."""
     row: dict[str, Any] = dict.fromkeys(columns(labels))
-    row.update(unit=unit, start_ns=start_ns, end_ns=end_ns, task=key, status="ok",
+    row.update(unit=unit, start=start_ns, end=end_ns, task=key, status="ok",
                error=None, ticks=runs[0].ticks if runs else 0)
     by = {r.label: r for r in runs}
     for r in runs:
@@ -161,7 +162,7 @@ def task_row(labels: Sequence[str], unit: str, start_ns: int, end_ns: int, key: 
     lf = next((r.leak for r in runs if r.leak is not None), None)
     if lf is not None:
         row.update(leak_state=lf.state, leak_cause=lf.cause, leak_confirmed_s=lf.confirmed_s,
-                   leak_first_confirmed_ns=lf.first_confirmed_ns, leak_kg_s=lf.leak_kg_s,
+                   leak_first_confirmed=lf.first_confirmed_ns, leak_kg_s=lf.leak_kg_s,
                    leak_max_kg_s=lf.leak_max_kg_s, leak_water_kg=lf.water_kg,
                    leak_meter_offset_kg_s=lf.meter_offset_kg_s)
     b, p_ = by.get("twin_baseline"), by.get("twin_proposed")
@@ -179,7 +180,7 @@ def failed_row(labels: Sequence[str], unit: str, start_ns: int | None, end_ns: i
                key: str, error: str) -> dict[str, Any]:
     """The dataset row of a task (or a unit's unreadable file) that failed."""
     row: dict[str, Any] = dict.fromkeys(columns(labels))
-    row.update(unit=unit, start_ns=start_ns, end_ns=end_ns, task=key, status="failed",
+    row.update(unit=unit, start=start_ns, end=end_ns, task=key, status="failed",
                error=error, ticks=0)
     return row
 
@@ -187,5 +188,5 @@ def failed_row(labels: Sequence[str], unit: str, start_ns: int | None, end_ns: i
 def sort_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Rows in a fixed order: unit, then start (failed rows without a period first)."""
     return sorted((dict(r) for r in rows),
-                  key=lambda r: (str(r["unit"]), -1 if r["start_ns"] is None
-                                 else int(r["start_ns"]), str(r["task"])))
+                  key=lambda r: (str(r["unit"]), -1 if r["start"] is None
+                                 else int(r["start"]), str(r["task"])))

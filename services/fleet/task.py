@@ -441,8 +441,8 @@ def run_streams(task: TaskSpec, kind: RunKind, sl: Slice, rm: Any,
             got["gains"] = gm
             if in_period and gm.frozen:
                 tally.gains_frozen += 1
-            for ev in go.events:
-                ev_gains.publish(ev.kind, ev.text, go.t_ns, ev.severity, dict(ev.data))
+            for gev in go.events:
+                ev_gains.publish(gev.kind, gev.text, go.t_ns, gev.severity, dict(gev.data))
         joined = {st: got[st] for st in c_streams}
         leak = leak_of(c_src, joined) if proposed else None
         co = ctrl.step(s, joined.get("gains"), leak)
@@ -450,8 +450,8 @@ def run_streams(task: TaskSpec, kind: RunKind, sl: Slice, rm: Any,
         emit("command", cm)
         if in_period and co.frozen:
             tally.control_frozen += 1
-        for ev in co.events:
-            ev_ctrl.publish(ev.kind, ev.text, co.t_ns, ev.severity, dict(ev.data))
+        for cev in co.events:
+            ev_ctrl.publish(cev.kind, cev.text, co.t_ns, cev.severity, dict(cev.data))
         if not math.isfinite(cm.u_kg_s) and twin is not None:
             raise InputError(f"controller command u_kg_s {cm.u_kg_s} at t_ns {t} is not "
                              "finite: the twin cannot go on")
