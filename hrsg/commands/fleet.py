@@ -84,7 +84,7 @@ def _run(args: argparse.Namespace) -> int:
           f"{rate}; {res.failed} failed; dataset {Path(args.out) / 'fleet.parquet'}")
     if not args.no_report:
         write_report(args.out, None)
-    return 0
+    return 1 if res.failed else 0  # 1: some task or file failed (each said why above)
 
 
 def write_report(root: str, out: str | None) -> Path:

@@ -71,7 +71,7 @@ def _f(x: Any) -> float | None:
 
 def rank_units(rows: Sequence[Mapping[str, Any]]) -> list[UnitRank]:
     """Units ranked by leak evidence: water passed (cause leak), periods with a leak,
-    periods confirmed, the largest leak, then by name."""
+    periods confirmed, the largest leak, then by name; units without any result last."""
     by: dict[str, list[Mapping[str, Any]]] = {}
     for r in rows:
         by.setdefault(str(r["unit"]), []).append(r)
@@ -92,8 +92,8 @@ def rank_units(rows: Sequence[Mapping[str, Any]]) -> list[UnitRank]:
             causes=tuple(sorted({str(r.get("leak_cause")) for r in conf})),
             first_confirmed_ns=min(firsts) if firsts else None,
             meter_offset_kg_s=max(mo) if mo else None))
-    out.sort(key=lambda u: (-u.water_kg, -u.leak_periods, -u.confirmed,
-                            -(u.max_leak_kg_s or 0.0), u.unit))
+    out.sort(key=lambda u: (u.periods == 0, -u.water_kg, -u.leak_periods, -u.confirmed,
+                            -(u.max_leak_kg_s or 0.0), u.unit))  # units with no result last
     return out
 
 
@@ -193,18 +193,18 @@ def _bars(title: str, units: Sequence[str], series: Sequence[tuple[str, str,
           Sequence[float | None]]], unit_label: str) -> str:
     """Grouped horizontal SVG bars: one row per unit, one bar per series."""
     row_h, L, W = 12 * max(len(series), 1) + 8, 80, 420
-    H = 30 + row_h * len(units) + 20
+    H = 44 + row_h * len(units) + 20
     vals = [v for _, _, s in series for v in s if v is not None]
     top = max([*vals, 1e-9])
     parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" role="img" '
              f'aria-label="{_e(title)}"><text x="{L}" y="14" font-size="12">{_e(title)} '
              f'[{_e(unit_label)}]</text>']
     for j, (name, col, _) in enumerate(series):
-        parts.append(f'<rect x="{L + 200 + 80 * j}" y="4" width="10" height="10" '
-                     f'fill="{col}"/><text x="{L + 214 + 80 * j}" y="13" '
+        parts.append(f'<rect x="{L + 80 * j}" y="20" width="10" height="10" '
+                     f'fill="{col}"/><text x="{L + 14 + 80 * j}" y="29" '
                      f'font-size="10">{_e(name)}</text>')
     for i, u in enumerate(units):
-        y0 = 26 + i * row_h
+        y0 = 40 + i * row_h
         parts.append(f'<text x="{L - 6}" y="{y0 + row_h / 2 + 3:.1f}" font-size="11" '
                      f'text-anchor="end">{_e(u)}</text>')
         for j, (_, col, s) in enumerate(series):

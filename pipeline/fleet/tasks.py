@@ -1,8 +1,8 @@
 """Splitting a fleet into tasks, and the hash that names each task.
 
 A task is one unit and one period ``[start, end)``: periods are whole multiples of
-``split`` since 1970-01-01 UTC (``1d``: UTC days), cut to the cover (``[fleet] start/end``
-or the unit's data). The task replays its files from ``start - warmup`` (outputs before
+``split`` since 1970-01-01 UTC (``1d``: UTC days) that hold some of the unit's data, cut
+to ``[fleet] start/end`` when given. The task replays its files from ``start - warmup`` (outputs before
 ``start`` discarded) to the last tick before ``end``; the identification window (no unit
 model: the model is identified, as ``hrsg replay --start`` does, from the first
 ``fit_hours`` of the slice) may reach beyond ``end``, so the files read are those that
@@ -108,6 +108,11 @@ def unit_tasks(spec: FleetSpec, unit: UnitSpec, files: Sequence[FileInfo]
     fit_ns = round(spec.fit_hours * 3600 * NS)
     out = []
     for a, b in periods(lo, hi, spec.split_ns):
+        # a period is cut by [fleet] start/end only, not by where the data begins or ends
+        if spec.start_ns is None:
+            a = a - a % spec.split_ns
+        if spec.end_ns is None and b % spec.split_ns:
+            b = b - b % spec.split_ns + spec.split_ns
         w = a - spec.warmup_ns
         r = max(b - 1, w + fit_ns)
         use = tuple(f.path for f in good

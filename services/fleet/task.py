@@ -379,6 +379,8 @@ def run_streams(task: TaskSpec, kind: RunKind, sl: Slice, rm: Any,
     last_t: int | None = None
     for k, d in enumerate(sl.samples()):
         t = d.t_ns
+        if k == 0:  # the services' start-up events, on the first tick (their event 0)
+            _announce(rm, lcfg, ls, has_est, has_leak, leak_joins_estimate, t, emit)
         if twin is not None:
             emit("disturbance", d)
             if k == 0:
@@ -461,6 +463,36 @@ def run_streams(task: TaskSpec, kind: RunKind, sl: Slice, rm: Any,
             ev_est.publish(kind_, text, last_t, sev, data)
     tally.cpu_s = clock() - c0
     return tally
+
+
+def _announce(rm: Any, lcfg: Any, ls: Any, has_est: bool, has_leak: bool,
+              uses_estimate: bool, t_ns: int, emit: Callable[[str, Any], None]) -> None:
+    """``model.ready`` (estimator) and ``leak.setup`` (leak detector) as the services
+    publish them on their first tick (services/estimator.py, services/leakage.py)."""
+    if has_est:
+        sev: Severity = "warning" if rm.source == "prior" else "info"
+        EventLog("estimator", emit).publish("model.ready", rm.describe(), t_ns, sev,
+                                            rm.summary())
+    if not has_leak:
+        return
+    c, vf = lcfg, rm.valve_fit
+    text = (f"leak detector: CUSUM threshold {ls.h:.3f} kg/s, drift {ls.nu:.3f} kg/s, "
+            f"residual sigma {c.sigma_kg_s:.3f} (long-run {c.sigma_lr:.3f}) kg/s")
+    if vf is not None and rm.judges_standing_flow:
+        text += f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is judged as a leak"
+    elif vf is not None and rm.standing_flow_is_fault:
+        text += (f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is an extrapolation "
+                 f"(demand {vf.demand_min:.3g}-{vf.demand_max:.3g}), not judged")
+    EventLog("leakage", emit).publish("leak.setup", text, t_ns, "info", {
+        "threshold_kg_s": ls.h, "drift_kg_s": ls.nu, "sigma_kg_s": c.sigma_kg_s,
+        "sigma_lr_kg_s": c.sigma_lr, "period_s": c.period_s,
+        "min_leak_kg_s": c.min_leak_kg_s, "false_alarms_per_day": c.false_alarms_per_day,
+        "valve_lag_s": c.valve_lag_s, "valve_demand": list(c.valve.demand),
+        "valve_flow": list(c.valve.flow),
+        "standing_flow_kg_s": None if vf is None else vf.zero_flow_kg_s,
+        "standing_flow_is_fault": rm.standing_flow_is_fault,
+        "judges_standing_flow": rm.judges_standing_flow,
+        "uses_estimate": uses_estimate, "model_sha256": rm.sha256})
 
 
 # ---------------------------------------------------------------------------------------
