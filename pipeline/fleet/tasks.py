@@ -2,9 +2,9 @@
 
 A task is one unit and one period ``[start, end)``: periods are whole multiples of
 ``split`` since 1970-01-01 UTC (``1d``: UTC days) that hold some of the unit's data, cut
-to ``[fleet] start/end`` when given. The task replays its files from ``start - warmup`` (outputs before
-``start`` discarded) to the last tick before ``end``; the identification window (no unit
-model: the model is identified, as ``hrsg replay --start`` does, from the first
+to ``[fleet] start/end`` when given. The task replays its files from ``start - warmup``
+(outputs before ``start`` discarded) to the last tick before ``end``; the identification
+window (no unit model: the model is identified, as ``hrsg replay --start`` does, from the first
 ``fit_hours`` of the slice) may reach beyond ``end``, so the files read are those that
 overlap ``[start - warmup, max(end, start - warmup + fit_hours)]``.
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 from pathlib import Path
 
@@ -77,7 +78,7 @@ def test_periods_are_aligned_and_cover_exactly() -> None:
     lo, hi = 3 * DAY + 5 * 3600 * NS, 6 * DAY + 1  # from 05:00 on day 3 to just into day 6
     ps = periods(lo, hi, DAY)
     assert ps[0] == (lo, 4 * DAY) and ps[-1] == (6 * DAY, hi)
-    assert all(b == c for (_, b), (c, _) in zip(ps, ps[1:], strict=False))  # contiguous
+    assert all(b == c for (_, b), (c, _) in itertools.pairwise(ps))  # contiguous
     assert all(a % DAY == 0 for a, _ in ps[1:])
 
 
