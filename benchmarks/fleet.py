@@ -1,0 +1,168 @@
+"""Fleet batch: engines, scaling, per-task overhead, batch vs streaming ticks per core.
+
+A simulated fleet (``pipeline.fleet.synth.BENCH_FLEET``: 8 units, each its own plant
+parameters; u2, u5, u8 leak, u4 and u7 read a spray-meter offset), ``--hours`` of data per
+unit in one export per UTC day, is run by ``hrsg fleet``'s driver:
+
+1. ``local`` with 2 workers and ``ray`` (a local cluster, 2 CPUs): the two datasets must be
+   identical (table and bytes);
+2. ``local`` with 1 worker: scaling efficiency from 1 to 2 workers,
+   ``T(1) / (2 T(2))`` on the task phase (goal >= 0.85);
+3. per-task overhead: what the engine adds to the tasks' own time,
+   ``(workers x T - sum of task times) / sum of task times`` (goal <= 2 %);
+4. unit-ticks per second per core: the batch path's lock-step (the four cores, plus the
+   plant in twin runs; thread CPU time of the loop), the whole task (reading, identifying,
+   MCAP, analysis, reports: process CPU time), against the streaming path, ``hrsg replay
+   --afap`` of one unit's first day file (the same services over Zenoh; CPU time of the
+   process) in the same run (goal 10,000 per core on the batch path);
+5. sizing: CPU-hours per unit-year of the whole task (every run of the fleet file).
+
+    .venv/bin/python benchmarks/fleet.py [--units 8] [--hours 72] [--split 1d]
+        [--warmup 30m] [--runs shadow twin:proposed twin:baseline] [--data DIR] [--no-ray]
+        [--no-scaling]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline.fleet.spec import load_fleet  # noqa: E402
+from pipeline.fleet.synth import BENCH_FLEET, fleet_toml, write_unit  # noqa: E402
+from services.fleet.driver import FleetOutcome, run_fleet  # noqa: E402
+from services.fleet.engines import LocalEngine, RayEngine  # noqa: E402
+
+
+def make_data(folder: Path, units: int, hours: float) -> list[Any]:
+    us = list(BENCH_FLEET[:units])
+    stamp = folder / f".simulated-{units}x{hours:g}h"
+    if not stamp.exists():
+        t0 = time.perf_counter()
+        for u in us:
+            write_unit(u, hours, folder, per_day=True)
+            print(f"  simulated {u.name} ({hours:g} h)", file=sys.stderr, flush=True)
+        stamp.write_text("ok\n")
+        print(f"simulated {len(us)} units x {hours:g} h in {time.perf_counter() - t0:.0f} s",
+              file=sys.stderr)
+    return us
+
+
+def fleet_run(fleet: Path, out: Path, engine: Any) -> tuple[FleetOutcome, float]:
+    t0 = time.perf_counter()
+    try:
+        res = run_fleet(load_fleet(fleet), out, engine, quiet=True)
+    finally:
+        engine.close()
+    return res, time.perf_counter() - t0
+
+
+def results(out: Path) -> list[dict[str, Any]]:
+    return [json.loads(p.read_text()) for p in sorted(out.glob("tasks/*/*/result.json"))]
+
+
+def streaming(file: Path, folder: Path) -> tuple[int, float, float]:
+    """``hrsg replay FILE --afap --record`` as a child: (ticks, wall stream s, CPU s)."""
+    out = folder / "stream.mcap"
+    t0 = time.perf_counter()
+    p = subprocess.Popen([sys.executable, "-m", "hrsg.cli", "replay", str(file), "--afap",
+                          "--record", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.DEVNULL, text=True)
+    _, status, ru = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t0
+    text = p.stdout.read() if p.stdout else ""
+    if status != 0:
+        raise SystemExit(f"hrsg replay failed: {text}")
+    first = text.splitlines()[0]  # "replay: N ticks, ... in S s (...)"
+    ticks = int(first.split()[1].replace(",", ""))
+    stream_s = float(first.split(" in ")[1].split(" s")[0])
+    print(f"  streaming: {first}", file=sys.stderr)
+    return ticks, stream_s if stream_s > 0 else wall, ru.ru_utime + ru.ru_stime
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--units", type=int, default=8)
+    ap.add_argument("--hours", type=float, default=72.0, help="data per unit [h]")
+    ap.add_argument("--split", default="1d")
+    ap.add_argument("--warmup", default="30m")
+    ap.add_argument("--runs", nargs="+", default=["shadow", "twin:proposed", "twin:baseline"])
+    ap.add_argument("--data", type=Path, default=None, help="keep the simulated fleet here")
+    ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--no-scaling", action="store_true", help="skip the 1-worker run")
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="hrsg-fleet-bench-") as tmp:
+        data = a.data or Path(tmp) / "data"
+        data.mkdir(parents=True, exist_ok=True)
+        us = make_data(data, a.units, a.hours)
+        fleet = data / "fleet.toml"
+        fleet.write_text(fleet_toml(us, split=a.split, warmup=a.warmup, runs=tuple(a.runs)))
+        work = Path(tmp)
+        print(f"fleet: {len(us)} units x {a.hours:g} h, split {a.split}, warm-up {a.warmup}, "
+              f"runs {', '.join(a.runs)}; machine: {os.cpu_count()} cores, load "
+              f"{os.getloadavg()[0]:.1f}")
+        r2, w2 = fleet_run(fleet, work / "local2", LocalEngine(2, 1))
+        n = r2.planned
+        print(f"local, 2 workers: {n} tasks, {r2.failed} failed; index {r2.index_s:.1f} s, "
+              f"tasks {r2.run_s:.1f} s (whole run {w2:.1f} s)")
+        if not a.no_ray:
+            rr, wr = fleet_run(fleet, work / "ray2", RayEngine(2, 1))
+            import pyarrow.parquet as pq
+
+            same = pq.read_table(work / "local2" / "fleet.parquet").equals(
+                pq.read_table(work / "ray2" / "fleet.parquet"))
+            same_b = (work / "local2" / "fleet.parquet").read_bytes() == \
+                (work / "ray2" / "fleet.parquet").read_bytes()
+            print(f"ray, 2 CPUs (local cluster): tasks {rr.run_s:.1f} s (whole run {wr:.1f} s, "
+                  f"cluster start included); datasets local vs ray: "
+                  f"{'IDENTICAL' if same and same_b else 'DIFFER'} (table {same}, bytes "
+                  f"{same_b})")
+        if not a.no_scaling:
+            r1, w1 = fleet_run(fleet, work / "local1", LocalEngine(1, 1))
+            eff = r1.run_s / (2 * r2.run_s)
+            print(f"local, 1 worker: tasks {r1.run_s:.1f} s; scaling 1 -> 2 workers: speed-up "
+                  f"{r1.run_s / r2.run_s:.2f}, efficiency {eff:.2f} (goal >= 0.85)")
+        res = results(work / "local2")
+        task_s = sum(float(r["timings"]["task_s"]) for r in res)
+        over = (2 * r2.run_s - task_s) / task_s
+        print(f"per-task overhead (2 workers): {100 * over:.1f} % of task time "
+              f"(mean task {task_s / max(n, 1):.1f} s; goal <= 2 %)")
+        runs = len(a.runs)
+        ticks = sum(int(r.get("ticks_replayed", 0)) for r in res) * runs
+        lock = sum(float(r.get("lockstep_cpu_s", 0.0)) for r in res)
+        cpu = sum(float(r["timings"]["cpu_s"]) for r in res)
+        parts: dict[str, float] = {}
+        for r in res:
+            for k, v in r["timings"].items():
+                parts[k] = parts.get(k, 0.0) + float(v)
+        first_day = sorted((data / us[0].name).glob("*.csv"))[0]
+        s_ticks, s_wall, s_cpu = streaming(first_day, work)
+        print(f"unit-ticks per second per core: batch lock-step {ticks / lock:,.0f} "
+              f"({runs} runs x {ticks // runs:,} ticks, warm-ups included), whole task "
+              f"{ticks / cpu:,.0f}; streaming (hrsg replay --afap, shadow) "
+              f"{s_ticks / s_cpu:,.0f} per CPU-second, {s_ticks / s_wall:,.0f} per wall "
+              f"second; batch lock-step / streaming {ticks / lock / (s_ticks / s_cpu):.2f} "
+              "(goal 10,000 on the batch path)")
+        print("task time by phase (sum over tasks, s): " + ", ".join(
+            f"{k} {v:.1f}" for k, v in sorted(parts.items()) if k not in ("task_s", "cpu_s")))
+        days = a.hours / 24.0 * len(us)
+        print(f"sizing: {cpu / 3600 / days * 365:.2f} CPU-hours per unit-year for "
+              f"{', '.join(a.runs)} ({cpu:.0f} CPU-s for {days:g} unit-days, warm-ups "
+              "included)")
+        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        print(f"largest child resident set {peak:.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
