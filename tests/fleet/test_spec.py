@@ -126,3 +126,14 @@ def test_leak_findings_integrate_the_confirmed_leak() -> None:
     assert lf.confirmed_s == 6.0 and lf.water_kg == pytest.approx(3.0)  # 0.5 kg/s x 6 s
     assert lf.first_confirmed_ns == 4 * NS
     assert "twin_proposed_spray_used_kg" in columns(["twin_proposed", "twin_baseline"])
+
+
+def test_cli_bad_fleet_file_is_one_line_exit_2(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    from hrsg.cli import main
+
+    (tmp_path / "f.toml").write_text('[fleet]\nsplit = "1d"\nrun = ["twin:best"]\n')
+    assert main(["fleet", "run", str(tmp_path / "f.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"hrsg fleet: error: {tmp_path / 'f.toml'}:3: fleet.run")
+    assert "\n" not in err and not (tmp_path / "o").exists()
