@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{'IDENTICAL' if same and same_b else 'DIFFER'} (table {same}, bytes "
                   f"{same_b})")
         if not a.no_scaling:
-            r1, w1 = fleet_run(fleet, work / "local1", LocalEngine(1, 1))
+            r1, _ = fleet_run(fleet, work / "local1", LocalEngine(1, 1))
             eff = r1.run_s / (2 * r2.run_s)
             print(f"local, 1 worker: tasks {r1.run_s:.1f} s; scaling 1 -> 2 workers: speed-up "
                   f"{r1.run_s / r2.run_s:.2f}, efficiency {eff:.2f} (goal >= 0.85)")
