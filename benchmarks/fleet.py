@@ -25,6 +25,7 @@ unit in one export per UTC day, is run by ``hrsg fleet``'s driver:
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import resource
@@ -69,6 +70,25 @@ def fleet_run(fleet: Path, out: Path, engine: Any) -> tuple[FleetOutcome, float]
 
 def results(out: Path) -> list[dict[str, Any]]:
     return [json.loads(p.read_text()) for p in sorted(out.glob("tasks/*/*/result.json"))]
+
+
+def dispatch(res: list[dict[str, Any]], run: FleetOutcome) -> tuple[float, float, float]:
+    """From the workers' own clocks: the sum of the gaps between consecutive tasks on one
+    worker (the engine's per-task cost: result back, next task out), the workers' start
+    (task phase begun to each worker's first task, summed) and the tail (each worker's last
+    task to the end of the phase, summed) [s]."""
+    by: dict[int, list[tuple[float, float]]] = {}
+    for r in res:
+        by.setdefault(int(r["pid"]), []).append((float(r["wall_start"]),
+                                                 float(r["wall_end"])))
+    end = run.run_wall0 + run.run_s
+    gaps = start = tail = 0.0
+    for spans in by.values():
+        spans.sort()
+        start += spans[0][0] - run.run_wall0
+        tail += end - spans[-1][1]
+        gaps += sum(max(0.0, b[0] - a[1]) for a, b in itertools.pairwise(spans))
+    return gaps, start, tail
 
 
 def streaming(file: Path, folder: Path) -> tuple[int, float, float]:
@@ -135,8 +155,12 @@ def main(argv: list[str] | None = None) -> int:
         res = results(work / "local2")
         task_s = sum(float(r["timings"]["task_s"]) for r in res)
         over = (2 * r2.run_s - task_s) / task_s
-        print(f"per-task overhead (2 workers): {100 * over:.1f} % of task time "
-              f"(mean task {task_s / max(n, 1):.1f} s; goal <= 2 %)")
+        gaps, start, tail = dispatch(res, r2)
+        print(f"per-task overhead (2 workers): between one task's end and the next one's "
+              f"start on the same worker {1000 * gaps / max(n, 1):.0f} ms a task = "
+              f"{100 * gaps / task_s:.2f} % of task time (goal <= 2 %); all told, with the "
+              f"workers' start ({start:.1f} s) and the last tasks' tail ({tail:.1f} s): "
+              f"{100 * over:.1f} % (mean task {task_s / max(n, 1):.1f} s)")
         runs = len(a.runs)
         ticks = sum(int(r.get("ticks_replayed", 0)) for r in res) * runs
         lock = sum(float(r.get("lockstep_cpu_s", 0.0)) for r in res)

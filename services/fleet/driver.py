@@ -67,6 +67,7 @@ class FleetOutcome:
     failed: int = 0  # failed (tasks and unreadable files)
     index_s: float = 0.0  # file index phase [s]
     run_s: float = 0.0  # task phase, first submitted to last done [s]
+    run_wall0: float = 0.0  # wall clock when the task phase began [s since 1970]
     workers: int = 1
     task_s: list[float] = field(default_factory=list)  # each task's own time [s]
     task_wall_s: list[float] = field(default_factory=list)  # submitted to done [s]
@@ -277,6 +278,7 @@ def run_fleet(spec: FleetSpec, out: str | Path, engine: Engine, *, quiet: bool =
         prog.step(t.folder, failed=r["row"]["status"] != "ok")
 
     t1 = time.perf_counter()
+    res.run_wall0 = time.time()
     try:
         engine.run([Call(t.folder, TASK_FN, (t, str(root))) for t in todo], done)
     finally:

@@ -588,6 +588,7 @@ def run_task(task: TaskSpec, root: str) -> dict[str, Any]:
     engine retries it)."""
     t0 = time.perf_counter()
     c0 = time.process_time()
+    wall0 = time.time()  # for the engine's dispatch gaps (benchmarks/fleet.py), not the row
     base = Path(root)
     task_dir = base / "tasks" / task.folder
     task_dir.mkdir(parents=True, exist_ok=True)
@@ -639,6 +640,8 @@ def run_task(task: TaskSpec, root: str) -> dict[str, Any]:
     out["key"] = task.key
     out["folder"] = task.folder
     out["pid"] = os.getpid()
+    out["wall_start"] = wall0
+    out["wall_end"] = time.time()
     p = task_dir / RESULT
     tmp = p.with_name(p.name + f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(out, sort_keys=True, allow_nan=False, default=_json_default)
