@@ -59,6 +59,41 @@ def make_data(folder: Path, units: int, hours: float) -> list[Any]:
     return us
 
 
+def unit_models(folder: Path, units: list[Any], hours: float = 12.0) -> dict[str, Path]:
+    """Each unit's reference model (``hrsg fit``) from a healthy commissioning run of its
+    own plant (no leak, no meter offset, another seed): what the fleet file's ``model``
+    is for (a model identified from the replayed slice learns that slice's fault)."""
+    from dataclasses import replace
+
+    out: dict[str, Path] = {}
+    for u in units:
+        m = folder / "models" / f"{u.name}.model.toml"
+        if not m.exists():
+            healthy = replace(u, seed=u.seed + 100, leak_kg_s=0.0, meter_offset_kg_s=0.0)
+            (f,) = write_unit(healthy, hours, folder / "commissioning", per_day=False)
+            m.parent.mkdir(parents=True, exist_ok=True)
+            p = subprocess.run([sys.executable, "-m", "hrsg.cli", "-q", "fit", str(f), "--out",
+                                str(m)], cwd=ROOT, capture_output=True, text=True)
+            if p.returncode != 0:
+                raise SystemExit(f"hrsg fit failed for {u.name}: {p.stderr.strip()}")
+            print(f"  fitted {m.name} on {hours:g} h of healthy operation", file=sys.stderr,
+                  flush=True)
+        out[u.name] = m
+    return out
+
+
+def with_models(text: str, models: dict[str, Path]) -> str:
+    """The fleet file with ``model = ...`` in each unit's table."""
+    lines = []
+    for line in text.splitlines():
+        lines.append(line)
+        if line.startswith("name = "):
+            name = line.split('"')[1]
+            if name in models:
+                lines.append(f'model = "{models[name]}"')
+    return "\n".join(lines) + "\n"
+
+
 def fleet_run(fleet: Path, out: Path, engine: Any) -> tuple[FleetOutcome, float]:
     t0 = time.perf_counter()
     try:
@@ -120,13 +155,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=None, help="keep the simulated fleet here")
     ap.add_argument("--no-ray", action="store_true")
     ap.add_argument("--no-scaling", action="store_true", help="skip the 1-worker run")
+    ap.add_argument("--models", action="store_true",
+                    help="give each unit a reference model fitted on a healthy commissioning "
+                    "run of its plant (fleet file: model = ...)")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="hrsg-fleet-bench-") as tmp:
         data = a.data or Path(tmp) / "data"
         data.mkdir(parents=True, exist_ok=True)
         us = make_data(data, a.units, a.hours)
         fleet = data / "fleet.toml"
-        fleet.write_text(fleet_toml(us, split=a.split, warmup=a.warmup, runs=tuple(a.runs)))
+        text = fleet_toml(us, split=a.split, warmup=a.warmup, runs=tuple(a.runs))
+        if a.models:
+            text = with_models(text, unit_models(data, us))
+        fleet.write_text(text)
         work = Path(tmp)
         print(f"fleet: {len(us)} units x {a.hours:g} h, split {a.split}, warm-up {a.warmup}, "
               f"runs {', '.join(a.runs)}; machine: {os.cpu_count()} cores, load "
@@ -152,6 +193,12 @@ def main(argv: list[str] | None = None) -> int:
             eff = r1.run_s / (2 * r2.run_s)
             print(f"local, 1 worker: tasks {r1.run_s:.1f} s; scaling 1 -> 2 workers: speed-up "
                   f"{r1.run_s / r2.run_s:.2f}, efficiency {eff:.2f} (goal >= 0.85)")
+        print("findings per unit (truth: " + ", ".join(
+            f"{u.name} " + (f"leak {u.leak_kg_s:.2g} kg/s from {u.leak_from_h:g} h"
+                            if u.leak_kg_s else f"meter +{u.meter_offset_kg_s:.2g} kg/s"
+                            if u.meter_offset_kg_s else "healthy") for u in us) + ")")
+        for line in r2.summary:
+            print("  " + line.replace("\n", "\n  "))
         res = results(work / "local2")
         task_s = sum(float(r["timings"]["task_s"]) for r in res)
         over = (2 * r2.run_s - task_s) / task_s

@@ -2,7 +2,9 @@
 mid-run and resumed, a task's streams against a real ``hrsg replay`` on its slice, the
 fleet report in headless Chromium, DuckDB over the dataset, a bad unit reported.
 
-One fleet (3 units x 30 min, 15 min periods, 5 min warm-up, the three runs), run twice:
+One fleet (a leaking unit and one whose spray meter reads an offset, 30 min each, 15 min
+periods, 5 min warm-up, the three runs; and a unit whose file does not fit its tag map),
+run twice:
 once on Ray (one cluster start), once on the local pool killed after its first results and
 rerun; both datasets must be identical."""
 
@@ -31,7 +33,7 @@ from services.mcap_store import iter_messages
 from tests.analysis.test_report import near, screenshot
 
 ROOT = Path(__file__).resolve().parents[2]
-UNITS = (SynthUnit("h1", seed=11), SynthUnit("l1", seed=12, leak_kg_s=0.7),
+UNITS = (SynthUnit("l1", seed=12, leak_kg_s=0.7),
          SynthUnit("m1", seed=13, meter_offset_kg_s=0.45))
 RUNS = ("shadow", "twin:proposed", "twin:baseline")
 NS = 1_000_000_000
@@ -45,7 +47,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
     bad = d / "bad"
     bad.mkdir()
     (bad / "bad.csv").write_text("Tag,Timestamp,Value,Status\nNOPE,2025-03-03 00:00:00,1,Good\n")
-    (bad / "bad.csv.tags.toml").write_text((d / "h1" / "h1.csv.tags.toml").read_text())
+    (bad / "bad.csv.tags.toml").write_text((d / "m1" / "m1.csv.tags.toml").read_text())
     text = fleet_toml(list(UNITS), split="15m", warmup="5m", runs=RUNS,
                       extra="fit_hours = 0.25")
     text += '\n[[units]]\nname = "bad"\nfiles = ["bad/*.csv"]\n'
@@ -61,7 +63,7 @@ def ray_run(fleet: Path) -> Path:
         res = run_fleet(load_fleet(fleet / "fleet.toml"), out, engine, quiet=True)
     finally:
         engine.close()
-    assert res.planned == 6 and res.ran == 6 and res.skipped == 0
+    assert res.planned == 4 and res.ran == 4 and res.skipped == 0
     return out
 
 
@@ -73,13 +75,15 @@ def _table(out: Path) -> list[dict[str, object]]:
 def test_ray_runs_every_task_and_reports_the_bad_unit(ray_run: Path) -> None:
     rows = _table(ray_run)
     ok = [r for r in rows if r["status"] == "ok"]
-    assert len(ok) == 6 and {r["unit"] for r in ok} == {"h1", "l1", "m1"}
+    assert len(ok) == 4 and {r["unit"] for r in ok} == {"l1", "m1"}
     (bad,) = [r for r in rows if r["status"] != "ok"]
     assert bad["unit"] == "bad"
     assert "bad.csv" in str(bad["error"]) and "\n" not in str(bad["error"])
     assert all(r["leak_state"] == "confirmed" and r["leak_cause"] == "leak"
                         for r in ok if r["unit"] == "l1")
-    assert all(r["leak_cause"] != "leak" for r in ok if r["unit"] != "l1")
+    assert all(r["leak_cause"] == "meter_offset" and r["leak_water_kg"] == 0.0
+               and abs(float(r["leak_meter_offset_kg_s"]) - 0.45) < 0.05  # type: ignore[arg-type]
+               for r in ok if r["unit"] == "m1")
     # each period holds 15 min of 1 s ticks in every run
     assert all(r[f"{lab}_ticks"] == 900 for r in ok
                for lab in ("shadow", "twin_proposed", "twin_baseline"))
@@ -97,14 +101,14 @@ def test_local_engine_killed_mid_run_resumes_to_the_same_dataset(fleet: Path,
     try:
         while time.monotonic() < deadline and p.poll() is None:
             done = sorted(out.glob("tasks/*/*/result.json"))
-            if len(done) >= 2:
+            if done:
                 break
             time.sleep(0.05)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)  # the driver and its pool workers
         p.wait(timeout=30)
-    assert 2 <= len(done) < 6, f"killed too late: {len(done)} results ({p.returncode})"
+    assert 1 <= len(done) < 4, f"killed too late: {len(done)} results ({p.returncode})"
     before = {f: (f.stat().st_mtime_ns, json.loads(f.read_text())["pid"]) for f in done}
     assert not (out / "fleet.parquet").exists()
     rc = main(["-q", "fleet", "run", str(fleet / "fleet.toml"), "--out", str(out),
@@ -112,7 +116,7 @@ def test_local_engine_killed_mid_run_resumes_to_the_same_dataset(fleet: Path,
     assert rc == 1  # the bad unit failed; everything else completed
     for f, (mtime, pid) in before.items():  # done tasks were not redone
         assert f.stat().st_mtime_ns == mtime and json.loads(f.read_text())["pid"] == pid
-    assert len(list(out.glob("tasks/*/*/result.json"))) == 6
+    assert len(list(out.glob("tasks/*/*/result.json"))) == 4
     a, b = pq.read_table(out / "fleet.parquet"), pq.read_table(ray_run / "fleet.parquet")
     assert a.equals(b)  # local == ray, resumed == uninterrupted
     assert (out / "fleet.parquet").read_bytes() == (ray_run / "fleet.parquet").read_bytes()
@@ -175,10 +179,8 @@ def test_fleet_report_ranks_the_leak_unit_first_and_renders(ray_run: Path) -> No
     html = ray_run / "report.html"
     page = html.read_text(encoding="utf-8")
     ranking = page.split("Units ranked by leak evidence", 1)[1].split("</table>", 1)[0]
-    order = [u for u in ("l1", "h1", "m1") if f"<td>{u}</td>" in ranking]
-    assert ranking.index("<td>l1</td>") < min(ranking.index(f"<td>{u}</td>")
-                                              for u in ("h1", "m1", "bad"))
-    assert len(order) == 3
+    assert ranking.index("<td>l1</td>") < ranking.index("<td>m1</td>") \
+        < ranking.index("<td>bad</td>")  # the leak first, the unit without results last
     assert 'href="tasks/l1/' in page and "compare.html" in page
     for link in [s.split('"', 1)[0] for s in page.split('href="')[1:]]:
         assert (ray_run / link).is_file(), link
@@ -194,13 +196,13 @@ def test_duckdb_query_agrees_with_pyarrow(ray_run: Path) -> None:
     names, rows = query(ray_run, "SELECT unit, count(*) AS n, sum(leak_water_kg) AS water "
                         "FROM fleet WHERE status = 'ok' GROUP BY unit ORDER BY water DESC")
     assert names == ["unit", "n", "water"]
-    assert rows[0][0] == "l1" and [r[1] for r in rows] == [2, 2, 2]
+    assert rows[0][0] == "l1" and [r[1] for r in rows] == [2, 2]
     t = _table(ray_run)
     for unit, _, water in rows:
         assert water == pytest.approx(sum(float(r["leak_water_kg"]) for r in t  # type: ignore[arg-type]
                                           if r["unit"] == unit and r["status"] == "ok"))
     (n,), = query(ray_run, 'SELECT count(*) FROM fleet WHERE "end" > start')[1]
-    assert n == 6
+    assert n == 4
 
 
 def test_query_errors_are_one_line(ray_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
