@@ -108,6 +108,19 @@ class LocalEngine:
         limit = 2 * self.workers
         if self._pool is None:
             self._pool = self._new_pool()
+        try:
+            self._loop(queue, attempts, submitted, running, limit, on_done)
+        except BaseException:
+            # Ctrl-C or a failing on_done: stop at once. Tasks in flight finish in their
+            # workers (a result written counts on the next run); nothing new starts.
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+            raise
+
+    def _loop(self, queue: list[Call], attempts: dict[str, int], submitted: dict[str, float],
+              running: dict[Future[Any], Call], limit: int,
+              on_done: Callable[[Call, Outcome], None]) -> None:
+        assert self._pool is not None
         while queue or running:
             while queue and len(running) < limit:
                 c = queue.pop()
