@@ -317,6 +317,12 @@ def unit_summary(spec: FleetSpec, rows: list[dict[str, Any]]) -> list[str]:
                      f"{sum(_f(r.get('leak_water_kg')) for r in conf):,.0f} kg passed)")
         elif ok:
             text += "; no leak confirmed"
+        off = [r for r in ok if r.get("leak_cause") == "meter_offset"
+               and r.get("leak_meter_offset_kg_s") is not None]
+        if off:
+            mo = [float(r["leak_meter_offset_kg_s"]) for r in off]
+            text += (f"; spray meter offset in {len(off)} (about {sum(mo) / len(mo):+.2f} "
+                     "kg/s, not a leak)")
         sav = [r for r in ok if r.get("savings_spray_kg") is not None]
         if sav:
             text += (f"; twin: spray saved {sum(_f(r['savings_spray_kg']) for r in sav):,.0f} "
