@@ -94,6 +94,7 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.estimator.model import lag_step, valve_flow
 from pipeline.leakage import alarm as isa
 from pipeline.leakage import cusum
+from pipeline.leakage.valvefamily import ExtrapolationBand
 from pipeline.leakage.valvefit import ValveFit
 from pipeline.messages import Event, LeakCause, LeakState, LeakStatus, Severity
 from pipeline.plant.model import PaperParams
@@ -138,7 +139,9 @@ class LeakConfig:
     thermal_ref_s: float = 600.0  # time constant of the clean-operation reference of r_T [s]
     thermal_clean_tau_s: float = 20.0  # EWMA of r that decides "clean" (|.| <= nu / 3) [s]
     thermal_settle_s: float = 10.0  # skipped after the onset (DSH and sensor lags) [s]
-    thermal_min_ticks: int = 10  # samples needed in the post window and the reference [-]
+    thermal_min_ticks: int = 10  # samples needed in the post window and the reference [-],
+    #                              at most thermal_min_s of them (and at least 3)
+    thermal_min_s: float = 10.0  # ... so a coarse tick needs no more time than 1 s ticks [s]
     thermal_z: float = 3.0  # decision level of Z (about 0.13 % one-sided error) [-]
     thermal_window_s: float = 300.0  # post window length; undecided by then: unresolved [s]
     thermal_min_denominator_c: float = 20.0  # x2 - d5 + h_evap_c below this: unusable [degC]
@@ -148,6 +151,10 @@ class LeakConfig:
     valve_range: tuple[float, float] | None = None  # demand range the curve was fitted on
     extrapolation_gain_error: float = 0.05  # valve flow error allowed beyond valve_range,
     # per unit of flow extrapolated (relative gain error of the straight extrapolation) [-]
+    valve_band: ExtrapolationBand | None = None  # 1-sigma error of the valve curve by demand
+    #                                             (the installed characteristic's spread
+    #                                             beyond the data, valvefamily) [kg/s]
+    band_sigmas: float = 2.0  # flow error allowed beyond the data: this many band sigmas [-]
     buffer_s: float = 900.0  # residual history kept for onset windows [s]
 
     def __post_init__(self) -> None:
@@ -190,6 +197,7 @@ class LeakConfig:
             "sigma_lr_kg_s": max(fit.residual_lr_std_kg_s, fit.residual_std_kg_s, 1e-6),
             "period_s": period_s,
             "valve_range": (fit.demand_min, fit.demand_max),
+            "valve_band": fit.band,
         }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
@@ -198,6 +206,12 @@ class LeakConfig:
     def nu(self) -> float:
         """CUSUM drift [kg/s]."""
         return 0.5 * self.min_leak_kg_s
+
+    @property
+    def thermal_needed(self) -> int:
+        """Samples the cause test needs: ``thermal_min_ticks``, but no more than
+        ``thermal_min_s`` of ticks, and at least 3 (at 1 s: 10; at 30 s or 60 s: 3)."""
+        return max(3, min(self.thermal_min_ticks, round(self.thermal_min_s / self.period_s)))
 
     @property
     def sigma_lr(self) -> float:
@@ -300,10 +314,13 @@ class LeakOut:
         return s
 
 
-def init(cfg: LeakConfig) -> DetectorState:
-    """A detector waiting for its first tick; the threshold is derived here."""
+def init(cfg: LeakConfig, h: float | None = None) -> DetectorState:
+    """A detector waiting for its first tick. The CUSUM threshold is derived here
+    (``cfg.threshold()``), unless ``h`` [kg/s] gives the value it has for this ``cfg``
+    (computed elsewhere at start-up: the shell's start-up worker)."""
     n_buf = math.ceil(cfg.buffer_s / cfg.period_s) + 1
-    h = cfg.threshold()
+    if h is None:
+        h = cfg.threshold()
     clip = max(cfg.clip_sigmas * cfg.sigma_kg_s, cfg.min_leak_kg_s)
     if clip - cfg.nu >= h:  # one clipped spike would cross on its own (h small: quiet data)
         clip = cfg.nu + 0.5 * h
@@ -359,7 +376,7 @@ def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
     onset_k, onset_t = st.onset_hi if side > 0 else st.onset_lo
     ref: float | None = None
     ref_var = 0.0
-    if st.ref_n >= cfg.thermal_min_ticks:
+    if st.ref_n >= cfg.thermal_needed:
         ref = st.ref_T
         spread = max(st.ref_T2 - st.ref_T * st.ref_T, 0.0)
         # variance of an EWMA of n_ref = 2 tau / T effective samples (before correlation)
@@ -416,7 +433,7 @@ def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, f
     r = _window(st.r_buf, st, a, st.k + 1)
     t = _window(st.rT_buf, st, a, st.k + 1)
     both = np.isfinite(r) & np.isfinite(t)
-    if np.count_nonzero(both) < cfg.thermal_min_ticks:
+    if np.count_nonzero(both) < cfg.thermal_needed:
         return ep.cause, None
     ts = t[both]
     ref = ep.ref_T if ep.ref_T is not None else 0.0
@@ -553,6 +570,8 @@ def step(
         if st.q_range is not None and q_v is not None:  # beyond the fitted range: the
             a = cfg.extrapolation_gain_error * max(q_v - st.q_range[1],  # curve's own error
                                                    st.q_range[0] - q_v, 0.0)
+            if cfg.valve_band is not None:  # the installed characteristic's spread there
+                a = max(a, cfg.band_sigmas * cfg.valve_band.sigma_at(st.v_lag))
             z = math.copysign(max(abs(r) - a, 0.0), r)
         z = min(max(z, -st.clip), st.clip)
         cap = cfg.cap_factor * h
@@ -623,7 +642,8 @@ def step(
     if st.fault is not None:
         cause_out = "meter_fault"
     elif ep is not None:
-        cause_out = "meter_offset" if (ep.side < 0 or ep.cause == "meter_offset") else "leak"
+        cause_out = ("meter_offset" if (ep.side < 0 or ep.cause == "meter_offset") else
+                     "unresolved" if ep.cause == "unresolved" else "leak")
     elif st.alarm.annunciated:
         cause_out = st.last_cause
     else:
@@ -659,6 +679,16 @@ def step(
             events.append(_event(t_ns, "leak.meter_offset", "warning",
                                  f"spray flow meter offset suspected: {mag_txt:+.2f} kg/s",
                                  shelved, offset_kg_s=mag_txt))
+        elif state_out == "suspected" and cause_out == "unresolved" and (
+                st.prev_cause != "unresolved"):
+            events.append(_event(
+                t_ns, "leak.unresolved", "warning",
+                f"{mag_txt:.2f} kg/s of spray flow the valve does not explain: a leak, a "
+                f"positioner zero error or a meter offset; the temperatures cannot tell "
+                f"(a DSH outlet temperature would show whether it is water, the valve's "
+                f"position feedback whether the valve is shut)", shelved, leak_kg_s=mag_txt,
+                candidates=["leak", "positioner_zero", "meter_offset"],
+                resolve_by=["T_dsh_out", "valve position feedback"]))
         elif state_out == "suspected" and st.prev_state == "normal":
             events.append(_event(t_ns, "leak.suspected", "warning",
                                  f"spray valve leak suspected: {mag_txt:.2f} kg/s", shelved,
@@ -672,6 +702,11 @@ def step(
     st.t_ns = t_ns
 
     stat = max(st.s_hi, st.s_lo)
+    cands, resolve = _candidates(cfg, values, quality, ep, cause_out)
+    leak_se = None
+    if ep is not None and ep.side > 0 and cause_out in ("leak", "unresolved"):
+        band = cfg.valve_band.sigma_at(st.v_lag) if cfg.valve_band is not None else 0.0
+        leak_se = math.hypot(band, 1.2533 * cfg.sigma_lr / math.sqrt(max(ep.n_mag, 1)))
     status = LeakStatus(
         t_ns=t_ns,
         residual_kg_s=r,
@@ -689,8 +724,30 @@ def step(
         cause_resolved=ep is not None and ep.cause in ("leak", "meter_offset"),
         fault=st.fault,
         raw_active=st.raw_hi or st.raw_lo,
+        leak_se_kg_s=leak_se,
+        candidates=cands,
+        resolve_by=resolve,
     )
     return st, LeakOut(status, tuple(events))
+
+
+def _candidates(cfg: LeakConfig, values: Mapping[str, float | None],
+                quality: Mapping[str, str], ep: _Episode | None, cause: str
+                ) -> tuple[list[str] | None, list[str] | None]:
+    """What a positive deviation may be, and what would tell: water the temperatures did not
+    see is a meter offset, water they saw a leak through the seat or a positioner whose zero
+    is off (the valve not quite shut at zero demand), which only the valve's position
+    feedback (or a stroke test) tells apart."""
+    if ep is None or ep.side <= 0 or cause not in ("leak", "unresolved"):
+        return None, None
+    if cause == "unresolved" or ep.cause != "leak":
+        need = [s for s in ("T_dsh_out", "T_dsh_in", "T_spray")
+                if usable_value(values, quality, s) is None]
+        if not need:
+            need = ["T_dsh_out"]
+        return (["leak", "positioner_zero", "meter_offset"],
+                [*need, "valve position feedback"])
+    return ["leak", "positioner_zero"], ["valve position feedback"]
 
 
 def acknowledge(cfg: LeakConfig, st: DetectorState, t_ns: int

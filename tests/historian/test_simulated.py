@@ -85,7 +85,8 @@ def test_sensor_faults_seen_where_the_truth_says() -> None:
     idx, _ = at_truth(got, truth)
     fault = truth["sensor_fault"].fillna("")
     q = got["quality"][idx]
-    # the 5-minute collector gap: every signal stale
+    # the 5-minute collector gap: every signal stale (step signals do not hold across an
+    # outage: nothing was recorded)
     gap = (fault == "gap").to_numpy()
     assert gap.sum() > 0 and (q[gap] == Q_STALE).all()
     # bad-quality bursts: the named signals are bad (digital states), at most a tick late
