@@ -11,7 +11,10 @@ computable, or the task failed):
 - per run label ``L`` (``shadow``, ``twin_proposed``, ``twin_baseline``, ...): ``L_ticks``,
   every KPI of :data:`pipeline.kpi.KPI_INFO` as ``L_<kpi>``, ``L_gains_frozen_frac`` and
   ``L_control_frozen_frac`` (fraction of ticks the PINN adaptation, the control law was
-  frozen);
+  frozen), and per service ``S`` of :data:`HELD_SERVICES` ``L_S_held_frac`` (the fraction
+  of its outputs over the period that were held or frozen: the services' own
+  ``count_tick``, as ``hrsg replay``'s summary reports it; None when ``S`` is not in the
+  run) and ``L_S_held_reason`` (its most frequent reason, None when never held);
 - leak findings of the first run that has a leak detector (shadow, normally):
   ``leak_state`` (worst state reached), ``leak_cause`` (most frequent cause while not
   normal), ``leak_confirmed_s``, ``leak_first_confirmed``, ``leak_kg_s`` (mean estimate
@@ -27,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -36,7 +39,10 @@ from numpy.typing import NDArray
 from pipeline.kpi import KPI_INFO
 
 BASE_COLUMNS = ("unit", "start", "end", "task", "status", "error", "ticks")
-RUN_EXTRA = ("ticks", "gains_frozen_frac", "control_frozen_frac")
+HELD_SERVICES = ("estimator", "leakage", "gains", "controller")  # held fractions of these
+RUN_EXTRA = ("ticks", "gains_frozen_frac", "control_frozen_frac",
+             *(f"{s}_held_frac" for s in HELD_SERVICES),
+             *(f"{s}_held_reason" for s in HELD_SERVICES))
 LEAK_COLUMNS = ("leak_state", "leak_cause", "leak_confirmed_s", "leak_first_confirmed",
                 "leak_kg_s", "leak_max_kg_s", "leak_water_kg", "leak_meter_offset_kg_s")
 SAVINGS_COLUMNS = ("savings_spray_kg", "savings_alarm_min", "savings_rmse_c")
@@ -64,7 +70,7 @@ def columns(labels: Sequence[str]) -> tuple[str, ...]:
 
 def column_kind(name: str) -> str:
     """``str``, ``time`` (UTC ns; a timestamp in Parquet) or ``float``."""
-    if name in STRING_COLUMNS:
+    if name in STRING_COLUMNS or name.endswith("_held_reason"):
         return "str"
     if name in TIME_COLUMNS:
         return "time"
@@ -142,6 +148,10 @@ class RunResult:
     gains_frozen: int  # ticks the PINN adaptation was frozen
     control_frozen: int  # ticks the control law was frozen
     leak: LeakFindings | None  # None: no leak detector in the run
+    held: Mapping[str, Mapping[str, int]] = field(default_factory=dict)  # service ->
+    #                      its held or frozen ticks of the period, by reason
+    service_ticks: Mapping[str, int] = field(default_factory=dict)  # service -> its
+    #                      outputs over the period (the services that ran)
 
 
 def task_row(labels: Sequence[str], unit: str, start_ns: int, end_ns: int, key: str,
@@ -157,6 +167,12 @@ def task_row(labels: Sequence[str], unit: str, start_ns: int, end_ns: int, key: 
         n = max(r.ticks, 1)
         row[f"{p}_gains_frozen_frac"] = r.gains_frozen / n
         row[f"{p}_control_frozen_frac"] = r.control_frozen / n
+        for svc in HELD_SERVICES:
+            if svc in r.service_ticks:
+                held = r.held.get(svc, {})
+                row[f"{p}_{svc}_held_frac"] = sum(held.values()) / max(r.service_ticks[svc], 1)
+                row[f"{p}_{svc}_held_reason"] = min(held, key=lambda k: (-held[k], k)) \
+                    if held else None
         for k in run_kpi_keys():
             row[f"{p}_{k}"] = _num(r.kpis.get(k))
     lf = next((r.leak for r in runs if r.leak is not None), None)

@@ -10,7 +10,8 @@ overlap ``[start - warmup, max(end, start - warmup + fit_hours)]``.
 
 The task key is the SHA-256 of everything its result depends on: the software (version
 and source digest), the unit, the period, warm-up, runs, identification window, and the
-content digests of its files, tag map, model, plant, PINN and truth files. A rerun skips a
+content digests of its files, tag map, model (the fleet file's, or the tag map's
+``[unit] model``), plant, PINN and truth files. A rerun skips a
 task whose key has a result and redoes one whose key changed.
 """
 
@@ -59,6 +60,8 @@ class TaskSpec:
     pinn_model: str | None  # PINN checkpoint (None: the shipped one)
     reports: bool  # write the task's HTML report
     key: str = ""  # SHA-256 of the inputs (task_key); set by plan()
+    unit_model: str | None = None  # the tag map's [unit] model, when ``model`` is None
+    #                                (what the replay of the first file uses); in the key
 
     @property
     def folder(self) -> str:
@@ -148,6 +151,7 @@ def task_key(task: TaskSpec, digests: Mapping[str, str], software: str) -> str:
         "truth": [digests.get(f + ".truth.csv") for f in task.files],
         "tags": d(task.tags),
         "model": d(task.model),
+        "unit_model": d(task.unit_model),
         "plant": (task.plant if task.plant is None or task.plant not in digests
                   else digests[task.plant]),
         "runs": list(task.runs),

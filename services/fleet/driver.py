@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from pipeline.errors import HrsgError
 from pipeline.fleet.rows import failed_row, sort_rows
 from pipeline.fleet.spec import FleetSpec, run_labels
 from pipeline.fleet.tasks import FileInfo, TaskSpec, iso, task_key, unit_tasks
@@ -201,6 +202,11 @@ def plan(spec: FleetSpec, index: dict[str, FileInfo], software: str
                 bad.append(failed_row(labels, u.name, None, None, "file:" + i.sha256[:16],
                                       i.error))
         for t in unit_tasks(spec, u, infos):
+            if t.model is None:  # the tag map's [unit] model, as the replay would take it
+                um = tagmap_unit_model(t.files[0], t.tags)
+                if um is not None:
+                    digest(um)
+                    t = replace(t, unit_model=um)
             d = dict(digests)
             if t.tags is None:  # the map beside each file is part of the input
                 for f in t.files:
@@ -210,6 +216,22 @@ def plan(spec: FleetSpec, index: dict[str, FileInfo], software: str
                         d[f] = digests[f] + ":" + digests[m]
             tasks.append(replace(t, key=task_key(t, d, software)))
     return tasks, bad
+
+
+def tagmap_unit_model(file: str, tags: str | None) -> str | None:
+    """The ``[unit] model`` of the tag map the replay of ``file`` reads (``tags``, or the
+    map beside it); None without one, for an MCAP input, or when the map cannot be read
+    (the task reports that)."""
+    from pipeline.historian.tagmap import default_tagmap_for, load_tagmap
+    from services.storage.mcap_store import is_mcap
+
+    try:
+        if is_mcap(Path(file)):
+            return None
+        tm = load_tagmap(tags) if tags else default_tagmap_for(file)
+    except (HrsgError, OSError, ValueError):
+        return None
+    return tm.unit_model
 
 
 def done_result(root: Path, t: TaskSpec) -> dict[str, Any] | None:

@@ -32,7 +32,7 @@ def sha256_of(path: str) -> str:
 
 def index_file(path: str, tags: str | None, unit: str) -> FileInfo:
     """Read ``path`` once: its tick range and digest; a one-line error when unreadable."""
-    from services.sources import open_source
+    from services.storage.sources import open_source
 
     st = os.stat(path)
     digest = sha256_of(path)

@@ -1,33 +1,39 @@
-"""One fleet task in-process: a unit-period through the pipeline's cores, without Zenoh.
+"""One fleet task in-process: a unit-period through the pipeline's services, without Zenoh.
 
 What :func:`run_task` does for a :class:`pipeline.fleet.tasks.TaskSpec`:
 
-1. **Slice.** The task's files through the replay's own tick sources
-   (:func:`services.sources.open_source`), each file read on its own and their ticks
-   concatenated in time order (a tick at or before the last one taken is dropped: files
-   that overlap), from ``warm_start`` (the period start less the warm-up) to the last tick
-   before the period end. Each tick becomes the PlantSample the replay would publish.
-2. **Model.** As ``hrsg replay --start WARM_START [--model UNIT_MODEL]`` resolves it
-   (:mod:`services.model_setup`): identified from the first ``fit_hours`` of the slice
-   (:func:`~services.model_setup.identify_window`), or the unit model with its valve's lag
-   and noise measured there; then through its JSON form, as the services receive it.
-3. **Runs.** Each run entry (``shadow``, ``twin:proposed``, ...) drives the cores in the
-   services' lock-step, per tick: (twin: ``TwinCore`` plant, from the command of the
-   previous tick) -> estimator (:func:`pipeline.estimator.step`) -> leak detector
-   (:func:`pipeline.leakage.step`, with the estimate of the tick) -> gains
-   (``GainsCore``, with its leak source) -> controller (``ControllerCore``). Every option
-   comes from the services' own option classes on the same ``RunConfig`` as
-   ``hrsg replay`` builds, so the streams equal the services' (tested against a real
-   ``hrsg replay`` run on a slice). Messages before the period start are the warm-up's:
-   computed, not written.
+1. **Slice.** Each of the task's files through the replay's own tick source and reading
+   pass (:func:`services.storage.sources.open_source`, :class:`services.storage.passes.Pass`),
+   from ``warm_start`` (the period start less the warm-up) to the last tick before the
+   period end; the files' ticks concatenated in time order (a tick at or before the last
+   one taken is dropped: files that overlap). Each tick becomes the PlantSample the replay
+   would publish (``seq`` from 0).
+2. **Run configuration and model.** Per run entry the ``RunConfig`` that ``hrsg replay
+   FIRST_FILE --start WARM_START --end END --afap [--mode twin] --controller C [--plant P]
+   [--model M] [--fit-hours H] --record RUN.mcap`` builds
+   (:func:`services.runtime.pipeline_run.prepare`: the run's services from the topology,
+   its tick period, the audit fields). The model is resolved once per task as that replay
+   resolves it (:func:`services.stages.model.model_of_window`): the fleet file's unit
+   ``model``, else the tag map's ``[unit] model`` (a unit model carrying its own
+   ``[valve_fit]`` and ``[noise]`` is used as it is: nothing is learnt from the slice, so
+   a fault present from the slice's first tick stays visible), else identified from the
+   first ``fit_hours`` of the slice (read through ``read_window``, across the files of the
+   slice), the window cut before a change point; then through its JSON form
+   (``RunConfig.model``), as the services receive it.
+3. **Runs.** Each run steps the services themselves, built by the registry with their own
+   options, in lock-step (:func:`services.fleet.lockstep.run_lockstep`): the twin's plant
+   from the command of the previous tick, then the joined services in flow order. Messages
+   before the period start are the warm-up's: computed, not written.
 4. **Record and analyse.** Each run's streams go to ``RUN.mcap`` (the recorder's format:
-   ``hrsg.run`` metadata, JSON Schemas, manifest), then ``hrsg analyze``'s analysis on it
-   gives the KPIs; the task's ``report.html`` (and ``compare.html`` for the two twins).
+   ``hrsg.run`` metadata, ``config.json`` and ``tags.toml`` attachments, JSON Schemas,
+   manifest), then ``hrsg analyze``'s analysis on it gives the KPIs; the task's
+   ``report.html`` (and ``compare.html`` for the two twins); ``model.toml`` the task's model.
 5. **Result.** ``result.json`` (written last, atomically: its presence marks the task done)
-   holds the dataset row and the timings.
+   holds the dataset row (KPIs, leak findings, each service's held fraction over the
+   period), what each service did, and the timings.
 
-The streams of one run are never held in memory: each message is encoded and written as it
-is made; only the leak stream's few columns are kept for the findings.
+The streams of one run are never held in memory: each message is written as it is made;
+only the leak stream's few columns are kept for the findings.
 """
 
 from __future__ import annotations
@@ -36,26 +42,21 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipeline import estimator as est
-from pipeline import leakage
 from pipeline.errors import HrsgError, InputError
 from pipeline.fleet.rows import LeakFindings, RunResult, failed_row, leak_findings, task_row
 from pipeline.fleet.spec import RunKind, parse_run
 from pipeline.fleet.tasks import TaskSpec, iso
-from pipeline.messages import Event, PlantSample, Severity, encode
+from pipeline.messages import LeakStatus, PlantSample
 from pipeline.signals import QUALITIES
-from services import keys
 
 NS = 1_000_000_000
-BATCH_TICKS = 4096  # the replay's and the identification window's batch size [ticks]
-_QNAMES = np.array(QUALITIES, dtype=object)
+BATCH_TICKS = 4096  # ticks per TickBatch read (the replay's default batch_ticks)
 
 
 # ---------------------------------------------------------------------------------------
@@ -63,142 +64,108 @@ _QNAMES = np.array(QUALITIES, dtype=object)
 
 
 @dataclass
-class Batch:
-    """Ticks of one reader batch, as the replay turns them into Python lists."""
-
-    signals: tuple[str, ...]
-    t_ns: list[int]
-    values: list[list[float | None]]
-    qnames: list[list[str]]
-
-
-@dataclass
 class Slice:
-    """The ticks a task replays, and the identification window's arrays."""
+    """The ticks a task replays, as the replay's reading pass gives them."""
 
-    batches: list[Batch]  # ticks warm_start <= t < end, in order
-    window: Any  # services.model_setup.Window: first fit_hours from warm_start
-    origin: str  # the first file (the model's origin, the recording's input)
-    tagmap_text: str | None  # its tag map
-    tagmap_path: str | None
-    truth: Any  # services.plant.LeakTruth of the files, or None
-    truth_table: Any  # pandas.DataFrame (t_ns, leak_kg_s), or None
+    t_ns: list[int]  # ticks warm_start <= t < end, in order [UTC ns]
+    signals: list[tuple[str, ...]]  # per tick: the signals of its values
+    values: list[list[float | None]]  # per tick: canonical units, None = null
+    qnames: list[list[str]]  # per tick: quality names
+    first_t_ns: list[int | None]  # per file: its first tick [UTC ns] (None: no tick)
+    opened: Any  # services.storage.sources.OpenedSource of the first file (closed)
     dropped_overlap: int = 0  # ticks of a later file at or before the last tick taken
     rows_read: int = 0  # historian rows read (the files' accounting)
     rows_used: int = 0
 
     @property
     def ticks(self) -> int:
-        return sum(len(b.t_ns) for b in self.batches)
+        return len(self.t_ns)
 
-    def samples(self) -> Iterator[PlantSample]:
+    def samples(self) -> Any:
         """The replay's PlantSamples: ``seq`` from 0 at the slice's first tick."""
-        seq = 0
-        for b in self.batches:
-            sig = b.signals
-            for t, v, q in zip(b.t_ns, b.values, b.qnames, strict=True):
-                yield PlantSample(t_ns=t, seq=seq, values=dict(zip(sig, v, strict=True)),
-                                  quality=dict(zip(sig, q, strict=True)))  # type: ignore[arg-type]
-                seq += 1
-
-
-def _truth_path(file: str) -> Path | None:
-    p = Path(file)
-    for cand in (p.with_name(p.name + ".truth.csv"), p.with_suffix(".truth.csv")):
-        if cand.is_file():
-            return cand
-    return None
+        for seq, (t, sig, v, q) in enumerate(zip(self.t_ns, self.signals, self.values,
+                                                 self.qnames, strict=True)):
+            yield PlantSample(t_ns=t, seq=seq, values=dict(zip(sig, v, strict=True)),
+                              quality=dict(zip(sig, q, strict=True)))  # type: ignore[arg-type]
 
 
 def read_slice(task: TaskSpec) -> Slice:
     """Step 1 of the module docstring. InputError (file, line, tag) for an unreadable file."""
-    from services.model_setup import Window
-    from services.plant import LeakTruth
-    from services.sources import open_source
+    from services.storage.passes import Pass
+    from services.storage.sources import open_source
 
-    lo, hi_play = task.warm_start_ns, task.end_ns - 1
-    fit_hi = lo + round(task.fit_hours * 3600 * NS)
-    hi_read = max(hi_play, fit_hi)
-    batches: list[Batch] = []
-    w_sig: tuple[str, ...] = ()
-    w_t: list[np.ndarray] = []
-    w_v: list[np.ndarray] = []
-    w_q: list[np.ndarray] = []
-    deadbands: dict[str, float] = {}
+    lo, hi = task.warm_start_ns, task.end_ns - 1
+    t_l: list[int] = []
+    sig_l: list[tuple[str, ...]] = []
+    v_l: list[list[float | None]] = []
+    q_l: list[list[str]] = []
+    firsts: list[int | None] = []
     last_t: int | None = None
     dropped = read = used = 0
-    tm_text = tm_path = None
-    for i, f in enumerate(task.files):
+    first_opened = None
+    for f in task.files:
         opened = open_source(f, task.tags, task.unit)
-        if i == 0 and opened.tagmap is not None:
-            tm_text, tm_path = opened.tagmap.text, opened.tagmap.path
-            deadbands = {s: float(m.deadband) for s, m in opened.tagmap.signals.items()
-                         if m.deadband is not None}
-        src = opened.open()
+        if first_opened is None:
+            first_opened = opened
+        p = Pass(opened.open(), 0, BATCH_TICKS, lo, hi)
         try:
-            for b in src.iter_batches(max_ticks=BATCH_TICKS):
-                t = b.t_ns
-                if not len(t):
+            firsts.append(p.peek_first())
+            while (tk := p.next()) is not None:
+                if last_t is not None and tk.t_ns <= last_t:
+                    dropped += 1
                     continue
-                keep = (t >= lo) & (t <= hi_read)
-                if last_t is not None:
-                    over = keep & (t <= last_t)
-                    dropped += int(over.sum())
-                    keep &= t > last_t
-                if keep.any():
-                    idx = np.flatnonzero(keep)
-                    tt, vv, qq = t[idx], b.values[idx], b.quality[idx]
-                    last_t = int(tt[-1])
-                    win = tt <= fit_hi
-                    if win.any():
-                        if not w_sig:
-                            w_sig = tuple(b.signals)
-                        vw, qw = _aligned(tuple(b.signals), vv[win], qq[win], w_sig)
-                        w_t.append(tt[win])
-                        w_v.append(vw)
-                        w_q.append(qw)
-                    play = tt <= hi_play
-                    if play.any():
-                        v = vv[play]
-                        nan = np.isnan(v)
-                        vals = (np.where(nan, None, v).tolist()  # type: ignore[call-overload]
-                                if nan.any() else v.tolist())
-                        batches.append(Batch(tuple(b.signals), tt[play].tolist(), vals,
-                                             _QNAMES[qq[play]].tolist()))
-                if int(t[-1]) > hi_read:
-                    break
-            acc = getattr(src, "accounting", None)
+                last_t = tk.t_ns
+                t_l.append(tk.t_ns)
+                sig_l.append(tk.signals)
+                v_l.append(tk.values)
+                q_l.append(tk.qnames)
+            acc = getattr(p.source, "accounting", None)
             if acc is not None:
                 read += int(getattr(acc, "rows_read", 0))
                 used += int(getattr(acc, "rows_used", 0))
         finally:
-            close = getattr(src, "close", None)
-            if close is not None:
-                close()
+            p.close()
             opened.close()
-    if w_t:
-        window = Window(w_sig, np.concatenate(w_t), np.concatenate(w_v), np.concatenate(w_q),
-                        deadbands)
-    else:
-        window = Window((), np.zeros(0, np.int64), np.zeros((0, 0)), np.zeros((0, 0), np.int8),
-                        deadbands)
-    truths = [p for p in (_truth_path(f) for f in task.files) if p is not None]
-    truth = table = None
-    if truths:
-        import pandas as pd
+    return Slice(t_l, sig_l, v_l, q_l, firsts, first_opened, dropped, read, used)
 
-        parts = [LeakTruth.read(p) for p in truths]
-        t_all = np.concatenate([p.t_ns for p in parts])
-        f_all = np.concatenate([p.leak_kg_s for p in parts])
-        t_u, first = np.unique(t_all, return_index=True)
-        truth = LeakTruth(t_u, f_all[first])
-        table = pd.DataFrame({"t_ns": t_u, "leak_kg_s": f_all[first]})
-    return Slice(batches, window, task.files[0], tm_text, tm_path, truth, table, dropped,
-                 read, used)
+
+def read_model_window(task: TaskSpec, cfg: Any, sl: Slice) -> Any:
+    """The first ``fit_hours`` of the slice from ``warm_start``, as ``hrsg replay --start``
+    reads its identification window (``read_window``), file after file (a file whose first
+    tick lies beyond the window is not read); the tag map's deadbands, valve full scale and
+    ``[unit] model`` are the first file's."""
+    from services.storage.sources import Window, read_window
+
+    hi = task.warm_start_ns + round(task.fit_hours * 3600 * NS)
+    parts: list[Window] = []
+    for f, first in zip(task.files, sl.first_t_ns, strict=True):
+        if first is None or (parts and first > hi):
+            continue
+        parts.append(read_window(replace(cfg.replay, file=f), cfg.unit, task.fit_hours))
+    if len(parts) == 1:
+        return parts[0]
+    head = parts[0]
+    sig = next((w.signals for w in parts if len(w.t_ns)), head.signals)
+    t_l, v_l, q_l = [], [], []
+    last: int | None = None
+    for w in parts:
+        keep = np.ones(len(w.t_ns), dtype=bool) if last is None else w.t_ns > last
+        if not keep.any():
+            continue
+        v, q = _aligned(w.signals, w.values[keep], w.quality[keep], sig)
+        t_l.append(w.t_ns[keep])
+        v_l.append(v)
+        q_l.append(q)
+        last = int(w.t_ns[keep][-1])
+    if not t_l:
+        return head
+    return Window(sig, np.concatenate(t_l), np.concatenate(v_l), np.concatenate(q_l),
+                  head.deadbands, head.valve_full_scale, head.unit_model)
 
 
 def _aligned(signals: tuple[str, ...], values: np.ndarray, quality: np.ndarray,
              want: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Columns of ``signals`` rearranged as ``want`` (missing ones NaN, quality bad)."""
     if signals == want:
         return values, quality
     col = {s: i for i, s in enumerate(signals)}
@@ -211,331 +178,153 @@ def _aligned(signals: tuple[str, ...], values: np.ndarray, quality: np.ndarray,
     return v, q
 
 
+def _truth_paths(task: TaskSpec) -> list[Path]:
+    out = []
+    for f in task.files:
+        p = Path(f)
+        for cand in (p.with_name(p.name + ".truth.csv"), p.with_suffix(".truth.csv")):
+            if cand.is_file():
+                out.append(cand)
+                break
+    return out
+
+
+def twin_truth(task: TaskSpec, cfg: Any) -> Any:
+    """The twin's truth when the slice spans several files with truth files (their rows
+    merged: leak and meter offset); None: the plant service's own (the first file's
+    truth, as ``hrsg replay`` of that file takes it)."""
+    from services.stages.plant import LeakTruth, PlantOptions
+
+    opts = PlantOptions.from_run(cfg)
+    paths = _truth_paths(task)
+    if len(paths) < 2 or not opts.truth or opts.truth_file is not None:
+        return None
+    parts = [LeakTruth.read(p) for p in paths]
+    t, first = np.unique(np.concatenate([p.t_ns for p in parts]), return_index=True)
+    f = np.concatenate([p.leak_kg_s for p in parts])[first]
+    with_off = [p for p in parts if p.offset_t_ns is not None and p.offset_kg_s is not None]
+    ot = ob = None
+    if with_off:
+        ot, k = np.unique(np.concatenate([p.offset_t_ns for p in with_off]),
+                          return_index=True)
+        ob = np.concatenate([p.offset_kg_s for p in with_off])[k]
+    return LeakTruth(t, f, ot, ob)
+
+
+def truth_table(task: TaskSpec) -> Any:
+    """The files' truth tables (``hrsg analyze``'s truth), merged; None without any."""
+    paths = _truth_paths(task)
+    if not paths:
+        return None
+    import pandas as pd
+
+    from services.storage.runlog import read_truth
+
+    df = pd.concat([read_truth(p) for p in paths], ignore_index=True)
+    return df.drop_duplicates("t_ns").sort_values("t_ns", kind="stable").reset_index(drop=True)
+
+
 # ---------------------------------------------------------------------------------------
-# 2. The model
+# 2. The run configuration and the model
 
 
-def prepare_model(task: TaskSpec, sl: Slice) -> Any:
-    """Step 2: the RunModel, as ``hrsg replay --start`` resolves it, through its JSON form
-    (as the services get it)."""
-    from services.model_setup import (
-        ModelOptions,
-        RunModel,
-        from_model_file,
-        identify_window,
-        prior_model,
-    )
-
-    opts = ModelOptions(path=task.model, fit_hours=task.fit_hours)
-    model = None
-    if task.model is not None:
-        from pipeline.identify.modelfile import load_model
-
-        try:
-            model = load_model(task.model)
-        except FileNotFoundError:
-            raise InputError("model file not found", file=task.model) from None
-    w = sl.window
-    if not len(w.t_ns):
-        if model is not None:
-            rm = from_model_file(str(task.model), opts)
-        else:
-            rm = replace(prior_model(opts), warnings=(
-                "no ticks in the identification window: paper default parameters",),
-                origin=sl.origin)
-    else:
-        rm = identify_window(w.signals, w.t_ns, w.values, w.quality, opts, origin=sl.origin,
-                             deadbands=w.deadbands, model=model, model_origin=task.model)
-    return RunModel.from_table(rm.to_table())
-
-
-# ---------------------------------------------------------------------------------------
-# 3. The runs
-
-
-class EventLog:
-    """A service's events as its ``publish_event`` and ``reject`` make them (own seq)."""
-
-    def __init__(self, source: str, emit: Callable[[str, Any], None], seq: int = 0) -> None:
-        self.source = source
-        self.emit = emit
-        self.seq = seq
-        self.dropped = 0
-
-    def publish(self, kind: str, text: str, t_ns: int, severity: Severity = "info",
-                data: dict[str, Any] | None = None) -> None:
-        self.emit("event", Event(t_ns=t_ns, source=self.source, kind=kind, severity=severity,
-                                 text=text, seq=self.seq, data=data or {}))
-        self.seq += 1
-
-    def reject(self, key: str, reason: str, t_ns: int) -> None:
-        from services.runtime import REJECT_EVENTS_IN_FULL, REJECTED_KIND, worth_reporting
-
-        self.dropped += 1
-        n = self.dropped
-        if worth_reporting(n, REJECT_EVENTS_IN_FULL, 1000):
-            self.publish(REJECTED_KIND, f"{self.source}: rejected message on {key}: {reason}"
-                         + ("" if n <= REJECT_EVENTS_IN_FULL else f" ({n} rejected so far)"),
-                         t_ns, "warning", {"key": key, "reason": reason, "rejected": n})
-
-
-@dataclass
-class RunTally:
-    """What a run counted over the period (the warm-up excluded)."""
-
-    ticks: int = 0
-    gains_frozen: int = 0
-    control_frozen: int = 0
-    leak_t: list[int] = field(default_factory=list)
-    leak_state: list[str] = field(default_factory=list)
-    leak_cause: list[str] = field(default_factory=list)
-    leak_f: list[float] = field(default_factory=list)
-    leak_mo: list[float] = field(default_factory=list)
-    has_leak: bool = False
-    cpu_s: float = 0.0  # thread CPU time of the lock-step [s]
-
-    def findings(self) -> LeakFindings | None:
-        if not self.has_leak:
-            return None
-        return leak_findings(np.array(self.leak_t, dtype=np.int64), self.leak_state,
-                             self.leak_cause, np.array(self.leak_f, dtype=np.float64),
-                             np.array(self.leak_mo, dtype=np.float64))
-
-
-def run_config(task: TaskSpec, kind: RunKind, sl: Slice, out: str | None = None) -> Any:
+def run_config(task: TaskSpec, kind: RunKind, sl: Slice, out: Path) -> Any:
     """The RunConfig ``hrsg replay FILE --start --end --afap [--mode twin] --controller C
-    [--plant P] [--pinn-model M] --record OUT`` builds, with the run's services."""
-    from services import registry
-    from services.config import RecordOptions, ReplayOptions, RunConfig
+    [--plant P] [--pinn-model M] [--model M] --fit-hours H --record OUT`` builds, with
+    the run's services, period and audit fields (``pipeline_run.prepare``)."""
+    from services.runtime.config import RecordOptions, ReplayOptions, RunConfig
+    from services.runtime.pipeline_run import prepare
+    from services.stages.model import with_model_options
 
     sc: dict[str, dict[str, Any]] = {}
     if task.pinn_model is not None:
         sc["gains"] = {"checkpoint": str(Path(task.pinn_model).resolve())}
     cfg = RunConfig(
         unit=task.unit,
-        replay=ReplayOptions(file=sl.origin, tags=task.tags, afap=True,
+        replay=ReplayOptions(file=task.files[0], tags=task.tags, afap=True,
                              start=iso(task.warm_start_ns), end=iso(task.end_ns - NS),
                              raw=False, progress=False),
-        record=RecordOptions(out=out or "run.mcap"), controller=kind.controller,
-        mode=kind.mode, plant=task.plant, services_cfg=sc, run_id=task.key,
-        command_line=("hrsg", "fleet", "task", task.folder, kind.text),
-        tagmap_text=sl.tagmap_text, tagmap_path=sl.tagmap_path)
-    return replace(cfg, services=registry.selected(cfg))
+        record=RecordOptions(out=str(out)), controller=kind.controller, mode=kind.mode,
+        plant=task.plant, services_cfg=sc, run_id=task.key,
+        command_line=("hrsg", "fleet", "task", task.folder, kind.text))
+    cfg = with_model_options(cfg, path=task.model, fit_hours=task.fit_hours)
+    cfg, _ = prepare(cfg, sl.opened, model=False)
+    return cfg
 
 
-def run_streams(task: TaskSpec, kind: RunKind, sl: Slice, rm: Any,
-                emit: Callable[[str, Any], None]) -> RunTally:
-    """Step 3 for one run: ``emit(stream, message)`` for every message of the slice, in the
-    order the services make them per tick (warm-up included: the caller drops it)."""
-    from services.controller import ControllerCore, ControllerServiceOptions, run_mode, wait_streams
-    from services.estimator import EstimatorOptions, EventLimiter
-    from services.gains import GainsCore, GainsOptions
-    from services.leakage import LeakageOptions
-    from services.plant import TwinCore, load_plant
-    from services.stream import leak_of, resolve_leak_source
+def resolve_model(task: TaskSpec, cfg: Any, sl: Slice) -> Any:
+    """Step 2: the task's RunModel (module docstring), through its JSON form."""
+    from services.stages.model import ModelOptions, RunModel, model_of_window
 
-    cfg = run_config(task, kind, sl)
-    names = cfg.services
-    unit = task.unit
-    twin = None
-    if "plant" in names:
-        twin = TwinCore(load_plant(cfg.plant), sl.truth)
-    # estimator (services/estimator.py): model.ready is its event 0 on the first tick
-    has_est = "estimator" in names
-    eopts = EstimatorOptions.from_run(cfg)
-    ecfg = rm.estimator_config(eopts.filter)
-    es = est.init(ecfg)
-    limiter = EventLimiter(eopts.reject_summary_s, eopts.inflate_event_min_s)
-    ev_est = EventLog("estimator", emit, seq=1)
-    # leak detector (services/leakage.py): leak.setup is its event 0 on the first tick
-    has_leak = "leakage" in names
-    lopts = LeakageOptions.from_run(cfg)
-    leak_joins_estimate = lopts.use_estimate and has_est
-    lcfg = rm.leak_config(lopts.detector)
-    ls = leakage.init(lcfg)
-    ev_leak = EventLog("leakage", emit, seq=1)
-    # gains (services/gains.py)
-    gains = g_src = None
-    ev_gains = EventLog("gains", emit)
-    if "gains" in names:
-        gopts = GainsOptions.from_run(cfg)
-        g_src = resolve_leak_source(cfg, gopts.leak_source)
-        gains = GainsCore(gopts.checkpoint, gopts.pinn)
-    # controller (services/controller.py)
-    copts = ControllerServiceOptions.from_run(cfg)
-    c_src = resolve_leak_source(cfg, copts.leak_source)
-    c_streams = wait_streams(cfg, cfg.controller, copts.leak_source, copts.wait_for)
-    ctrl = ControllerCore(copts.law, run_mode(cfg, copts))
-    ev_ctrl = EventLog("controller", emit)
-    proposed = cfg.controller == "proposed"
-
-    tally = RunTally(has_leak=has_leak)
-    start = task.start_ns
-    sample_key = keys.sample(unit)
-    u_prev: float | None = None
-    seq_e = seq_l = seq_g = 0
-    clock = time.thread_time
-    c0 = clock()
-    last_t: int | None = None
-    for k, d in enumerate(sl.samples()):
-        t = d.t_ns
-        if k == 0:  # the services' start-up events, on the first tick (their event 0)
-            _announce(rm, lcfg, ls, has_est, has_leak, leak_joins_estimate, t, emit)
-        if twin is not None:
-            emit("disturbance", d)
-            if k == 0:
-                s = twin.first(d)
-            else:
-                assert u_prev is not None
-                s = twin.step(d, u_prev)
-        else:
-            s = d
-        emit("sample", s)
-        in_period = t >= start
-        if in_period:
-            tally.ticks += 1
-        last_t = t
-        got: dict[str, Any] = {"estimate": None, "leak": None, "gains": None}
-        if has_est:
-            was_started = es.started
-            try:
-                es, eo = est.step(ecfg, es, t, s.values, s.quality)
-            except (InputError, ValueError, ArithmeticError) as exc:
-                ev_est.reject(sample_key, f"estimator: {exc}", t)
-            else:
-                em = eo.message(seq_e)
-                seq_e += 1
-                emit("estimate", em)
-                got["estimate"] = em
-                if eo.reinitialised and was_started:
-                    ev_est.publish("estimate.reinitialised", "estimator: restarted from the "
-                                   "measurements (a long gap or a non-finite result)", t,
-                                   "warning", {"x1": eo.x1, "x2": eo.x2})
-                for kind_, sev, text, data in limiter.tick(eo):
-                    ev_est.publish(kind_, text, t, sev, data)
-        if has_leak:
-            e = got["estimate"] if leak_joins_estimate else None
-            f = None if e is None else e.leak_kg_s
-            var = None if e is None else e.var.get("leak_kg_s")
-            try:
-                ls, lo = leakage.step(lcfg, ls, t, s.values, s.quality, f, var)
-            except (InputError, ValueError, ArithmeticError) as exc:
-                ev_leak.reject(sample_key, f"leakage: {exc}", t)
-            else:
-                lm = lo.message(seq_l)
-                seq_l += 1
-                emit("leak", lm)
-                got["leak"] = lm
-                for ev in lo.events:
-                    ev_leak.publish(ev.kind, ev.text, ev.t_ns, ev.severity, dict(ev.data))
-                if in_period:
-                    tally.leak_t.append(t)
-                    tally.leak_state.append(lm.state)
-                    tally.leak_cause.append(lm.cause)
-                    tally.leak_f.append(lm.leak_kg_s)
-                    mo = lm.meter_offset_kg_s
-                    tally.leak_mo.append(math.nan if mo is None else mo)
-        if gains is not None:
-            go = gains.step(s, leak_of(str(g_src), got))
-            gm = go.message(seq_g)
-            seq_g += 1
-            emit("gains", gm)
-            got["gains"] = gm
-            if in_period and gm.frozen:
-                tally.gains_frozen += 1
-            for gev in go.events:
-                ev_gains.publish(gev.kind, gev.text, go.t_ns, gev.severity, dict(gev.data))
-        joined = {st: got[st] for st in c_streams}
-        leak = leak_of(c_src, joined) if proposed else None
-        co = ctrl.step(s, joined.get("gains"), leak)
-        cm = co.message(k)  # one command per tick: its seq is the tick's
-        emit("command", cm)
-        if in_period and co.frozen:
-            tally.control_frozen += 1
-        for cev in co.events:
-            ev_ctrl.publish(cev.kind, cev.text, co.t_ns, cev.severity, dict(cev.data))
-        if not math.isfinite(cm.u_kg_s) and twin is not None:
-            raise InputError(f"controller command u_kg_s {cm.u_kg_s} at t_ns {t} is not "
-                             "finite: the twin cannot go on")
-        u_prev = cm.u_kg_s
-    if last_t is not None and has_est:
-        for kind_, sev, text, data in limiter.flush(last_t):
-            ev_est.publish(kind_, text, last_t, sev, data)
-    tally.cpu_s = clock() - c0
-    return tally
-
-
-def _announce(rm: Any, lcfg: Any, ls: Any, has_est: bool, has_leak: bool,
-              uses_estimate: bool, t_ns: int, emit: Callable[[str, Any], None]) -> None:
-    """``model.ready`` (estimator) and ``leak.setup`` (leak detector) as the services
-    publish them on their first tick (services/estimator.py, services/leakage.py)."""
-    if has_est:
-        sev: Severity = "warning" if rm.source == "prior" else "info"
-        EventLog("estimator", emit).publish("model.ready", rm.describe(), t_ns, sev,
-                                            rm.summary())
-    if not has_leak:
-        return
-    c, vf = lcfg, rm.valve_fit
-    text = (f"leak detector: CUSUM threshold {ls.h:.3f} kg/s, drift {ls.nu:.3f} kg/s, "
-            f"residual sigma {c.sigma_kg_s:.3f} (long-run {c.sigma_lr:.3f}) kg/s")
-    if vf is not None and rm.judges_standing_flow:
-        text += f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is judged as a leak"
-    elif vf is not None and rm.standing_flow_is_fault:
-        text += (f"; flow at a shut valve {vf.zero_flow_kg_s:.3f} kg/s is an extrapolation "
-                 f"(demand {vf.demand_min:.3g}-{vf.demand_max:.3g}), not judged")
-    EventLog("leakage", emit).publish("leak.setup", text, t_ns, "info", {
-        "threshold_kg_s": ls.h, "drift_kg_s": ls.nu, "sigma_kg_s": c.sigma_kg_s,
-        "sigma_lr_kg_s": c.sigma_lr, "period_s": c.period_s,
-        "min_leak_kg_s": c.min_leak_kg_s, "false_alarms_per_day": c.false_alarms_per_day,
-        "valve_lag_s": c.valve_lag_s, "valve_demand": list(c.valve.demand),
-        "valve_flow": list(c.valve.flow),
-        "standing_flow_kg_s": None if vf is None else vf.zero_flow_kg_s,
-        "standing_flow_is_fault": rm.standing_flow_is_fault,
-        "judges_standing_flow": rm.judges_standing_flow,
-        "uses_estimate": uses_estimate, "model_sha256": rm.sha256})
+    w = read_model_window(task, cfg, sl)
+    rm = model_of_window(cfg, ModelOptions.from_run(cfg), w)
+    return RunModel.from_prepared(rm.to_prepared())
 
 
 # ---------------------------------------------------------------------------------------
-# 4. Record, analyse, report; 5. the result
+# 3. The runs; 4. record, analyse, report
 
 
-def record_run(task: TaskSpec, kind: RunKind, sl: Slice, rm: Any, path: Path) -> RunTally:
-    """One run's streams of the period into ``path`` (MCAP, the recorder's format)."""
-    from services.config import to_dict
-    from services.mcap_store import Recording, RecordingHeader
-    from services.recorder import run_metadata
+@dataclass
+class LeakLog:
+    """The leak stream's columns over the period (for the findings)."""
 
-    cfg = run_config(task, kind, sl, str(path))
+    t_ns: list[int] = field(default_factory=list)
+    state: list[str] = field(default_factory=list)
+    cause: list[str] = field(default_factory=list)
+    leak_kg_s: list[float] = field(default_factory=list)
+    meter_offset_kg_s: list[float] = field(default_factory=list)
+
+    def add(self, m: LeakStatus) -> None:
+        self.t_ns.append(m.t_ns)
+        self.state.append(m.state)
+        self.cause.append(m.cause)
+        self.leak_kg_s.append(m.leak_kg_s)
+        mo = m.meter_offset_kg_s
+        self.meter_offset_kg_s.append(math.nan if mo is None else mo)
+
+    def findings(self) -> LeakFindings:
+        return leak_findings(np.array(self.t_ns, dtype=np.int64), self.state, self.cause,
+                             np.array(self.leak_kg_s, dtype=np.float64),
+                             np.array(self.meter_offset_kg_s, dtype=np.float64))
+
+
+def record_run(task: TaskSpec, cfg: Any, sl: Slice, path: Path, truth: Any) -> Any:
+    """One run's streams of the period into ``path`` (MCAP, the recorder's format);
+    returns ``(RunOutcome, LeakLog | None)``."""
+    from services.fleet.lockstep import run_lockstep
+    from services.runtime import registry
+    from services.runtime.config import to_dict
+    from services.stages.model import RunModel
+    from services.stages.recorder import run_metadata
+    from services.storage.mcap_store import Recording, RecordingHeader
+
     attachments = [("config.json", "application/json",
-                    json.dumps(to_dict(cfg), indent=2, sort_keys=True).encode()),
-                   ("model.toml", "application/toml", rm.toml.encode())]
-    if sl.tagmap_text:
-        attachments.append(("tags.toml", "application/toml", sl.tagmap_text.encode()))
+                    json.dumps(to_dict(cfg), indent=2, sort_keys=True).encode())]
+    if cfg.tagmap_text:
+        attachments.append(("tags.toml", "application/toml", cfg.tagmap_text.encode()))
     meta = run_metadata(cfg)
     meta["fleet_task"] = task.key
     meta["period"] = f"{iso(task.start_ns)}/{iso(task.end_ns)}"
-    rec = Recording(str(path), RecordingHeader(meta, tuple(attachments), 0), manifest=True,
-                    run_id=task.key)
-    topics = {s: f"hrsg/{task.unit}/{s}" for s in
-              ("sample", "disturbance", "estimate", "leak", "gains", "command", "event")}
-    start = task.start_ns
-    write = rec.write
-
-    def emit(stream: str, msg: Any) -> None:
-        t = msg.t_ns
-        if t >= start:
-            write(topics[stream], encode(msg), t)
-
+    o = cfg.record
+    rec = Recording(str(path), RecordingHeader(meta, tuple(attachments), 0),
+                    chunk_size_bytes=o.chunk_size_bytes, compression=o.compression,
+                    manifest=o.manifest, run_id=cfg.run_id)
+    log = LeakLog() if "leakage" in cfg.services else None
+    prepared = registry.precompute(cfg, RunModel.from_prepared(cfg.model))
     try:
-        return run_streams(task, kind, sl, rm, emit)
+        outcome = run_lockstep(cfg, sl.samples(), start_ns=task.start_ns, write=rec.write,
+                               on_leak=None if log is None else log.add, truth=truth,
+                               prepared=prepared)
     finally:
         rec.close()
+    return outcome, log
 
 
 def analyse_run(path: Path, label: str, truth_table: Any) -> Any:
     """``hrsg analyze RUN.mcap``'s analysis (with the truth when the files have one)."""
     from pipeline.report.analysis import analyze
-    from services import runlog
+    from services.storage import runlog
 
     return analyze(runlog.read_run(str(path)), truth=truth_table, label=label)
 
@@ -574,6 +363,10 @@ def write_reports(task_dir: Path, root: Path, analyses: dict[str, Any]) -> list[
     return out
 
 
+# ---------------------------------------------------------------------------------------
+# 5. The task
+
+
 RESULT = "result.json"
 
 
@@ -598,27 +391,40 @@ def run_task(task: TaskSpec, root: str) -> dict[str, Any]:
     try:
         sl = read_slice(task)
         timings["read_s"] = time.perf_counter() - t0
-        if not sl.batches or not any(t >= task.start_ns for b in sl.batches for t in b.t_ns):
+        if not any(t >= task.start_ns for t in sl.t_ns):
             raise InputError(f"no tick between {iso(task.start_ns)} and {iso(task.end_ns)}",
                              file=task.files[0])
         t1 = time.perf_counter()
-        rm = prepare_model(task, sl)
+        cfgs = [run_config(task, k, sl, task_dir / f"{k.label}.mcap") for k in kinds]
+        rm = resolve_model(task, cfgs[0], sl)
+        (task_dir / "model.toml").write_text(rm.toml, encoding="utf-8")
+        cfgs = [replace(c, model=rm.to_prepared()) for c in cfgs]
+        truth, table = twin_truth(task, cfgs[0]), truth_table(task)
         timings["model_s"] = time.perf_counter() - t1
         results: list[RunResult] = []
         analyses: dict[str, Any] = {}
+        services: dict[str, Any] = {}
         lock_cpu = 0.0
-        for kind in kinds:
+        for kind, cfg in zip(kinds, cfgs, strict=True):
             t2 = time.perf_counter()
-            path = task_dir / f"{kind.label}.mcap"
-            tally = record_run(task, kind, sl, rm, path)
+            path = Path(cfg.record.out)
+            outcome, log = record_run(task, cfg, sl, path, truth)
             timings[f"{kind.label}_run_s"] = time.perf_counter() - t2
-            lock_cpu += tally.cpu_s
+            lock_cpu += outcome.cpu_s
             t3 = time.perf_counter()
-            a = analyse_run(path, kind.label, sl.truth_table)
+            a = analyse_run(path, kind.label, table)
             timings[f"{kind.label}_analyse_s"] = time.perf_counter() - t3
             analyses[kind.label] = a
-            results.append(RunResult(kind.label, tally.ticks, a.kpis, tally.gains_frozen,
-                                     tally.control_frozen, tally.findings()))
+            held = {n: dict(s.held) for n, s in outcome.services.items()}
+            ticks = {n: s.ticks for n, s in outcome.services.items()}
+            services[kind.label] = {n: {"ticks": s.ticks, "held": dict(s.held),
+                                        "role": s.role}
+                                    for n, s in outcome.services.items()}
+            results.append(RunResult(kind.label, outcome.ticks, a.kpis,
+                                     sum(held.get("gains", {}).values()),
+                                     sum(held.get("controller", {}).values()),
+                                     None if log is None else log.findings(),
+                                     held=held, service_ticks=ticks))
         reports: list[str] = []
         if task.reports:
             t4 = time.perf_counter()
@@ -626,7 +432,9 @@ def run_task(task: TaskSpec, root: str) -> dict[str, Any]:
             timings["report_s"] = time.perf_counter() - t4
         row = task_row(labels, task.unit, task.start_ns, task.end_ns, task.key, results)
         out: dict[str, Any] = {"row": row, "reports": reports, "model": rm.describe(),
-                               "ticks_replayed": sl.ticks, "overlap_dropped": sl.dropped_overlap,
+                               "model_warnings": list(rm.warnings), "services": services,
+                               "period_s": cfgs[0].period_s, "ticks_replayed": sl.ticks,
+                               "overlap_dropped": sl.dropped_overlap,
                                "lockstep_cpu_s": lock_cpu}
     except HrsgError as exc:
         out = {"row": failed_row(labels, task.unit, task.start_ns, task.end_ns, task.key,

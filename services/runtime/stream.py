@@ -473,17 +473,24 @@ class JoinedService(StreamService):
             # heartbeats between pumps (a supervisor takes 10 s of silence for a hang)
             handled += 1
             worked = True
-            t, smp, got, orphans = j
+            _, smp, got, orphans = j
             for s, ts, _ in orphans:
                 self.reject(keys.stream(self.unit, s), f"no sample at t_ns {ts}", ts)
-            for s, m in got.items():
-                if m is None:
-                    self.missing[s] += 1
-            self.on_tick(smp, got)
-            self.processed += 1
-            self.last_t_ns = t
-            self.done_seq = smp.seq
+            self.handle(smp, got)
         return worked
+
+    def handle(self, smp: PlantSample, got: dict[str, Any]) -> None:
+        """One joined tick: the streams that missed it counted, :meth:`on_tick`, the
+        counters. What :meth:`pump` does with each tick the join releases; a caller that
+        joins the streams itself, in lock-step (``services.fleet.lockstep``: the services
+        of a fleet task in one thread, no bus), calls it directly."""
+        for s, m in got.items():
+            if m is None:
+                self.missing[s] += 1
+        self.on_tick(smp, got)
+        self.processed += 1
+        self.last_t_ns = smp.t_ns
+        self.done_seq = smp.seq
 
 
 def poll_loop(svc: Service, timeout_s: float, pump: Any, finished: Any) -> bool:

@@ -44,7 +44,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgspec
 import numpy as np
@@ -76,6 +76,9 @@ from services.runtime.startup import StartUp, resolve_beside
 from services.runtime.stream import JoinedService
 from services.transport.bus import Bus
 from services.transport.clock import Clock
+
+if TYPE_CHECKING:
+    from services.storage.sources import Window
 
 log = logging.getLogger(__name__)
 
@@ -395,6 +398,21 @@ def _resolve(cfg: RunConfig, opts: ModelOptions,
     model = _load(opts.model_file) if opts.model_file is not None else None
     t0 = time.perf_counter()
     w = read_window(cfg.replay, cfg.unit, opts.fit_hours)
+    return model_of_window(cfg, opts, w, model, progress, t0)
+
+
+def model_of_window(cfg: RunConfig, opts: ModelOptions, w: Window, model: FittedModel | None
+                    = None, progress: Callable[[str], None] | None = None,
+                    t0: float | None = None) -> RunModel:
+    """The run's model from ``w``, the first ``fit_hours`` of its input from ``--start``
+    (what :func:`resolve` does once it has read the window; a fleet task reads its window
+    across the files of its slice, ``services.fleet.task``): ``--model`` (``model``, loaded
+    here when None), else the tag map's ``[unit] model``, used as it is when it carries its
+    own valve statistics and noise, else identified from the window."""
+    assert cfg.replay is not None
+    if model is None and opts.model_file is not None:
+        model = _load(opts.model_file)
+    t0 = time.perf_counter() if t0 is None else t0
     model_path = opts.model_file
     if model is None and w.unit_model is not None:  # the tag map's [unit] model
         model, model_path = _load(w.unit_model), w.unit_model

@@ -9,12 +9,15 @@ from services.fleet.engines import Call, LocalEngine, Outcome
 
 
 def test_a_dead_worker_is_replaced_and_its_call_retried(tmp_path: Path) -> None:
+    """Two runs of one engine: a worker dying breaks the pool, and every call in it at that
+    moment is lost with it (it counts an attempt), so the failing calls run apart from it."""
     eng = LocalEngine(jobs=2, retries=1)
     got: dict[str, Outcome] = {}
-    calls = [Call("crash", "tests.fleet.crashy:die_once", (str(tmp_path / "m"), 7))]
-    calls += [Call(f"raise{i}", "tests.fleet.crashy:always_raises", (i,)) for i in range(2)]
     try:
-        eng.run(calls, lambda c, o: got.__setitem__(c.id, o))
+        eng.run([Call("crash", "tests.fleet.crashy:die_once", (str(tmp_path / "m"), 7))],
+                lambda c, o: got.__setitem__(c.id, o))
+        eng.run([Call(f"raise{i}", "tests.fleet.crashy:always_raises", (i,))
+                 for i in range(2)], lambda c, o: got.__setitem__(c.id, o))
     finally:
         eng.close()
     assert set(got) == {"crash", "raise0", "raise1"}

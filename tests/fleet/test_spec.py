@@ -114,6 +114,10 @@ def test_task_key_changes_with_inputs_config_and_software(tmp_path: Path) -> Non
     assert k != task_key(t, {**d, u.files[1]: "c" * 64}, "hrsg 0.1.0 x")  # file content
     assert k != task_key(t, d, "hrsg 0.1.0 y")  # software
     assert k != task_key(replace(t, runs=("shadow",)), d, "hrsg 0.1.0 x")  # config
+    um = replace(t, unit_model="/m/u1.model.toml")  # the tag map's [unit] model ...
+    ku = task_key(um, {**d, "/m/u1.model.toml": "e" * 64}, "hrsg 0.1.0 x")
+    assert ku != k and ku != task_key(um, {**d, "/m/u1.model.toml": "f" * 64},
+                                      "hrsg 0.1.0 x")  # ... and its content
 
 
 def test_leak_findings_integrate_the_confirmed_leak() -> None:
@@ -125,7 +129,10 @@ def test_leak_findings_integrate_the_confirmed_leak() -> None:
     assert lf.state == "confirmed" and lf.cause == "leak"
     assert lf.confirmed_s == 6.0 and lf.water_kg == pytest.approx(3.0)  # 0.5 kg/s x 6 s
     assert lf.first_confirmed_ns == 4 * NS
-    assert "twin_proposed_spray_used_kg" in columns(["twin_proposed", "twin_baseline"])
+    cols = columns(["twin_proposed", "twin_baseline"])
+    assert "twin_proposed_spray_used_kg" in cols
+    assert {"twin_proposed_estimator_held_frac", "twin_baseline_controller_held_reason"} \
+        <= set(cols)
 
 
 def test_cli_bad_fleet_file_is_one_line_exit_2(tmp_path: Path,
