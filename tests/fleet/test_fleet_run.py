@@ -156,7 +156,7 @@ def test_local_engine_resumes_to_the_same_dataset(fleet: Path, ray_run: Path) ->
     out = fleet / "out-local"
     shutil.copytree(ray_run, out)
     (out / "fleet.parquet").unlink()
-    undone, _ = _result(out, "m1", 0)
+    undone, _ = _result(out, "l1", 0)
     (undone / "result.json").unlink()
     done = sorted(out.glob("tasks/*/*/result.json"))
     before = {f: (f.stat().st_mtime_ns, json.loads(f.read_text())["pid"]) for f in done}
@@ -165,8 +165,8 @@ def test_local_engine_resumes_to_the_same_dataset(fleet: Path, ray_run: Path) ->
     assert rc == 1  # the bad unit failed; everything else completed
     for f, (mtime, pid) in before.items():  # done tasks were not redone
         assert f.stat().st_mtime_ns == mtime and json.loads(f.read_text())["pid"] == pid
-    _, redone = _result(out, "m1", 0)
-    assert redone["pid"] != _result(ray_run, "m1", 0)[1]["pid"]
+    _, redone = _result(out, "l1", 0)
+    assert redone["pid"] != _result(ray_run, "l1", 0)[1]["pid"]
     assert (out / "fleet.parquet").read_bytes() == (ray_run / "fleet.parquet").read_bytes()
 
 
