@@ -39,6 +39,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import runs  # noqa: E402
 from pipeline.fleet.spec import load_fleet  # noqa: E402
 from pipeline.fleet.synth import BENCH_FLEET, fleet_toml, write_unit  # noqa: E402
 from services.fleet.driver import FleetOutcome, run_fleet  # noqa: E402
@@ -126,12 +127,26 @@ def dispatch(res: list[dict[str, Any]], run: FleetOutcome) -> tuple[float, float
     return gaps, start, tail
 
 
+# the streaming reference: a recorded shadow replay, every service a task's shadow run has
+# plus the recorder (the task writes its MCAP itself)
+DECLARED: dict[str, tuple[str, ...]] = {"streaming": runs.FULL}
+
+
+def streaming_argv(file: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "hrsg.cli", "replay", str(file), "--afap", "--record",
+            str(out), *runs.cli_services(DECLARED["streaming"])]
+
+
+def declared_runs(file: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {"streaming": streaming_argv(file, Path("stream.mcap"))}
+
+
 def streaming(file: Path, folder: Path) -> tuple[int, float, float]:
     """``hrsg replay FILE --afap --record`` as a child: (ticks, wall stream s, CPU s)."""
     out = folder / "stream.mcap"
     t0 = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "hrsg.cli", "replay", str(file), "--afap",
-                          "--record", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+    p = subprocess.Popen(streaming_argv(file, out), cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.DEVNULL, text=True)
     _, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
