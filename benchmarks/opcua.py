@@ -52,6 +52,25 @@ EXTRA = ("10HFB10CF001", "m_fuel", "kg/s", 9.0)  # a 12th tag per unit: fuel flo
 _EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 
 
+# The run of each unit: the OPC UA source alone, on an in-memory bus (issue 20: a benchmark
+# names the services of its runs; tests/test_benchmarks.py checks it).
+DECLARED: dict[str, tuple[str, ...]] = {"sources": ("opcua",)}
+
+
+def source_config(tags: str | Path, unit: str) -> Any:
+    """The RunConfig of one unit's source (``tags``: its OPC UA tag map)."""
+    from services.runtime.config import RunConfig
+
+    return RunConfig(unit=unit, services=(), select=DECLARED["sources"],
+                     services_cfg={"opcua": {"tags": str(tags), "measure_latency": True,
+                                             "raw": True}})
+
+
+def declared_runs(file: Path) -> dict[str, Any]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {"sources": source_config(file, "u0")}
+
+
 def tags_of_unit() -> list[tuple[str, str, str, float]]:
     """(tag, signal, unit, typical value) of one unit's 12 tags."""
     base = {"T_sh_out": 517.0, "T_dsh_out": 400.0, "T_dsh_in": 420.0, "T_spray": 165.0,
@@ -123,7 +142,6 @@ def run_sources(port: int, units: int, seconds: float, pub_ms: float, tmp: Path,
     import psutil
 
     from pipeline.messages import PlantSample
-    from services.runtime.config import RunConfig
     from services.runtime.stop import StopControl
     from services.runtime.threads import run_in_threads
     from services.stages.opcua import OpcuaSource
@@ -144,10 +162,7 @@ def run_sources(port: int, units: int, seconds: float, pub_ms: float, tmp: Path,
                 lines.append("full_scale_kg_s = 10.0")
         p = tmp / f"u{u}.tags.toml"
         p.write_text("\n".join(lines) + "\n")
-        cfg = RunConfig(unit=f"u{u}", services=(),
-                        services_cfg={"opcua": {"tags": str(p), "measure_latency": True,
-                                                "raw": True}})
-        svc = OpcuaSource(cfg, bus, WallClock())
+        svc = OpcuaSource(source_config(p, f"u{u}"), bus, WallClock())
         svc.name = f"opcua-u{u}"
         svc.shares_thread = shared_thread
         services.append(svc)

@@ -37,14 +37,13 @@ def test_leak_onset_through_opcua_and_hrsg_up(tmp_path: Path) -> None:
             "--speed", str(SPEED), "--history", "--wait-client", "--hold-s", "120")
     t0 = time.monotonic()
     with h.sim(port, *args, log=tmp_path / "sim.log"):
+        # while it runs: an independent OPC UA client (asyncua's uasubscribe) follows our
+        # advisory variables; started first, it connects as soon as our server listens
+        subs = [_uasubscribe(out_port, f"u1.{name}", tmp_path / f"{name}.txt")
+                for name in ("advisory.u_kg_s", "leak.state")]
         up = subprocess.Popen([sys.executable, "-m", "hrsg.cli", "-q", "up", "--config",
                                str(site)], cwd=h.REPO, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT)
-        # while it runs: an independent OPC UA client (asyncua's uasubscribe) follows our
-        # advisory variables
-        h.wait_port(out_port, 90.0)
-        subs = [_uasubscribe(out_port, f"u1.{name}", tmp_path / f"{name}.txt")
-                for name in ("advisory.u_kg_s", "leak.state")]
         text, _ = up.communicate(timeout=150)
         for p in subs:
             h.stop(p)
@@ -94,9 +93,28 @@ def test_leak_onset_through_opcua_and_hrsg_up(tmp_path: Path) -> None:
           f"{(confirmed[0] - onset_ns) / 1e9:.0f} s after onset, {wall:.1f} s wall")
 
 
+# asyncua's ``uasubscribe`` command (the function its console script calls), started once
+# the port listens: imported ahead, since at 40x the whole run lasts about 6 s and a tool
+# started after our server came up missed it on a loaded host.
+_UASUBSCRIBE = """
+import socket, sys, time
+from asyncua.tools import uasubscribe
+port = int(sys.argv[1])
+deadline = time.monotonic() + 120.0
+while time.monotonic() < deadline:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+        break
+    except OSError:
+        time.sleep(0.02)
+sys.argv = ["uasubscribe", *sys.argv[2:]]
+sys.exit(uasubscribe())
+"""
+
+
 def _uasubscribe(port: int, ident: str, out: Path) -> subprocess.Popen[bytes]:
     """asyncua's ``uasubscribe`` on one of our advisory variables, printing to ``out``."""
-    exe = str(Path(sys.executable).with_name("uasubscribe"))
-    return subprocess.Popen([exe, "-u", h.endpoint(port), "-n", f"ns=2;s={ident}"],
+    return subprocess.Popen([sys.executable, "-u", "-c", _UASUBSCRIBE, str(port),
+                             "-u", h.endpoint(port), "-n", f"ns=2;s={ident}"],
                             stdout=open(out, "wb"), stderr=subprocess.STDOUT,
                             start_new_session=True)
