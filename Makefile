@@ -5,8 +5,9 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 HRSG    := $(BIN)/hrsg
 DEMO    := recordings/demo/demo-leak-ramp6.csv
+FOXJS   := tests/foxglove
 
-.PHONY: all setup demo test lint typecheck unit soak bench clean system-deps
+.PHONY: all setup demo test lint typecheck unit soak bench clean system-deps foxglove-client
 
 all: test
 
@@ -29,6 +30,15 @@ system-deps:
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null) \
 	  || echo "warning: chromium could not be installed; report screenshot tests will fail"; }
 
+# The independent Foxglove client of the tests (npm @foxglove/ws-protocol, pinned by the
+# committed package-lock.json); re-installed when the lock file changes.
+$(FOXJS)/node_modules/.installed: $(FOXJS)/package-lock.json
+	@command -v npm >/dev/null 2>&1 || { echo "error: npm not found (node 20 and npm are needed for tests/foxglove)"; exit 2; }
+	cd $(FOXJS) && npm ci --no-audit --no-fund --silent
+	@touch $@
+
+foxglove-client: $(FOXJS)/node_modules/.installed
+
 demo: setup
 	@mkdir -p runs
 	$(BIN)/python -m hrsg.demo
@@ -39,16 +49,16 @@ lint: setup
 typecheck: setup
 	$(BIN)/mypy
 
-unit: setup system-deps
+unit: setup system-deps foxglove-client
 	$(BIN)/python -m pytest -q -m "not slow" -p no:cacheprovider
 
 test: lint typecheck unit
 
-soak: setup system-deps
+soak: setup system-deps foxglove-client
 	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider
 
-bench: setup
+bench: setup foxglove-client
 	$(BIN)/python benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) runs .mypy_cache .ruff_cache .pytest_cache .hypothesis
+	rm -rf $(VENV) runs .mypy_cache .ruff_cache .pytest_cache .hypothesis $(FOXJS)/node_modules

@@ -76,6 +76,12 @@ def wants_leakage(cfg: RunConfig) -> bool:  # services.leakage (issue 4)
     return _enabled(cfg, "leakage")
 
 
+def wants_foxglove(cfg: RunConfig) -> bool:  # services.foxglove_bridge (issue 19)
+    """``[services.foxglove]`` with a listen address or port (``hrsg replay --foxglove``)."""
+    t = cfg.services_cfg.get("foxglove") or {}
+    return ("listen" in t or "port" in t) and t.get("enabled", True) is not False
+
+
 @dataclass(frozen=True)
 class ServiceEntry:
     name: str  # service name: key chunk of hrsg/<unit>/health/<name>, `hrsg serve NAME`
@@ -86,6 +92,7 @@ class ServiceEntry:
 
 REGISTRY: list[ServiceEntry] = [
     ServiceEntry("recorder", "services.recorder:build", has_record, order=0),
+    ServiceEntry("foxglove", "services.foxglove_bridge:build", wants_foxglove, order=5),
     ServiceEntry("leakage", "services.leakage:build", wants_leakage, order=20),
     ServiceEntry("estimator", "services.estimator:build", wants_estimator, order=25),
     ServiceEntry("controller", "services.controller:build", wants_controller, order=30),

@@ -655,17 +655,21 @@ class ReplayService(Service):
                 if self._afap and self._last_t_ns is not None:
                     self._pc.jump(self._last_t_ns)
                 self._afap = False
-        elif op == "seek":
-            self._seek(str(req["t"]))
+        elif op == "seek":  # t: ISO time or offset; t_ns: file time [UTC ns] (Foxglove)
+            self._seek(None if "t_ns" in req else str(req["t"]),
+                       int(req["t_ns"]) if "t_ns" in req else None)
         else:
             raise ValueError(f"unknown op {op!r}: pause, resume, step, seek, rate, status")
 
-    def _seek(self, text: str) -> None:
+    def _seek(self, text: str | None, t_ns: int | None = None) -> None:
         p = self._pass
+        if p is None and not self._finished:  # paused before the first tick: open the pass
+            p = self._pass = self._new_pass(shift_ns=0)
         first = None if p is None else p.first_file_t_ns
         if p is None or first is None:
             raise ValueError("nothing to seek in yet")
-        target = parse_time_spec(text, self.source.timezone).resolve(first)
+        target = (t_ns if t_ns is not None
+                  else parse_time_spec(str(text), self.source.timezone).resolve(first))
         lo, hi = self._window
         if lo is not None and target < lo:
             target = lo

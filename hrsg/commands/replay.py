@@ -66,7 +66,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fit-hours", metavar="H", type=positive_float, default=None,
                    help="identification window: the first H hours of FILE from --start "
                    "(default 6); with --model, where the valve's noise and lag are measured")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT", type=_listen,
+                   help="serve every stream live on a Foxglove WebSocket (ws://HOST:PORT, "
+                   "default host 127.0.0.1), with Foxglove's playback controls for the file; "
+                   "layout: recordings/foxglove/hrsg-layout.json (docs/foxglove.md)")
     add_zenoh_arguments(p, pipeline_modes=("shadow", "twin"))
+
+
+def _listen(text: str) -> str:
+    from services.foxglove_bridge import parse_listen
+
+    try:
+        host, port = parse_listen(text)
+    except Exception as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return f"{host}:{port}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -97,6 +111,11 @@ def run(args: argparse.Namespace) -> int:
         gains = {**cfg.services_cfg.get("gains", {}),
                  "checkpoint": str(Path(args.pinn_model).resolve())}
         cfg = replace(cfg, services_cfg={**cfg.services_cfg, "gains": gains})
+    if args.foxglove:  # [services.foxglove] listen (services/foxglove_bridge.py)
+        from dataclasses import replace
+
+        fox = {**cfg.services_cfg.get("foxglove", {}), "listen": args.foxglove}
+        cfg = replace(cfg, services_cfg={**cfg.services_cfg, "foxglove": fox})
     cfg = _with_run_model(cfg, args, quiet)
     _freeze_startup_objects()
     summary = run_replay(cfg, quiet=quiet, verbose=int(getattr(args, "verbose", 0)))
