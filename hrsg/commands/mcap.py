@@ -1,4 +1,4 @@
-"""``hrsg mcap info RUN.mcap``: summarise an MCAP recording."""
+"""``hrsg mcap info RUN.mcap``, ``hrsg mcap filter IN OUT``, ``hrsg mcap recover IN OUT``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 from pipeline.errors import InputError
 
 NAME = "mcap"
-HELP = "inspect MCAP recordings (hrsg mcap info RUN.mcap)"
+HELP = "inspect, slice and recover MCAP recordings (hrsg mcap info|filter|recover)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,6 +24,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     info.add_argument("--digests", action="store_true",
                       help="also print a payload SHA-256 per topic (order-independent; "
                       "health excluded): equal digests = identical streams")
+    flt = sub.add_parser("filter", help="copy a slice of a recording (topics, time range)",
+                         description="Copy the messages of IN whose topic matches a --topic "
+                         "glob (fnmatch, repeatable; default every topic) and whose log time "
+                         "(t_ns) lies in [--start, --end] into OUT: a complete MCAP with the "
+                         "same schemas, channels, metadata and attachments, and an audit "
+                         "manifest beside it.")
+    flt.add_argument("file", metavar="IN.mcap")
+    flt.add_argument("out", metavar="OUT.mcap")
+    flt.add_argument("--topic", metavar="GLOB", action="append", default=None,
+                     help="e.g. 'hrsg/u1/sample' or 'hrsg/*/health/*' (repeatable)")
+    flt.add_argument("--start", metavar="T", help="ISO time or offset from the file's first "
+                     "message, e.g. +10m")
+    flt.add_argument("--end", metavar="T", help="ISO time or offset (inclusive), e.g. +2h")
+    flt.add_argument("--json", action="store_true", help="print the counts as JSON")
+    rec = sub.add_parser("recover", help="every complete message of a truncated or corrupt "
+                         "file", description="Walk IN record by record and copy every "
+                         "message of every intact chunk into OUT (a complete MCAP with a "
+                         "manifest); damaged chunks are skipped and counted, a cut file "
+                         "loses its last, unfinished chunk. Exit 0 when something was "
+                         "recovered.")
+    rec.add_argument("file", metavar="IN.mcap")
+    rec.add_argument("out", metavar="OUT.mcap")
+    rec.add_argument("--json", action="store_true", help="print the counts as JSON")
 
 
 def _info(path: str, digests: bool) -> dict[str, Any]:
@@ -59,7 +82,38 @@ def _info(path: str, digests: bool) -> dict[str, Any]:
     return out
 
 
+def _tool(args: argparse.Namespace) -> int:
+    from services.mcap_tools import filter_mcap, recover_mcap
+
+    if args.mcap_command == "filter":
+        res = filter_mcap(args.file, args.out, args.topic or (), args.start, args.end)
+    else:
+        res = recover_mcap(args.file, args.out)
+    if args.json:
+        print(json.dumps(res.to_json(), indent=2))
+    else:
+        print(f"{res.out}: {res.messages_out:,} of {res.messages_in:,} messages from "
+              f"{res.source}" + ("" if res.complete_input else " (input not finished)"))
+        for topic, n in sorted(res.topics_out.items()):
+            print(f"  {topic}  {n:,}")
+        if args.mcap_command == "recover":
+            print(f"  chunks: {res.chunks_read:,} intact, {res.chunks_damaged:,} damaged "
+                  "(skipped)")
+            for d in res.damage:
+                print(f"  {d}")
+            lost = res.lost()
+            if lost:
+                print("  lost against the manifest: " + ", ".join(
+                    f"{t} {n:,}" for t, n in lost.items()))
+    if args.mcap_command == "recover" and res.messages_out == 0:
+        raise InputError("nothing could be recovered: " + "; ".join(res.damage),
+                         file=res.source)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.mcap_command in ("filter", "recover"):
+        return _tool(args)
     info = _info(args.file, args.digests)
     if args.json:
         print(json.dumps(info, indent=2))
