@@ -33,6 +33,7 @@ from services.bus import Bus, Received, Subscription
 from services.clock import Clock
 from services.config import RunConfig, to_dict
 from services.mcap_store import Recording, RecordingHeader
+from services.ring_recorder import RingSink, ring_config
 from services.runtime import END_KIND, Service
 
 DRAIN_PER_POLL = 8192  # messages handled per poll() at most
@@ -79,7 +80,7 @@ class RecorderService(Service):
         self.ended_services: set[str] = set()
         self.lost_services: set[str] = set()
         self._alive: set[str] = set()
-        self._recording: Recording | None = None
+        self._recording: Recording | RingSink | None = None
         self._sub: Subscription | None = None
         self._live: Subscription | None = None
         self._kinds: dict[str, int] = {}  # key -> 0 plain, 1 event, 2 health
@@ -102,10 +103,12 @@ class RecorderService(Service):
             attachments.append(("tags.toml", "application/toml", cfg.tagmap_text.encode()))
         header = RecordingHeader(run_metadata(cfg), tuple(attachments), self.clock.wall_ns())
         o = self.opts
-        self._recording = Recording(
-            o.out, header, split_size_mb=o.split_size_mb, split_duration_s=o.split_duration_s,
-            chunk_size_bytes=o.chunk_size_bytes, compression=o.compression,
-            manifest=o.manifest, run_id=cfg.run_id)
+        rec_opts = dict(split_size_mb=o.split_size_mb, split_duration_s=o.split_duration_s,
+                        chunk_size_bytes=o.chunk_size_bytes, compression=o.compression,
+                        manifest=o.manifest, run_id=cfg.run_id)
+        ring_cfg = ring_config(cfg.services_cfg.get("recorder", {}))  # mode = "ring"
+        self._recording = (Recording(o.out, header, **rec_opts) if ring_cfg is None  # type: ignore[arg-type]
+                           else RingSink(o.out, header, ring_cfg, **rec_opts))
         self._next_flush_ns = self.clock.monotonic_ns() + self._flush_period_ns
         self._live = self.bus.subscribe_liveliness(keys.health_all(self.unit))
         self._sub = self.bus.subscribe(keys.ALL, capacity=8192)
@@ -276,6 +279,8 @@ class RecorderService(Service):
                  ended=sorted(self.ended_services), lost=sorted(self.lost_services),
                  unparsed=self.unparsed, duplicate_events=self.duplicate_events,
                  finished_mono_ns=self._finished_mono_ns)
+        if isinstance(rec, RingSink):
+            r.update(rec.result())
         return r
 
 

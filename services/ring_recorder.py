@@ -1,0 +1,156 @@
+"""The recorder's ring mode: ``[services.recorder] mode = "ring"``.
+
+```toml
+[services.recorder]
+mode = "ring"
+snapshot_on = ["leak.confirmed", "leak.meter_fault"]   # Event kinds that trigger
+before = "10m"                                         # plant time kept before a trigger
+after = "30m"                                          # recorded after the last trigger
+```
+
+Nothing is written until a trigger: the recorder keeps the last ``before`` of every stream
+in memory (:mod:`pipeline.ring`), and each snapshot becomes one complete MCAP,
+``OUT-0000.mcap``, ``OUT-0001.mcap``, ... (``OUT`` = ``[record] out``), each with the run's
+``hrsg.run`` metadata and attachments, a metadata record ``hrsg.snapshot`` (trigger kind
+and time, window) and its manifest. :class:`RingSink` stands where the recorder's
+:class:`services.mcap_store.Recording` stands (``write``, ``flush``, ``close``, ``files``,
+``totals``), so the recorder's loop is unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import msgspec
+
+from pipeline import ring
+from pipeline.errors import ConfigError
+from services import keys
+from services.config import format_t_ns, parse_time_spec
+from services.mcap_store import Recording, RecordingHeader, TopicStats, split_name
+
+
+class _Kind(msgspec.Struct, forbid_unknown_fields=False):
+    kind: str = ""
+
+
+_kind = msgspec.json.Decoder(_Kind)
+RING_KEYS = {"mode", "snapshot_on", "before", "after", "enabled"}
+
+
+def _duration_ns(text: Any, name: str) -> int:
+    s = str(text).strip()
+    spec = parse_time_spec(s if s.startswith("+") else f"+{s}")
+    if spec.offset_ns is None or spec.offset_ns < 0:
+        raise ConfigError(f"[services.recorder] {name} = {text!r}: expected a duration "
+                          "such as 90s, 10m, 1h")
+    return spec.offset_ns
+
+
+def ring_config(table: dict[str, Any]) -> ring.RingConfig | None:
+    """``[services.recorder]`` -> RingConfig, or None unless ``mode = "ring"``."""
+    mode = table.get("mode", "file")
+    if mode == "file":
+        return None
+    if mode != "ring":
+        raise ConfigError(f"[services.recorder] mode = {mode!r}: expected \"file\" or \"ring\"")
+    unknown = sorted(set(table) - RING_KEYS)
+    if unknown:
+        raise ConfigError(f"[services.recorder]: unknown keys {unknown}; known: "
+                          f"{', '.join(sorted(RING_KEYS))}")
+    on = table.get("snapshot_on", ["leak.confirmed"])
+    triggers = frozenset([on] if isinstance(on, str) else [str(x) for x in on])
+    if not triggers:
+        raise ConfigError("[services.recorder] snapshot_on must name at least one event kind")
+    return ring.RingConfig(before_ns=_duration_ns(table.get("before", "10m"), "before"),
+                           after_ns=_duration_ns(table.get("after", "30m"), "after"),
+                           triggers=triggers)
+
+
+class RingSink:
+    """Ring buffer in front of one :class:`Recording` per snapshot."""
+
+    def __init__(self, out: str, header: RecordingHeader, cfg: ring.RingConfig,
+                 **recording_opts: Any) -> None:
+        self.out = out
+        self.header = header
+        self.cfg = cfg
+        self.opts = {k: v for k, v in recording_opts.items()
+                     if k not in ("split_size_mb", "split_duration_s")}
+        self.state = ring.init()
+        self.files: list[str] = []
+        self.totals: dict[str, TopicStats] = {}
+        self.snapshots: list[dict[str, Any]] = []  # per snapshot: file, trigger(s), window
+        self._open: dict[int, Recording] = {}  # snapshot id -> its file
+
+    def write(self, topic: str, payload: bytes, log_time_ns: int) -> None:
+        stream = keys.stream_name(topic)
+        trig = None
+        if stream == "event":
+            try:
+                k = _kind.decode(payload).kind
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                k = ""
+            trig = k if k in self.cfg.triggers else None
+        msg = ring.Msg(topic, payload, log_time_ns, stream != "health", trig)
+        _, actions = ring.step(self.cfg, self.state, msg)
+        if actions:
+            self._apply(actions)
+
+    def _apply(self, actions: list[ring.Action]) -> None:
+        for a in actions:
+            if isinstance(a, ring.Write):
+                self._open[a.snapshot].write(a.msg.key, a.msg.payload, a.msg.log_time_ns)
+            elif isinstance(a, ring.Open):
+                path = split_name(self.out, a.snapshot)
+                meta = dict(self.header.metadata)
+                meta.update({"snapshot_index": str(a.snapshot), "snapshot_trigger": a.trigger,
+                             "snapshot_trigger_t_ns": str(a.trigger_t_ns),
+                             "snapshot_start_ns": str(a.start_ns),
+                             "snapshot_end_ns": str(a.end_ns)})
+                self._open[a.snapshot] = Recording(path, replace(self.header, metadata=meta),
+                                                   **self.opts)
+                self.files.append(path)
+                self.snapshots.append({"file": path, "triggers": [[a.trigger, a.trigger_t_ns]],
+                                       "start_ns": a.start_ns, "end_ns": a.end_ns,
+                                       "start": format_t_ns(a.start_ns),
+                                       "end": format_t_ns(a.end_ns)})
+            elif isinstance(a, ring.Extend):
+                snap = self.snapshots[a.snapshot]
+                snap["triggers"].append([a.trigger, a.trigger_t_ns])
+                snap["end_ns"], snap["end"] = a.end_ns, format_t_ns(a.end_ns)
+            elif isinstance(a, ring.Close):
+                self._close_open(a.snapshot)
+
+    def _close_open(self, sid: int) -> None:
+        rec = self._open.pop(sid, None)
+        if rec is None:
+            return
+        snap = self.snapshots[sid]
+        rec.sink.add_metadata("hrsg.snapshot", {
+            "trigger": snap["triggers"][0][0], "triggers": msgspec.json.encode(
+                snap["triggers"]).decode(), "start_ns": str(snap["start_ns"]),
+            "end_ns": str(snap["end_ns"])})
+        rec.close()
+        for topic, st in rec.totals.items():
+            tot = self.totals.setdefault(topic, TopicStats(schema=st.schema))
+            if tot.count == 0:
+                tot.first_t_ns = st.first_t_ns
+            tot.count += st.count
+            tot.last_t_ns = st.last_t_ns
+
+    def flush(self) -> None:
+        for rec in self._open.values():
+            rec.flush()
+
+    def close(self) -> None:
+        _, actions = ring.finish(self.state)
+        self._apply(actions)
+        for sid in list(self._open):
+            self._close_open(sid)
+
+    def result(self) -> dict[str, Any]:
+        return {"mode": "ring", "snapshots": self.snapshots,
+                "triggers": [list(t) for t in self.state.triggers],
+                "ring_peak_messages": self.state.peak_len}
