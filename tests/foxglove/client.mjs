@@ -22,6 +22,7 @@
 //   --control-after N --command play|pause --speed X [--seek NS]
 //                               after N messages on --control-topic (default any), send one
 //                               playback control request (opcode 3) with request id "req-1"
+//   (--seek +S: S seconds after the server's dataStartTime)
 //   --ready-file F              touch F once every advertised channel is subscribed
 //   --play-on-ready             send a play request (--speed) once subscribed
 //   --retry-s S                 keep trying to connect for S seconds (default 20)
@@ -76,6 +77,8 @@ const subs = new Map(); // subscription id -> channel
 let messages = 0;
 let controlSeen = 0;
 let controlSent = false;
+let playSent = false;
+let dataStartNs = 0n;
 let idleTimer = null;
 let stalled = false;
 let stalledOnce = false;
@@ -93,22 +96,21 @@ function finish(code = 0) {
 }
 setTimeout(() => finish(0), maxS * 1000);
 
-function sendControl() {
+function sendControl(cmd, spd, seekNs, rid) {
   // PlaybackControlRequest: opcode 3, command u8 (0 play, 1 pause), speed f32, had_seek u8,
   // seek_time u64, request_id_len u32, request_id (foxglove-sdk ws_protocol).
-  const rid = Buffer.from("req-1", "utf8");
-  const buf = Buffer.alloc(1 + 1 + 4 + 1 + 8 + 4 + rid.length);
+  const id = Buffer.from(rid, "utf8");
+  const buf = Buffer.alloc(1 + 1 + 4 + 1 + 8 + 4 + id.length);
   let o = 0;
   buf.writeUInt8(3, o); o += 1;
-  buf.writeUInt8(command === "pause" ? 1 : 0, o); o += 1;
-  buf.writeFloatLE(speed, o); o += 4;
-  buf.writeUInt8(seek !== undefined ? 1 : 0, o); o += 1;
-  buf.writeBigUInt64LE(seek !== undefined ? BigInt(seek) : 0n, o); o += 8;
-  buf.writeUInt32LE(rid.length, o); o += 4;
-  rid.copy(buf, o);
+  buf.writeUInt8(cmd === "pause" ? 1 : 0, o); o += 1;
+  buf.writeFloatLE(spd, o); o += 4;
+  buf.writeUInt8(seekNs !== undefined ? 1 : 0, o); o += 1;
+  buf.writeBigUInt64LE(seekNs !== undefined ? BigInt(seekNs) : 0n, o); o += 8;
+  buf.writeUInt32LE(id.length, o); o += 4;
+  id.copy(buf, o);
   ws.send(buf);
-  controlSent = true;
-  emit({ ev: "controlSent", command, speed, seek: seek ?? null });
+  emit({ ev: "controlSent", command: cmd, speed: spd, seek: seekNs ?? null, request_id: rid });
 }
 
 let retrying = false;
@@ -165,7 +167,12 @@ function connect() {
     emit({ ev: "close", code: e.code });
     finish(0);
   });
-  client.on("serverInfo", (info) => emit({ ev: "serverInfo", ...info }));
+  client.on("serverInfo", (info) => {
+    if (info.dataStartTime) {
+      dataStartNs = BigInt(info.dataStartTime.sec) * 1000000000n + BigInt(info.dataStartTime.nsec);
+    }
+    emit({ ev: "serverInfo", ...info });
+  });
   client.on("status", (s) => emit({ ev: "status", ...s }));
   client.on("advertise", (chs) => {
     emit({ ev: "advertise", channels: chs });
@@ -176,7 +183,10 @@ function connect() {
       subs.set(sid, ch);
     }
     if (readyFile) fs.writeFileSync(readyFile, String(subs.size));
-    if (playOnReady && !controlSent) sendControl();
+    if (playOnReady && !playSent) {
+    playSent = true;
+    sendControl("play", speed, undefined, "play-1");
+  }
   });
   client.on("unadvertise", (ids) => emit({ ev: "unadvertise", ids }));
   client.on("message", ({ subscriptionId, timestamp, data }) => {
@@ -202,7 +212,14 @@ function connect() {
     }
     if (controlAfter !== null && !controlSent && (!controlTopic || ch?.topic === controlTopic)) {
       controlSeen += 1;
-      if (controlSeen >= controlAfter) sendControl();
+      if (controlSeen >= controlAfter) {
+      controlSent = true;
+      let target = seek;
+      if (seek !== undefined && seek.startsWith("+")) {
+        target = (dataStartNs + BigInt(Math.round(Number(seek.slice(1)) * 1e9))).toString();
+      }
+      sendControl(command, speed, target, "req-1");
+    }
     }
     if (untilTopic && ch && ch.topic === untilTopic && (!untilText || text.includes(untilText))) {
       setTimeout(() => finish(0), lingerS * 1000);
