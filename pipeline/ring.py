@@ -43,6 +43,7 @@ class Msg:
     log_time_ns: int  # as the recorder stamps it [UTC ns]
     plant: bool  # carries plant time (not health)
     trigger: str | None = None  # the Event kind when it is one of cfg.triggers
+    clock: bool = False  # a sample: its t_ns advances the plant clock
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,10 +103,14 @@ def step(cfg: RingConfig, state: RingState, msg: Msg) -> tuple[RingState, list[A
     health message at the plant time in force. A snapshot closes once plant time is
     ``grace_ns`` past its end (the lagging streams have caught up by then)."""
     out: list[Action] = []
-    if msg.plant and (state.now_ns is None or msg.log_time_ns > state.now_ns):
+    if (msg.clock or state.now_ns is None) and msg.plant and (
+            state.now_ns is None or msg.log_time_ns > state.now_ns):
         state.now_ns = msg.log_time_ns
     now = state.now_ns if state.now_ns is not None else msg.log_time_ns
-    filed = msg.log_time_ns if msg.plant else now
+    # never filed far ahead of the clock (raw rows precede their tick's sample): a stamp
+    # from elsewhere (a wall clock) would pin the ring's front and stop its eviction
+    own = msg.log_time_ns
+    filed = own if msg.plant and own <= now + cfg.grace_ns else now
     for sid, (_, end) in list(state.open.items()):
         if now > end + cfg.grace_ns:
             out.append(Close(sid, end))

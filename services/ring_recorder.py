@@ -93,7 +93,8 @@ class RingSink:
             except (msgspec.DecodeError, msgspec.ValidationError):
                 k = ""
             trig = k if k in self.cfg.triggers else None
-        msg = ring.Msg(topic, payload, log_time_ns, stream != "health", trig)
+        msg = ring.Msg(topic, payload, log_time_ns, stream != "health", trig,
+                       stream in ("sample", "disturbance"))
         _, actions = ring.step(self.cfg, self.state, msg)
         if actions:
             self._apply(actions)

@@ -26,7 +26,7 @@ def _stream(n: int, triggers: set[int], seed: int = 0) -> list[ring.Msg]:
     out = []
     for i in range(n):
         t = i * S
-        out.append(ring.Msg("hrsg/u1/sample", b"%d" % i, t, True))
+        out.append(ring.Msg("hrsg/u1/sample", b"%d" % i, t, True, None, True))
         if rng.random() < 0.3:  # a heartbeat stamped with a wall clock far away
             out.append(ring.Msg("hrsg/u1/health/replay", b"h", 9 * 10**18, False))
         if i in triggers:
