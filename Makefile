@@ -57,7 +57,8 @@ test: lint typecheck unit
 soak: setup system-deps foxglove-client
 	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider
 
-bench: setup foxglove-client
+# benchmarks/foxglove_bridge.py (not in run_all) needs `make foxglove-client`.
+bench: setup
 	$(BIN)/python benchmarks/run_all.py
 
 clean:

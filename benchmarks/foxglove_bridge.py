@@ -25,10 +25,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from services.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
-from services.mcap_store import iter_messages  # noqa: E402
-from services.pipeline_run import run_replay  # noqa: E402
-from services.zenoh_bus import free_tcp_port  # noqa: E402
+from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from services.runtime.pipeline_run import run_replay  # noqa: E402
+from services.storage.mcap_store import iter_messages  # noqa: E402
+from services.transport.zenoh_bus import free_tcp_port  # noqa: E402
 from tests.services.export import write_export  # noqa: E402
 from tests.services.fakes import pipeline_off  # noqa: E402
 

@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from services.zenoh_bus import free_tcp_port
+from services.transport.zenoh_bus import free_tcp_port
 from tests.conftest import RECORDINGS, REPO
 from tests.services.fakes import pipeline_off_toml
 
@@ -87,22 +87,31 @@ def _contiguous(part: list[bytes], whole: list[bytes]) -> bool:
     return whole[i: i + len(part)] == part
 
 
+def _joined(part: list[bytes]) -> list[bytes]:
+    """A late joiner's stream with the one duplicate a join may bring removed: a live
+    message that raced the subscription, then its latched copy (never an older one)."""
+    for i in range(min(len(part) - 1, 64)):
+        if part[i] == part[i + 1]:
+            return part[:i] + part[i + 1:]
+    return part
+
+
 def test_replay_live_late_joiner_seek_and_a_stuck_client(tmp_path: Path) -> None:
     port = free_tcp_port()
     out = tmp_path / "run.mcap"
     c1o, c2o, c3o = tmp_path / "c1.jsonl", tmp_path / "c2.jsonl", tmp_path / "c3.jsonl"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     replay = subprocess.Popen(
-        [*HRSG, "-q", "replay", str(DEMO), "--end", "+15m", "--paused", "--speed", "300",
-         "--record", str(out), "--foxglove", f"127.0.0.1:{port}"], cwd=REPO, env=env)
-    until = ["--until-topic", "hrsg/u1/event", "--until-text", '"kind":"replay.end"',
-             "--linger", "1.5", "--max-s", "90"]
+        [*HRSG, "-q", "replay", str(DEMO), "--end", "+10m", "--fit-hours", "1", "--paused",
+         "--speed", "300", "--record", str(out), "--foxglove", f"127.0.0.1:{port}"],
+        cwd=REPO, env=env)
+    until = ["--max-s", "90"]  # the clients end when the server closes, at the run's end
     try:
         # c1 connects before any data, subscribes to every channel and presses play; after
-        # 400 samples it seeks back to +60 s.
-        c1 = _client(port, c1o, "--play-on-ready", "--speed", "300", "--control-after", "400",
+        # 300 samples it seeks back to +200 s.
+        c1 = _client(port, c1o, "--play-on-ready", "--speed", "300", "--control-after", "300",
                      "--control-topic", "hrsg/u1/sample", "--command", "play",
-                     "--seek", "+60", *until)
+                     "--seek", "+200", *until)
         # c3 stops reading after 5 messages and never reads again
         c3 = _client(port, c3o, "--stall-after", "5", "--max-s", "60")
         # c2 joins late, once c1 has seen 150 samples
@@ -121,7 +130,7 @@ def test_replay_live_late_joiner_seek_and_a_stuck_client(tmp_path: Path) -> None
     got1, got2 = _received(c1o), _received(c2o)
     info = next(e for e in _lines(c1o) if e["ev"] == "serverInfo")
     t0 = info["dataStartTime"]["sec"] * 10**9 + info["dataStartTime"]["nsec"]
-    seek_to = t0 + 60 * 10**9
+    seek_to = t0 + 200 * 10**9
     # c1 subscribed before the first tick: every data stream equal, payload for payload
     streams = ["raw", "sample", "estimate", "leak", "gains", "command"]
     for s in streams:
@@ -133,13 +142,14 @@ def test_replay_live_late_joiner_seek_and_a_stuck_client(tmp_path: Path) -> None
     for topic, items in got1.items():
         if "/health/" in topic:
             assert _contiguous(items, want[topic]), topic
-    # c2 (late): the latched values first, then contiguous with the recording
-    kinds2 = [json.loads(e)["kind"] for e in got2["hrsg/u1/event"]]
-    assert kinds2[:3] == ["replay.start", "model.ready", "leak.setup"] or \
-        set(kinds2[:3]) == {"replay.start", "model.ready", "leak.setup"}
+    # c2 (late): the latched setup events first (the bridge's own client events aside:
+    # its connection is announced while it subscribes), the data contiguous with the
+    # recording from the latched value on
+    kinds2 = [json.loads(e)["kind"] for e in _not_ours(got2["hrsg/u1/event"])]
+    assert set(kinds2[:3]) == {"replay.start", "model.ready", "leak.setup"}, kinds2[:6]
     for s in streams:
         topic = f"hrsg/u1/{s}"
-        assert _contiguous(got2[topic], want[topic]), topic
+        assert _contiguous(_joined(got2[topic]), want[topic]), topic
     n_late = len(want["hrsg/u1/gains"]) - len(got2["hrsg/u1/gains"])
     assert n_late >= 150 - 1, "c2 did join late"
     # the seek moved the replay: a replay.pass to the target, then samples from it
@@ -183,9 +193,7 @@ listen = "127.0.0.1:{port}"
     up = subprocess.Popen([*HRSG, "-q", "up", "--config", str(site), "--timeout", "90"],
                           cwd=REPO, env=env)
     try:
-        c1 = _client(port, c1o, "--play-on-ready", "--speed", "600", "--until-topic",
-                     "hrsg/u1/event", "--until-text", '"kind":"replay.end"', "--linger",
-                     "1.5", "--max-s", "90")
+        c1 = _client(port, c1o, "--play-on-ready", "--speed", "600", "--max-s", "90")
         c1.wait(timeout=120)
         assert up.wait(timeout=60) == 0
     finally:
