@@ -57,9 +57,11 @@ test: lint typecheck unit
 soak: setup system-deps foxglove-client
 	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider
 
-# benchmarks/foxglove_bridge.py (not in run_all) needs `make foxglove-client`.
+# The whole table (under 10 minutes): prints it and writes docs/benchmarks.md and the
+# README's figures. BENCH_ARGS adds options (e.g. --repo ../main-checkout for ratios).
+# benchmarks/foxglove_bridge.py (not in the table) needs `make foxglove-client`.
 bench: setup
-	$(BIN)/python benchmarks/run_all.py
+	$(BIN)/python benchmarks/run_all.py --write $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .ruff_cache .pytest_cache .hypothesis $(FOXJS)/node_modules

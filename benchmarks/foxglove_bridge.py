@@ -25,23 +25,36 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from services.runtime.config import RecordOptions, ReplayOptions, RunConfig  # noqa: E402
+from dataclasses import replace  # noqa: E402
+
+from benchmarks import runs  # noqa: E402
+from services.runtime.config import RunConfig  # noqa: E402
 from services.runtime.pipeline_run import run_replay  # noqa: E402
 from services.storage.mcap_store import iter_messages  # noqa: E402
 from services.transport.zenoh_bus import free_tcp_port  # noqa: E402
 from tests.services.export import write_export  # noqa: E402
-from tests.services.fakes import pipeline_off  # noqa: E402
 
 CLIENT = REPO / "tests" / "foxglove" / "client.mjs"
+
+# the replay recorded, with the bridge: no models, so the bridge's cost is not hidden
+DECLARED: dict[str, tuple[str, ...]] = {"bridge": (*runs.RECORD_ONLY, "foxglove")}
+
+
+def bridge_config(csv: Path, out: Path, port: int) -> RunConfig:
+    """The replay (as fast as possible) -> recorder + the Foxglove bridge on ``port``."""
+    cfg = runs.run_config(csv, DECLARED["bridge"], out=out)
+    return replace(cfg, services_cfg={"foxglove": {"listen": f"127.0.0.1:{port}",
+                                                   "playback": False}})
+
+
+def declared_runs(csv: Path) -> dict[str, runs.Run]:
+    """Each run of this benchmark as it is built (``tests/test_benchmarks.py``)."""
+    return {"bridge": bridge_config(csv, Path("bridge.mcap"), 8765)}
 
 
 def run(csv: Path, out: Path, client: str | None) -> dict[str, object]:
     port = free_tcp_port()
-    off = {k: v for k, v in pipeline_off().items() if k != "foxglove"}
-    cfg = RunConfig(replay=ReplayOptions(file=str(csv), afap=True, progress=False),
-                    record=RecordOptions(out=str(out)),
-                    services_cfg={**off, "foxglove": {"listen": f"127.0.0.1:{port}",
-                                                      "playback": False}})
+    cfg = bridge_config(csv, out, port)
     proc = None
     log = out.with_suffix(".client.jsonl")
     if client is not None:
@@ -87,9 +100,9 @@ def main() -> None:
         print(f"{a.hours:g} h replay (afap), replay -> recorder + foxglove bridge, "
               f"{res['none'][0]['ticks']:,} ticks, {a.runs} runs each")
         for c, rs in res.items():
-            runs = ", ".join(f"{float(str(r['rtf'])):,.0f}" for r in rs)
+            each = ", ".join(f"{float(str(r['rtf'])):,.0f}" for r in rs)
             print(f"  client {c:<7} real-time factor median {med[c]:>9,.0f}x  "
-                  f"(runs {runs}); "
+                  f"(runs {each}); "
                   f"bridge forwarded {rs[0]['forwarded']:,}; lagging events "
                   f"{[r['lagging_events'] for r in rs]}; client got "
                   f"{[r['client_samples'] for r in rs]} samples, missed "
