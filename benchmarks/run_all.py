@@ -548,6 +548,9 @@ OTHERS: list[tuple[str, str]] = [
      "random plants the model was not tuned on: leak detection, offsets, control"),
     ("benchmarks/leak_eval.py, control_eval.py, fit.py, closed_loop.py",
      "detection, control and identification figures on the simulator"),
+    ("benchmarks/foxglove_bridge.py [--hours H] [--runs N]",
+     "replay and recorder with the Foxglove bridge: no client, a reading client, a stuck "
+     "client (needs make foxglove-client)"),
 ]
 
 
