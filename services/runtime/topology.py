@@ -234,6 +234,13 @@ def has_opcua_out(cfg: RunConfig) -> bool:
     return cfg.services_cfg.get("opcua_out") is not None
 
 
+def has_foxglove(cfg: RunConfig) -> bool:
+    """A Foxglove bridge: ``[services.foxglove]`` with ``listen`` or ``port`` (``hrsg
+    replay --foxglove`` sets ``listen``)."""
+    table = cfg.services_cfg.get("foxglove") or {}
+    return "listen" in table or "port" in table
+
+
 def proposed(cfg: RunConfig) -> bool:
     """The PINN gains serve the proposed controller only."""
     return cfg.controller == "proposed"
@@ -260,7 +267,9 @@ STREAMS = (
 
 PIPELINE = Topology(STREAMS, (
     Stage("recorder", "services.stages.recorder:build", inputs=(ALL_STREAMS,),
-          wanted=has_record),
+          wanted=has_record, options="services.stages.recorder:RecorderOptions"),
+    Stage("foxglove", "services.stages.foxglove_bridge:build", inputs=(ALL_STREAMS,),
+          wanted=has_foxglove, options="services.stages.foxglove_bridge:FoxgloveOptions"),
     Stage("leakage", "services.stages.leakage:build", inputs=("sample", "estimate"),
           outputs=("leak",), options="services.stages.leakage:LeakageOptions",
           prepare="services.stages.leakage:prepare"),

@@ -18,6 +18,9 @@
   records), or after a stop request once that is done or ``drain_timeout_s`` passed; then
   writes the summary and the audit manifest beside each file. A service whose token comes
   back (restarted under ``hrsg up``) is no longer counted as lost.
+- ``[services.recorder] mode = "ring"`` (:class:`RecorderOptions`): nothing is written
+  but snapshots around trigger events (``snapshot_on``), from ``before`` ahead of each to
+  ``after`` past the last, one MCAP each (:mod:`services.storage.ring_store`).
 """
 
 from __future__ import annotations
@@ -27,12 +30,15 @@ from typing import Any
 
 import msgspec
 
-from pipeline import __version__
+from pipeline import __version__, ring
 from pipeline.errors import UsageError
-from services.runtime.config import RunConfig, to_dict
+from services.runtime.config import RunConfig, parse_time_spec, run_period_s, to_dict
 from services.runtime.liveness import Liveness
+from services.runtime.loader import Options, options
 from services.runtime.service import Service
+from services.runtime.topology import topology_of
 from services.storage.mcap_store import Recording, RecordingHeader
+from services.storage.ring_store import RingSink
 from services.transport import keys
 from services.transport.bus import Bus, Received, Subscription
 from services.transport.clock import Clock
@@ -50,6 +56,59 @@ class _Stamp(msgspec.Struct, forbid_unknown_fields=False):
 
 
 _stamp = msgspec.json.Decoder(_Stamp)
+
+RING_GRACE_S = 600.0  # ring mode: a paced stream further behind the samples than this [s] ...
+RING_GRACE_TICKS = 8192  # ... or this many ticks, whichever is longer, is taken for stopped:
+#                          far beyond the lag of a joined service at full speed (its
+#                          4,096-sample queue and 1,024 read ahead)
+RING_SLACK_S = 60.0  # ring mode: a message may be stamped this far ahead of its stream [s]
+RING_SLACK_TICKS = 4  # ... or this many ticks (raw rows come before their tick's sample)
+
+
+class RecorderOptions(Options, frozen=True):
+    """``[services.recorder]``: how the recorder writes (``[record]`` says where)."""
+
+    mode: str = "file"  # file: every stream into [record] out; ring: snapshots only
+    snapshot_on: tuple[str, ...] = ("leak.confirmed",)  # ring: Event kinds that trigger
+    before: str | float = "10m"  # ring: plant time kept ahead of a trigger (90s, 10m, 1h;
+    #                              a number: seconds)
+    after: str | float = "30m"  # ring: plant time recorded past the last trigger (likewise)
+
+    def __post_init__(self) -> None:
+        where = "[services.recorder]"
+        if self.mode not in ("file", "ring"):
+            raise ValueError(f"{where} mode: expected file or ring, not {self.mode!r}")
+        if not self.snapshot_on or not all(self.snapshot_on):
+            raise ValueError(f"{where} snapshot_on: name at least one event kind")
+        for name in ("before", "after"):
+            if _duration_ns(getattr(self, name)) is None:
+                raise ValueError(f"{where} {name}: {getattr(self, name)!r} is not a "
+                                 "duration (90s, 10m, 1h)")
+
+    def ring_config(self, period_s: float) -> ring.RingConfig | None:
+        """The ring's configuration for a run ticking every ``period_s``; None unless
+        ``mode = "ring"``."""
+        if self.mode != "ring":
+            return None
+        before, after = _duration_ns(self.before), _duration_ns(self.after)
+        assert before is not None and after is not None  # checked in __post_init__
+        grace_s = max(RING_GRACE_S, RING_GRACE_TICKS * period_s)
+        slack_s = max(RING_SLACK_S, RING_SLACK_TICKS * period_s)
+        return ring.RingConfig(before_ns=before, after_ns=after,
+                               triggers=frozenset(self.snapshot_on),
+                               grace_ns=round(grace_s * 1e9), slack_ns=round(slack_s * 1e9))
+
+
+def _duration_ns(text: str | float) -> int | None:
+    """``"10m"`` (or ``"+10m"``, ``"600"`` seconds) -> ns; None when it is not a duration."""
+    s = str(text).strip()
+    try:
+        spec = parse_time_spec(s if s.startswith("+") else f"+{s}")
+    except ValueError:
+        return None
+    if spec.offset_ns is None or spec.offset_ns < 0:
+        return None
+    return spec.offset_ns
 
 
 def run_metadata(cfg: RunConfig) -> dict[str, str]:
@@ -77,9 +136,10 @@ class RecorderService(Service):
         if cfg.record is None:
             raise UsageError("the recorder needs [record] options (an output file)")
         self.opts = cfg.record
+        self.mode = options(cfg, self.name, RecorderOptions)  # [services.recorder]
         self.expected = set(cfg.services) - {self.name}  # every other service of the run
         self.liveness: Liveness | None = None  # fed the events it records (setup)
-        self._recording: Recording | None = None
+        self._recording: Recording | RingSink | None = None
         self._sub: Subscription | None = None
         self._kinds: dict[str, int] = {}  # key -> 0 plain, 1 event, 2 health
         self._last_log_ns = 0
@@ -101,10 +161,17 @@ class RecorderService(Service):
             attachments.append(("tags.toml", "application/toml", cfg.tagmap_text.encode()))
         header = RecordingHeader(run_metadata(cfg), tuple(attachments), self.clock.wall_ns())
         o = self.opts
-        self._recording = Recording(
-            o.out, header, split_size_mb=o.split_size_mb, split_duration_s=o.split_duration_s,
-            chunk_size_bytes=o.chunk_size_bytes, compression=o.compression,
-            manifest=o.manifest, run_id=cfg.run_id)
+        ring_cfg = self.mode.ring_config(run_period_s(cfg))
+        if ring_cfg is None:
+            self._recording = Recording(
+                o.out, header, split_size_mb=o.split_size_mb,
+                split_duration_s=o.split_duration_s, chunk_size_bytes=o.chunk_size_bytes,
+                compression=o.compression, manifest=o.manifest, run_id=cfg.run_id)
+        else:  # one Recording per snapshot (no size or duration splits)
+            paced = frozenset(st.name for st in topology_of(cfg).streams if st.watched)
+            self._recording = RingSink(
+                o.out, header, ring_cfg, paced, chunk_size_bytes=o.chunk_size_bytes,
+                compression=o.compression, manifest=o.manifest, run_id=cfg.run_id)
         self._next_flush_ns = self.clock.monotonic_ns() + self._flush_period_ns
         self.liveness = Liveness(self.bus, self.unit, self.clock, events=False)
         self._sub = self.bus.subscribe(keys.ALL, capacity=8192)
@@ -270,6 +337,8 @@ class RecorderService(Service):
                  ended=sorted(self.ended_services), lost=sorted(self.lost_services),
                  unparsed=self.unparsed, duplicate_events=self.duplicate_events,
                  finished_mono_ns=self._finished_mono_ns)
+        if isinstance(rec, RingSink):
+            r.update(rec.result())
         return r
 
 
