@@ -7,7 +7,7 @@ HRSG    := $(BIN)/hrsg
 DEMO    := recordings/demo/demo-leak-ramp6.csv
 FOXJS   := tests/foxglove
 
-.PHONY: all setup demo test lint typecheck unit soak bench clean system-deps foxglove-client
+.PHONY: all setup demo demo-live test lint typecheck unit soak reliability bench clean system-deps foxglove-client
 
 all: test
 
@@ -43,6 +43,11 @@ demo: setup
 	@mkdir -p runs
 	$(BIN)/python -m hrsg.demo
 
+# Shadow mode beside a simulated DCS over OPC UA: dcs-sim at 10x, hrsg up for 2 min, the report.
+demo-live: setup
+	@mkdir -p runs
+	$(BIN)/python -m hrsg.demo_live
+
 lint: setup
 	$(BIN)/ruff check pipeline services schemas hrsg tests benchmarks
 
@@ -56,6 +61,10 @@ test: lint typecheck unit
 
 soak: setup system-deps foxglove-client
 	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider
+
+# OPC UA faults under hrsg up (server killed/restarted, a 30 s blackhole; about 8 minutes).
+reliability: setup
+	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider tests/opcua -s
 
 # The whole table (under 10 minutes): prints it and writes docs/benchmarks.md and the
 # README's figures. BENCH_ARGS adds options (e.g. --repo ../main-checkout for ratios).

@@ -546,6 +546,9 @@ OTHERS: list[tuple[str, str]] = [
      "and exception archives"),
     ("benchmarks/unseen.py --plants N --first-seed 10000",
      "random plants the model was not tuned on: leak detection, offsets, control"),
+    ("benchmarks/opcua.py [--units N --seconds S]",
+     "the OPC UA source under load: 600 monitored items (50 units), notification -> "
+     "sample latency, lost notifications, CPU"),
     ("benchmarks/leak_eval.py, control_eval.py, fit.py, closed_loop.py",
      "detection, control and identification figures on the simulator"),
     ("benchmarks/foxglove_bridge.py [--hours H] [--runs N]",

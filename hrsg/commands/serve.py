@@ -27,7 +27,8 @@ DESCRIPTION = (
     "waits until every service the site configuration implies is up (liveliness tokens "
     "hrsg/<unit>/health/*) before it starts, and stops cleanly on Ctrl-C or SIGTERM. "
     "'hrsg serve router' runs a Zenoh router (a Python session in router mode) for "
-    "multi-host deployments where no zenohd runs."
+    "multi-host deployments where no zenohd runs. 'hrsg serve dcs-sim' runs a simulated "
+    "DCS behind an OPC UA server (docs/deployment.md)."
 )
 
 ROUTER_DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -36,11 +37,14 @@ ROUTER_DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("service", metavar="SERVICE",
                    help="service name (replay, recorder, and those registered later) or "
-                   "'router'")
+                   "'router' or 'dcs-sim'")
     p.add_argument("--config", metavar="site.toml", help="site configuration")
     p.add_argument("--spec", metavar="RUN.json", help=argparse.SUPPRESS)  # process runner
     p.add_argument("--result", metavar="OUT.json", help=argparse.SUPPRESS)  # process runner
     add_zenoh_arguments(p)
+    from services.ops import dcs_sim  # light: its heavy imports wait for a simulator
+
+    dcs_sim.add_arguments(p)  # hrsg serve dcs-sim: a simulated DCS (OPC UA server)
 
 
 def _router(args: argparse.Namespace) -> int:
@@ -93,6 +97,10 @@ def run(args: argparse.Namespace) -> int:
     split_modes(args)
     if args.service == "router":
         return _router(args)
+    if args.service == "dcs-sim":
+        from services.ops import dcs_sim
+
+        return dcs_sim.serve(args)
     from services.runtime import exits, registry
     from services.runtime.config import RunConfig, from_json, load_site_config
     from services.runtime.pipeline_run import prepare

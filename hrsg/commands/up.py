@@ -12,10 +12,11 @@ from pipeline.errors import UsageError
 NAME = "up"
 HELP = "run every service of a site configuration as supervised processes (shadow mode)"
 DESCRIPTION = (
-    "Start every service the site configuration implies (a source: [replay] or the live tail "
-    "[services.tail]; the pipeline services; the recorder with [record]) each in its own "
-    "process, under a supervisor that restarts a crashed or hung service with exponential "
-    "backoff and reports every restart as an Event (hrsg/<unit>/event, source supervisor). "
+    "Start every service the site configuration implies (a source: [replay], the live tail "
+    "[services.tail] or the OPC UA source [services.opcua]; the pipeline services; the "
+    "recorder with [record]) each in its own process, under a supervisor that restarts a "
+    "crashed or hung service with exponential backoff and reports every restart as an "
+    "Event (hrsg/<unit>/event, source supervisor). "
     "--only runs a subset on this host (multi-host deployments: docs/deployment.md). "
     "Ctrl-C or SIGTERM stops everything cleanly (the recording is finished). Nothing is "
     "written to a DCS: the controller's output is advisory unless [services.controller] "
@@ -51,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from services.runtime.loader import check_run
     from services.runtime.pipeline_run import prepare
     from services.runtime.stop import StopControl, stop_on_signals
+    from services.runtime.topology import topology_of
     from services.stages.model import wants_model
     from services.stages.tail import resolve_site_paths
     from services.transport.clock import WallClock
@@ -64,9 +66,11 @@ def run(args: argparse.Namespace) -> int:
     quiet = bool(getattr(args, "quiet", False))
     check_run(cfg)  # the whole site configuration, before anything starts
     names = registry.selected(cfg)
-    if "replay" in names and (not only or "replay" in only):
+    sources = topology_of(cfg).sources()
+    if any(n in sources and (not only or n in only) for n in names):
         # The run's model once, for every child (and every restart) of this supervisor,
-        # when one of its services needs it (services.stages.model).
+        # when one of its services needs it (services.stages.model): from the replay's
+        # input, --model, or the unit model a live source's tag map names.
         model = wants_model(replace(cfg, services=only or names))
         cfg, source = prepare(replace(cfg, command_line=tuple(sys.argv)), model=model,
                               progress=None if quiet else _say)
@@ -76,8 +80,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, services=names, run_id=cfg.run_id or new_run_id(),
                       command_line=tuple(sys.argv))
     if not cfg.services:
-        raise UsageError("nothing to run: the site configuration names no source ([replay] "
-                         "or [services.tail]) and no recording ([record])")
+        raise UsageError("nothing to run: the site configuration names no source ([replay], "
+                         "[services.tail] or [services.opcua]) and no recording ([record])")
+    registry.preflight(cfg, only)  # a live source's own check (OPC UA: connect once)
     opts = supervisor_options(cfg, only)
     stop = StopControl()
     verbose = int(getattr(args, "verbose", 0))

@@ -8,11 +8,15 @@ at hundreds of thousands of rows per second.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.signals import SIGNALS, Resample
+
+if TYPE_CHECKING:
+    from pipeline.opcua.config import OpcuaSourceOptions
 
 # Quality codes in TickBatch.quality, indexing pipeline.signals.QUALITIES.
 Q_GOOD, Q_BAD, Q_QUESTIONABLE, Q_SUBSTITUTED, Q_STALE = 0, 1, 2, 3, 4
@@ -22,7 +26,7 @@ Q_GOOD, Q_BAD, Q_QUESTIONABLE, Q_SUBSTITUTED, Q_STALE = 0, 1, 2, 3, 4
 class SourceOptions:
     """``[source]`` table of a tag map (DESIGN section 6)."""
 
-    format: str | None = None  # long | wide | parquet | mcap; None = detect from content
+    format: str | None = None  # long | wide | parquet | mcap | opcua; None = detect from content
     timezone: str = "UTC"  # IANA zone for timestamps without an offset
     timestamp_format: str | None = None  # strptime format; None = ISO-8601
     period_s: float = 1.0  # resampling tick [s]
@@ -36,6 +40,8 @@ class SourceOptions:
     # this long at most, to the end of the file too [s]; PI's CompMax default, 8 h
     header_line: int | None = None  # CSV: 1-based line of the header; None = detect (the
     # first line whose fields match the data lines after it; preamble lines are skipped)
+    # Extensions (issue 17):
+    opcua: OpcuaSourceOptions | None = None  # format = "opcua": endpoint, security, ...
 
 
 @dataclass(frozen=True)
@@ -59,6 +65,7 @@ class SignalMap:
     max_gap_s: float | None = None  # this signal's own limit [s]: analog, no interpolation
     # across a longer gap; step signal, the longest hold. None = the [source] default
     # (max_gap_s for analog signals, hold_max_s for step signals)
+    node: str | None = None  # format = "opcua": NodeId or browse path (``tag`` then holds it too)
 
 
 @dataclass(frozen=True)

@@ -162,22 +162,16 @@ class RunConfig:
 
 
 def run_period_s(cfg: RunConfig) -> float:
-    """The run's tick period [s]: ``cfg.period_s``, else the tail's tag map's ``period_s``
-    (a live source), else 1 s. Every service sizes its watchdogs, windows and horizons on
-    it; none assumes 1 s."""
+    """The run's tick period [s]: ``cfg.period_s``, else the ``period_s`` of the tag map
+    its live source reads (a source stage that declares ``tagmap``: the tail, OPC UA),
+    else 1 s. Every service sizes its watchdogs, windows and horizons on it; none
+    assumes 1 s."""
     if cfg.period_s is not None:
         return cfg.period_s
-    tail = cfg.services_cfg.get("tail")
-    if isinstance(tail, dict) and tail.get("file"):
-        from pipeline.historian.tagmap import default_tagmap_for, load_tagmap
+    from services.runtime.topology import live_tagmap
 
-        try:
-            tm = load_tagmap(tail["tags"]) if tail.get("tags") else \
-                default_tagmap_for(tail["file"])
-            return tm.source.period_s
-        except (OSError, ValueError):
-            pass  # the tail reports its own tag-map errors
-    return 1.0
+    tm = live_tagmap(cfg)
+    return 1.0 if tm is None else float(tm.source.period_s)
 
 
 def new_run_id() -> str:
@@ -224,7 +218,7 @@ def load_site_config(path: str) -> RunConfig:
     load_config`: unknown keys refused, the file, line and key in the error); the
     ``[services.NAME]`` tables are checked against their stages by
     :func:`services.runtime.loader.check_run` (``hrsg up``, ``hrsg serve``)."""
-    from services.runtime.loader import load_config, locate
+    from services.runtime.loader import load_config, locate, site_relative
 
     try:
         with open(path, "rb") as f:
@@ -259,6 +253,7 @@ def load_site_config(path: str) -> RunConfig:
         raise ConfigError(f"[services] {bad[0]}: expected a table [services.{bad[0]}]",
                           file=path, line=locate(path, "services", bad[0]))
     extra = load_config(dict[str, str], sv.get("extra"), "services.extra", file=path)
+    tables = site_relative(tables, extra, base)  # paths the stages' options declare
     top = load_config(_SiteTop, {k: data[k] for k in known - {"zenoh", "replay", "record",
                                                               "services"} if k in data},
                       "", file=path)

@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import re
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, TypeVar
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import msgspec
 
@@ -41,9 +42,36 @@ TABLES = {
 
 class Options(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Base of the stages' options structs: ``[services.NAME] enabled = false`` leaves the
-    stage out of a run (services.runtime.topology); unknown keys are refused."""
+    stage out of a run (services.runtime.topology); unknown keys are refused.
+    ``site_paths`` names the options that are file paths: in a site file, relative to
+    its folder (:func:`site_relative`)."""
 
+    site_paths: ClassVar[tuple[str, ...]] = ()  # options holding paths (site-relative)
     enabled: bool = True  # take part in runs that want this stage
+
+
+def site_relative(tables: Mapping[str, dict[str, Any]], extra: Mapping[str, str],
+                  base: Path) -> dict[str, dict[str, Any]]:
+    """``[services.NAME]`` tables of a site file with the paths their options struct
+    declares (``Options.site_paths``) made relative to the file's folder ``base``;
+    tables of unknown services are left for :func:`check_run` to refuse."""
+    from services.runtime.config import RunConfig
+
+    topo = topology_of(RunConfig(extra=dict(extra)))
+    known = set(topo.names())
+    out: dict[str, dict[str, Any]] = {}
+    for name, table in tables.items():
+        spec = topo.stage(name).options if name in known else None
+        paths: tuple[str, ...] = ()
+        if spec is not None:
+            paths = getattr(load_object(spec, f"[services.{name}] options"), "site_paths", ())
+        t = dict(table)
+        for k in paths:
+            v = t.get(k)
+            if isinstance(v, str) and v and not Path(v).is_absolute():
+                t[k] = str(base / v)
+        out[name] = t
+    return out
 
 
 def load_config(cls: type[T], table: Mapping[str, Any] | None, section: str, *,

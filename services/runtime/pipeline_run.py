@@ -24,7 +24,7 @@ from services.runtime.processes import run_in_processes
 from services.runtime.service import Service
 from services.runtime.stop import StopControl, stop_on_signals
 from services.runtime.threads import run_in_threads
-from services.runtime.topology import topology_of
+from services.runtime.topology import live_tagmap, topology_of
 from services.stages.replay import ReplayService
 from services.storage.mcap_store import manifest_path
 from services.storage.sources import OpenedSource, open_source
@@ -155,6 +155,9 @@ def prepare(cfg: RunConfig, source: OpenedSource | None = None, *, model: bool =
                       period_s=cfg.period_s if cfg.period_s is not None else source.period_s,
                       tagmap_text=None if tm is None else tm.text,
                       tagmap_path=None if tm is None else tm.path)
+    elif (live := live_tagmap(cfg)) is not None:  # a live source: its tag map, for the audit
+        cfg = replace(cfg, period_s=cfg.period_s if cfg.period_s is not None
+                      else live.source.period_s, tagmap_text=live.text, tagmap_path=live.path)
     if model and cfg.model is None:
         from services.stages.model import prepare_run_model  # numpy, scipy: only when run
 

@@ -85,3 +85,14 @@ def precompute(cfg: RunConfig, model: Any) -> dict[str, Any]:
             if value is not None:
                 out[name] = value
     return out
+
+
+def preflight(cfg: RunConfig, only: tuple[str, ...] = ()) -> None:
+    """Each declared ``preflight(cfg)`` of ``cfg``'s run (of ``only`` when given), before
+    ``hrsg up`` starts any child: a live source that talks to the outside checks its
+    configuration there (bad configuration: InputError, one line and exit status 2)."""
+    topo = topology_of(cfg)
+    for name in cfg.services or selected(cfg):
+        st = topo.stage(name)
+        if st.preflight is not None and (not only or name in only):
+            load_object(st.preflight, f"service {name!r} preflight")(cfg)

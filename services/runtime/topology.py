@@ -71,7 +71,12 @@ class Stage:
     to do ahead of ``build`` (torch); ``prepare`` names ``prepare(cfg, model) -> value``:
     start-up work without torch (steam tables, the CUSUM threshold), done beside the
     model's identification and handed to ``build(..., prepared=value)``
-    (:mod:`services.runtime.startup`).
+    (:mod:`services.runtime.startup`). ``tagmap`` names ``tagmap(cfg) -> TagMap | None``
+    of a live source: the tag map it reads, which gives a run without a replay file its
+    tick (``period_s``), its audit record and the unit's reference model (``[unit]
+    model``). ``preflight`` names ``preflight(cfg)``: a check ``hrsg up`` runs before it
+    starts any child (a source that talks to the outside connects once; bad configuration
+    is one line and exit status 2 there, not a restart loop).
     """
 
     name: str  # key chunk of hrsg/<unit>/health/<name>, `hrsg serve NAME`
@@ -83,6 +88,8 @@ class Stage:
     options: str | None = None  # "module:Struct" of [services.NAME]
     prewarm: str | None = None  # "module:function(cfg)"
     prepare: str | None = None  # "module:function(cfg, model) -> picklable | None"
+    tagmap: str | None = None  # "module:function(cfg) -> TagMap | None" (a live source)
+    preflight: str | None = None  # "module:function(cfg)": hrsg up's check before the start
 
 
 class _Named(Protocol):
@@ -217,6 +224,16 @@ def has_tail(cfg: RunConfig) -> bool:
     return "file" in (cfg.services_cfg.get("tail") or {})
 
 
+def has_opcua(cfg: RunConfig) -> bool:
+    """A live OPC UA source: ``[services.opcua]`` with a tag map (services.stages.opcua)."""
+    return "tags" in (cfg.services_cfg.get("opcua") or {})
+
+
+def has_opcua_out(cfg: RunConfig) -> bool:
+    """The advisory on our own OPC UA server: a ``[services.opcua_out]`` table."""
+    return cfg.services_cfg.get("opcua_out") is not None
+
+
 def has_foxglove(cfg: RunConfig) -> bool:
     """A Foxglove bridge: ``[services.foxglove]`` with ``listen`` or ``port`` (``hrsg
     replay --foxglove`` sets ``listen``)."""
@@ -264,14 +281,35 @@ PIPELINE = Topology(STREAMS, (
     Stage("gains", "services.stages.gains:build", inputs=("sample", "estimate", "leak"),
           outputs=("gains",), wanted=proposed, options="services.stages.gains:GainsOptions",
           prewarm="services.stages.gains:prewarm"),
+    Stage("opcua_out", "services.stages.opcua_out:build",
+          inputs=("sample", "command", "gains", "leak"), wanted=has_opcua_out,
+          options="services.stages.opcua_out:OpcuaOutOptions"),
     Stage("plant", "services.stages.plant:build", inputs=("disturbance", "command"),
           outputs=("sample",), wanted=twin, options="services.stages.plant:PlantOptions",
           prepare="services.stages.plant:prepare"),
     Stage("replay", "services.stages.replay:build", outputs=("raw", "sample", "disturbance"),
           source=True, wanted=has_replay),
     Stage("tail", "services.stages.tail:build", outputs=("raw", "sample"), source=True,
-          wanted=has_tail, options="services.stages.tail:TailOptions"),
+          wanted=has_tail, options="services.stages.tail:TailOptions",
+          tagmap="services.stages.tail:tagmap"),
+    Stage("opcua", "services.stages.opcua:build", outputs=("raw", "sample"), source=True,
+          wanted=has_opcua, options="services.stages.opcua:OpcuaOptions",
+          tagmap="services.stages.opcua:tagmap", preflight="services.stages.opcua:preflight"),
 ))
+
+
+def live_tagmap(cfg: RunConfig) -> Any:
+    """The tag map of the run's live source (the first source of ``cfg``'s run that
+    declares ``tagmap``), or None: no such source, or it gives none."""
+    topo = topology_of(cfg)
+    names = cfg.services or topo.run_stages(cfg)
+    for name in names:
+        st = topo.stage(name)
+        if st.source and st.tagmap is not None:
+            tm = load_object(st.tagmap, f"service {name!r} tagmap")(cfg)
+            if tm is not None:
+                return tm
+    return None
 
 
 def topology_of(cfg: RunConfig) -> Topology:

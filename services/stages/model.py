@@ -21,7 +21,9 @@ and the ``config.json`` attachment hold the run configuration); with ``--record 
 it is also written to ``OUT.model.toml`` for reuse with ``--model``. A service built
 without a prepared model (``hrsg serve``, a test) resolves it itself the same way.
 
-**No replay file and no model** (a live feed): :class:`~pipeline.identify.window.WarmUp`
+**No replay file and no model** (a live feed): the unit's reference model when the live
+source's tag map names one (``[unit] model``, :func:`live_unit_model`), loaded as
+``--model`` is; otherwise :class:`~pipeline.identify.window.WarmUp`
 buffers the first ``fit_hours`` of samples and identifies the model from them; meanwhile
 the estimator runs on the prior (paper defaults) and the detector is held (it publishes
 ``normal`` with ``fault = "warming_up"``). Holding the streams back instead would stall
@@ -376,8 +378,23 @@ def resolve(cfg: RunConfig, progress: Callable[[str], None] | None = None) -> Ru
     opts = ModelOptions.from_run(cfg)
     cfg = _readable(cfg)
     if opts.model_file is None and cfg.replay is None:
-        return None
+        return _live_unit_model(cfg, opts)
     return _resolve(cfg, opts, progress)
+
+
+def live_unit_model(cfg: RunConfig) -> str | None:
+    """The unit's reference model that the tag map of the run's live source names
+    (``[unit] model``: the tail's, the OPC UA source's), or None."""
+    from services.runtime.topology import live_tagmap
+
+    tm = live_tagmap(cfg)
+    return None if tm is None else tm.unit_model
+
+
+def _live_unit_model(cfg: RunConfig, opts: ModelOptions) -> RunModel | None:
+    """A live feed without ``--model``: its tag map's unit model, else None (the warm-up)."""
+    path = live_unit_model(cfg)
+    return None if path is None else from_model_file(path, opts)
 
 
 def _readable(cfg: RunConfig) -> RunConfig:
@@ -482,8 +499,8 @@ def prepare_run_model(cfg: RunConfig, progress: Callable[[str], None] | None = N
         if got is not None:
             rm, secs = got
         else:
-            rm = None if opts.model_file is None and inputs.replay is None \
-                else _resolve(inputs, opts, progress)
+            rm = _live_unit_model(inputs, opts) if opts.model_file is None and \
+                inputs.replay is None else _resolve(inputs, opts, progress)
             secs = time.perf_counter() - t0
             su.here(rm)
     if rm is None:

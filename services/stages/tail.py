@@ -456,6 +456,19 @@ def build(cfg: RunConfig, bus: Bus, clock: Clock) -> TailService:
     return TailService(cfg, bus, clock)
 
 
+def tagmap(cfg: RunConfig) -> TagMap | None:
+    """The tag map the tail of ``cfg``'s run reads (its ``period_s`` and ``[unit] model``
+    are the run's: services.runtime.topology.live_tagmap), or None when there is none or
+    it cannot be read yet (the tail reports its own tag-map errors)."""
+    t = cfg.services_cfg.get(NAME)
+    if not isinstance(t, dict) or not t.get("file"):
+        return None
+    try:
+        return load_tagmap(t["tags"]) if t.get("tags") else default_tagmap_for(t["file"])
+    except (OSError, ValueError):
+        return None
+
+
 def resolve_site_paths(cfg: RunConfig, site_file: str) -> RunConfig:
     """``[services.tail]`` file and tags relative to the site TOML, made absolute."""
     t = cfg.services_cfg.get(NAME)
