@@ -27,6 +27,7 @@ from pipeline.identify.fit import FitOptions, NarxOptions, fit_ticks
 from pipeline.identify.modelfile import FittedModel
 from pipeline.leakage import ValveFit
 from pipeline.leakage.changepoint import find_change
+from pipeline.leakage.energy import SteamProperties, spray_series
 from pipeline.leakage.valvefit import (
     DEFAULT_LAGS_S,
     describe_extrapolation,
@@ -101,6 +102,26 @@ def _floor(signal: str, deadbands: Mapping[str, float] | None) -> float:
     return floor
 
 
+BALANCE_SIGNALS = ("m_steam", "T_dsh_in", "T_dsh_out", "T_spray", "p_steam")
+
+
+def balance_water(signals: Sequence[str], values: NDArray[np.float64],
+                  quality: NDArray[np.int8], props: SteamProperties | None = None
+                  ) -> NDArray[np.float64] | None:
+    """The water the DSH energy balance implies on each tick
+    (:func:`pipeline.leakage.energy.spray_series`; NaN where a signal is unusable or the
+    balance undefined), or None when one of :data:`BALANCE_SIGNALS` is not measured."""
+    col = {s: i for i, s in enumerate(signals)}
+    if any(s not in col for s in BALANCE_SIGNALS):
+        return None
+    cols = []
+    for s in BALANCE_SIGNALS:
+        x = values[:, col[s]]
+        cols.append(np.where(_usable(quality[:, col[s]], x), x, np.nan))
+    m, t_in, t_out, t_w, p = cols
+    return spray_series(props or SteamProperties(), m, t_in, t_out, t_w, p)
+
+
 def valve_stats(curve: ValveCurve, u: NDArray[np.float64], m: NDArray[np.float64],
                 ok: NDArray[np.bool_], period_s: float) -> ValveFit:
     """Lag and residual scales of a *given* valve curve on data (a model file's curve).
@@ -157,8 +178,9 @@ def identify(
     (for the fit report). Deterministic: the same ticks give the same model.
 
     Not the event: without a model, the window is cut before the first change of the valve
-    residual (:func:`pipeline.leakage.changepoint.find_change`), so a fault that starts in
-    it is not learnt, and a warning says where. A model that carries its own valve
+    residual or, where the DSH energy balance is measured (:func:`balance_water`), of the
+    meter against the balance (:func:`pipeline.leakage.changepoint.find_change`), so a fault
+    that starts in it is not learnt, and a warning says where. A model that carries its own valve
     statistics and noise (``[valve_fit]``, ``[noise]``: the unit's reference model from
     ``hrsg fit`` on healthy data, named ``model_origin``) is used as it is: nothing is learnt
     from this window. ``valve_full_scale``: the demand at full travel (the prior of the
@@ -171,16 +193,22 @@ def identify(
     source = "file" if model is not None else "fit"
     if model is None and "u_cmd" in col and "m_spray" in col and n:
         # Not the event: fit on the stretch before the first change of the valve residual
+        # or of the meter against the energy balance
         u0, m0 = values[:, col["u_cmd"]], values[:, col["m_spray"]]
         ok0 = _usable(quality[:, col["u_cmd"]], u0) & _usable(quality[:, col["m_spray"]], m0)
-        ch = find_change(u0, m0, ok0, period, full_scale=valve_full_scale)
+        water = balance_water(sig, values, quality)
+        ch = find_change(u0, m0, ok0, period, water=water, full_scale=valve_full_scale)
         if ch is not None:
             cut = ch.index
+            what = ("the spray meter's reading against the DSH energy balance changed by "
+                    f"{ch.shift_kg_s:+.3f} kg/s there (a meter offset?)"
+                    if ch.channel == "balance" else
+                    f"the valve residual changed by {ch.shift_kg_s:+.3f} kg/s there (a leak, "
+                    "a meter or positioner offset?)")
             warnings.append(
-                f"identification window cut at {_iso(int(t_ns[cut]))}: the valve residual "
-                f"changed by {ch.shift_kg_s:+.3f} kg/s there (a leak, a meter or positioner "
-                f"offset?); the model is fitted on the {(cut * period) / 3600:.2f} h before "
-                f"it, so that change stays visible to the detector")
+                f"identification window cut at {_iso(int(t_ns[cut]))}: {what}; the model is "
+                f"fitted on the {(cut * period) / 3600:.2f} h before it, so that change "
+                f"stays visible to the detector")
             t_ns, values, quality = t_ns[:cut], values[:cut], quality[:cut]
             n = cut
     if model is None:
