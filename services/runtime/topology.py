@@ -302,8 +302,11 @@ def live_tagmap(cfg: RunConfig) -> Any:
     """The tag map of the run's live source (the first source of ``cfg``'s run that
     declares ``tagmap``), or None: no such source, or it gives none."""
     topo = topology_of(cfg)
+    known = set(topo.names())
     names = cfg.services or topo.run_stages(cfg)
     for name in names:
+        if name not in known:  # a name the topology does not declare has no tag map
+            continue
         st = topo.stage(name)
         if st.source and st.tagmap is not None:
             tm = load_object(st.tagmap, f"service {name!r} tagmap")(cfg)
