@@ -393,11 +393,19 @@ def analyze(
 def _not_computed(k: dict[str, Any], services: str) -> list[str]:
     """One note naming the KPIs that are null, and the services the recording ran (its
     ``hrsg.run`` metadata), so a run without some services says what it cannot score."""
-    null = [info.label for key, info in kpi.KPI_INFO.items() if key in k and k[key] is None]
+    notes: list[str] = []
+    data_bound = set()
+    if k.get("false_alarms_per_day", 0) is None and k.get("false_alarms") is not None \
+            and k.get("leak_free_s") == 0:  # the services ran; the data has no such time
+        data_bound.add("false_alarms_per_day")
+        notes.append("not computed: false alarms per day (the truth has a leak on every tick: "
+                     "no leak-free time to count false alarms over)")
+    null = [info.label for key, info in kpi.KPI_INFO.items()
+            if key in k and k[key] is None and key not in data_bound]
     if not null:
-        return []
+        return notes
     ran = f" (the recording ran {services.replace(',', ', ')})" if services else ""
-    return [f"not computed{ran}: {'; '.join(dict.fromkeys(null))}"]
+    return [f"not computed{ran}: {'; '.join(dict.fromkeys(null))}", *notes]
 
 
 @dataclass(frozen=True)
