@@ -53,7 +53,6 @@ from pipeline.fleet.rows import LeakFindings, RunResult, failed_row, leak_findin
 from pipeline.fleet.spec import RunKind, parse_run
 from pipeline.fleet.tasks import TaskSpec, iso
 from pipeline.messages import LeakStatus, PlantSample
-from pipeline.signals import QUALITIES
 
 NS = 1_000_000_000
 BATCH_TICKS = 4096  # ticks per TickBatch read (the replay's default batch_ticks)
@@ -134,7 +133,7 @@ def read_model_window(task: TaskSpec, cfg: Any, sl: Slice) -> Any:
     reads its identification window (``read_window``), file after file (a file whose first
     tick lies beyond the window is not read); the tag map's deadbands, valve full scale and
     ``[unit] model`` are the first file's."""
-    from services.storage.sources import Window, read_window
+    from services.storage.sources import Window, align_columns, read_window
 
     hi = task.warm_start_ns + round(task.fit_hours * 3600 * NS)
     parts: list[Window] = []
@@ -152,7 +151,7 @@ def read_model_window(task: TaskSpec, cfg: Any, sl: Slice) -> Any:
         keep = np.ones(len(w.t_ns), dtype=bool) if last is None else w.t_ns > last
         if not keep.any():
             continue
-        v, q = _aligned(w.signals, w.values[keep], w.quality[keep], sig)
+        v, q = align_columns(w.signals, w.values[keep], w.quality[keep], sig)
         t_l.append(w.t_ns[keep])
         v_l.append(v)
         q_l.append(q)
@@ -161,21 +160,6 @@ def read_model_window(task: TaskSpec, cfg: Any, sl: Slice) -> Any:
         return head
     return Window(sig, np.concatenate(t_l), np.concatenate(v_l), np.concatenate(q_l),
                   head.deadbands, head.valve_full_scale, head.unit_model)
-
-
-def _aligned(signals: tuple[str, ...], values: np.ndarray, quality: np.ndarray,
-             want: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Columns of ``signals`` rearranged as ``want`` (missing ones NaN, quality bad)."""
-    if signals == want:
-        return values, quality
-    col = {s: i for i, s in enumerate(signals)}
-    v = np.full((len(values), len(want)), np.nan)
-    q = np.full((len(values), len(want)), QUALITIES.index("bad"), dtype=np.int8)
-    for j, s in enumerate(want):
-        if s in col:
-            v[:, j] = values[:, col[s]]
-            q[:, j] = quality[:, col[s]]
-    return v, q
 
 
 def _truth_paths(task: TaskSpec) -> list[Path]:

@@ -288,7 +288,7 @@ def read_window(replay: ReplayOptions, unit: str, hours: float) -> Window:
                 hi = lo + round(hours * 3600e9)
             assert hi is not None
             if sig and b.signals != sig:  # an MCAP input may grow signals: align columns
-                b_vals, b_q = _align(b.signals, b.values, b.quality, sig)
+                b_vals, b_q = align_columns(b.signals, b.values, b.quality, sig)
             else:
                 sig = b.signals
                 b_vals, b_q = b.values, b.quality
@@ -322,8 +322,12 @@ def valve_prior(tm: TagMap | None) -> tuple[float | None, str | None]:
     return fs, tm.unit_model
 
 
-def _align(signals: tuple[str, ...], values: NDArray[np.float64], quality: NDArray[np.int8],
-           want: tuple[str, ...]) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+def align_columns(signals: tuple[str, ...], values: NDArray[np.float64],
+                  quality: NDArray[np.int8], want: tuple[str, ...]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+    """Columns of ``signals`` rearranged as ``want`` (a missing one NaN, its quality bad)."""
+    if signals == want:
+        return values, quality
     col = {s: i for i, s in enumerate(signals)}
     v = np.full((len(values), len(want)), np.nan)
     q = np.full((len(values), len(want)), QUALITIES.index("bad"), dtype=np.int8)
