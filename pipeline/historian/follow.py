@@ -17,17 +17,20 @@ them into ticks by the reader's own rules, in three pure pieces:
 
 from __future__ import annotations
 
+import math
 import os
+from bisect import bisect_right
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.historian.resample import StuckState, flag_stuck, resample
+from pipeline.historian.resample import _RANK, StuckState, flag_stuck, resample
 from pipeline.historian.sources import Chunk, _clean_utf8, parse_csv_block
 from pipeline.historian.spill import RECORD
-from pipeline.historian.types import Q_BAD, Q_STALE
+from pipeline.historian.types import Q_BAD, Q_QUESTIONABLE, Q_STALE
 from pipeline.signals import SIGNALS, Resample
 
 
@@ -124,14 +127,35 @@ class Capture:
 # Incremental resampling (pure: records and a watermark in, ticks out)
 
 
-@dataclass
 class SignalBuffer:
-    """Records of one signal not yet behind the published ticks, plus the last one before."""
+    """Records of one signal not yet behind the published ticks, plus the last one before.
 
-    hold: bool  # zero-order hold (commands, setpoints) or linear
-    recs: NDArray[np.void] = field(default_factory=lambda: np.zeros(0, dtype=RECORD))
-    stuck: StuckState = field(default_factory=StuckState)
-    raw_from: int = 0  # recs[raw_from:] not yet published on the raw stream
+    ``recs`` may be assigned from outside (a restart's anchor record, a rotation's trim): the
+    time and badness of its last record are kept beside it, for the horizon and the fast
+    path."""
+
+    def __init__(self, hold: bool, recs: NDArray[np.void] | None = None,
+                 stuck: StuckState | None = None, raw_from: int = 0) -> None:
+        self.hold = hold  # zero-order hold (commands, setpoints) or linear
+        self.stuck = stuck if stuck is not None else StuckState()
+        self.raw_from = raw_from  # recs[raw_from:] not yet published on the raw stream
+        self.t_last: int | None = None  # recs["t"][-1] (None when empty)
+        self.last_bad = False  # the last record is bad or has no value
+        self.recs = recs if recs is not None else np.zeros(0, dtype=RECORD)
+
+    @property
+    def recs(self) -> NDArray[np.void]:
+        return self._recs
+
+    @recs.setter
+    def recs(self, r: NDArray[np.void]) -> None:
+        self._recs = r
+        if len(r):
+            last = r[-1]
+            self.t_last = int(last["t"])
+            self.last_bad = int(last["qual"]) == Q_BAD or math.isnan(float(last["value"]))
+        else:
+            self.t_last, self.last_bad = None, False
 
 
 @dataclass
@@ -153,11 +177,20 @@ class TailResampler:
     ``ready(watermark_ns, final)`` returns the ticks now determined (all remaining ones up
     to the last record when ``final``). Records at or before the last published tick are
     late: returned by ``push`` as a count, never used.
+
+    The live case (one record per push, after the signal's last one; a few ticks per
+    ``ready``, a few records per signal) takes a path in plain Python scalars that gives
+    exactly what the numpy path gives (``tests/historian/test_follow_fast.py`` compares
+    them on random streams); anything else takes the numpy path. ``fast=False`` always
+    takes the numpy path. ``fast_pushes`` / ``fast_ticks`` count the fast path's uses.
     """
+
+    FAST_MAX_TICKS = 8  # a ready() of at most this many ticks ...
+    FAST_MAX_RECS = 32  # ... with at most this many records per signal: the scalar path
 
     def __init__(self, signals: tuple[str, ...], period_ns: int,
                  max_gap_ns: int | Sequence[int], stuck_after_ns: int,
-                 first_tick_ns: int | None = None) -> None:
+                 first_tick_ns: int | None = None, *, fast: bool = True) -> None:
         self.signals = signals
         self.P = period_ns
         # per signal (TagMap.gap_s): analog, the longest gap interpolated; step, the longest hold
@@ -168,11 +201,25 @@ class TailResampler:
         self.published_upto: int | None = None  # last tick published [UTC ns]
         self.t_max: int | None = None  # latest record time [UTC ns]
         self.duplicates = 0
+        self.fast = fast
+        self.fast_pushes = 0
+        self.fast_ticks = 0
+        self._order = sorted(range(len(signals)), key=lambda j: self.bufs[j].hold)
 
     def push(self, s: int, recs: NDArray[np.void]) -> int:
         """Add records of signal ``s``; returns how many were late (and dropped)."""
-        if len(recs) == 0:
+        n = len(recs)
+        if n == 0:
             return 0
+        if n == 1 and self.fast:
+            row = cast(tuple[Any, ...], recs.item(0))  # a structured row: a tuple of scalars
+            t = row[0]
+            if self.published_upto is not None and t <= self.published_upto:
+                return 1
+            b = self.bufs[s]
+            if b.t_last is None or t > b.t_last:
+                self._push_one(b, row)
+                return 0
         late = 0
         if self.published_upto is not None:
             keep = recs["t"] > self.published_upto
@@ -210,6 +257,8 @@ class TailResampler:
 
     def horizon(self, watermark_ns: int) -> int:
         """Latest time up to which every signal's ticks are determined [UTC ns]."""
+        if self.fast:
+            return self._horizon_fast(watermark_ns)
         h = None
         for b, G in zip(self.bufs, self.G, strict=True):
             if len(b.recs) == 0 or b.hold:  # a step signal holds: needs no next record
@@ -244,6 +293,9 @@ class TailResampler:
         end_of_data = final and last == (hz // self.P) * self.P
         last = min(last, self.next_tick + (max_ticks - 1) * self.P)
         end_of_data = end_of_data and last == (hz // self.P) * self.P
+        if self.fast and (last - self.next_tick) // self.P < self.FAST_MAX_TICKS and \
+                all(len(b.recs) <= self.FAST_MAX_RECS for b in self.bufs):
+            return self._ready_fast(last, end_of_data)
         ticks = np.arange(self.next_tick, last + 1, self.P, dtype=np.int64)
         k = len(self.bufs)
         values = np.full((len(ticks), k), np.nan)
@@ -251,7 +303,7 @@ class TailResampler:
         parts: list[NDArray[np.void]] = []
         sigs: list[NDArray[np.int16]] = []
         outage: NDArray[np.bool_] | None = None  # no analog signal has a value: no holds
-        for s in sorted(range(k), key=lambda j: self.bufs[j].hold):  # analog signals first
+        for s in self._order:  # analog signals first
             b = self.bufs[s]
             r = b.recs
             v, q = resample(r["t"], r["value"], r["qual"], ticks, hold=b.hold,
@@ -280,3 +332,120 @@ class TailResampler:
         self.next_tick = last + self.P
         self.published_upto = last
         return TickOut(ticks, values, quality, raw, rs, raw_end)
+
+    # -- the live case in plain Python scalars (the same rules, the same results) --------
+
+    def _push_one(self, b: SignalBuffer, row: tuple[Any, ...]) -> None:
+        """One record after the buffer's last (not late): stuck flag, append."""
+        t, line, value, raw, sid, qual, nval = row
+        if not b.hold and self.stuck_after_ns > 0:  # flag_stuck on one record
+            st = b.stuck
+            valid = math.isfinite(raw) and qual != Q_BAD
+            start = st.start_ns if valid and st.active and raw == st.raw else t
+            if valid and t - start > self.stuck_after_ns and qual != Q_QUESTIONABLE:
+                qual = Q_QUESTIONABLE
+            b.stuck = StuckState(valid, float(raw) if valid else 0.0, start)
+        old = b.recs
+        m = len(old)
+        new = np.zeros(m + 1, dtype=RECORD)
+        new[:m] = old
+        new[m] = (t, line, value, raw, sid, qual, nval)
+        b._recs = new
+        b.t_last = t
+        b.last_bad = qual == Q_BAD or value != value
+        self.t_max = t if self.t_max is None else max(self.t_max, t)
+        self.fast_pushes += 1
+
+    def _horizon_fast(self, watermark_ns: int) -> int:
+        """:meth:`horizon` from each buffer's last record time and badness."""
+        h = None
+        w1 = watermark_ns - 1
+        for b, G in zip(self.bufs, self.G, strict=True):
+            tl = b.t_last
+            if tl is None:
+                hs = w1
+            elif b.hold or b.last_bad or watermark_ns - tl > G:
+                hs = max(tl, w1)
+            else:
+                hs = tl
+            h = hs if h is None else min(h, hs)
+        return w1 if h is None else h
+
+    def _ready_fast(self, last: int, end_of_data: bool) -> TickOut:
+        """The tail of :meth:`ready` for a few ticks and few records, in scalars."""
+        assert self.next_tick is not None
+        ticks = list(range(self.next_tick, last + 1, self.P))
+        n, k = len(ticks), len(self.bufs)
+        values = [[math.nan] * k for _ in range(n)]
+        quality = [[0] * k for _ in range(n)]
+        rows_out: list[tuple[Any, ...]] = []
+        sigs: list[int] = []
+        outage: list[bool] | None = None  # no analog signal has a value: no holds
+        rank = _RANK_L
+        for s in self._order:  # analog signals first
+            b = self.bufs[s]
+            r = b.recs
+            rows = r.tolist()
+            ts = [row[0] for row in rows]
+            m = len(rows)
+            hold, G = b.hold, self.G[s]
+            none: list[bool] = []
+            for x, T in enumerate(ticks):
+                i = bisect_right(ts, T) - 1
+                v, q = math.nan, Q_STALE  # 1. no record yet; 5. a long gap; the end
+                if i >= 0:
+                    row = rows[i]
+                    tp, vp, qp = row[0], row[2], row[5]
+                    p_bad = qp == Q_BAD or vp != vp
+                    if tp == T:  # 2. an exact hit
+                        if p_bad:
+                            q = Q_BAD
+                        else:
+                            v, q = vp, qp
+                    elif p_bad:  # 3. bad until the next good value
+                        q = Q_BAD
+                    elif hold:  # 4. a step holds for G, not across an outage
+                        if T - tp <= G and not (outage is not None and outage[x]):
+                            v, q = vp, qp
+                    elif i + 1 < m:
+                        nx = rows[i + 1]
+                        tn, vn, qn = nx[0], nx[2], nx[5]
+                        if tn - tp <= G:
+                            if qn == Q_BAD or vn != vn:  # 7. the next is bad: p held
+                                v, q = vp, qp
+                            else:  # 8. linear, the worse quality
+                                v = vp + (vn - vp) * ((T - tp) / float(tn - tp))
+                                q = qn if rank[qn] > rank[qp] else qp
+                values[x][s] = v
+                quality[x][s] = q
+                if not hold:
+                    none.append(q in (Q_STALE, Q_BAD))
+            if not hold:
+                outage = none if outage is None else [a and c for a, c in zip(outage, none,
+                                                                              strict=True)]
+            upto = m if end_of_data else bisect_right(ts, last)
+            if upto > b.raw_from:
+                rows_out.extend(rows[b.raw_from:upto])
+                sigs.extend([s] * (upto - b.raw_from))
+            keep = max(upto - 1, 0)  # the last record at or before `last` anchors later ticks
+            if keep:
+                b._recs = r[keep:]  # the same last record: t_last, last_bad stay
+            b.raw_from = max(upto - keep, 0)
+        if rows_out:
+            order = sorted(range(len(rows_out)),
+                           key=lambda j: (rows_out[j][0], rows_out[j][1], sigs[j]))
+            raw = np.array([rows_out[j] for j in order], dtype=RECORD)
+            rs = np.array([sigs[j] for j in order], dtype=np.int16)
+            raw_t = [rows_out[j][0] for j in order]
+        else:
+            raw, rs, raw_t = np.zeros(0, dtype=RECORD), np.zeros(0, dtype=np.int16), []
+        raw_end = [bisect_right(raw_t, T) for T in ticks]
+        raw_end[-1] = len(raw)  # rows before the first tick go with it
+        self.next_tick = last + self.P
+        self.published_upto = last
+        self.fast_ticks += n
+        return TickOut(np.array(ticks, dtype=np.int64), np.array(values, dtype=np.float64),
+                       np.array(quality, dtype=np.int8), raw, rs, raw_end)
+
+
+_RANK_L: list[int] = _RANK.tolist()  # severity rank by quality code, as Python ints
