@@ -449,3 +449,5 @@ class TailResampler:
 
 
 _RANK_L: list[int] = _RANK.tolist()  # severity rank by quality code, as Python ints
+# the fast path reads and writes RECORD rows as tuples in this field order
+assert RECORD.names == ("t", "line", "value", "raw", "sid", "qual", "nval"), RECORD.names
