@@ -1,4 +1,4 @@
-"""End to end: dcs-sim (leak-onset, early onset, 20x) -> hrsg up with the OPC UA source ->
+"""End to end: dcs-sim (leak-onset, early onset, 10x) -> hrsg up with the OPC UA source ->
 the recorded MCAP, read with the mcap package's own reader (independent of ours).
 
 Checked against what must hold, not against our own output: samples on the 1 s grid and
@@ -26,7 +26,7 @@ pytestmark = pytest.mark.zenoh
 
 ONSET_S = 60.0
 HOURS = 0.07  # 252 s of plant time
-SPEED = 40.0
+SPEED = 10.0  # the issue's speed: the whole run lasts about 25 s
 
 
 def test_leak_onset_through_opcua_and_hrsg_up(tmp_path: Path) -> None:
@@ -94,7 +94,7 @@ def test_leak_onset_through_opcua_and_hrsg_up(tmp_path: Path) -> None:
 
 
 # asyncua's ``uasubscribe`` command (the function its console script calls), started once
-# the port listens: imported ahead, since at 40x the whole run lasts about 6 s and a tool
+# the port listens: imported ahead, since a fast run lasts seconds (6 s at 40x) and a tool
 # started after our server came up missed it on a loaded host.
 _UASUBSCRIBE = """
 import socket, sys, time
