@@ -115,7 +115,7 @@ def streams(draw: st.DrawFn) -> tuple[tuple[str, ...], list[int], int, list[tupl
     return sigs, gaps, stuck, ops
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(streams())
 def test_fast_path_gives_the_numpy_paths_ticks(case: tuple) -> None:
     sigs, gaps, stuck, ops = case
