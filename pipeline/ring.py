@@ -58,6 +58,9 @@ class RingConfig:
     slack_ns: int = 60 * 10**9  # how far ahead of its stream's position a message may be
     #                             stamped (raw rows before their tick's sample, an event
     #                             before its service's paced message) [ns]
+    expected: frozenset[str] = frozenset()  # paced keys the run will publish: one that has
+    #                                         not published yet holds the ring at the clock's
+    #                                         start (within grace_ns), as if it were there
 
     def __post_init__(self) -> None:
         if min(self.before_ns, self.after_ns, self.grace_ns, self.slack_ns) < 0:
@@ -120,6 +123,7 @@ class RingState:
 
     ring: deque[tuple[int, Msg]] = field(default_factory=deque)
     now_ns: int | None = None  # plant clock: newest t_ns of the clock stream [ns]
+    start_ns: int | None = None  # the clock's first t_ns [ns]
     pre_clock: deque[Msg] = field(default_factory=lambda: deque(maxlen=PRE_CLOCK_MAX))
     fronts: dict[str, int] = field(default_factory=dict)  # paced key -> newest t_ns [ns]
     open: dict[int, tuple[int, int]] = field(default_factory=dict)  # id -> (start, end)
@@ -144,7 +148,7 @@ def step(cfg: RingConfig, state: RingState, msg: Msg) -> tuple[RingState, list[A
             state.pre_clock.append(msg)  # filed when the clock starts
             return state, []
         out: list[Action] = []
-        state.now_ns = msg.log_time_ns
+        state.now_ns = state.start_ns = msg.log_time_ns
         while state.pre_clock:
             _file(cfg, state, state.pre_clock.popleft(), out)
         _file(cfg, state, msg, out)
@@ -166,7 +170,7 @@ def _file(cfg: RingConfig, state: RingState, msg: Msg, out: list[Action]) -> Non
     fronts = state.fronts
     if msg.paced and msg.plant and own > fronts.get(msg.key, own - 1):
         fronts[msg.key] = own
-    slowest = _slowest(cfg, fronts, now)
+    slowest = _slowest(cfg, fronts, now, state.start_ns)
     _close_passed(state, slowest, out)
     if state.closed and _inside(filed, state.closed[-4:]) and not _inside(
             filed, state.open.values()):
@@ -183,12 +187,17 @@ def _file(cfg: RingConfig, state: RingState, msg: Msg, out: list[Action]) -> Non
         state.peak_len = len(ring)
 
 
-def _slowest(cfg: RingConfig, fronts: dict[str, int], now: int) -> int:
-    """The slowest paced stream not taken for stopped (``grace_ns``); ``now`` if none."""
+def _slowest(cfg: RingConfig, fronts: dict[str, int], now: int, start: int | None) -> int:
+    """The slowest paced stream not taken for stopped (``grace_ns``); ``now`` if none. An
+    expected stream that has not published yet stands at the clock's start: a service
+    whose first output comes late (start-up, a fast replay) keeps the first minutes."""
     lo = now
     for t in fronts.values():
         if now - cfg.grace_ns <= t < lo:
             lo = t
+    if start is not None and now - cfg.grace_ns <= start < lo \
+            and any(k not in fronts for k in cfg.expected):
+        lo = start
     return lo
 
 

@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from typing import Any
 
 import msgspec
@@ -162,6 +163,12 @@ class RecorderService(Service):
         header = RecordingHeader(run_metadata(cfg), tuple(attachments), self.clock.wall_ns())
         o = self.opts
         ring_cfg = self.mode.ring_config(run_period_s(cfg))
+        if ring_cfg is not None:  # the paced streams this run's services will publish
+            topo = topology_of(cfg)
+            ran = set(cfg.services)
+            ring_cfg = replace(ring_cfg, expected=frozenset(
+                keys.stream(self.unit, st.name) for st in topo.streams
+                if st.watched and topo.producers(st.name) & ran))
         if ring_cfg is None:
             self._recording = Recording(
                 o.out, header, split_size_mb=o.split_size_mb,

@@ -157,3 +157,27 @@ def test_config_refuses_negative_windows_and_no_trigger() -> None:
         ring.RingConfig(before_ns=-1, after_ns=0, triggers=frozenset({"x"}))
     with pytest.raises(ValueError):
         ring.RingConfig(before_ns=0, after_ns=0, triggers=frozenset())
+
+
+def test_core_an_expected_stream_that_starts_late_keeps_the_first_minutes() -> None:
+    """A service whose first output comes 400 ticks after the clock started (start-up under
+    a fast replay) and then triggers on tick 20: without ``expected`` the ring has already
+    evicted the trigger's ``before`` (a short snapshot); with it, the window is whole."""
+    def msgs() -> list[ring.Msg]:
+        out = [ring.Msg(SAMPLE, b"%d" % i, i * S, True, None, True, True) for i in range(400)]
+        out.append(ring.Msg(EVENT, b"e20", 20 * S, True, "x"))
+        for i in range(400, 1000):
+            out.append(ring.Msg(SAMPLE, b"%d" % i, i * S, True, None, True, True))
+            out.append(ring.Msg(EST, b"%d" % (i - 400), (i - 400) * S, True, paced=True))
+        return out
+
+    def cfg(expected: frozenset[str]) -> ring.RingConfig:
+        return ring.RingConfig(before_ns=10 * S, after_ns=30 * S, triggers=frozenset({"x"}),
+                               grace_ns=1000 * S, slack_ns=1 * S, expected=expected)
+
+    _, _, st = _run(cfg(frozenset()), msgs())
+    assert st.short == [0]  # the ring did not wait for a stream it did not know of
+    files, _, st = _run(cfg(frozenset({SAMPLE, EST})), msgs())
+    assert st.short == [] and st.late == 0
+    assert _ticks(files[0], SAMPLE) == list(range(10, 51))
+    assert _ticks(files[0], EST) == list(range(10, 51))
