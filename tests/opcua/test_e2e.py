@@ -25,7 +25,7 @@ from tests.opcua import helpers as h
 pytestmark = pytest.mark.zenoh
 
 ONSET_S = 60.0
-HOURS = 0.055  # 198 s of plant time: the leak (onset 60 s) is confirmed about 70 s later
+HOURS = 0.07  # 252 s of plant time
 SPEED = 10.0  # the speed: the whole run lasts about 25 s
 
 
