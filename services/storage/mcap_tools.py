@@ -130,6 +130,32 @@ class _Out:
         st.count += 1
         st.last_t_ns = log_time
 
+    def copy_message(self, ch: Channel, schemas: dict[int, Schema], log_time: int,
+                     publish_time: int, sequence: int, data: bytes, res: ToolResult) -> None:
+        """One message of input channel ``ch`` written and counted in ``res``."""
+        self.message(self.channel(ch, schemas), log_time, publish_time, sequence, data)
+        res.messages_out += 1
+        res.topics_out[ch.topic] = res.topics_out.get(ch.topic, 0) + 1
+
+    def copy_record(self, rec: Any, schemas: dict[int, Schema], channels: dict[int, Channel],
+                    res: ToolResult) -> None:
+        """A record other than a message, as filter and recover both take it: schemas and
+        channels remembered (written with their first message), metadata and attachments
+        copied and counted, the footer noted."""
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, Metadata):
+            self.w.add_metadata(rec.name, dict(rec.metadata))
+            res.metadata += 1
+        elif isinstance(rec, Attachment):
+            self.w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
+                                  bytes(rec.data))
+            res.attachments += 1
+        elif isinstance(rec, Footer):
+            res.complete_input = True
+
     def close(self, note_name: str, note: dict[str, str]) -> None:
         self.w.add_metadata(note_name, note)
         self.w.finish()  # type: ignore[no-untyped-call]
@@ -224,23 +250,10 @@ def filter_mcap(src: str, out: str, topics: Iterable[str] = (), start: str | Non
                         or (hi is not None and rec.log_time > hi):
                     continue
                 assert ch is not None
-                cid = o.channel(ch, schemas)
-                o.message(cid, rec.log_time, rec.publish_time, rec.sequence, bytes(rec.data))
-                res.messages_out += 1
-                res.topics_out[topic] = res.topics_out.get(topic, 0) + 1
-            elif isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Metadata):
-                o.w.add_metadata(rec.name, dict(rec.metadata))
-                res.metadata += 1
-            elif isinstance(rec, Attachment):
-                o.w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
-                                   bytes(rec.data))
-                res.attachments += 1
-            elif isinstance(rec, Footer):
-                res.complete_input = True
+                o.copy_message(ch, schemas, rec.log_time, rec.publish_time, rec.sequence,
+                               bytes(rec.data), res)
+            else:
+                o.copy_record(rec, schemas, channels, res)
         o.close("hrsg.filter", {
             "source": os.path.basename(src), "software": f"hrsg {__version__}",
             "topics": json.dumps(list(globs)), "start": start or "", "end": end or "",
@@ -384,23 +397,9 @@ def recover_mcap(src: str, out: str) -> ToolResult:
                     if ch is None:
                         res.damage.append(f"message on unknown channel {ch_id} skipped")
                         continue
-                    cid = o.channel(ch, schemas)
-                    o.message(cid, log_time, pub, seq, bytes(payload))
-                    res.messages_out += 1
-                    res.topics_out[ch.topic] = res.topics_out.get(ch.topic, 0) + 1
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Metadata):
-                    o.w.add_metadata(rec.name, dict(rec.metadata))
-                    res.metadata += 1
-                elif isinstance(rec, Attachment):
-                    o.w.add_attachment(rec.create_time, rec.log_time, rec.name,
-                                       rec.media_type, bytes(rec.data))
-                    res.attachments += 1
-                elif isinstance(rec, Footer):
-                    res.complete_input = True
+                    o.copy_message(ch, schemas, log_time, pub, seq, bytes(payload), res)
+                else:
+                    o.copy_record(rec, schemas, channels, res)
         res.topics_in = dict(res.topics_out)
         o.close("hrsg.recover", {
             "source": os.path.basename(src), "software": f"hrsg {__version__}",
