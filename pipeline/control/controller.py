@@ -17,7 +17,13 @@ exactly from ``u_dcs`` (bumpless).
 
 For ``ff`` and ``proposed`` the law sees T_sh_out through a first-order filter of
 ``pv_tau_s`` and T_gt through one of ``ff_tau_s`` (measurement noise would otherwise move the
-valve every tick); the published ``e_c`` is the unfiltered error.
+valve every tick); the published ``e_c`` is the unfiltered error. The PI acts through
+a gap (``gap_c``, ``gap_gain``; :mod:`pipeline.control.law`): inside it, where the
+measurement noise lives, its gains are reduced, so noise does not stroke the valve tick
+after tick. With the valve shut and the outlet below setpoint the integral holds at most
+zero demand at the setpoint (``shut_hold``).
+``proposed`` low-passes the leak estimate (``leak_tau_s``) before subtracting it: a leak
+is a slow fault, while the estimate jumps for a tick or two whenever the valve moves.
 
 Watchdog: a tick whose inputs are missing, non-finite or implausible, or that arrives out of
 order or after a gap longer than ``max_gap_s``, freezes the output at its last value (the
@@ -48,6 +54,7 @@ from pipeline.control.law import (
     bumpless_integral,
     clip,
     law_step,
+    p_term,
 )
 from pipeline.messages import ControlCommand
 from pipeline.signals import is_usable
@@ -75,6 +82,16 @@ class ControllerConfig:
     pv_tau_s: float = 3.0  # first-order filter on T_sh_out before the law (ff, proposed) [s];
     #                        0 = none
     ff_tau_s: float = 15.0  # first-order filter on T_gt before the feedforward [s]; 0 = none
+    gap_c: float = 0.5  # half-width of the proportional gap (ff, proposed) [degC]; 0 = none
+    gap_gain: float = 0.25  # fraction of Kp inside the gap [-], in [0, 1]; 1 = no gap
+    shut_hold: bool = True  # ff, proposed: valve shut and outlet below setpoint: the
+    #                         integral holds at most zero demand at the setpoint (law)
+    shut_ff_tau_s: float = 600.0  # the shut hold's feedforward reference: T_gt through a
+    #                         filter this slow [s], so a load ramp's rise of the
+    #                         feedforward still opens the valve ahead of the heat (10 min:
+    #                         longer than the 3-10 min ramps, far shorter than the hours a
+    #                         shut band lasts)
+    leak_tau_s: float = 60.0  # proposed: first-order filter on the leak estimate [s]; 0 = none
     leak_comp: bool = True  # proposed: subtract the leak estimate from the demand
     leak_max_kg_s: float = 5.0  # leak estimates above this are implausible (watchdog) [kg/s]
     track_tau_s: float = 30.0  # shadow: integral tracks the DCS's output with this tau [s];
@@ -107,8 +124,9 @@ class ControllerConfig:
             raise ValueError(f"unknown controller {self.controller!r}")
         if not self.gap_limit_s > 0 or not self.period_s > 0:
             raise ValueError("max_gap_s and period_s must be > 0")
-        if not self.track_tau_s >= 0 or not self.pv_tau_s >= 0 or not self.ff_tau_s >= 0:
-            raise ValueError("track_tau_s, pv_tau_s and ff_tau_s must be >= 0")
+        if not self.track_tau_s >= 0 or not self.pv_tau_s >= 0 or not self.ff_tau_s >= 0 \
+                or not self.leak_tau_s >= 0 or not self.shut_ff_tau_s >= 0:
+            raise ValueError("track_tau_s, pv_tau_s, ff_tau_s and leak_tau_s must be >= 0")
         self.limits  # noqa: B018 - validates the law's limits
 
     @property
@@ -132,6 +150,9 @@ class ControllerConfig:
             rate_kg_s2=self.rate_kg_s2,
             tt_s=self.tt_s,
             cutoff_c=self.cutoff_c,
+            gap_c=self.gap_c,
+            gap_gain=self.gap_gain,
+            shut_hold=self.shut_hold,
         )
 
     @property
@@ -266,6 +287,8 @@ class ControllerState:
     baseline: BaselineState | None = None  # baseline: the DCS PI's state
     T_f: float | None = None  # filtered T_sh_out [degC] (ff, proposed)
     T_gt_f: float | None = None  # filtered T_gt [degC] (ff, proposed)
+    leak_f: float | None = None  # filtered leak estimate [kg/s] (proposed)
+    T_gt_s: float | None = None  # T_gt through shut_ff_tau_s, the shut hold's ff reference
 
 
 def _lowpass(y: float | None, x: float, dt_s: float, tau_s: float) -> float:
@@ -361,12 +384,17 @@ def step(
     # Measurement filters (first order, exact): the law sees T_f and T_gt_f.
     T_f = _lowpass(None if restart else state.T_f, inp.T_sh_out_c, dt_s, cfg.pv_tau_s)
     T_gt_f = _lowpass(None if restart else state.T_gt_f, inp.T_gt_c, dt_s, cfg.ff_tau_s)
+    T_gt_s = _lowpass(None if restart else state.T_gt_s, T_gt_f, dt_s, cfg.shut_ff_tau_s)
+    ff_ref = gains.kff * (T_gt_s - cfg.t_gt0_c)
     e_raw = e
     e = T_f - sp
     dgt = T_gt_f - cfg.t_gt0_c
     leak = 0.0
+    leak_f = None
     if cfg.controller == "proposed" and cfg.leak_comp:
-        leak = max(0.0, float(inp.leak_kg_s))  # type: ignore[arg-type]
+        leak_f = _lowpass(None if restart else state.leak_f,
+                          max(0.0, float(inp.leak_kg_s)), dt_s, cfg.leak_tau_s)  # type: ignore[arg-type]
+        leak = leak_f
 
     law = state.law
     switched = state.mode == "shadow" and inp.mode != "shadow"
@@ -381,15 +409,19 @@ def step(
         elif state.started:
             u0 = law.u_kg_s
         else:
-            u0 = clip(gains.kp * e + gains.kff * dgt - leak, 0.0, cfg.u_max_kg_s)
-        law = LawState(i_kg_s=bumpless_integral(gains, e, dgt, leak, u0), u_kg_s=u0)
+            u0 = clip(p_term(gains.kp, e, cfg.limits) + gains.kff * dgt - leak, 0.0,
+                      cfg.u_max_kg_s)
+        law = LawState(i_kg_s=bumpless_integral(gains, e, dgt, leak, u0, cfg.limits),
+                       u_kg_s=u0)
 
     if inp.mode == "shadow" and u_dcs is not None and math.isfinite(cfg.track_tau_s):
-        law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s, u_dcs, cfg.track_tau_s)
+        law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s, u_dcs, cfg.track_tau_s,
+                            ff_ref_kg_s=ff_ref)
     else:
-        law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s)
+        law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s, ff_ref_kg_s=ff_ref)
     new = ControllerState(law=law, t_ns=inp.t_ns, mode=inp.mode, started=True, last=out,
-                          baseline=state.baseline, T_f=T_f, T_gt_f=T_gt_f)
+                          baseline=state.baseline, T_f=T_f, T_gt_f=T_gt_f, leak_f=leak_f,
+                          T_gt_s=T_gt_s)
     return new, CommandOut(
         t_ns=inp.t_ns,
         u_kg_s=out.u_kg_s,

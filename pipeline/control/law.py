@@ -3,17 +3,43 @@
 With the control error ``e = T_sh_out - setpoint`` (degC; positive = too hot, so more spray)
 and ``dT_gt = T_gt - T_gt0`` (degC)::
 
-    p  = Kp e                                   proportional term, kg/s
+    e_n = e - (1 - r) clip(e, -g, g)              gap action: the error the PI acts on has
+                                                 slope r inside the gap |e| <= g (0 <= r <= 1)
+                                                 and 1 outside it, continuous; g = 0 (the
+                                                 paper, the default) is e_n = e
+    p  = Kp e_n                                  proportional term, kg/s
     ff = Kff dT_gt                              feedforward term, kg/s
     v  = p + i + ff - f_hat                     unsaturated demand, kg/s (f_hat: leak compensation)
     u* = 0                       if e <= -cutoff     (the paper's rule, cutoff = 0: no spray when
                                                       the steam is not too hot)
          clip(v, 0, u_max)       otherwise           (spray only cools; valve range)
     u  = clip(u*, u_prev - r dt, u_prev + r dt)      rate limit r (kg/s per s)
-    i <- i + Ki e dt + a (u_ref - v),  a = min(dt / Tt, 1)
+    i <- i + Ki e_n dt + a (u_ref - v),  a = min(dt / Tt, 1)
                                                      back-calculation anti-windup: the integral
                                                      term is pulled toward the value that makes
                                                      v equal the applied output u_ref
+    i <- min(i, f_hat - ff_ref)  if shut_hold, u_ref <= 0 and e < 0
+                                                     shut and too cold: the integral holds no
+                                                     more than zero demand at the setpoint,
+                                                     less the feedforward's rise ff - ff_ref
+
+Gap action (Shinskey's "gap" controller) keeps measurement noise, which lives inside a band
+a few sigma wide around the setpoint, from moving the valve through the proportional term
+at full gain every tick, while an error outside the band (a load ramp, a leak) meets the
+full Kp. The integral acts on the same e_n: inside the gap the whole PI is scaled by r
+(the same phase, a slower loop), where a P cut alone would leave an integral-dominated loop
+that cycles inside the gap; e_n is odd and strictly increasing, so the integral settles
+only at e = 0 (no offset).
+
+Shut hold (``shut_hold``): with the valve shut and the outlet below setpoint, plain
+back-calculation leaves ``i = -p - ff + f_hat``, a memory of ``-Kp e``: as the outlet warms
+back the demand rises by Kp times the recovered error and the valve opens while the steam
+is still too cold (spray that can only cool it further). Spray only cools, so the DCS
+cascade sits its slave integrator on the limit there (:mod:`pipeline.plant.dcs`); here the
+integral is held at most at the value that makes the demand zero at the setpoint with the
+feedforward at ``ff_ref`` (the caller's slow reference of it; None = this tick's ff): the
+valve opens when the outlet reaches the setpoint, or earlier by the feedforward's rise
+above its reference (a load ramp coming, which will heat the outlet).
 
 The integral is stored as a term in kg/s (``i = Ki int(e)``), not as ``int(e)``, so a change of
 Ki by the PINN moves only the future slope of the term, never its present value (no bump).
@@ -35,6 +61,9 @@ class LawLimits:
     rate_kg_s2: float = 0.5  # output rate limit |du/dt| [kg/s per s]; math.inf = none
     tt_s: float = 10.0  # back-calculation tracking time constant Tt [s]; > 0; <= dt resets fully
     cutoff_c: float = 0.0  # u = 0 when e <= -cutoff_c [degC]; 0 = the paper; math.inf = never
+    gap_c: float = 0.0  # half-width g of the proportional gap [degC]; 0 = none (the paper)
+    gap_gain: float = 1.0  # r: the fraction of Kp inside the gap [-], in [0, 1]
+    shut_hold: bool = False  # shut and too cold: i <= f_hat - ff (module docstring)
 
     def __post_init__(self) -> None:
         if not self.u_max_kg_s > 0:
@@ -45,6 +74,10 @@ class LawLimits:
             raise ValueError("tt_s must be > 0")
         if not self.cutoff_c >= 0:
             raise ValueError("cutoff_c must be >= 0 (math.inf to disable the cut-off)")
+        if not (math.isfinite(self.gap_c) and self.gap_c >= 0):
+            raise ValueError("gap_c must be finite and >= 0")
+        if not 0.0 <= self.gap_gain <= 1.0:
+            raise ValueError("gap_gain must be in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -87,17 +120,31 @@ def clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
-def demand(gains: PiffGains, e_c: float, dgt_c: float, i_kg_s: float, leak_kg_s: float) -> float:
-    """Unsaturated demand v = Kp e + i + Kff dT_gt - f_hat [kg/s]."""
-    return gains.kp * e_c + i_kg_s + gains.kff * dgt_c - leak_kg_s
+def gap_error(e_c: float, lim: LawLimits | None = None) -> float:
+    """The error the PI acts on, e_n = e - (1 - r) clip(e, -g, g) [degC]; e without a gap."""
+    if lim is None or lim.gap_c <= 0.0 or lim.gap_gain >= 1.0:
+        return e_c
+    return e_c - (1.0 - lim.gap_gain) * clip(e_c, -lim.gap_c, lim.gap_c)
+
+
+def p_term(kp: float, e_c: float, lim: LawLimits | None = None) -> float:
+    """The proportional term Kp e_n [kg/s] (:func:`gap_error`); Kp e without a gap."""
+    return kp * gap_error(e_c, lim)
+
+
+def demand(gains: PiffGains, e_c: float, dgt_c: float, i_kg_s: float, leak_kg_s: float,
+           lim: LawLimits | None = None) -> float:
+    """Unsaturated demand v = p(e) + i + Kff dT_gt - f_hat [kg/s]."""
+    return p_term(gains.kp, e_c, lim) + i_kg_s + gains.kff * dgt_c - leak_kg_s
 
 
 def bumpless_integral(
-    gains: PiffGains, e_c: float, dgt_c: float, leak_kg_s: float, u_kg_s: float
+    gains: PiffGains, e_c: float, dgt_c: float, leak_kg_s: float, u_kg_s: float,
+    lim: LawLimits | None = None,
 ) -> float:
     """The integral term that makes the demand equal ``u_kg_s`` now:
-    i = u + f_hat - Kp e - Kff dT_gt [kg/s]. Used to start or switch without a bump."""
-    return u_kg_s + leak_kg_s - gains.kp * e_c - gains.kff * dgt_c
+    i = u + f_hat - p(e) - Kff dT_gt [kg/s]. Used to start or switch without a bump."""
+    return u_kg_s + leak_kg_s - p_term(gains.kp, e_c, lim) - gains.kff * dgt_c
 
 
 def law_step(
@@ -110,6 +157,7 @@ def law_step(
     dt_s: float,
     u_ref_kg_s: float | None = None,
     track_tau_s: float | None = None,
+    ff_ref_kg_s: float | None = None,
 ) -> tuple[LawState, LawOut]:
     """One tick of the law (module docstring).
 
@@ -121,8 +169,10 @@ def law_step(
     track_tau_s: tracking time constant used with ``u_ref_kg_s`` [s]; None = ``lim.tt_s``;
     0 = exact tracking (at the same error, the next demand is ``u_ref`` plus one integral
     increment Ki e dt).
+    ff_ref_kg_s: the shut hold's feedforward reference [kg/s]; None = this tick's ff.
     """
-    p = gains.kp * e_c
+    e_n = gap_error(e_c, lim)
+    p = gains.kp * e_n
     ff = gains.kff * dgt_c
     i = state.i_kg_s
     v = p + i + ff - leak_kg_s
@@ -137,7 +187,9 @@ def law_step(
     else:
         ref, tau = u_ref_kg_s, lim.tt_s if track_tau_s is None else track_tau_s
     a = 1.0 if tau <= dt_s else dt_s / tau
-    i_next = i + gains.ki * e_c * dt_s + a * (ref - v)
+    i_next = i + gains.ki * e_n * dt_s + a * (ref - v)
+    if lim.shut_hold and ref <= 0.0 and e_c < 0.0:
+        i_next = min(i_next, leak_kg_s - (ff if ff_ref_kg_s is None else ff_ref_kg_s))
     out = LawOut(
         u_kg_s=u,
         p_kg_s=p,

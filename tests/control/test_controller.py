@@ -45,7 +45,8 @@ def run(cfg: ControllerConfig, inputs: list[ControllerInputs]) -> list:  # type:
 
 
 def test_ff_hand_case_and_bumpless_start_from_dcs_output() -> None:
-    cfg = ControllerConfig(controller="ff", kp=0.5, ki=0.01, kff=0.1, rate_kg_s2=math.inf)
+    cfg = ControllerConfig(controller="ff", kp=0.5, ki=0.01, kff=0.1, rate_kg_s2=math.inf,
+                           gap_c=0.0)  # the paper's linear P (the gap has its own tests)
     a, b = run(cfg, [tick(0), tick(1)])
     # First tick: integral set so the demand equals the DCS's 3.0 kg/s (bumpless start).
     assert a.u_kg_s == pytest.approx(3.0)
@@ -57,7 +58,8 @@ def test_ff_hand_case_and_bumpless_start_from_dcs_output() -> None:
 
 
 def test_proposed_uses_pinn_gains_and_subtracts_the_leak() -> None:
-    cfg = ControllerConfig(controller="proposed", rate_kg_s2=math.inf)
+    cfg = ControllerConfig(controller="proposed", rate_kg_s2=math.inf, gap_c=0.0,
+                           leak_tau_s=0.0)  # linear P, the leak unfiltered: a hand case
     g2 = PiffGains(kp=1.0, ki=0.02, kff=0.05)
     a, b = run(cfg, [tick(0, leak_kg_s=0.5), tick(1, leak_kg_s=0.5, gains=g2)])
     assert a.u_kg_s == pytest.approx(3.0) and a.leak_comp_kg_s == 0.5
@@ -117,7 +119,7 @@ def test_out_of_order_and_gap_freeze() -> None:
 
 
 def test_shadow_tracks_dcs_and_switch_to_active_is_bumpless() -> None:
-    cfg = ControllerConfig(controller="ff", rate_kg_s2=math.inf, track_tau_s=0.0)
+    cfg = ControllerConfig(controller="ff", rate_kg_s2=math.inf, track_tau_s=0.0, gap_c=0.0)
     # Shadow: the DCS does something else (4.2 kg/s); exact tracking keeps the advice at the
     # DCS's output plus one integral increment.
     ins = [tick(k, mode="shadow", u_dcs_kg_s=4.2) for k in range(5)]
@@ -131,7 +133,8 @@ def test_shadow_tracks_dcs_and_switch_to_active_is_bumpless() -> None:
 
 
 def test_shadow_free_running_advice_with_infinite_tracking_time() -> None:
-    cfg = ControllerConfig(controller="ff", rate_kg_s2=math.inf, track_tau_s=math.inf)
+    cfg = ControllerConfig(controller="ff", rate_kg_s2=math.inf, track_tau_s=math.inf,
+                           gap_c=0.0)
     outs = run(cfg, [tick(k, mode="shadow", u_dcs_kg_s=4.2) for k in range(50)])
     # Not pulled to the DCS: the integral keeps integrating the 2 degC error.
     assert outs[-1].u_kg_s == pytest.approx(4.2 + 49 * 0.006 * 2.0)
@@ -209,7 +212,7 @@ def test_measurement_filters_hand_case() -> None:
     # T_sh_out steps 519 -> 521 at tick 1: with pv_tau 3 s the law sees
     # 519 + 2 (1 - exp(-1/3)); T_gt steps 620 -> 640, ff_tau 15 s: 620 + 20 (1 - exp(-1/15)).
     cfg = ControllerConfig(controller="ff", kp=0.5, ki=0.0, kff=0.1, rate_kg_s2=math.inf,
-                           pv_tau_s=3.0, ff_tau_s=15.0)
+                           pv_tau_s=3.0, ff_tau_s=15.0, gap_c=0.0)
     _, b = run(cfg, [tick(0), tick(1, T=521.0, T_gt_c=640.0)])
     T_f = 519.0 + 2.0 * (1 - math.exp(-1 / 3))
     gt_f = 620.0 + 20.0 * (1 - math.exp(-1 / 15))

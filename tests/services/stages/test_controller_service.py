@@ -105,7 +105,12 @@ def test_proposed_joins_gains_and_leak_estimate_by_t_ns() -> None:
             s.t_ns, s.values, s.quality, "shadow", leak_kg_s=0.3 if k >= 10 else 0.0, gains=g))
         assert c == want.message(k)
     assert cmds[7].frozen and cmds[7].reason == "gains bad or missing"
-    assert not cmds[8].frozen and cmds[12].leak_comp_kg_s == pytest.approx(0.3)
+    # The estimate's 0.3 kg/s from tick 10 reaches the law through its leak_tau_s filter:
+    # three ticks of it by tick 12.
+    dt = (smp[1].t_ns - smp[0].t_ns) / 1e9
+    want_leak = 0.3 * -math.expm1(-3 * dt / law.leak_tau_s)
+    assert cmds[9].leak_comp_kg_s == 0.0
+    assert not cmds[8].frozen and cmds[12].leak_comp_kg_s == pytest.approx(want_leak)
     kinds = [e.kind for e in tap.events() if e.source == "controller"]
     assert kinds == ["control.frozen", "control.resumed", "service.end"]
 
