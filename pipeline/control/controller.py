@@ -25,6 +25,16 @@ zero demand at the setpoint (``shut_hold``).
 ``proposed`` low-passes the leak estimate (``leak_tau_s``) before subtracting it: a leak
 is a slow fault, while the estimate jumps for a tick or two whenever the valve moves.
 
+Oscillation guard (``osc_guard``, ff and proposed; Hagglund's load-disturbance detection
+turned to sustained cycles): the filtered error's half-cycles are cut at its crossings of
+``+-osc_band_c``; a half-cycle whose integrated absolute error reaches ``osc_iae_c_s`` is
+large, and ``osc_half_cycles`` large ones in a row are a sustained oscillation, not a load
+change (a ramp or a leak gives one or two). Each detection multiplies Kp and Ki by
+``osc_factor`` (not below ``osc_min``), and the multiplier recovers toward 1 with
+``osc_recover_s``. Gains adapted on one operating point (the PINN's) can exceed what the
+loop takes at another one (a leak moving the valve to a steeper part of its installed
+characteristic): the guard turns the resulting limit cycle back into a damped loop.
+
 Watchdog: a tick whose inputs are missing, non-finite or implausible, or that arrives out of
 order or after a gap longer than ``max_gap_s``, freezes the output at its last value (the
 integral is not updated) and says why; the step returns a ``control.frozen`` event on entry and
@@ -93,6 +103,14 @@ class ControllerConfig:
     #                         shut band lasts)
     leak_tau_s: float = 60.0  # proposed: first-order filter on the leak estimate [s]; 0 = none
     leak_comp: bool = True  # proposed: subtract the leak estimate from the demand
+    osc_guard: bool = True  # ff, proposed: detune Kp, Ki on a sustained oscillation
+    osc_band_c: float = 0.5  # half-cycles are cut at crossings of +-this [degC] (the gap)
+    osc_iae_c_s: float = 30.0  # a half-cycle this large in IAE counts [degC s]: 1 degC
+    #                           over half of the SH loop's ~90 s ultimate period, 2/pi 1 45
+    osc_half_cycles: int = 4  # large half-cycles in a row that make an oscillation [-]
+    osc_factor: float = 0.7  # gain multiplier per detection [-]
+    osc_min: float = 0.3  # lowest multiplier [-]
+    osc_recover_s: float = 1800.0  # recovery of the multiplier toward 1 [s]
     leak_max_kg_s: float = 5.0  # leak estimates above this are implausible (watchdog) [kg/s]
     track_tau_s: float = 30.0  # shadow: integral tracks the DCS's output with this tau [s];
     #                            0 = exact tracking; math.inf = free-running advice
@@ -289,6 +307,10 @@ class ControllerState:
     T_gt_f: float | None = None  # filtered T_gt [degC] (ff, proposed)
     leak_f: float | None = None  # filtered leak estimate [kg/s] (proposed)
     T_gt_s: float | None = None  # T_gt through shut_ff_tau_s, the shut hold's ff reference
+    osc_sign: int = 0  # oscillation guard: side of the band the error was last on (-1, 0, 1)
+    osc_iae: float = 0.0  # IAE of the present half-cycle [degC s]
+    osc_count: int = 0  # large half-cycles in a row
+    osc_m: float = 1.0  # gain multiplier on Kp, Ki [-]
 
 
 def _lowpass(y: float | None, x: float, dt_s: float, tau_s: float) -> float:
@@ -297,6 +319,22 @@ def _lowpass(y: float | None, x: float, dt_s: float, tau_s: float) -> float:
     if y is None or tau_s <= 0.0:
         return x
     return y + (x - y) * -math.expm1(-dt_s / tau_s)
+
+
+def _osc_guard(cfg: ControllerConfig, state: ControllerState, e: float, dt_s: float
+               ) -> tuple[int, float, int, float]:
+    """The oscillation guard's (sign, iae, count, multiplier) after this tick's error."""
+    sign, iae, count, m = state.osc_sign, state.osc_iae, state.osc_count, state.osc_m
+    m = m + (1.0 - m) * -math.expm1(-dt_s / cfg.osc_recover_s)
+    iae += abs(e) * dt_s
+    side = 1 if e > cfg.osc_band_c else -1 if e < -cfg.osc_band_c else 0
+    if side != 0 and side != sign:
+        if sign != 0:  # a half-cycle ended
+            count = count + 1 if iae >= cfg.osc_iae_c_s else 0
+            if count >= cfg.osc_half_cycles:
+                m, count = max(cfg.osc_min, m * cfg.osc_factor), 0
+        sign, iae = side, 0.0
+    return sign, iae, count, m
 
 
 def initial_state(cfg: ControllerConfig) -> ControllerState:
@@ -388,6 +426,11 @@ def step(
     ff_ref = gains.kff * (T_gt_s - cfg.t_gt0_c)
     e_raw = e
     e = T_f - sp
+    osc = (state.osc_sign, state.osc_iae, state.osc_count, state.osc_m)
+    if cfg.osc_guard:
+        osc = _osc_guard(cfg, state, e, dt_s)
+        if osc[3] != 1.0:
+            gains = PiffGains(kp=gains.kp * osc[3], ki=gains.ki * osc[3], kff=gains.kff)
     dgt = T_gt_f - cfg.t_gt0_c
     leak = 0.0
     leak_f = None
@@ -421,7 +464,8 @@ def step(
         law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s, ff_ref_kg_s=ff_ref)
     new = ControllerState(law=law, t_ns=inp.t_ns, mode=inp.mode, started=True, last=out,
                           baseline=state.baseline, T_f=T_f, T_gt_f=T_gt_f, leak_f=leak_f,
-                          T_gt_s=T_gt_s)
+                          T_gt_s=T_gt_s, osc_sign=osc[0], osc_iae=osc[1], osc_count=osc[2],
+                          osc_m=osc[3])
     return new, CommandOut(
         t_ns=inp.t_ns,
         u_kg_s=out.u_kg_s,

@@ -149,3 +149,33 @@ def test_shut_hold_lets_a_feedforward_rise_open_the_valve_early() -> None:
     # back-calculation's balance)
     assert opened is not None and 0.6 <= opened <= 0.6 + g.ki * 1.0 * lim.tt_s
     assert first_open(False) is None  # the hold against this tick's ff cancels the ramp
+
+
+def _multiplier(cfg: ControllerConfig, T: list[float]) -> float:
+    s = initial_state(cfg)
+    for k, x in enumerate(T):
+        s, _ = step(cfg, s, ControllerInputs(t_ns=k * S, T_sh_out_c=x, T_sp_c=SP,
+                                             T_gt_c=600.0, u_dcs_kg_s=3.0, mode="active"))
+    return s.osc_m
+
+
+def test_oscillation_guard_detunes_a_sustained_cycle_only() -> None:
+    cfg = replace(CFG, osc_recover_s=1e9)  # no recovery: count the detections
+    n = 1800
+    t = np.arange(n, dtype=float)
+    # A 2 degC, 90 s cycle (the SH loop's ultimate period): half-cycles of 2/pi 2 45 =
+    # 57 degC s > osc_iae_c_s; every osc_half_cycles of them detune by osc_factor.
+    tc = t[:600]  # ten minutes: 13 half-cycles, 3 detections
+    cyc = list(SP + 2.0 * np.sin(2 * np.pi * tc / 90.0))
+    half = len(tc) / 45.0  # half-cycles in the run
+    m = _multiplier(cfg, cyc)
+    want = max(cfg.osc_min, cfg.osc_factor ** math.floor((half - 1) / cfg.osc_half_cycles))
+    assert m == pytest.approx(want, rel=0.2) and m < 1.0
+    # A load change: one excursion of 3 degC and back (a ramp's overshoot, a leak): none.
+    bump = list(SP + 3.0 * np.exp(-(((t - 600.0) / 120.0) ** 2)))
+    assert _multiplier(cfg, bump) == 1.0
+    # Noise only (the worst random plant's sigma): none.
+    rng = np.random.default_rng(3)
+    assert _multiplier(cfg, list(SP + SIGMA * rng.standard_normal(n))) == 1.0
+    # A cycle too small to matter (inside the band): none.
+    assert _multiplier(cfg, list(SP + 0.4 * np.sin(2 * np.pi * t / 90.0))) == 1.0
