@@ -160,7 +160,7 @@ def _multiplier(cfg: ControllerConfig, T: list[float]) -> float:
 
 
 def test_oscillation_guard_detunes_a_sustained_cycle_only() -> None:
-    cfg = replace(CFG, osc_recover_s=1e9)  # no recovery: count the detections
+    cfg = replace(CFG, osc_guard=True, osc_recover_s=1e9)  # no recovery: count detections
     n = 1800
     t = np.arange(n, dtype=float)
     # A 2 degC, 90 s cycle (the SH loop's ultimate period): half-cycles of 2/pi 2 45 =
