@@ -348,23 +348,32 @@ def _out(
 M3 = list[list[float]]
 
 
+@lru_cache(maxsize=64)
+def _weights_py(alpha: float, beta: float, kappa: float) -> tuple[tuple[float, ...],
+                                                                  tuple[float, ...]]:
+    """:func:`_weights` as tuples of floats (the hot path's form)."""
+    Wm, Wc = _weights(alpha, beta, kappa)
+    return tuple(Wm.tolist()), tuple(Wc.tolist())
+
+
 def _predict_py(cfg: EstimatorConfig, x: list[float], L: M3, held: Held, dt_s: float
                 ) -> tuple[list[float], M3]:
-    Wm, Wc = _weights(cfg.alpha, cfg.beta, cfg.kappa)
+    wm, wc = _weights_py(cfg.alpha, cfg.beta, cfg.kappa)
     g = math.sqrt(3.0 + cfg.lambda_)
     c = constants(cfg.params, held)
     n = substeps(c, x[2], dt_s, cfg.courant)
     h = dt_s / n
     x0, x1, x2 = x
+    L0, L1, L2 = L
     pts = [(x0, x1, x2)]
-    for sign in (1.0, -1.0):
+    for sg in (g, -g):  # sign * g: exact for a sign of +-1
         for i in range(3):  # column i of the lower factor = row i of filterpy's upper U
-            pts.append((x0 + sign * g * L[0][i], x1 + sign * g * L[1][i], x2 + sign * g * L[2][i]))
-    prop = [(*rk4(c, a, b, f, h, n), f) for a, b, f in pts]
-    wm = Wm.tolist()
-    wc = Wc.tolist()
+            pts.append((x0 + sg * L0[i], x1 + sg * L1[i], x2 + sg * L2[i]))
     m0 = m1 = m2 = 0.0
-    for w, (a, b, f) in zip(wm, prop, strict=True):
+    prop = []
+    for w, (a, b, f) in zip(wm, pts, strict=True):
+        a, b = rk4(c, a, b, f, h, n)
+        prop.append((a, b, f))
         m0 += w * a
         m1 += w * b
         m2 += w * f
@@ -409,32 +418,66 @@ def _innov_py(xp: list[float], Pp: M3, z: list[float], c: list[float], rows: tup
               R: list[float]) -> tuple[list[float], M3, M3]:
     """(y, S, S^-1) of the ``rows``: ``y = z - (x- + c)``, ``S = P- + R`` on the rows."""
     y = [z[i] - xp[i] - c[i] for i in rows]
-    S = [[Pp[i][j] + (R[i] if i == j else 0.0) for j in rows] for i in rows]
+    S = []
+    for i in rows:
+        Pi, Ri = Pp[i], R[i]
+        S.append([Pi[j] + (Ri if i == j else 0.0) for j in rows])
     return y, S, _inv(S)
 
 
 def _apply_py(xp: list[float], Pp: M3, y: list[float], Si: M3, rows: tuple[int, ...],
               R: list[float]) -> tuple[list[float], M3, float]:
-    """Joseph-form update ``P+ = (I - K H) P- (I - K H)^T + K R K^T`` from ``y``, ``S^-1``."""
+    """Joseph-form update ``P+ = (I - K H) P- (I - K H)^T + K R K^T`` from ``y``, ``S^-1``.
+
+    The sums run in the order of a ``sum()`` from 0 over the rows (the same floats)."""
     m = len(rows)
-    K = [[sum(Pp[a][rows[k]] * Si[k][j] for k in range(m)) for j in range(m)] for a in range(3)]
-    x = [xp[a] + sum(K[a][j] * y[j] for j in range(m)) for a in range(3)]
-    A = [[1.0 if a == b else 0.0 for b in range(3)] for a in range(3)]
+    rng = range(m)
+    K: M3 = []
+    for Pa in Pp:
+        Pr = [Pa[r] for r in rows]
+        Ka = []
+        for j in rng:
+            v = 0.0
+            for k in rng:
+                v += Pr[k] * Si[k][j]
+            Ka.append(v)
+        K.append(Ka)
+    x = []
+    for a in range(3):
+        Ka = K[a]
+        v = 0.0
+        for j in rng:
+            v += Ka[j] * y[j]
+        x.append(xp[a] + v)
+    A = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     for j, col in enumerate(rows):
         for a in range(3):
             A[a][col] -= K[a][j]
-    AP = [[A[a][0] * Pp[0][b] + A[a][1] * Pp[1][b] + A[a][2] * Pp[2][b] for b in range(3)]
-          for a in range(3)]
+    P0, P1, P2 = Pp
+    AP = [(a0 * P0[0] + a1 * P1[0] + a2 * P2[0], a0 * P0[1] + a1 * P1[1] + a2 * P2[1],
+           a0 * P0[2] + a1 * P1[2] + a2 * P2[2]) for a0, a1, a2 in A]
     Rr = [R[i] for i in rows]
     P = [[0.0] * 3 for _ in range(3)]
     for a in range(3):
+        q0, q1, q2 = AP[a]
+        Ka = K[a]
         for b in range(a, 3):
-            v = AP[a][0] * A[b][0] + AP[a][1] * A[b][1] + AP[a][2] * A[b][2]
-            for j in range(m):
-                v += K[a][j] * Rr[j] * K[b][j]
+            Ab = A[b]
+            v = q0 * Ab[0] + q1 * Ab[1] + q2 * Ab[2]
+            Kb = K[b]
+            for j in rng:
+                v += Ka[j] * Rr[j] * Kb[j]
             P[a][b] = P[b][a] = v
-    nis = sum(y[i] * Si[i][j] * y[j] for i in range(m) for j in range(m))
-    return x, P, nis
+    return x, P, _nis(y, Si)
+
+
+def _nis(y: list[float], Si: M3) -> float:
+    """``y^T S^-1 y``, summed in the order of a ``sum()`` from 0 (the same float)."""
+    nis = 0.0
+    for yi, Sr in zip(y, Si, strict=True):
+        for Sij, yj in zip(Sr, y, strict=True):
+            nis += yi * Sij * yj
+    return nis
 
 
 def _chol_py(P: M3, floor: float) -> M3 | None:
@@ -521,7 +564,7 @@ def step(
     while rows:
         y, S, Si = _innov_py(xp, Pp, z, c, rows, R)
         m = len(rows)
-        nis = sum(y[a] * Si[a][b] * y[b] for a in range(m) for b in range(m))
+        nis = _nis(y, Si)
         if nis <= gates[m]:
             break
         cand = [(y[j] * y[j] / S[j][j], j) for j, i in enumerate(rows) if i not in inflated]
@@ -547,8 +590,10 @@ def step(
         xl, Pl = xp, Pp
     if xl[2] < 0.0:
         xl[2] = 0.0
-    if not all(math.isfinite(v) for v in (*xl, *Pl[0], *Pl[1], *Pl[2])):
-        return _start(cfg, t_ns, values, quality, state.ticks, held)
+    isfinite = math.isfinite
+    for v in (*xl, *Pl[0], *Pl[1], *Pl[2]):
+        if not isfinite(v):
+            return _start(cfg, t_ns, values, quality, state.ticks, held)
     Ll = _chol_py(Pl, cfg.eig_floor)
     x = np.array(xl)
     if Ll is None:
