@@ -93,12 +93,22 @@ class NumpyMirror:
                        for m in lins]
         self.lo = net.lo.numpy().copy()
         self.span = net.span.numpy().copy()
+        self._hidden = tuple(self.layers[:-1])
+        self._last = self.layers[-1]
 
     def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """features (8,) -> gains (3,), as ``GainNet.forward``."""
-        *hidden, (W, b) = self.layers
-        for Wh, bh in hidden:
-            x = np.tanh(Wh @ x + bh)
-        z = W @ x + b
-        out: NDArray[np.float64] = self.lo + self.span / (1.0 + np.exp(-z))
-        return out
+        """features (8,) -> gains (3,), as ``GainNet.forward`` (the same operations,
+        in place where they would allocate: the same floats)."""
+        for Wh, bh in self._hidden:
+            x = Wh @ x
+            x += bh
+            np.tanh(x, out=x)
+        W, b = self._last
+        z = W @ x
+        z += b
+        np.negative(z, out=z)
+        np.exp(z, out=z)
+        z += 1.0
+        np.divide(self.span, z, out=z)
+        z += self.lo
+        return z

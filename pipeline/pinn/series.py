@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.pinn.config import N_FEATURES, PinnConfig
-from pipeline.plant.model import Disturbances, rk4_step
+from pipeline.plant.model import Disturbances, PaperParams, rk4_step
 from pipeline.plant.valve import ValveCurve
 
 COLUMNS: tuple[str, ...] = (
@@ -168,11 +168,37 @@ def valve_flow_scalar(demand: tuple[float, ...], flow: tuple[float, ...], u: flo
 def residual_one(cfg: PinnConfig, prev: Array, row: Array, u_delayed: float) -> tuple[float, float]:
     """:func:`residual` of one row from the previous one, with floats: ``u_delayed`` is the
     demand D ticks before ``prev`` (``prev``'s own when D = 0)."""
-    w = valve_flow_scalar(cfg.valve_demand, cfg.valve_flow, u_delayed) + float(prev[F])
-    d = Disturbances(T_gt=float(prev[TGT]), m_steam=float(prev[MST]),
-                     T_spray=float(prev[TSPR]), T_dsh_in=float(prev[TIN]))
-    x1, x2 = rk4_step(cfg.params, float(prev[X1]), float(prev[X2]), w, 0.0, d, cfg.period_s)
+    pv = prev.tolist()
+    w = valve_flow_scalar(cfg.valve_demand, cfg.valve_flow, u_delayed) + pv[F]
+    x1, x2 = _rk4_scalar(cfg.params, pv[X1], pv[X2], w, pv[TGT], pv[MST], pv[TSPR], pv[TIN],
+                         cfg.period_s)
     return float(row[X1]) - x1, float(row[X2]) - x2
+
+
+def _rk4_scalar(p: PaperParams, x1: float, x2: float, u: float, T_gt: float, d2: float,
+                d5: float, d4: float, dt_s: float) -> tuple[float, float]:
+    """``rk4_step(p, x1, x2, u, 0.0, Disturbances(T_gt, d2, d5, d4), dt_s)`` for floats: the
+    same operations in the same order, the terms that do not change within the step
+    (``pipeline.plant.model.derivatives``: d1, the outlet flow, the spray's enthalpy term,
+    d6 = 0) taken once."""
+    w = u + 0.0  # u + f, f = 0
+    K1d1 = p.K1 * (p.d1_0 + p.g1 * (T_gt - p.T_gt0))
+    ua, t_ref, K2, d3, K3 = p.ua, p.t_ref, p.K2, p.d3, p.K3
+    d7 = d2 + w
+    e = w * (d4 - d5 + p.h_evap_c)
+    g = p.m_in * 0.0
+
+    def der(a: float, b: float) -> tuple[float, float]:
+        pickup = K1d1 - ua * (0.5 * (a + b) - t_ref)
+        return K2 * (pickup + d7 * (b - a) - d3), K3 * (d7 * (d4 - b) - e + g)
+
+    h2 = 0.5 * dt_s
+    k1a, k1b = der(x1, x2)
+    k2a, k2b = der(x1 + h2 * k1a, x2 + h2 * k1b)
+    k3a, k3b = der(x1 + h2 * k2a, x2 + h2 * k2b)
+    k4a, k4b = der(x1 + dt_s * k3a, x2 + dt_s * k3b)
+    h6 = dt_s / 6.0
+    return (x1 + h6 * (k1a + 2 * k2a + 2 * k3a + k4a), x2 + h6 * (k1b + 2 * k2b + 2 * k3b + k4b))
 
 
 def features_one(cfg: PinnConfig, values: Array, resid: Array) -> Array:
@@ -183,7 +209,9 @@ def features_one(cfg: PinnConfig, values: Array, resid: Array) -> Array:
     sp = v[SP] if cfg.setpoint_c is None else cfg.setpoint_c
     half = 0.5 * cfg.u_max_kg_s
     lo = max(k + 1 - cfg.resid_ticks, 0)
-    r = resid[lo:k + 1].sum(axis=0) / (k + 1 - lo)
+    r0, r1 = resid[lo:k + 1].sum(axis=0).tolist()
+    n = k + 1 - lo
+    r = (r0 / n, r1 / n)
     se = cfg.scale_e_c
     return np.array([
         (v[TGT] - cfg.t_gt0_c) / cfg.scale_T_gt_c,
