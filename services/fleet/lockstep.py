@@ -56,6 +56,15 @@ class _Stamp(msgspec.Struct, forbid_unknown_fields=False):
 _stamp = msgspec.json.Decoder(_Stamp)
 
 
+class _Bad:
+    """A payload that did not decode as its stream's message, and why."""
+
+    __slots__ = ("reason",)
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+
+
 # ---------------------------------------------------------------------------------------
 # The bus port, in lock-step
 
@@ -195,33 +204,48 @@ def run_lockstep(cfg: RunConfig, ticks: Iterable[PlantSample], *, start_ns: int,
     replayed file's own (several files), as a ``services.stages.plant.LeakTruth``."""
     unit = cfg.unit
     sample_key, dist_key = keys.sample(unit), keys.disturbance(unit)
-    last: dict[str, bytes] = {}  # the payload each key got in this tick
-    event_key = keys.event(unit)
+    # What each key a joined service publishes got in this tick: the message as a subscriber
+    # decodes it, or why it does not decode. Each payload is decoded once, on its ``put``:
+    # its ``t_ns`` (the log time) and the object the services downstream receive.
+    last: dict[str, Any] = {}
     stamp = _stamp.decode
+    topo = topology_of(cfg)
+    typed: dict[str, tuple[str, Callable[[bytes], Any]]] = {}  # key -> (stream, decode)
 
     def deliver(key: str, payload: bytes) -> None:
-        t = stamp(payload).t_ns
+        one = typed.get(key)
+        if one is None:  # events, and any key no joined service consumes
+            t = stamp(payload).t_ns
+        else:
+            try:
+                m = one[1](payload)
+                t = m.t_ns
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                t = stamp(payload).t_ns  # (raises, as before, when not even t_ns decodes)
+                m = _Bad(f"not a {topo.stream(one[0]).message.__name__}: {exc}")
+            last[key] = m
         if t >= start_ns:
             write(key, payload, t)
-        if key != event_key:
-            last[key] = payload
 
     bus = DirectBus(deliver)
     plant, joined = build_services(cfg, bus, prepared)
-    topo = topology_of(cfg)
     twin = getattr(plant, "twin", None)
     if plant is not None and twin is None:
         raise InputError("the run's plant service has no TwinCore: a fleet task cannot "
                          "step it")
     if twin is not None and truth is not None:
         twin.truth = truth
-    # what each joined service publishes, and how a subscriber decodes it
-    outs: list[tuple[JoinedService, tuple[tuple[str, str, Any], ...]]] = []
+    # each joined service, the streams it waits for (and their keys), and what it publishes
+    outs: list[tuple[JoinedService, tuple[str, ...], dict[str, str],
+                     tuple[tuple[str, str], ...]]] = []
     for svc in joined:
         stage = topo.stage(svc.name)
-        outs.append((svc, tuple((s, keys.stream(unit, s),
-                                 msgspec.json.Decoder(topo.stream(s).message))
-                                for s in stage.outputs)))
+        for st in stage.outputs:
+            typed[keys.stream(unit, st)] = (st, msgspec.json.Decoder(
+                topo.stream(st).message).decode)
+        outs.append((svc, tuple(svc.streams),
+                     {st: keys.stream(unit, st) for st in svc.streams},
+                     tuple((st, keys.stream(unit, st)) for st in stage.outputs)))
     out = RunOutcome()
     base: dict[str, tuple[int, dict[str, int]]] = {}  # counters when the period began
     clock = time.thread_time
@@ -238,7 +262,8 @@ def run_lockstep(cfg: RunConfig, ticks: Iterable[PlantSample], *, start_ns: int,
                 out.ticks += 1
             if twin is not None:
                 assert plant is not None
-                deliver(dist_key, encode(d))
+                if t >= start_ns:  # (the log time of a sample is its t_ns)
+                    write(dist_key, encode(d), t)
                 if k == 0:
                     s = twin.first(d)
                 else:
@@ -246,24 +271,30 @@ def run_lockstep(cfg: RunConfig, ticks: Iterable[PlantSample], *, start_ns: int,
                     s = twin.step(d, u_prev)
                 plant.processed += 1  # what PlantService.pump counts per sample
                 plant.last_t_ns = t
-                deliver(sample_key, encode(s))
+                if s.t_ns >= start_ns:
+                    write(sample_key, encode(s), s.t_ns)
             else:
                 s = d
                 if t >= start_ns:
                     write(sample_key, encode(d), t)
             produced: dict[str, Any] = {}
-            bad: dict[str, str] = {}
-            for svc, produces in outs:
-                for st in bad.keys() & set(svc.streams):  # as JoinedService.pump rejects it
-                    svc.reject(keys.stream(unit, st), bad[st])
-                svc.handle(s, {st: produced.get(st) for st in svc.streams})
-                for st, key, dec in produces:
-                    payload = last.pop(key, None)
-                    if payload is not None:
-                        try:
-                            produced[st] = dec.decode(payload)
-                        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-                            bad[st] = f"not a {topo.stream(st).message.__name__}: {exc}"
+            bad: dict[str, str] | None = None
+            for svc, streams, skeys, produces in outs:
+                if bad:
+                    for st in streams:  # as JoinedService.pump rejects it
+                        if st in bad:
+                            svc.reject(skeys[st], bad[st])
+                svc.handle(s, {st: produced.get(st) for st in streams})
+                for st, key in produces:
+                    m = last.pop(key, None)
+                    if m is None:
+                        continue
+                    if type(m) is _Bad:
+                        if bad is None:
+                            bad = {}
+                        bad[st] = m.reason
+                    else:
+                        produced[st] = m
             if on_leak is not None and t >= start_ns and (lm := produced.get("leak")):
                 on_leak(lm)
             if twin is not None:
