@@ -60,6 +60,11 @@ class WindowModel:
     source: str  # "fit" (identified), "file" (a model file's curve measured), "prior"
     window: tuple[int, int, int] | None  # (first t_ns, last t_ns, ticks) of the data used
     warnings: tuple[str, ...]  # what was assumed or could not be identified
+    # Extensions (issue 15): the meter against the DSH energy balance over the window
+    balance_ref_kg_s: float | None = None  # m_spray - w_E of the meter as corrected (the
+    #                                        balance's own level); None: not measured
+    meter_offset_kg_s: float = 0.0  # meter offset the balance showed over the whole
+    #                                 window (removed before the valve fit) [kg/s]
 
 
 def _usable(quality: NDArray[np.int8], values: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -103,6 +108,11 @@ def _floor(signal: str, deadbands: Mapping[str, float] | None) -> float:
 
 
 BALANCE_SIGNALS = ("m_steam", "T_dsh_in", "T_dsh_out", "T_spray", "p_steam")
+BALANCE_TOL_KG_S = 0.12  # |median(m_spray - w_E)| over the window above this: a meter offset
+# (about 1.5 degC of relative DSH thermocouple error at the tuning seeds' balance
+# sensitivity, 0.06-0.09 kg/s per degC at 1-2 kg/s of spray, flow_sensitivity; the balance's
+# own level on seeds 0-39 was within +-0.02 kg/s; offsets to be found: 0.25-0.4 kg/s)
+BALANCE_MIN_SHARE = 0.5  # ... judged when the balance is defined on this share of ticks
 
 
 def balance_water(signals: Sequence[str], values: NDArray[np.float64],
@@ -120,6 +130,21 @@ def balance_water(signals: Sequence[str], values: NDArray[np.float64],
         cols.append(np.where(_usable(quality[:, col[s]], x), x, np.nan))
     m, t_in, t_out, t_w, p = cols
     return spray_series(props or SteamProperties(), m, t_in, t_out, t_w, p)
+
+
+def meter_against_balance(water: NDArray[np.float64] | None, m: NDArray[np.float64],
+                          ok: NDArray[np.bool_]) -> float | None:
+    """Median of ``m - water`` over the ticks where both are usable: the meter's level
+    against the DSH energy balance (independent of the valve: a leak is water, which both
+    see; a meter offset is not), or None when the balance is not measured or defined on
+    fewer than ``BALANCE_MIN_SHARE`` of the usable ticks (at least 20)."""
+    if water is None:
+        return None
+    sel = ok & np.isfinite(water)
+    n = int(sel.sum())
+    if n < max(20, BALANCE_MIN_SHARE * int(ok.sum())):
+        return None
+    return float(np.median(m[sel] - water[sel]))
 
 
 def valve_stats(curve: ValveCurve, u: NDArray[np.float64], m: NDArray[np.float64],
@@ -211,6 +236,28 @@ def identify(
                 f"stays visible to the detector")
             t_ns, values, quality = t_ns[:cut], values[:cut], quality[:cut]
             n = cut
+    # The meter against the energy balance over the window (fit): a level beyond the
+    # balance's tolerance is an offset of the meter present from the start, which no change
+    # point can show; the valve and the plant are fitted on the water (the meter less it).
+    bal_ref: float | None = None
+    meter_off = 0.0
+    if model is None and "u_cmd" in col and "m_spray" in col and n:
+        jm = col["m_spray"]
+        m_w = values[:, jm]
+        ok_m = _usable(quality[:, jm], m_w)
+        lvl = meter_against_balance(balance_water(sig, values, quality), m_w, ok_m)
+        if lvl is not None and abs(lvl) > BALANCE_TOL_KG_S:
+            meter_off, bal_ref = lvl, 0.0
+            values = values.copy()
+            values[:, jm] = m_w - lvl
+            warnings.append(
+                f"spray meter: reads {lvl:+.3f} kg/s off the DSH energy balance over the "
+                f"identification window (more than {BALANCE_TOL_KG_S:g} kg/s): a meter "
+                "offset (a leak is water, which the balance sees); the valve curve and the "
+                "model are fitted on the meter less that offset, and the detector reports "
+                "it as meter_offset")
+        elif lvl is not None:
+            bal_ref = lvl
     if model is None:
         try:
             res = fit_ticks(sig, t_ns, values, quality,
@@ -262,7 +309,8 @@ def identify(
     if not reference:
         model = replace(model, noise=dict(noise))  # the model file carries what was used
     return WindowModel(model=model, valve_fit=vf, noise=noise, period_s=period,
-                       source=source, window=window, warnings=tuple(warnings))
+                       source=source, window=window, warnings=tuple(warnings),
+                       balance_ref_kg_s=bal_ref, meter_offset_kg_s=meter_off)
 
 
 def _iso(t_ns: int) -> str:

@@ -94,6 +94,7 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.estimator.model import lag_step, valve_flow
 from pipeline.leakage import alarm as isa
 from pipeline.leakage import cusum
+from pipeline.leakage.energy import SteamProperties, spray_water
 from pipeline.leakage.valvefamily import ExtrapolationBand
 from pipeline.leakage.valvefit import ValveFit
 from pipeline.messages import Event, LeakCause, LeakState, LeakStatus, Severity
@@ -156,6 +157,16 @@ class LeakConfig:
     #                                             beyond the data, valvefamily) [kg/s]
     band_sigmas: float = 2.0  # flow error allowed beyond the data: this many band sigmas [-]
     buffer_s: float = 900.0  # residual history kept for onset windows [s]
+    # Extensions (issue 15): the meter against the DSH energy balance (IAPWS-IF97)
+    energy_balance: bool = True  # judge the cause on it where m_steam, T_dsh_in, T_dsh_out,
+    #                              T_spray and p_steam are measured [-]
+    balance_ref_kg_s: float | None = None  # m_spray - w_E of a healthy meter: the balance's
+    #                                        own level, identified on the fit window; None:
+    #                                        learnt on clean ticks as the thermal reference
+    balance_sys_kg_s: float = 0.02  # the balance's error about its reference over a window,
+    balance_sys_frac: float = 0.01  # ... plus this share of the water it implies [kg/s, -]
+    #                                 (tuning seeds 0-39: 300 s means of m - w_E - offset
+    #                                 within +-0.035 kg/s at up to 2 kg/s, -0.10 at 6.4 kg/s)
 
     def __post_init__(self) -> None:
         for name in ("sigma_kg_s", "period_s", "min_leak_kg_s", "false_alarms_per_day",
@@ -251,6 +262,8 @@ class _Episode:
     onset_t_ns: int
     ref_T: float | None  # clean-operation reference of r_T when the episode opened [kg/s]
     ref_var: float  # its variance [(kg/s)^2]
+    ref_E: float | None  # reference of m - w_E when the episode opened; None: none [kg/s]
+    ref_E_var: float  # its variance [(kg/s)^2]
     last_k: int  # last tick folded into the magnitude
     cause: Cause = "pending"
     mag: float = 0.0  # median of r since the onset, over magnitude_window_s [kg/s]
@@ -298,6 +311,13 @@ class DetectorState:
     prev_state: LeakState = "normal"
     prev_cause: LeakCause = "none"
     q_range: tuple[float, float] | None = None  # valve flow at the ends of valve_range
+    e_buf: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))  # meter minus
+    #                                energy-balance water history (NaN = none; n_buf long)
+    props: SteamProperties | None = None  # IAPWS-IF97 tables of the energy balance
+    ref_E: float = 0.0  # clean-operation reference of m - w_E (EWMA) [kg/s]
+    ref_E2: float = 0.0  # EWMA of its square [(kg/s)^2]
+    ref_E_n: int = 0  # clean ticks seen by it
+    w_E: float = 0.0  # EWMA of the balance's water over thermal_window_s [kg/s]
 
 
 @dataclass(frozen=True, slots=True)
@@ -331,6 +351,8 @@ def init(cfg: LeakConfig, h: float | None = None) -> DetectorState:
         n_buf=n_buf,
         r_buf=np.full(n_buf, np.nan),
         rT_buf=np.full(n_buf, np.nan),
+        e_buf=np.full(n_buf, np.nan),
+        props=SteamProperties() if cfg.energy_balance else None,
         q_range=None if cfg.valve_range is None else (
             valve_flow(cfg.valve, cfg.valve_range[0]), valve_flow(cfg.valve, cfg.valve_range[1])),
     )
@@ -360,6 +382,23 @@ def thermal_water(cfg: LeakConfig, values: Mapping[str, float | None],
     return d2 * (d4 - x2) / den
 
 
+ENERGY_SIGNALS = ("m_steam", "T_dsh_in", "T_dsh_out", "T_spray", "p_steam")
+
+
+def balance_water(st: DetectorState, values: Mapping[str, float | None],
+                  quality: Mapping[str, str]) -> float | None:
+    """Water into the DSH from its IAPWS-IF97 energy balance
+    (:func:`pipeline.leakage.energy.spray_water`) [kg/s], or None where one of
+    :data:`ENERGY_SIGNALS` is unusable or the balance undefined (or not asked for)."""
+    if st.props is None:
+        return None
+    x = [usable_value(values, quality, s) for s in ENERGY_SIGNALS]
+    if any(v is None for v in x):
+        return None
+    m, t_in, t_out, t_w, p = (float(v) for v in x)  # type: ignore[arg-type]
+    return spray_water(st.props, m, t_in, t_out, t_w, p)
+
+
 def _window(buf: NDArray[np.float64], st: DetectorState, a: int, b: int) -> NDArray[np.float64]:
     """History ticks [a, b) still in the ring buffer."""
     a = max(a, st.k - st.n_buf + 1, 0)
@@ -381,7 +420,15 @@ def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
         spread = max(st.ref_T2 - st.ref_T * st.ref_T, 0.0)
         # variance of an EWMA of n_ref = 2 tau / T effective samples (before correlation)
         ref_var = spread / max(1.0, 2.0 * cfg.thermal_ref_s / cfg.period_s)
-    ep = _Episode(side, onset_k, onset_t, ref, ref_var, st.k)
+    ref_E: float | None = None
+    ref_E_var = 0.0
+    if cfg.balance_ref_kg_s is not None:
+        ref_E = cfg.balance_ref_kg_s  # identified over hours: its variance is negligible
+    elif st.ref_E_n >= cfg.thermal_needed:
+        ref_E = st.ref_E
+        ref_E_var = max(st.ref_E2 - st.ref_E * st.ref_E, 0.0) / max(
+            1.0, 2.0 * cfg.thermal_ref_s / cfg.period_s)
+    ep = _Episode(side, onset_k, onset_t, ref, ref_var, ref_E, ref_E_var, st.k)
     since = _window(st.r_buf, st, onset_k, st.k + 1)
     since = since[np.isfinite(since)]
     if len(since):
@@ -424,13 +471,18 @@ def _magnitude(st: DetectorState, ep: _Episode, a: int, b: int) -> None:
 
 
 def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, float | None]:
-    """Leak vs meter offset from the thermal residual (module docstring): (cause, D_T)."""
+    """Leak vs meter offset from the energy balance where it is measured, else from the
+    thermal residual (module docstring): (cause, D_W or D_T)."""
     if ep.side < 0:
         return "meter_offset", None
     settle = round(cfg.thermal_settle_s / cfg.period_s)
     n_win = max(1, round(cfg.thermal_window_s / cfg.period_s))
     a = max(ep.onset_k + settle, st.k - n_win + 1)
     r = _window(st.r_buf, st, a, st.k + 1)
+    if ep.ref_E is not None:
+        got = _resolve_energy(cfg, st, ep, r, a)
+        if got is not None:
+            return got
     t = _window(st.rT_buf, st, a, st.k + 1)
     both = np.isfinite(r) & np.isfinite(t)
     if np.count_nonzero(both) < cfg.thermal_needed:
@@ -451,6 +503,31 @@ def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, f
     if z <= -cfg.thermal_z:
         return "meter_offset", d_T
     return "pending", d_T
+
+
+def _resolve_energy(cfg: LeakConfig, st: DetectorState, ep: _Episode,
+                    r: NDArray[np.float64], a: int) -> tuple[Cause, float] | None:
+    """The cause from the meter against the energy balance (module docstring): None when
+    the window holds too few ticks with both residuals."""
+    e = _window(st.e_buf, st, a, st.k + 1)
+    both = np.isfinite(r) & np.isfinite(e)
+    if np.count_nonzero(both) < cfg.thermal_needed:
+        return None
+    rs, es = r[both], e[both]
+    ref = ep.ref_E if ep.ref_E is not None else 0.0
+    d_r = float(np.mean(rs))
+    mu_w, var_w, n_w = _stats(rs - es)  # the water against the valve (the meter cancels)
+    d_w = mu_w + ref  # D_W = D_r - D_E, D_E = mean(e) - ref
+    if ep.cause in ("leak", "meter_offset"):
+        return ep.cause, d_w
+    sys = cfg.balance_sys_kg_s + cfg.balance_sys_frac * abs(st.w_E)
+    se = max(math.sqrt(var_w / max(n_w, 1.0) + ep.ref_E_var + sys * sys), 1e-9)
+    z = (d_w - 0.5 * d_r) / se
+    if d_r > 0 and (z >= cfg.thermal_z or (d_w >= cfg.thermal_z * se and d_w >= st.nu)):
+        return "leak", d_w
+    if z <= -cfg.thermal_z:
+        return "meter_offset", d_w
+    return "pending", d_w
 
 
 def _event(t_ns: int, kind: str, severity: Severity, text: str, shelved: bool,
@@ -545,9 +622,15 @@ def step(
     r = m - q_v if (m is not None and q_v is not None) else None
     w_T = thermal_water(cfg, values, quality)
     r_T = w_T - q_v if (w_T is not None and q_v is not None) else None
+    w_E = balance_water(st, values, quality) if len(st.e_buf) == st.n_buf else None
+    e_E = m - w_E if (m is not None and w_E is not None and st.fault is None) else None
+    if w_E is not None:
+        g = 1.0 - math.exp(-max(dt_s, cfg.period_s) / cfg.thermal_window_s)
+        st.w_E = w_E if st.k == 0 or st.w_E == 0.0 else st.w_E + g * (w_E - st.w_E)
     i = k % st.n_buf
     st.r_buf[i] = math.nan if (r is None or st.fault is not None) else r
     st.rT_buf[i] = math.nan if r_T is None else r_T
+    st.e_buf[i] = math.nan if e_E is None else e_E
 
     # Clean-operation reference of the thermal residual (module docstring).
     if r is not None and st.fault is None:
@@ -562,6 +645,15 @@ def step(
                 st.ref_T += b * (r_T - st.ref_T)
                 st.ref_T2 += b * (r_T * r_T - st.ref_T2)
             st.ref_n += 1
+        if (e_E is not None and st.episode is None and not st.raw_hi and not st.raw_lo
+                and abs(st.r_fast) <= st.nu / 3.0):
+            b = 1.0 - math.exp(-max(dt_s, cfg.period_s) / cfg.thermal_ref_s)
+            if st.ref_E_n == 0:
+                st.ref_E, st.ref_E2 = e_E, e_E * e_E
+            else:
+                st.ref_E += b * (e_E - st.ref_E)
+                st.ref_E2 += b * (e_E * e_E - st.ref_E2)
+            st.ref_E_n += 1
 
     # CUSUMs with hysteresis (held while the meter is faulted or the demand unknown).
     h = st.h

@@ -113,6 +113,9 @@ class PreparedModel(msgspec.Struct, frozen=True):
     warnings: tuple[str, ...] = ()  # what was assumed or could not be identified
     standing_flow_is_fault: bool = True  # [services.model] standing_flow_is_fault
     valve_fit: PreparedValve | None = None  # valve statistics; None: unknown
+    balance_ref_kg_s: float | None = None  # m_spray - energy-balance water of the meter
+    #                                        as corrected; None: not measured (issue 15)
+    meter_offset_kg_s: float = 0.0  # meter offset found over the identification window
 
 
 @dataclass(frozen=True)

@@ -138,6 +138,9 @@ class RunModel:
     warnings: tuple[str, ...]  # what was assumed or could not be identified
     standing_flow_is_fault: bool = True  # ModelOptions.standing_flow_is_fault
     toml: str = ""  # the model file's text (pipeline.identify.model_to_toml)
+    balance_ref_kg_s: float | None = None  # the meter against the DSH energy balance
+    #                                        (WindowModel); None: not measured
+    meter_offset_kg_s: float = 0.0  # meter offset found over the identification window
 
     @property
     def sha256(self) -> str:
@@ -186,6 +189,7 @@ class RunModel:
         kw: dict[str, Any] = {
             "params": self.model.params,
             "T_spray_default_c": self.model.default("T_spray", base.T_spray_default_c),
+            "balance_ref_kg_s": self.balance_ref_kg_s,
         }
         kw.update(config_overrides(LeakConfig, t, "services.leakage.detector",
                                    skip=("valve", "params", "alarm")))
@@ -223,6 +227,8 @@ class RunModel:
                 "extrapolated": vf.extrapolated, "zero_flow_credible": vf.zero_flow_credible},
             "standing_flow_is_fault": self.standing_flow_is_fault,
             "judges_standing_flow": self.judges_standing_flow,
+            "balance_ref_kg_s": self.balance_ref_kg_s,
+            "meter_offset_kg_s": self.meter_offset_kg_s,
             "warnings": list(self.warnings),
         }
 
@@ -245,6 +251,7 @@ class RunModel:
             toml=self.toml, source=self.source, origin=self.origin, period_s=self.period_s,
             noise=dict(self.noise), window=self.window, warnings=self.warnings,
             standing_flow_is_fault=self.standing_flow_is_fault,
+            balance_ref_kg_s=self.balance_ref_kg_s, meter_offset_kg_s=self.meter_offset_kg_s,
             valve_fit=None if vf is None else PreparedValve(
                 demand=tuple(vf.curve.demand), flow=tuple(vf.curve.flow),
                 zero_flow_kg_s=vf.zero_flow_kg_s,
@@ -279,7 +286,8 @@ class RunModel:
                    period_s=float(p.period_s), source=p.source, origin=p.origin,
                    window=None if p.window is None else tuple(int(x) for x in p.window),  # type: ignore[arg-type]
                    warnings=tuple(p.warnings), standing_flow_is_fault=p.standing_flow_is_fault,
-                   toml=p.toml)
+                   toml=p.toml, balance_ref_kg_s=p.balance_ref_kg_s,
+                   meter_offset_kg_s=p.meter_offset_kg_s)
 
     def to_table(self) -> dict[str, Any]:
         """The JSON form as plain builtins (what ``RunConfig.model`` holds, as a dict)."""
@@ -301,7 +309,8 @@ class RunModel:
         return cls(model=wm.model, valve_fit=wm.valve_fit, noise=wm.noise,
                    period_s=wm.period_s, source=wm.source, origin=origin, window=wm.window,
                    warnings=wm.warnings, standing_flow_is_fault=standing_flow_is_fault,
-                   toml=model_to_toml(wm.model))
+                   toml=model_to_toml(wm.model), balance_ref_kg_s=wm.balance_ref_kg_s,
+                   meter_offset_kg_s=wm.meter_offset_kg_s)
 
 
 def identify_window(
