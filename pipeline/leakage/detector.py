@@ -165,6 +165,7 @@ class LeakConfig:
     #                                        learnt on clean ticks as the thermal reference
     balance_sys_kg_s: float = 0.02  # the balance's error about its reference over a window,
     balance_sys_frac: float = 0.01  # ... plus this share of the water it implies [kg/s, -]
+    balance_upgrade_s: float = 120.0  # a decided cause is followed on this recent window [s]
     #                                 (tuning seeds 0-39: 300 s means of m - w_E - offset
     #                                 within +-0.035 kg/s at up to 2 kg/s, -0.10 at 6.4 kg/s)
 
@@ -262,8 +263,6 @@ class _Episode:
     onset_t_ns: int
     ref_T: float | None  # clean-operation reference of r_T when the episode opened [kg/s]
     ref_var: float  # its variance [(kg/s)^2]
-    ref_E: float | None  # reference of m - w_E when the episode opened; None: none [kg/s]
-    ref_E_var: float  # its variance [(kg/s)^2]
     last_k: int  # last tick folded into the magnitude
     cause: Cause = "pending"
     mag: float = 0.0  # median of r since the onset, over magnitude_window_s [kg/s]
@@ -271,6 +270,9 @@ class _Episode:
     win: list[float] | None = None  # the finite r of ticks [win_a, win_b), sorted
     win_a: int = 0
     win_b: int = 0
+    offset_E: float = 0.0  # meter offset beside a leak, against the energy balance [kg/s]
+    ref_E: float | None = None  # reference of m - w_E when the episode opened; None: none
+    ref_E_var: float = 0.0  # its variance [(kg/s)^2]
 
 
 @dataclass(slots=True)
@@ -428,7 +430,8 @@ def _open_episode(cfg: LeakConfig, st: DetectorState, side: int) -> _Episode:
         ref_E = st.ref_E
         ref_E_var = max(st.ref_E2 - st.ref_E * st.ref_E, 0.0) / max(
             1.0, 2.0 * cfg.thermal_ref_s / cfg.period_s)
-    ep = _Episode(side, onset_k, onset_t, ref, ref_var, ref_E, ref_E_var, st.k)
+    ep = _Episode(side, onset_k, onset_t, ref, ref_var, st.k, ref_E=ref_E,
+                  ref_E_var=ref_E_var)
     since = _window(st.r_buf, st, onset_k, st.k + 1)
     since = since[np.isfinite(since)]
     if len(since):
@@ -506,24 +509,40 @@ def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, f
 
 
 def _resolve_energy(cfg: LeakConfig, st: DetectorState, ep: _Episode,
-                    r: NDArray[np.float64], a: int) -> tuple[Cause, float] | None:
+                    r: NDArray[np.float64], a: int) -> tuple[Cause, float | None] | None:
     """The cause from the meter against the energy balance (module docstring): None when
-    the window holds too few ticks with both residuals."""
+    the window holds too few ticks with both residuals. A decided meter offset turns into
+    a leak when the water the balance sees over the last ``balance_upgrade_s`` exceeds the
+    valve by the drift (a leak on a meter with an offset); a decided leak keeps following
+    the meter against the balance (``ep.offset_E``: an offset beside the leak)."""
+    if ep.cause in ("leak", "meter_offset"):
+        n_up = max(1, round(cfg.balance_upgrade_s / cfg.period_s))
+        a = max(a, st.k - n_up + 1)
+        r = _window(st.r_buf, st, a, st.k + 1)
     e = _window(st.e_buf, st, a, st.k + 1)
     both = np.isfinite(r) & np.isfinite(e)
     if np.count_nonzero(both) < cfg.thermal_needed:
-        return None
+        return None if ep.cause not in ("leak", "meter_offset") else (ep.cause, None)
     rs, es = r[both], e[both]
     ref = ep.ref_E if ep.ref_E is not None else 0.0
     d_r = float(np.mean(rs))
     mu_w, var_w, n_w = _stats(rs - es)  # the water against the valve (the meter cancels)
     d_w = mu_w + ref  # D_W = D_r - D_E, D_E = mean(e) - ref
-    if ep.cause in ("leak", "meter_offset"):
-        return ep.cause, d_w
     sys = cfg.balance_sys_kg_s + cfg.balance_sys_frac * abs(st.w_E)
     se = max(math.sqrt(var_w / max(n_w, 1.0) + ep.ref_E_var + sys * sys), 1e-9)
+    water = d_w >= cfg.thermal_z * se and d_w >= st.nu  # significant water beyond the valve
+    if ep.cause in ("leak", "meter_offset"):
+        d_e = d_r - d_w
+        _, var_e, n_e = _stats(es)
+        se_e = math.sqrt(var_e / max(n_e, 1.0) + ep.ref_E_var + sys * sys)
+        if ep.cause == "meter_offset" and ep.side > 0 and water:
+            ep.offset_E = d_e  # the meter's offset the leak came on
+            return "leak", d_w
+        if ep.cause == "leak":
+            ep.offset_E = d_e if abs(d_e) >= max(cfg.thermal_z * se_e, st.nu) else 0.0
+        return ep.cause, d_w
     z = (d_w - 0.5 * d_r) / se
-    if d_r > 0 and (z >= cfg.thermal_z or (d_w >= cfg.thermal_z * se and d_w >= st.nu)):
+    if d_r > 0 and (z >= cfg.thermal_z or water):
         return "leak", d_w
     if z <= -cfg.thermal_z:
         return "meter_offset", d_w
@@ -694,7 +713,8 @@ def step(
         if cause == "pending" and ((thermal_leak is None and r_T is None
                                     and k - ep.onset_k >= settle) or k - ep.onset_k > max_post):
             cause = "unresolved"  # no usable temperatures after the onset, or no decision yet
-        if ep.cause in ("pending", "unresolved") and cause != "pending":
+        if (ep.cause in ("pending", "unresolved") and cause != "pending") or (
+                ep.cause == "meter_offset" and cause == "leak"):
             ep.cause = cause
 
     # Alarm: the leak condition is S+ raw; activation needs the cause to be a leak.
@@ -715,6 +735,9 @@ def step(
         mag = ep.mag
         if ep.cause == "meter_offset" or ep.side < 0:
             offset = mag
+        elif ep.offset_E != 0.0:  # a leak beside a meter offset: the water part
+            offset = ep.offset_E
+            leak = max(mag - ep.offset_E, 0.0)
         elif est_leak_kg_s is not None and est_leak_var is not None and math.isfinite(
                 est_leak_kg_s) and ep.n_mag > 0:
             var_r = (1.2533 * cfg.sigma_lr) ** 2 / ep.n_mag  # variance of a median

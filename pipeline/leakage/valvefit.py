@@ -349,7 +349,9 @@ def fit_valve_curve(
         d = below + [float(k) for k in kn]
         f = [float(ext(np.array([x]))[0]) - zero for x in below] + \
             [q - zero for q in obs_at_knots]
-    above = [float(x) for x in band.demand if x > vmax]
+    # (a dead band found beyond the data, u0 > vmax: a meter reading below zero at a shut
+    # valve, a negative offset, continues from u0)
+    above = [float(x) for x in band.demand if x > max(vmax, d[-1])]
     d += above
     f += [float(ext(np.array([x]))[0]) - zero for x in above]
     if len(d) < 2:  # every knot at or below zero: a single linear segment from 0
