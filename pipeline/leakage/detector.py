@@ -49,6 +49,23 @@ the ``D_r / 2`` line. Without ``T_dsh_out`` (the real Xin'an data) the cause can
 the deviation stays *suspected* (cause ``leak``, ``cause_resolved`` false) unless
 ``confirm_unresolved``. A negative deviation (``S-``) is a meter offset, never a leak.
 
+**Cause on the energy balance** (issue 15). Where ``m_steam``, ``T_dsh_in``, ``T_dsh_out``,
+``T_spray`` and ``p_steam`` are measured (``energy_balance``), the IAPWS-IF97 balance
+(:mod:`pipeline.leakage.energy`) decides instead: ``e_k = m_spray - w_E`` per tick; over the
+same post window ``D_E = mean(e) - ref_E`` (the meter against the water: an offset) and
+``D_W = D_r - D_E`` (the water beyond the valve: a leak)::
+
+    Z = (D_W - D_r / 2) / se,   se^2 = var(r - e) / n_eff + var(ref_E) + sys^2,
+    sys = balance_sys_kg_s + balance_sys_frac * w_E
+
+``Z >= thermal_z``, or ``D_W >= thermal_z se`` and ``D_W >= nu`` (a leak beside an offset):
+leak; ``Z <= -thermal_z``: meter offset. ``ref_E`` is ``balance_ref_kg_s`` (identified over
+the fit window, :func:`pipeline.identify.window.identify`, which also removes an offset
+present from the start before fitting the valve, so that it shows here), else learnt on
+clean ticks like ``ref_T``. A decided cause is followed on the last ``balance_upgrade_s``: a
+meter offset turns into a leak once ``D_W`` there is significant and ``>= nu``; a leak
+reports an offset beside it (``|D_E| >= max(thermal_z se_E, nu)``) and is sized without it.
+
 **Meter fault.** A bad-quality, stale or missing ``m_spray``, or one frozen (unchanged within
 ``frozen_tol_kg_s`` for ``frozen_window_s`` and ``frozen_min_ticks`` while the valve flow
 moved by ``frozen_move_kg_s`` or more, or for ``frozen_steady_s`` whatever the valve did; a
