@@ -182,9 +182,9 @@ class LeakConfig:
     #                                        learnt on clean ticks as the thermal reference
     balance_sys_kg_s: float = 0.02  # the balance's error about its reference over a window,
     balance_sys_frac: float = 0.01  # ... plus this share of the water it implies [kg/s, -]
-    balance_upgrade_s: float = 120.0  # a decided cause is followed on this recent window [s]
     #                                 (tuning seeds 0-39: 300 s means of m - w_E - offset
     #                                 within +-0.035 kg/s at up to 2 kg/s, -0.10 at 6.4 kg/s)
+    balance_upgrade_s: float = 120.0  # a decided cause is followed on this recent window [s]
 
     def __post_init__(self) -> None:
         for name in ("sigma_kg_s", "period_s", "min_leak_kg_s", "false_alarms_per_day",
