@@ -90,4 +90,21 @@ def test_a_leak_on_a_meter_with_an_offset_is_confirmed_as_a_leak(seed: int, leak
     assert not any(s.state == "confirmed" for s in before)
     conf = [tt for s, tt in zip(out, t, strict=True) if tt >= on and s.state == "confirmed"]
     assert conf and conf[0] - on <= 120.0
-    assert out[-1].cause == "leak"
+    last = out[-1]
+    assert last.cause == "leak"
+    # the offset is reported beside the leak, and the leak sized without it
+    assert last.meter_offset_kg_s == pytest.approx(0.3, abs=0.1)
+    assert last.leak_kg_s == pytest.approx(leak, rel=0.2)
+
+
+@pytest.mark.parametrize(("seed", "leak"), [(3, 0.45), (23, 0.4)])
+def test_an_offset_that_comes_during_a_leak_is_reported_beside_it(seed: int, leak: float
+                                                                  ) -> None:
+    on, off_on = 1.25 * 3600.0, 1.75 * 3600.0
+    t, out, _, _ = _run(seed, offset=0.3, offset_on_s=off_on, leak=leak, leak_on_s=on)
+    conf = [tt for s, tt in zip(out, t, strict=True) if tt >= on and s.state == "confirmed"]
+    assert conf and conf[0] - on <= 120.0
+    last = out[-1]
+    assert last.state == "confirmed" and last.cause == "leak"
+    assert last.meter_offset_kg_s == pytest.approx(0.3, abs=0.1)
+    assert last.leak_kg_s == pytest.approx(leak, rel=0.2)  # not leak + offset
