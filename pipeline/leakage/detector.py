@@ -575,6 +575,14 @@ def _event(t_ns: int, kind: str, severity: Severity, text: str, shelved: bool,
                  data=dict(data))
 
 
+def _ew_moments(m1: float, m2: float, n: int, x: float, b: float) -> tuple[float, float]:
+    """An exponentially weighted mean and mean square after ``x`` (weight ``b``); the first
+    sample (``n == 0``) sets both."""
+    if n == 0:
+        return x, x * x
+    return m1 + b * (x - m1), m2 + b * (x * x - m2)
+
+
 def step(
     cfg: LeakConfig,
     st: DetectorState,
@@ -672,24 +680,16 @@ def step(
     if r is not None and st.fault is None:
         a = 1.0 - math.exp(-max(dt_s, cfg.period_s) / cfg.thermal_clean_tau_s)
         st.r_fast = r if st.r_fast is None else st.r_fast + a * (r - st.r_fast)
-        if (r_T is not None and st.episode is None and not st.raw_hi and not st.raw_lo
-                and abs(st.r_fast) <= st.nu / 3.0):
+        clean = (st.episode is None and not st.raw_hi and not st.raw_lo
+                 and abs(st.r_fast) <= st.nu / 3.0)
+        if clean and (r_T is not None or e_E is not None):
             b = 1.0 - math.exp(-max(dt_s, cfg.period_s) / cfg.thermal_ref_s)
-            if st.ref_n == 0:
-                st.ref_T, st.ref_T2 = r_T, r_T * r_T
-            else:
-                st.ref_T += b * (r_T - st.ref_T)
-                st.ref_T2 += b * (r_T * r_T - st.ref_T2)
-            st.ref_n += 1
-        if (e_E is not None and st.episode is None and not st.raw_hi and not st.raw_lo
-                and abs(st.r_fast) <= st.nu / 3.0):
-            b = 1.0 - math.exp(-max(dt_s, cfg.period_s) / cfg.thermal_ref_s)
-            if st.ref_E_n == 0:
-                st.ref_E, st.ref_E2 = e_E, e_E * e_E
-            else:
-                st.ref_E += b * (e_E - st.ref_E)
-                st.ref_E2 += b * (e_E * e_E - st.ref_E2)
-            st.ref_E_n += 1
+            if r_T is not None:
+                st.ref_T, st.ref_T2 = _ew_moments(st.ref_T, st.ref_T2, st.ref_n, r_T, b)
+                st.ref_n += 1
+            if e_E is not None:
+                st.ref_E, st.ref_E2 = _ew_moments(st.ref_E, st.ref_E2, st.ref_E_n, e_E, b)
+                st.ref_E_n += 1
 
     # CUSUMs with hysteresis (held while the meter is faulted or the demand unknown).
     h = st.h
