@@ -32,7 +32,11 @@ SPEED = 10.0  # the issue's speed: the whole run lasts about 25 s
 def test_leak_onset_through_opcua_and_hrsg_up(tmp_path: Path) -> None:
     port, out_port = h.free_port(), h.free_port()
     tags = h.tagmap(tmp_path / "dcs.tags.toml", port)
-    site = h.site(tmp_path, tags, out_port=out_port)
+    # the run ends at its last tick in plant time, not after a wall-clock idle (a busy
+    # host can hold the simulator back longer than a short idle); the idle end stays
+    # as the backstop should the end never come
+    site = h.site(tmp_path, tags, out_port=out_port,
+                  opcua={"end": f"+{round(HOURS * 3600) - 1}s", "stop_after_idle_s": 20.0})
     args = ("--scenario", "leak-onset", "--hours", str(HOURS), "--leak-onset-s", str(ONSET_S),
             "--speed", str(SPEED), "--history", "--wait-client", "--hold-s", "120")
     t0 = time.monotonic()
