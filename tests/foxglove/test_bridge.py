@@ -150,7 +150,10 @@ def test_replay_live_late_joiner_seek_and_a_stuck_client(tmp_path: Path) -> None
     for s in streams:
         topic = f"hrsg/u1/{s}"
         assert _contiguous(_joined(got2[topic]), want[topic]), topic
-    n_late = len(want["hrsg/u1/gains"]) - len(got2["hrsg/u1/gains"])
+    # c2 started after c1 had 150 samples: it missed them but the latched one (counted on
+    # the samples, which c1 counted: a busy host can hold the services' streams back by
+    # more than 150 ticks behind the replay, so that c2 still sees all of gains)
+    n_late = len(want["hrsg/u1/sample"]) - len(got2["hrsg/u1/sample"])
     assert n_late >= 150 - 1, "c2 did join late"
     # the seek moved the replay: a replay.pass to the target, then samples from it
     events = [json.loads(e) for e in want["hrsg/u1/event"]]
