@@ -286,6 +286,9 @@ class ReplayService(SampleSource):
                 or (self._start_spec is None and self._end_spec is None)
                 or p.first_file_t_ns is None):
             return
+        if self.resume is not None:  # restarted after the file's last tick: nothing is left
+            self._last_t_ns = self.resume.after_t_ns  # the stream ends where it stood
+            return
         last = p.last_file_t_ns if p.last_file_t_ns is not None else p.first_file_t_ns
         lo, hi = self._window
         want = " to ".join(x for x in (

@@ -15,6 +15,7 @@ import msgspec
 import numpy as np
 import pytest
 
+from pipeline.errors import UsageError
 from pipeline.messages import Event, PlantSample, RawPoint
 from services.runtime.config import ReplayOptions, RunConfig
 from services.stages.replay import ReplayService
@@ -141,6 +142,38 @@ def test_resumed_replay_continues_both_seq_streams() -> None:
     assert end.data["first_seq"] == k + 1 and end.data["raw_rows"] == len(reader.raw) - n_raw
     assert svc.result()["first_raw_seq"] == n_raw
 
+
+
+def test_a_replay_restarted_after_the_last_tick_ends_the_stream() -> None:
+    """Killed after it published the file's last tick, a replay the supervisor restarts
+    (start just after that tick) has nothing left: it ends the stream where it stood
+    (replay.end with the last seq and t_ns), not with a usage error."""
+    from services.runtime.config import ResumePoint
+    from services.runtime.source import iso_after
+
+    spec = SynthSpec(ticks=120, raw_per_tick=1.7)
+    reader = SynthReader(spec)
+    t_last = int(reader.t[-1])
+    bus = InMemoryBus()
+    sub = bus.subscribe("hrsg/**", capacity=10**6)
+    cfg = replace(_cfg(), resume=ResumePoint(service="replay", after_t_ns=t_last,
+                                             next_seq=120, next_raw_seq=len(reader.raw)))
+    svc = ReplayService(cfg, bus, ManualClock(), source=source(spec))
+    assert svc.opts.start == iso_after(t_last)
+    svc.start()
+    while svc.poll(0.05):
+        pass
+    svc.stop()
+    out: dict[str, list[bytes]] = {}
+    while (r := sub.try_recv()) is not None:
+        out.setdefault(r.key, []).append(r.payload)
+    assert not _samples(out) and not _raws(out)
+    end = next(e for e in _events(out) if e.kind == "replay.end")
+    assert end.data["last_seq"] == 119 and end.data["ticks"] == 0
+    assert end.data["last_t_ns"] == t_last and not end.data["interrupted"]
+    # a window the user chose that holds no tick is still a usage error
+    with pytest.raises(UsageError, match="holds no tick"):
+        _run(spec, start=iso_after(t_last))
 
 def test_loop_keeps_seq_counting_and_time_increasing() -> None:
     spec = SynthSpec(ticks=100)
