@@ -63,8 +63,8 @@ from pipeline.control.law import (
     PiffGains,
     bumpless_integral,
     clip,
+    demand,
     law_step,
-    p_term,
 )
 from pipeline.messages import ControlCommand
 from pipeline.signals import is_usable
@@ -144,7 +144,8 @@ class ControllerConfig:
             raise ValueError("max_gap_s and period_s must be > 0")
         if not self.track_tau_s >= 0 or not self.pv_tau_s >= 0 or not self.ff_tau_s >= 0 \
                 or not self.leak_tau_s >= 0 or not self.shut_ff_tau_s >= 0:
-            raise ValueError("track_tau_s, pv_tau_s, ff_tau_s and leak_tau_s must be >= 0")
+            raise ValueError("track_tau_s, pv_tau_s, ff_tau_s, leak_tau_s and shut_ff_tau_s "
+                             "must be >= 0")
         self.limits  # noqa: B018 - validates the law's limits
 
     @property
@@ -452,8 +453,7 @@ def step(
         elif state.started:
             u0 = law.u_kg_s
         else:
-            u0 = clip(p_term(gains.kp, e, cfg.limits) + gains.kff * dgt - leak, 0.0,
-                      cfg.u_max_kg_s)
+            u0 = clip(demand(gains, e, dgt, 0.0, leak, cfg.limits), 0.0, cfg.u_max_kg_s)
         law = LawState(i_kg_s=bumpless_integral(gains, e, dgt, leak, u0, cfg.limits),
                        u_kg_s=u0)
 
