@@ -148,9 +148,12 @@ class FamilyChoice:
     q0_se_kg_s: float  # its standard error, the family spread included
 
 
-def choose_family(v: Vec, m: Vec, full_scale: float, sigma_lr: float, n_eff: float
-                  ) -> FamilyChoice:
-    """Fit every family with q0 held and free; choose (module docstring)."""
+def choose_family(v: Vec, m: Vec, full_scale: float, sigma_lr: float, n_eff: float,
+                  may_show: bool = True) -> FamilyChoice:
+    """Fit every family with q0 held and free; choose (module docstring). ``may_show``
+    False: the data are too far from a shut valve for any standing flow to be judged
+    (``valvefit.reaches_shut_valve``); the curve goes through the origin whatever the free
+    fits say."""
     n = max(n_eff, 2.0)
     held = [fit_family(fam, v, m, full_scale, sigma_lr, n_eff, False) for fam in FAMILIES]
     free = [fit_family(fam, v, m, full_scale, sigma_lr, n_eff, True) for fam in FAMILIES]
@@ -170,7 +173,7 @@ def choose_family(v: Vec, m: Vec, full_scale: float, sigma_lr: float, n_eff: flo
     free_ok = [ff for ff in free if ff.scale_kg_s <= best_free.scale_kg_s * (1 + ADMISSIBLE)]
     spread = float(np.ptp([ff.q0_kg_s for ff in free_ok])) / 2.0 if len(free_ok) > 1 else 0.0
     q0_se = math.hypot(q0_se_param, spread)
-    shows = (bic(best_free, 2) + 10.0 < bic(best_held, 1)  # clearly better: BIC evidence
+    shows = (may_show and bic(best_free, 2) + 10.0 < bic(best_held, 1)  # BIC evidence
              and best_free.q0_kg_s > 3.0 * q0_se)
     pool = free if shows else held
     best = best_free if shows else best_held

@@ -97,6 +97,8 @@ class PreparedValve(msgspec.Struct, frozen=True):
     full_scale: float | None = None  # demand at full travel [kg/s]
     shows_standing_flow: bool | None = None  # the data show the standing flow
     admissible: tuple[str, ...] = ()  # characteristics the data cannot tell apart
+    unjudged_zero_flow: tuple[float, float] | None = None  # (q0, se) set aside: the data
+    #                                                        do not reach a shut valve
 
 
 class PreparedModel(msgspec.Struct, frozen=True):

@@ -264,7 +264,7 @@ class RunModel:
                 band_demand=() if vf.band is None else tuple(vf.band.demand),
                 band_sigma=() if vf.band is None else tuple(vf.band.sigma),
                 full_scale=vf.full_scale, shows_standing_flow=vf.shows_standing_flow,
-                admissible=tuple(vf.admissible)))
+                admissible=tuple(vf.admissible), unjudged_zero_flow=vf.unjudged_zero_flow))
 
     @classmethod
     def from_prepared(cls, p: PreparedModel) -> RunModel:
@@ -281,7 +281,9 @@ class RunModel:
             extrapolated=bool(v.extrapolated), knots=tuple(float(x) for x in v.knots),
             family=v.family, band=ExtrapolationBand(tuple(v.band_demand), tuple(v.band_sigma))
             if v.band_demand else None, full_scale=v.full_scale,
-            shows_standing_flow=v.shows_standing_flow, admissible=tuple(v.admissible))
+            shows_standing_flow=v.shows_standing_flow, admissible=tuple(v.admissible),
+            unjudged_zero_flow=None if v.unjudged_zero_flow is None
+            else (float(v.unjudged_zero_flow[0]), float(v.unjudged_zero_flow[1])))
         return cls(model=model, valve_fit=vf, noise={k: float(x) for k, x in p.noise.items()},
                    period_s=float(p.period_s), source=p.source, origin=p.origin,
                    window=None if p.window is None else tuple(int(x) for x in p.window),  # type: ignore[arg-type]

@@ -82,6 +82,43 @@ def test_a_flow_at_zero_extrapolated_far_beyond_the_data_is_not_judged() -> None
     assert LeakConfig.from_fit(fit2, standing_flow_is_fault=False).valve.flow_of(0.0) > 0.2
 
 
+@pytest.mark.parametrize(("family", "capacity", "shape", "authority", "lo", "hi"), [
+    ("quick-opening", 7.14, 2.13, 0.85, 3.7, 7.1),  # more concave than any family fitted
+    ("quick-opening", 10.2, 2.5, 0.6, 3.0, 5.7),
+    ("linear", 8.1, 1.0, 0.4, 4.2, 6.4),
+])
+def test_an_installed_valve_in_its_operating_band_shows_no_standing_flow(
+        family: str, capacity: float, shape: float, authority: float, lo: float,
+        hi: float) -> None:
+    # A healthy installed valve (the textbook characteristic at an authority, through the
+    # origin) seen only in a band far from a shut valve: the slope and curvature of the band,
+    # carried to zero demand, are not a measurement of the flow there. Whatever the free fits
+    # put at a shut valve, nothing is judged, and the curve still fits where it was seen.
+    from pipeline.leakage.valvefit import MAX_EXTRAPOLATION, describe_extrapolation
+    from pipeline.scenarios.randomized import valve_curve
+
+    rng = np.random.default_rng(5)
+    valve = valve_curve(family, capacity, shape, authority, 0.01)
+    t = np.arange(5000)
+    u = np.clip(0.5 * (lo + hi) + 0.5 * (hi - lo) * np.sin(t / 97.0) * np.cos(t / 31.0)
+                + 0.05 * (hi - lo) * rng.standard_normal(len(t)), lo, hi)
+    m = valve.flow_at(u) + 0.06 * rng.standard_normal(len(u))
+    fit = fit_valve_curve(u, m, np.ones(len(u), bool), period_s=3.0, full_scale=10.0)
+    assert fit.demand_min > MAX_EXTRAPOLATION * fit.demand_max
+    assert not fit.zero_flow_credible and fit.zero_flow_kg_s == 0.0
+    assert fit.curve.flow_of(0.0) == 0.0
+    grid = np.linspace(lo + 0.2, hi - 0.2, 9)
+    np.testing.assert_allclose(fit.observed_curve().flow_at(grid), valve.flow_at(grid),
+                               atol=0.05)
+    text = describe_extrapolation(fit)
+    if fit.unjudged_zero_flow is not None:  # the free fits saw one: named, not judged
+        assert fit.unjudged_zero_flow[0] > 0.0 and "not judged" in text
+        assert leakage.valvefit.valve_fit_from_dict(
+            leakage.valvefit.valve_fit_to_dict(fit)).unjudged_zero_flow == pytest.approx(
+                fit.unjudged_zero_flow)
+    assert not LeakConfig.from_fit(fit).valve.flow_of(0.0) > 0.0
+
+
 def test_dead_band_valve_passes_nothing_below_its_opening() -> None:
     u = _demand(4000, 0.0, 6.0)
     m = np.maximum(u - 1.0, 0.0) * 1.2 + 0.03 * RNG.standard_normal(len(u))
