@@ -16,7 +16,20 @@ each also with a seat dead zone of ``SEAT`` (2 % of travel passes nothing:
 ``Q`` is the flow at full travel (its prior: the tag map's full scale, the flow a valve is
 sized for); ``q0`` the standing flow at a shut valve, held at 0 (through the origin) unless
 the data show one: the model with ``q0`` free must fit clearly better (BIC over the data's
-effective sample count) and ``q0`` must exceed three standard errors. Each family is fitted
+effective sample count), ``q0`` must exceed three standard errors, and no valve through the
+origin may come near it, installed ones included: each family also at an authority ``a`` of
+0.5 and 0.25 (a line taking ``1 - a`` of the pressure drop at full flow,
+``f_a = f / sqrt(a + (1 - a) f^2)``, the textbook installed characteristic; named
+``linear/a0.50``) must leave at least ``SHAPE_TOL`` times the free fit's shape error (its
+residual scale with the RMS misfit over equal stretches of the demand, :func:`_shape_error`,
+so the few samples nearest a shut valve weigh as much as the band the valve dwells in).
+A band far from a shut valve is fitted about as well by a free ``q0`` as by a valve whose
+shape the families lack (a quick-opening trim at authority 0.85 is more concave than any of
+them): the BIC then sees a shape error as a standing flow, on 10 of 192 randomized tuning
+plants, healthy ones among them, at 0.1-5 kg/s; there the installed valves come within
+0.9-1.6x of the free fit, where Xin'an's (0.46 kg/s through a valve 12-19 % open) leaves
+3.3x. The installed variants decide this only; the curve beyond the data is one of the six
+families. Each family is fitted
 by Huber-weighted least squares with a weak ridge prior pulling ``Q`` to the full scale (so a
 narrow band still gives a finite gain); the family with the smallest residual scale is
 chosen, and every family whose scale is within ``ADMISSIBLE`` of it stays *admissible*: the
@@ -47,10 +60,24 @@ ADMISSIBLE = 0.10  # families within this share of the best residual scale stay 
 TIE = 0.005  # scales within this share are a tie: the simpler family is chosen
 PRIOR_REL_SD = 0.5  # the ridge prior on Q: full scale +- this share of it
 BAND_POINTS = 9  # points of the extrapolation band below and above the data
+AUTHORITIES = (0.5, 0.25)  # installed variants tried against a standing flow
+INSTALLED = tuple(f"{fam}/a{a:.2f}" for a in AUTHORITIES for fam in FAMILIES)
+SHAPE_TOL = 2.0  # a standing flow: every valve through the origin leaves this x the free
+#                  fit's shape error (module docstring, _shape_error)
+SHAPE_BINS = 8  # equal stretches of the demand seen, for the shape error
+SHAPE_MIN_BIN = 5  # samples a stretch needs to count
 
 
 def shape(family: str, x: Vec | float) -> Vec:
     """``f(x)`` of a family, ``x`` clipped to [0, 1.5] (the curve continues past 100 %)."""
+    if "/a" in family:  # installed at an authority a: f / sqrt(a + (1 - a) f^2)
+        trim, a_txt = family.split("/a", 1)
+        a = float(a_txt)
+        if not 0.0 < a <= 1.0:
+            raise ValueError(f"valve family {family!r}: authority outside (0, 1]")
+        f = shape(trim, x)
+        inst: Vec = f / np.sqrt(a + (1.0 - a) * f * f)
+        return inst
     if family.endswith("+seat"):
         xs = (np.asarray(x, dtype=float) - SEAT) / (1.0 - SEAT)
         return shape(family[: -len("+seat")], np.maximum(xs, 0.0))
@@ -146,14 +173,30 @@ class FamilyChoice:
     shows_standing_flow: bool  # the data show a standing flow (q0 free, selected, > 3 se)
     q0_kg_s: float  # the standing flow (0 when not shown)
     q0_se_kg_s: float  # its standard error, the family spread included
+    set_aside: tuple[float, float] | None = None  # (q0, se) the free fit found, not shown
+    #   because a valve through the origin comes within SHAPE_TOL of it (or may_show False)
+    through_origin: FamilyFit | None = None  # the best valve through the origin, installed
+    #                                          variants included
+    shape_ratio: float = math.inf  # its residual scale over the free fit's
 
 
-def choose_family(v: Vec, m: Vec, full_scale: float, sigma_lr: float, n_eff: float,
-                  may_show: bool = True) -> FamilyChoice:
-    """Fit every family with q0 held and free; choose (module docstring). ``may_show``
-    False: the data are too far from a shut valve for any standing flow to be judged
-    (``valvefit.reaches_shut_valve``); the curve goes through the origin whatever the free
-    fits say."""
+def _shape_error(ff: FamilyFit, v: Vec, m: Vec, bins: NDArray[np.intp]) -> float:
+    """How far a fitted curve is from the data across the demand they span: its robust
+    residual scale combined with the RMS of the median residual in ``SHAPE_BINS`` equal
+    stretches of demand (those holding ``SHAPE_MIN_BIN`` samples or more). The residual
+    scale alone is set by where the demand dwells and down-weights the few samples nearest a
+    shut valve as outliers, which are the ones that tell a standing flow from a valve's
+    curvature; each stretch of demand counts alike here."""
+    r = m - ff.flow(v)
+    meds = [float(np.median(r[bins == b])) for b in range(SHAPE_BINS)
+            if int(np.count_nonzero(bins == b)) >= SHAPE_MIN_BIN]
+    bias2 = float(np.mean(np.square(meds))) if meds else 0.0
+    return math.sqrt(ff.scale_kg_s ** 2 + bias2)
+
+
+def choose_family(v: Vec, m: Vec, full_scale: float, sigma_lr: float, n_eff: float
+                  ) -> FamilyChoice:
+    """Fit every family with q0 held and free; choose (module docstring)."""
     n = max(n_eff, 2.0)
     held = [fit_family(fam, v, m, full_scale, sigma_lr, n_eff, False) for fam in FAMILIES]
     free = [fit_family(fam, v, m, full_scale, sigma_lr, n_eff, True) for fam in FAMILIES]
@@ -173,15 +216,36 @@ def choose_family(v: Vec, m: Vec, full_scale: float, sigma_lr: float, n_eff: flo
     free_ok = [ff for ff in free if ff.scale_kg_s <= best_free.scale_kg_s * (1 + ADMISSIBLE)]
     spread = float(np.ptp([ff.q0_kg_s for ff in free_ok])) / 2.0 if len(free_ok) > 1 else 0.0
     q0_se = math.hypot(q0_se_param, spread)
-    shows = (may_show and bic(best_free, 2) + 10.0 < bic(best_held, 1)  # BIC evidence
-             and best_free.q0_kg_s > 3.0 * q0_se)
+    evidence = (bic(best_free, 2) + 10.0 < bic(best_held, 1)  # clearly better: BIC
+                and best_free.q0_kg_s > 3.0 * q0_se)
+    origin, ratio = best_held, math.inf
+    if evidence:  # no valve through the origin, installed ones included, comes near it
+        edges = np.linspace(float(v.min()), float(v.max()), SHAPE_BINS + 1)[1:-1]
+        bins = np.searchsorted(edges, v)
+        origins = held + [fit_family(fam, v, m, full_scale, sigma_lr, n_eff, False)
+                          for fam in INSTALLED]
+        shape_err = [_shape_error(ff, v, m, bins) for ff in origins]
+        i = int(np.argmin(shape_err))
+        origin = origins[i]
+        ratio = shape_err[i] / max(_shape_error(best_free, v, m, bins), 1e-12)
+    shows = evidence and ratio >= SHAPE_TOL
     pool = free if shows else held
     best = best_free if shows else best_held
     adm = [best] + [ff for ff in pool if ff is not best
                     and ff.scale_kg_s <= best.scale_kg_s * (1 + ADMISSIBLE)]
     return FamilyChoice(best, tuple(adm), shows, best.q0_kg_s if shows else 0.0,
                         q0_se if shows else math.sqrt(max(best_held.cov[1][1], 0.0)) *
-                        float(shape(best_held.family, v.min() / full_scale)))
+                        float(shape(best_held.family, v.min() / full_scale)),
+                        set_aside=(best_free.q0_kg_s, q0_se) if evidence and not shows
+                        else None, through_origin=origin, shape_ratio=ratio)
+
+
+def label(family: str) -> str:
+    """A family's name for people: ``quick_opening+seat/a0.50`` -> ``quick-opening+seat
+    installed at authority 0.50``."""
+    trim, _, a = family.partition("/a")
+    name = trim.replace("_", "-")
+    return f"{name} installed at authority {a}" if a else name
 
 
 @dataclass(frozen=True)

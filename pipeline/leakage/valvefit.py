@@ -45,7 +45,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.errors import InputError
-from pipeline.leakage.valvefamily import ExtrapolationBand, choose_family, extension
+from pipeline.leakage.valvefamily import (
+    SHAPE_TOL,
+    ExtrapolationBand,
+    choose_family,
+    extension,
+    label,
+)
 from pipeline.plant.valve import ValveCurve
 
 Vec = NDArray[np.float64]
@@ -79,9 +85,11 @@ class ValveFit:
     shows_standing_flow: bool | None = None  # the data show the standing flow (see below);
     #                                          None = the older rule on the demand range
     admissible: tuple[str, ...] = ()  # families the data cannot tell from the chosen one
-    unjudged_zero_flow: tuple[float, float] | None = None  # (q0, se) the free fits put at
-    #   a shut valve from data that do not reach near one (reaches_shut_valve False): not
-    #   judged, named in the model warning; None when there was none to set aside
+    unjudged_zero_flow: tuple[float, float] | None = None  # (q0, se) the free fit put at a
+    #   shut valve, set aside: a valve through the origin fits nearly as well (valvefamily
+    #   SHAPE_TOL); named in the model warning. None: none set aside
+    unjudged_origin: tuple[str, float] | None = None  # that valve's family and its residual
+    #   scale over the free fit's
 
     @property
     def zero_flow_credible(self) -> bool:
@@ -109,21 +117,6 @@ class ValveFit:
         d = self.curve.demand
         q = tuple(v + self.zero_flow_kg_s for v in self.curve.flow)
         return ValveCurve(d, q)
-
-
-def reaches_shut_valve(demand_min: float, demand_max: float) -> bool:
-    """The data come near enough to a shut valve for a standing flow to be a measurement:
-    their smallest demand is at most ``MAX_EXTRAPOLATION`` of their largest.
-
-    Beyond that the flow at a shut valve is the slope and curvature of a band, carried over
-    most of the travel: a valve seen between 4.2 and 6.4 kg/s of demand (a plant sitting in
-    its narrow operating band) extrapolates as well to 0.8 kg/s at a shut valve as to 0,
-    depending on an installed characteristic (trim, authority, seat) the band cannot show;
-    the free fit's standard error counts only the noise. On the randomized tuning plants
-    (seeds below 1,000) every standing flow the families found from such data was false, on
-    healthy valves too; a real one (Xin'an, seen down to 3 % open) reaches far lower.
-    """
-    return demand_min <= MAX_EXTRAPOLATION * max(demand_max, 0.0)
 
 
 def lagged_demand(u: ArrayLike, period_s: float, tau_s: float) -> Vec:
@@ -345,12 +338,7 @@ def fit_valve_curve(
     measured = vmin <= SHUT_FRACTION * fs  # the data reach a shut valve: q0 is measured
     v_best = lagged_demand(np.where(np.isfinite(u), u, np.nan), period_s, tau)
     n_eff = max(float(sel.sum()) * (scale / max(sigma_lr, 1e-12)) ** 2, 2.0)
-    reaches = reaches_shut_valve(vmin, vmax)
     choice = choose_family(v_best[sel], m[sel], fs, sigma_lr, n_eff)
-    unjudged: tuple[float, float] | None = None
-    if choice.shows_standing_flow and not reaches:  # set aside: through the origin instead
-        unjudged = (choice.q0_kg_s, choice.q0_se_kg_s)
-        choice = choose_family(v_best[sel], m[sel], fs, sigma_lr, n_eff, may_show=False)
     if measured:
         zero, zero_se, shows = (max(q0, 0.0) if slopes[0] > 0.0 else 0.0), se, None
     else:
@@ -400,7 +388,10 @@ def fit_valve_curve(
         full_scale=fs,
         shows_standing_flow=shows,
         admissible=tuple(ff.family for ff in choice.admissible),
-        unjudged_zero_flow=None if measured else unjudged,
+        unjudged_zero_flow=None if measured else choice.set_aside,
+        unjudged_origin=None if measured or choice.set_aside is None or
+        choice.through_origin is None else (choice.through_origin.family,
+                                            choice.shape_ratio),
     )
 
 
@@ -427,6 +418,9 @@ def valve_fit_to_dict(vf: ValveFit) -> dict[str, object]:
         d["shows_standing_flow"] = vf.shows_standing_flow
     if vf.unjudged_zero_flow is not None:
         d["unjudged_zero_flow_kg_s"] = list(vf.unjudged_zero_flow)
+    if vf.unjudged_origin is not None:
+        d["unjudged_origin_family"] = vf.unjudged_origin[0]
+        d["unjudged_origin_ratio"] = vf.unjudged_origin[1]
     return d
 
 
@@ -452,13 +446,15 @@ def valve_fit_from_dict(v: Mapping[str, Any]) -> ValveFit:
         band=band, full_scale=None if fs is None else float(fs),
         shows_standing_flow=None if sf is None else bool(sf),
         admissible=tuple(str(x) for x in v.get("admissible", ())),
-        unjudged_zero_flow=None if uz is None else (float(uz[0]), float(uz[1])))
+        unjudged_zero_flow=None if uz is None else (float(uz[0]), float(uz[1])),
+        unjudged_origin=(str(v["unjudged_origin_family"]), float(v["unjudged_origin_ratio"]))
+        if "unjudged_origin_family" in v else None)
 
 
 def describe_extrapolation(vf: ValveFit) -> str:
     """One line on what the valve fit says beyond the demand it saw (a model warning, the
     detector's ``leak.setup`` event)."""
-    fam = vf.family.replace("_", "-")
+    fam = label(vf.family)
     at0 = f"{vf.zero_flow_kg_s:.3f} +- {vf.zero_flow_se_kg_s:.3f} kg/s"
     seen = f"valve: demand seen from {vf.demand_min:.3g} to {vf.demand_max:.3g} only"
     if vf.zero_flow_credible and vf.zero_flow_kg_s > 0:
@@ -470,14 +466,18 @@ def describe_extrapolation(vf: ValveFit) -> str:
     others = ", ".join(f.replace("_", "-") for f in vf.admissible[1:]) or "none"
     if vf.unjudged_zero_flow is not None:
         q, se = vf.unjudged_zero_flow
-        return (f"{seen}; a standing flow at a shut valve ({q:.3f} +- {se:.3f} kg/s by the "
-                f"free fits) is not judged: the smallest demand is "
-                f"{vf.demand_min / max(vf.demand_max, 1e-12):.0%} of the largest (at most "
-                f"{MAX_EXTRAPOLATION:.0%} is judged), so it is the band's slope carried to "
-                f"zero, not a measurement; the {fam} characteristic is extrapolated through "
-                f"the origin and the detector judges change from the curve seen. A shut-valve "
-                f"test (close the valve, read the meter) or a unit model (hrsg fit) from a "
-                f"period that reaches a shut valve would measure it")
+        how = ""
+        if vf.unjudged_origin is not None:
+            fam_o, ratio = vf.unjudged_origin
+            how = f" (a {label(fam_o)} characteristic fits {ratio:.1f}x as far off)"
+        return (f"{seen}; a standing flow at a shut valve ({q:.3f} +- {se:.3f} kg/s by a free "
+                f"fit) is not judged: a valve through the origin explains the data nearly "
+                f"as well{how}, so it is the band's shape carried to zero, not a "
+                f"measurement (a standing flow must fit {SHAPE_TOL:g}x better); the {fam} "
+                f"characteristic is extrapolated through the origin and the detector judges "
+                f"change from the curve seen. A shut-valve test (close the valve, read the "
+                f"meter) or a unit model (hrsg fit) from a period that reaches a shut valve "
+                f"would measure it")
     return (f"{seen}; the data show no standing flow, the {fam} characteristic is "
             f"extrapolated through the origin (the detector allows for its spread, "
             f"{others} fitting as well)")

@@ -97,8 +97,9 @@ class PreparedValve(msgspec.Struct, frozen=True):
     full_scale: float | None = None  # demand at full travel [kg/s]
     shows_standing_flow: bool | None = None  # the data show the standing flow
     admissible: tuple[str, ...] = ()  # characteristics the data cannot tell apart
-    unjudged_zero_flow: tuple[float, float] | None = None  # (q0, se) set aside: the data
-    #                                                        do not reach a shut valve
+    unjudged_zero_flow: tuple[float, float] | None = None  # (q0, se) set aside: a valve
+    #                                                        through the origin fits too
+    unjudged_origin: tuple[str, float] | None = None  # that valve and its scale ratio
 
 
 class PreparedModel(msgspec.Struct, frozen=True):

@@ -264,7 +264,8 @@ class RunModel:
                 band_demand=() if vf.band is None else tuple(vf.band.demand),
                 band_sigma=() if vf.band is None else tuple(vf.band.sigma),
                 full_scale=vf.full_scale, shows_standing_flow=vf.shows_standing_flow,
-                admissible=tuple(vf.admissible), unjudged_zero_flow=vf.unjudged_zero_flow))
+                admissible=tuple(vf.admissible), unjudged_zero_flow=vf.unjudged_zero_flow,
+                unjudged_origin=vf.unjudged_origin))
 
     @classmethod
     def from_prepared(cls, p: PreparedModel) -> RunModel:
@@ -283,7 +284,9 @@ class RunModel:
             if v.band_demand else None, full_scale=v.full_scale,
             shows_standing_flow=v.shows_standing_flow, admissible=tuple(v.admissible),
             unjudged_zero_flow=None if v.unjudged_zero_flow is None
-            else (float(v.unjudged_zero_flow[0]), float(v.unjudged_zero_flow[1])))
+            else (float(v.unjudged_zero_flow[0]), float(v.unjudged_zero_flow[1])),
+            unjudged_origin=None if v.unjudged_origin is None
+            else (str(v.unjudged_origin[0]), float(v.unjudged_origin[1])))
         return cls(model=model, valve_fit=vf, noise={k: float(x) for k, x in p.noise.items()},
                    period_s=float(p.period_s), source=p.source, origin=p.origin,
                    window=None if p.window is None else tuple(int(x) for x in p.window),  # type: ignore[arg-type]

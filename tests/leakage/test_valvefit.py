@@ -94,7 +94,7 @@ def test_an_installed_valve_in_its_operating_band_shows_no_standing_flow(
     # origin) seen only in a band far from a shut valve: the slope and curvature of the band,
     # carried to zero demand, are not a measurement of the flow there. Whatever the free fits
     # put at a shut valve, nothing is judged, and the curve still fits where it was seen.
-    from pipeline.leakage.valvefit import MAX_EXTRAPOLATION, describe_extrapolation
+    from pipeline.leakage.valvefit import describe_extrapolation
     from pipeline.scenarios.randomized import valve_curve
 
     rng = np.random.default_rng(5)
@@ -104,7 +104,7 @@ def test_an_installed_valve_in_its_operating_band_shows_no_standing_flow(
                 + 0.05 * (hi - lo) * rng.standard_normal(len(t)), lo, hi)
     m = valve.flow_at(u) + 0.06 * rng.standard_normal(len(u))
     fit = fit_valve_curve(u, m, np.ones(len(u), bool), period_s=3.0, full_scale=10.0)
-    assert fit.demand_min > MAX_EXTRAPOLATION * fit.demand_max
+    assert fit.demand_min > 0.3 * fit.demand_max  # a band, far from a shut valve
     assert not fit.zero_flow_credible and fit.zero_flow_kg_s == 0.0
     assert fit.curve.flow_of(0.0) == 0.0
     grid = np.linspace(lo + 0.2, hi - 0.2, 9)
