@@ -66,6 +66,13 @@ clean ticks like ``ref_T``. A decided cause is followed on the last ``balance_up
 meter offset turns into a leak once ``D_W`` there is significant and ``>= nu``; a leak
 reports an offset beside it (``|D_E| >= max(thermal_z se_E, nu)``) and is sized without it.
 
+**The meter's zero.** A meter offset held ``rezero_after_s`` is taken out of the reading
+(:func:`_rezero`): positive ones once the temperatures decided them, negative ones when they
+make the meter likelier than the valve (:func:`_water_unchanged`). The residual, its history
+and the CUSUMs are then on the corrected meter, so a later leak shows even where it only
+brings the raw reading back to the curve; the offset stays the standing finding
+(``suspected``, ``meter_offset``) and is reported beside whatever comes.
+
 **Meter fault.** A bad-quality, stale or missing ``m_spray``, or one frozen (unchanged within
 ``frozen_tol_kg_s`` for ``frozen_window_s`` and ``frozen_min_ticks`` while the valve flow
 moved by ``frozen_move_kg_s`` or more, or for ``frozen_steady_s`` whatever the valve did; a
@@ -185,6 +192,11 @@ class LeakConfig:
     #                                 (tuning seeds 0-39: 300 s means of m - w_E - offset
     #                                 within +-0.035 kg/s at up to 2 kg/s, -0.10 at 6.4 kg/s)
     balance_upgrade_s: float = 120.0  # a decided cause is followed on this recent window [s]
+    rezero_after_s: float | None = 600.0  # a meter offset held this long after its onset
+    #   (positive: decided by the temperatures; negative: _water_unchanged) becomes the
+    #   meter's zero: the residual is taken on the corrected meter from then on, so a leak
+    #   that comes later shows whatever the offset's sign; the offset stays a standing
+    #   finding on every tick (docs/estimator-leak.md). None: never [s]
 
     def __post_init__(self) -> None:
         for name in ("sigma_kg_s", "period_s", "min_leak_kg_s", "false_alarms_per_day",
@@ -204,6 +216,8 @@ class LeakConfig:
         if not (self.frozen_move_kg_s >= 0 and self.frozen_steady_s >= self.frozen_window_s):
             raise ConfigError("leakage: frozen_move_kg_s must be >= 0 and frozen_steady_s "
                               ">= frozen_window_s")
+        if self.rezero_after_s is not None and not self.rezero_after_s > 0:
+            raise ConfigError("leakage: rezero_after_s must be > 0 (or None: never)")
         if not self.extrapolation_gain_error >= 0:
             raise ConfigError("leakage: extrapolation_gain_error must be >= 0")
         if self.valve_range is not None and not self.valve_range[0] <= self.valve_range[1]:
@@ -290,6 +304,8 @@ class _Episode:
     offset_E: float = 0.0  # meter offset beside a leak, against the energy balance [kg/s]
     ref_E: float | None = None  # reference of m - w_E when the episode opened; None: none
     ref_E_var: float = 0.0  # its variance [(kg/s)^2]
+    confirmed_offset: bool = False  # the temperatures saw the water unchanged: a meter
+    #                                 offset, not the valve (re-zeroed after rezero_after_s)
 
 
 @dataclass(slots=True)
@@ -337,6 +353,8 @@ class DetectorState:
     ref_E2: float = 0.0  # EWMA of its square [(kg/s)^2]
     ref_E_n: int = 0  # clean ticks seen by it
     w_E: float = 0.0  # EWMA of the balance's water over thermal_window_s [kg/s]
+    zero: float = 0.0  # the meter's zero: confirmed offsets taken out of the reading [kg/s]
+    zero_onset_t_ns: int | None = None  # onset of the offset that set it
 
 
 @dataclass(frozen=True, slots=True)
@@ -493,11 +511,11 @@ def _magnitude(st: DetectorState, ep: _Episode, a: int, b: int) -> None:
 def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, float | None]:
     """Leak vs meter offset from the energy balance where it is measured, else from the
     thermal residual (module docstring): (cause, D_W or D_T)."""
-    if ep.side < 0:
-        return "meter_offset", None
     settle = round(cfg.thermal_settle_s / cfg.period_s)
     n_win = max(1, round(cfg.thermal_window_s / cfg.period_s))
     a = max(ep.onset_k + settle, st.k - n_win + 1)
+    if ep.side < 0:  # a meter offset by the sign rule (_water_unchanged: is it the meter?)
+        return "meter_offset", None
     r = _window(st.r_buf, st, a, st.k + 1)
     if ep.ref_E is not None:
         got = _resolve_energy(cfg, st, ep, r, a)
@@ -521,8 +539,64 @@ def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, f
     if d_r > 0 and z >= cfg.thermal_z:
         return "leak", d_T
     if z <= -cfg.thermal_z:
+        ep.confirmed_offset = True
         return "meter_offset", d_T
     return "pending", d_T
+
+
+def _water_unchanged(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> bool:
+    """A negative deviation (the meter reads less than the valve passes) that is more
+    likely the meter's than the valve's, over the last ``thermal_window_s``: the water the
+    temperatures imply against the valve, ``D`` (``D_W`` by the energy balance, else
+    ``D_T``), lies nearer 0 than the flow residual ``D_r``: ``Z = (D - D_r / 2) / se >= 0``.
+    A valve that really passes less (its curve changed: spray pressure, a partial blockage)
+    cools the steam less, so ``D`` follows ``D_r``. A confirmation as strict as the positive
+    side's (``|Z| >= thermal_z``) is out of reach for offsets near the balance's own error
+    (0.02 kg/s + 1 % of the water); taking a valve change as the meter's zero costs little
+    (what comes later is still judged on the temperatures). No temperatures: False."""
+    settle = round(cfg.thermal_settle_s / cfg.period_s)
+    n_win = max(1, round(cfg.thermal_window_s / cfg.period_s))
+    a = max(ep.onset_k + settle, st.k - n_win + 1)
+    r = _window(st.r_buf, st, a, st.k + 1)
+    if ep.ref_E is not None:
+        e = _window(st.e_buf, st, a, st.k + 1)
+        both = np.isfinite(r) & np.isfinite(e)
+        if np.count_nonzero(both) >= cfg.thermal_needed:
+            rs, es = r[both], e[both]
+            mu_w, var_w, n_w = _stats(rs - es)
+            d_w = mu_w + ep.ref_E
+            sys = cfg.balance_sys_kg_s + cfg.balance_sys_frac * abs(st.w_E)
+            se = max(math.sqrt(var_w / max(n_w, 1.0) + ep.ref_E_var + sys * sys), 1e-9)
+            return (d_w - 0.5 * float(np.mean(rs))) / se >= 0.0
+    t = _window(st.rT_buf, st, a, st.k + 1)
+    both = np.isfinite(r) & np.isfinite(t)
+    if np.count_nonzero(both) < cfg.thermal_needed or ep.ref_T is None:
+        return False
+    mu_T, var_T, n_eff = _stats(t[both])
+    se = max(math.sqrt(var_T / max(n_eff, 1.0) + ep.ref_var * int(both.sum()) /
+                       max(n_eff, 1.0)), 1e-9)
+    return (mu_T - ep.ref_T - 0.5 * float(np.mean(r[both]))) / se >= 0.0
+
+
+def _rezero(st: DetectorState, ep: _Episode) -> float:
+    """Take a confirmed meter offset (``ep.mag``) into the meter's zero: the residual
+    history is corrected with it and the CUSUMs restart, so what comes later is judged on
+    the corrected meter. A zero that comes back within the drift of none (the meter
+    mended) is none. Returns the new zero."""
+    d = ep.mag
+    st.zero += d
+    if abs(st.zero) < st.nu:
+        st.zero = 0.0
+    st.zero_onset_t_ns = ep.onset_t_ns if st.zero != 0.0 else None
+    st.r_buf -= d  # NaN stays NaN
+    if len(st.e_buf):
+        st.e_buf -= d
+    if st.r_fast is not None:
+        st.r_fast -= d
+    st.s_hi = st.s_lo = 0.0
+    st.raw_hi = st.raw_lo = False
+    st.episode = None
+    return st.zero
 
 
 def _resolve_energy(cfg: LeakConfig, st: DetectorState, ep: _Episode,
@@ -562,6 +636,7 @@ def _resolve_energy(cfg: LeakConfig, st: DetectorState, ep: _Episode,
     if d_r > 0 and (z >= cfg.thermal_z or water):
         return "leak", d_w
     if z <= -cfg.thermal_z:
+        ep.confirmed_offset = True
         return "meter_offset", d_w
     return "pending", d_w
 
@@ -663,6 +738,8 @@ def step(
             st.healthy_since_ns = None
 
     # Residuals.
+    if m is not None:
+        m -= st.zero  # the meter's zero (confirmed offsets, _rezero)
     r = m - q_v if (m is not None and q_v is not None) else None
     w_T = thermal_water(cfg, values, quality)
     r_T = w_T - q_v if (w_T is not None and q_v is not None) else None
@@ -733,6 +810,19 @@ def step(
         if (ep.cause in ("pending", "unresolved") and cause != "pending") or (
                 ep.cause == "meter_offset" and cause == "leak"):
             ep.cause = cause
+        if (cfg.rezero_after_s is not None and ep.cause == "meter_offset"
+                and ep.n_mag > 0 and not st.alarm.active
+                and t_ns - ep.onset_t_ns >= cfg.rezero_after_s * NS
+                and (ep.confirmed_offset if ep.side > 0 else _water_unchanged(cfg, st, ep))):
+            d = ep.mag
+            zero = _rezero(st, ep)
+            ep = None
+            events.append(_event(
+                t_ns, "leak.meter_rezero", "info",
+                f"spray flow meter offset {d:+.2f} kg/s held for {cfg.rezero_after_s:.0f} s, "
+                f"the temperatures seeing the water unchanged: taken as the meter's zero "
+                f"({zero:+.2f} kg/s in all); leak detection goes on on the corrected meter",
+                shelved, offset_kg_s=d, zero_kg_s=zero))
 
     # Alarm: the leak condition is S+ raw; activation needs the cause to be a leak.
     ep_cause = ep.cause if ep is not None else None
@@ -762,6 +852,8 @@ def step(
             leak = max((mag / var_r + est_leak_kg_s / var_e) / (1.0 / var_r + 1.0 / var_e), 0.0)
         else:
             leak = max(mag, 0.0)
+    if st.zero != 0.0:  # a zero taken out: the meter's offset in all, beside the residual
+        offset = st.zero + (offset if offset is not None else 0.0)
     if st.alarm.annunciated and is_leak:
         st.last_cause = "leak"
 
@@ -778,12 +870,14 @@ def step(
                      "unresolved" if ep.cause == "unresolved" else "leak")
     elif st.alarm.annunciated:
         cause_out = st.last_cause
+    elif st.zero != 0.0:  # the standing finding of a re-zeroed meter
+        cause_out = "meter_offset"
     else:
         cause_out = "none"
     state_out: LeakState
     if st.alarm.annunciated:
         state_out = "confirmed"
-    elif ep is not None and st.fault is None:
+    elif (ep is not None or st.zero != 0.0) and st.fault is None:
         state_out = "suspected"
     else:
         state_out = "normal"
@@ -851,9 +945,10 @@ def step(
         acknowledged=st.alarm.acked and st.alarm.active,
         shelved=st.alarm.shelved(t_ns),
         meter_offset_kg_s=offset,
-        onset_t_ns=ep.onset_t_ns if ep is not None else None,
+        onset_t_ns=ep.onset_t_ns if ep is not None else st.zero_onset_t_ns,
         thermal_leak_kg_s=thermal_leak,
-        cause_resolved=ep is not None and ep.cause in ("leak", "meter_offset"),
+        cause_resolved=(ep.cause in ("leak", "meter_offset") if ep is not None
+                        else st.zero != 0.0),
         fault=st.fault,
         raw_active=st.raw_hi or st.raw_lo,
         leak_se_kg_s=leak_se,

@@ -108,3 +108,26 @@ def test_an_offset_that_comes_during_a_leak_is_reported_beside_it(seed: int, lea
     assert last.state == "confirmed" and last.cause == "leak"
     assert last.meter_offset_kg_s == pytest.approx(0.3, abs=0.1)
     assert last.leak_kg_s == pytest.approx(leak, rel=0.2)  # not leak + offset
+
+
+@pytest.mark.parametrize(("seed", "leak"), [(13, 0.3), (23, 0.35)])
+def test_a_leak_after_a_negative_offset_is_confirmed_on_the_corrected_meter(seed: int,
+                                                                            leak: float) -> None:
+    # The meter starts reading 0.4 kg/s low after the identification; half an hour later a
+    # leak no larger than the offset comes: on the raw meter it only brings the reading back
+    # towards the valve curve. The offset, held with the water unchanged, becomes the meter's
+    # zero, so the leak is seen, confirmed on the balance and sized without the offset.
+    off_on, on = 1.1 * 3600.0, 1.6 * 3600.0
+    t, out, _, _ = _run(seed, offset=-0.4, offset_on_s=off_on, leak=leak, leak_on_s=on)
+    before = [s for s, tt in zip(out, t, strict=True) if tt < on]
+    assert not any(s.state == "confirmed" for s in before)
+    held = [s for s, tt in zip(out, t, strict=True) if off_on + 900.0 <= tt < on]
+    assert all(s.state == "suspected" and s.cause == "meter_offset" for s in held)
+    assert float(np.median([s.meter_offset_kg_s for s in held])) == pytest.approx(-0.4,
+                                                                                  abs=0.1)
+    conf = [tt for s, tt in zip(out, t, strict=True) if tt >= on and s.state == "confirmed"]
+    assert conf and conf[0] - on <= 120.0
+    last = out[-1]
+    assert last.state == "confirmed" and last.cause == "leak"
+    assert last.leak_kg_s == pytest.approx(leak, rel=0.2)
+    assert last.meter_offset_kg_s == pytest.approx(-0.4, abs=0.1)
