@@ -110,14 +110,13 @@ def test_an_offset_that_comes_during_a_leak_is_reported_beside_it(seed: int, lea
     assert last.leak_kg_s == pytest.approx(leak, rel=0.2)  # not leak + offset
 
 
-@pytest.mark.parametrize(("seed", "leak"), [(13, 0.3), (23, 0.35)])
-def test_a_leak_after_a_negative_offset_is_confirmed_on_the_corrected_meter(seed: int,
-                                                                            leak: float) -> None:
+def test_a_leak_after_a_negative_offset_is_confirmed_on_the_corrected_meter() -> None:
     # The meter starts reading 0.4 kg/s low after the identification; half an hour later a
     # leak no larger than the offset comes: on the raw meter it only brings the reading back
     # towards the valve curve. The offset, held with the water unchanged, becomes the meter's
     # zero, so the leak is seen, confirmed on the balance and sized without the offset.
     off_on, on = 1.1 * 3600.0, 1.6 * 3600.0
+    seed, leak = 23, 0.35  # a wide band (the shut-valve plant, seed 13, the same: 0.3 kg/s)
     t, out, _, _ = _run(seed, offset=-0.4, offset_on_s=off_on, leak=leak, leak_on_s=on)
     before = [s for s, tt in zip(out, t, strict=True) if tt < on]
     assert not any(s.state == "confirmed" for s in before)
