@@ -508,14 +508,20 @@ def _magnitude(st: DetectorState, ep: _Episode, a: int, b: int) -> None:
         ep.n_mag = m
 
 
+def _post_start(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> int:
+    """First tick of the post window: ``thermal_settle_s`` after the onset, at most
+    ``thermal_window_s`` back from now."""
+    settle = round(cfg.thermal_settle_s / cfg.period_s)
+    n_win = max(1, round(cfg.thermal_window_s / cfg.period_s))
+    return max(ep.onset_k + settle, st.k - n_win + 1)
+
+
 def _resolve(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> tuple[Cause, float | None]:
     """Leak vs meter offset from the energy balance where it is measured, else from the
     thermal residual (module docstring): (cause, D_W or D_T)."""
-    settle = round(cfg.thermal_settle_s / cfg.period_s)
-    n_win = max(1, round(cfg.thermal_window_s / cfg.period_s))
-    a = max(ep.onset_k + settle, st.k - n_win + 1)
     if ep.side < 0:  # a meter offset by the sign rule (_water_unchanged: is it the meter?)
         return "meter_offset", None
+    a = _post_start(cfg, st, ep)
     r = _window(st.r_buf, st, a, st.k + 1)
     if ep.ref_E is not None:
         got = _resolve_energy(cfg, st, ep, r, a)
@@ -554,9 +560,7 @@ def _water_unchanged(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> bool:
     side's (``|Z| >= thermal_z``) is out of reach for offsets near the balance's own error
     (0.02 kg/s + 1 % of the water); taking a valve change as the meter's zero costs little
     (what comes later is still judged on the temperatures). No temperatures: False."""
-    settle = round(cfg.thermal_settle_s / cfg.period_s)
-    n_win = max(1, round(cfg.thermal_window_s / cfg.period_s))
-    a = max(ep.onset_k + settle, st.k - n_win + 1)
+    a = _post_start(cfg, st, ep)
     r = _window(st.r_buf, st, a, st.k + 1)
     if ep.ref_E is not None:
         e = _window(st.e_buf, st, a, st.k + 1)
