@@ -26,9 +26,9 @@ so the few samples nearest a shut valve weigh as much as the band the valve dwel
 A band far from a shut valve is fitted about as well by a free ``q0`` as by a valve whose
 shape the families lack (a quick-opening trim at authority 0.85 is more concave than any of
 them): the BIC then sees a shape error as a standing flow, on 10 of 192 randomized tuning
-plants, healthy ones among them, at 0.1-5 kg/s; there the installed valves come within
-0.9-1.6x of the free fit, where Xin'an's (0.46 kg/s through a valve 12-19 % open) leaves
-3.3x. The installed variants decide this only; the curve beyond the data is one of the six
+plants, healthy ones among them, at 0.1-5 kg/s; there the valves through the origin come
+within 0.8-1.7x of the free fit, where Xin'an's standing flow leaves 9.3x (the default 6 h
+window; 5.1x over a day). The installed variants decide this only; the curve beyond the data is one of the six
 families. Each family is fitted
 by Huber-weighted least squares with a weak ridge prior pulling ``Q`` to the full scale (so a
 narrow band still gives a finite gain); the family with the smallest residual scale is
