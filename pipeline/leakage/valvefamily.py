@@ -28,8 +28,8 @@ shape the families lack (a quick-opening trim at authority 0.85 is more concave 
 them): the BIC then sees a shape error as a standing flow, on 10 of 192 randomized tuning
 plants, healthy ones among them, at 0.1-5 kg/s; there the valves through the origin come
 within 0.8-1.7x of the free fit, where Xin'an's standing flow leaves 9.3x (the default 6 h
-window; 5.1x over a day). The installed variants decide this only; the curve beyond the data is one of the six
-families. Each family is fitted
+window; 5.1x over a day). The installed variants decide this only; the curve beyond the
+data is one of the six families. Each family is fitted
 by Huber-weighted least squares with a weak ridge prior pulling ``Q`` to the full scale (so a
 narrow band still gives a finite gain); the family with the smallest residual scale is
 chosen, and every family whose scale is within ``ADMISSIBLE`` of it stays *admissible*: the
