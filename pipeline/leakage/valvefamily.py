@@ -174,10 +174,11 @@ class FamilyChoice:
     q0_kg_s: float  # the standing flow (0 when not shown)
     q0_se_kg_s: float  # its standard error, the family spread included
     set_aside: tuple[float, float] | None = None  # (q0, se) the free fit found, not shown
-    #   because a valve through the origin comes within SHAPE_TOL of it (or may_show False)
+    #   because a valve through the origin comes within SHAPE_TOL of it
     through_origin: FamilyFit | None = None  # the best valve through the origin, installed
     #                                          variants included
-    shape_ratio: float = math.inf  # its residual scale over the free fit's
+    shape_ratio: float = math.inf  # its shape error over the free fit's (_shape_error);
+    #                                inf when the BIC found no standing flow to test
 
 
 def _shape_error(ff: FamilyFit, v: Vec, m: Vec, bins: NDArray[np.intp]) -> float:

@@ -88,8 +88,8 @@ class ValveFit:
     unjudged_zero_flow: tuple[float, float] | None = None  # (q0, se) the free fit put at a
     #   shut valve, set aside: a valve through the origin fits nearly as well (valvefamily
     #   SHAPE_TOL); named in the model warning. None: none set aside
-    unjudged_origin: tuple[str, float] | None = None  # that valve's family and its residual
-    #   scale over the free fit's
+    unjudged_origin: tuple[str, float] | None = None  # that valve's family and its shape
+    #   error over the free fit's (valvefamily._shape_error)
 
     @property
     def zero_flow_credible(self) -> bool:
@@ -463,7 +463,7 @@ def describe_extrapolation(vf: ValveFit) -> str:
                 f"offset or a positioner zero error)")
     if vf.zero_flow_credible:
         return f"{seen}; extrapolated as a {fam} characteristic: no standing flow"
-    others = ", ".join(f.replace("_", "-") for f in vf.admissible[1:]) or "none"
+    others = ", ".join(label(f) for f in vf.admissible[1:]) or "none"
     if vf.unjudged_zero_flow is not None:
         q, se = vf.unjudged_zero_flow
         how = ""
