@@ -96,6 +96,9 @@ class _Nothing:
     def recv(self, timeout_s: float | None = None) -> Received | None:
         return None
 
+    def drain(self, max_n: int) -> list[tuple[str, bytes]]:
+        return []
+
     def close(self) -> None:
         return None
 

@@ -45,8 +45,8 @@ from services.transport.bus import Bus, Received, Subscription
 from services.transport.clock import Clock
 
 DRAIN_PER_POLL = 8192  # messages handled per poll() at most
-TRICKLE = 256  # a poll that took fewer messages than this drained a steady trickle: then
-BATCH_WAIT_S = 2e-3  # wait this long before the next look, so messages are taken in
+TRICKLE = 2048  # a poll that took fewer messages than this drained a steady trickle: then
+BATCH_WAIT_S = 10e-3  # wait this long before the next look, so messages are taken in
 #                      batches: every wake-up takes the interpreter lock from the stream
 #                      services (a 2 h twin: ~10,000 wake-ups a second otherwise) [s]
 LOST_QUIET_S = 0.5  # after a service vanished without service.end: wait for stragglers [s]
@@ -191,20 +191,21 @@ class RecorderService(Service):
         self.liveness.update()
         r = sub.recv(min(timeout_s, 0.05))
         if r is not None:
-            # The hot loop: one Python frame per message, locals only.
-            write = self._recording.write
+            # The hot loop: the batch already received in one call, one Python frame for
+            # all of it, locals only, and one write of the batch.
+            batch = [(r.key, r.payload)]
+            batch += sub.drain(DRAIN_PER_POLL - 1)
             decode = _stamp.decode
             kinds = self._kinds
             last = self._last_log_ns
-            n = 0
+            items: list[tuple[str, bytes, int]] = []
+            add = items.append
             top = 0
-            while r is not None:
-                key, payload = r.key, r.payload
+            for key, payload in batch:
                 kind = kinds.get(key)
                 if kind is None:
                     kind = self._kind_of(key)
                 if kind == 1 and self._seen_before(payload):
-                    r = sub.try_recv()
                     continue
                 try:
                     t = decode(payload).t_ns
@@ -213,23 +214,19 @@ class RecorderService(Service):
                     self.unparsed += 1
                 if t <= 0:
                     t = self.clock.wall_ns() if (kind == 2 and t == 0) or last == 0 else last
-                write(key, payload, t)
+                add((key, payload, t))
                 last = t
-                n += 1
                 if kind == 1:
                     self._on_event(payload)
                 elif kind == 0 and t > top:
                     top = t
-                if n >= DRAIN_PER_POLL:
-                    break
-                if n % 1024 == 0:
-                    self._maybe_flush()
-                r = sub.try_recv()
+            self._recording.write_many(items)
             self._last_log_ns = last
+            n = len(items)
             self.processed += n
             if top > self.last_t_ns:
                 self.last_t_ns = top
-            if n < TRICKLE:
+            if len(batch) < TRICKLE:
                 self.clock.sleep(BATCH_WAIT_S)
         self._maybe_flush()
         return not self._should_finish()

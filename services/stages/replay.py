@@ -128,6 +128,10 @@ class ReplayService(SampleSource):
         self._last_t_ns: int | None = None  # last published sample t_ns
         self._first_t_ns: int | None = None
         self._prev_file_t: int | None = None
+        # The last sample's quality map, reused while the names are the same (most ticks)
+        self._qdict: dict[str, str] = {}
+        self._qnames: list[str] | None = None
+        self._qsignals: tuple[str, ...] | None = None
         self._events_this_pass = 0
         self._capped = False
         self._stale_since: dict[str, tuple[int, int]] = {}  # signal -> (first t, ticks)
@@ -334,18 +338,22 @@ class ReplayService(SampleSource):
             shift = p.shift_ns
             tag_of = self._tag_of or getattr(p.source, "tags", None) or {}
             seq = self._raw_seq
-            for j in range(tick.raw_lo, tick.raw_hi):
-                sig = p.raw_sig[j]
-                put(encode(RawPoint(
-                    t_ns=p.raw_t[j] + shift, tag=tag_of.get(sig, sig), signal=sig,
-                    value=p.raw_val[j], status=p.raw_status[j], seq=seq,
-                    line=p.raw_line[j], raw_value=p.raw_rv[j], text=p.raw_text[j])))
+            for t_row, sig, value, raw_value, status, line, text in (
+                    p.raw_rows[tick.raw_lo:tick.raw_hi]):
+                # RawPoint's fields in order: t_ns, tag, signal, value, status, seq, line,
+                # raw_value, text (positional: the cheaper call, once per raw row).
+                put(encode(RawPoint(t_row + shift, tag_of.get(sig, sig), sig, value, status,
+                                    seq, line, raw_value, text)))
                 seq += 1
             self._raw_seq = seq
             self.published["raw"] = self._raw_rows()
+        qd = self._qdict
+        if tick.qnames != self._qnames or tick.signals is not self._qsignals:
+            qd = self._qdict = dict(zip(tick.signals, tick.qnames, strict=True))
+            self._qnames, self._qsignals = tick.qnames, tick.signals
         self._sample_pub.put(encode(PlantSample(
             t_ns=t, seq=self._seq, values=dict(zip(tick.signals, tick.values, strict=True)),
-            quality=dict(zip(tick.signals, tick.qnames, strict=True)))))  # type: ignore[arg-type]
+            quality=qd)))  # type: ignore[arg-type]
         self._seq += 1
         self.published["disturbance" if self.cfg.mode == "twin" else "sample"] = self._ticks()
         self.processed = self._ticks()

@@ -149,6 +149,57 @@ class _FastAdd:
         if buf.tell() > self._limit:
             self._finalize()
 
+    def add_many(self, entries: list[tuple[int, int, bytes, int]]) -> None:
+        """:meth:`add` for each ``(channel_id, log_time, data, sequence)`` in order
+        (``publish_time = log_time``), the same bytes: the running figures kept in locals
+        and the records joined into one buffer write per chunk."""
+        st = self._stats
+        cb = self._cb
+        counts = st.channel_message_counts
+        head = _MSG_HEAD.pack
+        op = Opcode.MESSAGE
+        limit = self._limit
+        n_all, lo_all, hi_all = st.message_count, st.message_start_time, st.message_end_time
+        n, lo, hi = cb.num_messages, cb.message_start_time, cb.message_end_time
+        indices = cb.message_indices
+        buf = cb.record_writer._buffer
+        pos = buf.tell()
+        parts: list[bytes] = []
+        for cid, t, data, seq in entries:
+            if n_all == 0 or t < lo_all:
+                lo_all = t
+            if t > hi_all:
+                hi_all = t
+            if n == 0 or t < lo:
+                lo = t
+            if t > hi:
+                hi = t
+            counts[cid] += 1
+            n_all += 1
+            n += 1
+            idx = indices.get(cid)
+            if idx is None:
+                idx = indices[cid] = _FastMessageIndex(channel_id=cid, records=[])
+            idx.records.append((t, pos))
+            size = len(data)
+            parts.append(head(op, 22 + size, cid, seq, t, t))
+            parts.append(data)
+            pos += 31 + size
+            if pos > limit:  # the chunk is full after this message, as in add()
+                buf.write(b"".join(parts))
+                parts.clear()
+                st.message_count, st.message_start_time, st.message_end_time = (
+                    n_all, lo_all, hi_all)
+                cb.num_messages, cb.message_start_time, cb.message_end_time = n, lo, hi
+                self._finalize()
+                n, lo, hi = cb.num_messages, cb.message_start_time, cb.message_end_time
+                buf = cb.record_writer._buffer
+                pos = buf.tell()
+        if parts:
+            buf.write(b"".join(parts))
+        st.message_count, st.message_start_time, st.message_end_time = n_all, lo_all, hi_all
+        cb.num_messages, cb.message_start_time, cb.message_end_time = n, lo, hi
+
 
 def fast_writer_ok(w: Any) -> bool:
     """True when the Writer has the internals :class:`_FastAdd` relies on."""
@@ -186,8 +237,8 @@ class McapSink:
         self._w: Any = Writer(stream, chunk_size=chunk_size_bytes,
                               compression=_COMPRESSION[compression], enable_data_crcs=True)
         self._w.start(profile="", library=LIBRARY)
-        self._add = (_FastAdd(self._w).add if fast and fast_writer_ok(self._w)
-                     else self._w.add_message)
+        self._fast = _FastAdd(self._w) if fast and fast_writer_ok(self._w) else None
+        self._add = self._w.add_message if self._fast is None else self._fast.add
         self._schemas: dict[str, int] = {}
         self._chans: dict[str, _Chan] = {}
         self.message_count = 0
@@ -227,6 +278,35 @@ class McapSink:
         ch.count = n + 1
         ch.last = log_time_ns
         self.message_count += 1
+
+    def write_many(self, items: list[tuple[str, bytes, int]]) -> None:
+        """:meth:`write` for each ``(topic, payload, log_time_ns)`` in order, the same
+        file (the recorder's drain: one call per batch of messages)."""
+        if self._fast is None:
+            for topic, payload, t in items:
+                self.write(topic, payload, t)
+            return
+        if not items:
+            return
+        chans = self._chans
+        entries: list[tuple[int, int, bytes, int]] = []
+        add = entries.append
+        for topic, payload, t in items:
+            ch = chans.get(topic)
+            if ch is None:  # its Channel record goes after the messages before it
+                self._fast.add_many(entries)
+                entries.clear()
+                ch = self._channel(topic)
+            n = ch.count
+            add((ch.cid, t, payload, n))
+            if n == 0:
+                ch.first = t
+            ch.count = n + 1
+            ch.last = t
+        if self.message_count == 0:
+            self.first_t_ns = items[0][2]
+        self.message_count += len(items)
+        self._fast.add_many(entries)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._w.add_metadata(name, data)
@@ -320,6 +400,14 @@ class Recording:
         if self.splitting:
             self._maybe_rotate(topic, log_time_ns)
         self._sink.write(topic, payload, log_time_ns)  # type: ignore[union-attr]
+
+    def write_many(self, items: list[tuple[str, bytes, int]]) -> None:
+        """:meth:`write` for each ``(topic, payload, log_time_ns)`` in order."""
+        if self.splitting:
+            for topic, payload, t in items:
+                self.write(topic, payload, t)
+        else:
+            self._sink.write_many(items)  # type: ignore[union-attr]
 
     def _maybe_rotate(self, topic: str, log_time_ns: int) -> None:
         if self.split_ns is not None and keys.stream_name(topic) != "health":

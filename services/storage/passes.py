@@ -51,14 +51,10 @@ class Pass:
         self._raw_end: list[int] = []
         self._raw_pos = 0
         self.signals: tuple[str, ...] = ()
-        # raw rows of the current batch, as Python lists
-        self.raw_t: list[int] = []
-        self.raw_sig: list[str] = []  # signal name per raw row
-        self.raw_val: list[float | None] = []  # None where NaN
-        self.raw_rv: list[float | None] = []
-        self.raw_status: list[str] = []
-        self.raw_line: list[int] = []
-        self.raw_text: list[str | None] = []
+        # The current batch's raw rows, as Python tuples: (t_ns, signal, value or None where NaN, raw value or None,
+        # status, line, digital text or None), in file order.
+        self.raw_rows: list[tuple[int, str, float | None, float | None, str, int,
+                                  str | None]] = []
         self.first_file_t_ns: int | None = None  # first tick of the file
         self.published = 0  # ticks published in this pass
         self.last_file_t_ns: int | None = None  # file time of the last tick read
@@ -77,17 +73,16 @@ class Pass:
         self._qnames = _QNAMES[b.quality].tolist()
         raw: RawBatch = b.raw
         self._raw_end = np.searchsorted(raw.t_ns, b.t_ns, side="right").tolist()
-        self.raw_t = raw.t_ns.tolist()
         names = np.array(self.signals, dtype=object)
-        self.raw_sig = names[raw.signal].tolist()
         rv = raw.value
-        self.raw_val = np.where(np.isnan(rv), None, rv).tolist()  # type: ignore[call-overload]
         rr = raw.raw_value
-        self.raw_rv = np.where(np.isnan(rr), None, rr).tolist()  # type: ignore[call-overload]
-        self.raw_status = list(raw.status)
-        self.raw_line = raw.line.tolist()
         text = getattr(raw, "text", None)
-        self.raw_text = list(text) if text is not None else [None] * len(self.raw_t)
+        self.raw_rows = list(zip(
+            raw.t_ns.tolist(), names[raw.signal].tolist(),
+            np.where(np.isnan(rv), None, rv).tolist(),  # type: ignore[call-overload]
+            np.where(np.isnan(rr), None, rr).tolist(),  # type: ignore[call-overload]
+            list(raw.status), raw.line.tolist(),
+            list(text) if text is not None else [None] * len(raw.t_ns), strict=True))
         self._raw_pos = 0
         self._i = 0
         self._n = len(self._ts)

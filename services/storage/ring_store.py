@@ -72,6 +72,11 @@ class RingSink:
         if actions:
             self._apply(actions)
 
+    def write_many(self, items: list[tuple[str, bytes, int]]) -> None:
+        """:meth:`write` for each ``(topic, payload, log_time_ns)`` in order."""
+        for topic, payload, t in items:
+            self.write(topic, payload, t)
+
     def _apply(self, actions: list[ring.Action]) -> None:
         for a in actions:
             if isinstance(a, ring.Write):

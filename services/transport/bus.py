@@ -53,6 +53,9 @@ class Publisher(Protocol):
 class Subscription(Protocol):
     def try_recv(self) -> Received | None: ...
     def recv(self, timeout_s: float | None = None) -> Received | None: ...
+    # Up to max_n samples already received, as (key, payload), without waiting: a data
+    # subscription's drain (its samples are puts), one call per batch.
+    def drain(self, max_n: int) -> list[tuple[str, bytes]]: ...
     def close(self) -> None: ...
 
 
@@ -182,6 +185,16 @@ class _MemSubscription:
             return self._q.get(timeout=timeout_s)
         except queue.Empty:
             return None
+
+    def drain(self, max_n: int) -> list[tuple[str, bytes]]:
+        out: list[tuple[str, bytes]] = []
+        while len(out) < max_n:
+            try:
+                r = self._q.get_nowait()
+            except queue.Empty:
+                break
+            out.append((r.key, r.payload))
+        return out
 
     def close(self) -> None:
         if not self.closed:

@@ -153,6 +153,17 @@ class ZenohSubscription:
     def recv(self, timeout_s: float | None = None) -> Received | None:
         return poll_wait(self.try_recv, timeout_s)
 
+    def drain(self, max_n: int) -> list[tuple[str, bytes]]:
+        out: list[tuple[str, bytes]] = []
+        add = out.append
+        take = self._sub.try_recv
+        for _ in range(max_n):
+            s = take()
+            if s is None:
+                break
+            add((str(s.key_expr), s.payload.to_bytes()))
+        return out
+
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):
             self._sub.undeclare()

@@ -27,14 +27,24 @@ MSGS = st.lists(st.tuples(st.sampled_from(TOPICS), st.binary(min_size=0, max_siz
                           st.integers(0, 2**63 - 1), st.booleans()), max_size=300)
 
 
-def _write(msgs: list[tuple[str, bytes, int, bool]], fast: bool, chunk: int) -> bytes:
+def _write(msgs: list[tuple[str, bytes, int, bool]], fast: bool, chunk: int,
+           many: bool = False) -> bytes:
+    """The file of ``msgs`` (a flag: flush after it); ``many``: through ``write_many``, one
+    call per run of messages between flushes."""
     b = io.BytesIO()
     sink = McapSink(b, fast=fast, chunk_size_bytes=chunk)
     sink.add_metadata("hrsg.run", {"run_id": "x"})
+    batch: list[tuple[str, bytes, int]] = []
     for topic, data, t, flush in msgs:
-        sink.write(topic, data, t)
+        if many:
+            batch.append((topic, data, t))
+        else:
+            sink.write(topic, data, t)
         if flush:
+            sink.write_many(batch)
+            batch = []
             sink.flush()
+    sink.write_many(batch)
     sink.finish()
     return b.getvalue()
 
@@ -43,7 +53,10 @@ def _write(msgs: list[tuple[str, bytes, int, bool]], fast: bool, chunk: int) -> 
 @given(MSGS, st.sampled_from([64, 1000, 1 << 20]))
 def test_fast_message_path_is_byte_identical(msgs: list[tuple[str, bytes, int, bool]],
                                              chunk: int) -> None:
-    assert _write(msgs, True, chunk) == _write(msgs, False, chunk)
+    official = _write(msgs, False, chunk)
+    assert _write(msgs, True, chunk) == official
+    assert _write(msgs, True, chunk, many=True) == official
+    assert _write(msgs, False, chunk, many=True) == official
 
 
 def test_official_reader_reads_back_with_crcs() -> None:
