@@ -12,6 +12,7 @@ JSON has no NaN, so missing numbers are ``null``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Literal, TypeVar
 
 import msgspec
@@ -189,9 +190,9 @@ _decoders: dict[type[Any], msgspec.json.Decoder[Any]] = {
 }
 
 
-def encode(msg: _Msg) -> bytes:
-    """JSON bytes of a message (the bus payload)."""
-    return _encoder.encode(msg)
+# JSON bytes of a message (the bus payload): the encoder's own method, no Python frame
+# between (once per message on every stream).
+encode: Callable[[_Msg], bytes] = _encoder.encode
 
 
 def decode(data: bytes | memoryview, type_: type[M]) -> M:

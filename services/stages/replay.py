@@ -140,7 +140,6 @@ class ReplayService(SampleSource):
         self.lateness_s: array[float] = array("d")  # paced ticks: published - due [s]
         self._wall0_ns: int | None = None
         self._wall1_ns: int | None = None
-        self.published: dict[str, int] = {}
         self._raw_pub: Publisher | None = None
         self._sample_pub: Publisher | None = None
         self._control: QueryInbox | None = None
@@ -189,7 +188,7 @@ class ReplayService(SampleSource):
         r.update(ticks=self._ticks(), raw_rows=self._raw_rows(), passes=self._pass_no + 1,
                  first_seq=self._seq0, first_raw_seq=self._raw_seq0,
                  first_t_ns=self._first_t_ns, last_t_ns=self._last_t_ns,
-                 publish_wall_s=wall_s, sim_s=sim_s, published=dict(self.published),
+                 publish_wall_s=wall_s, sim_s=sim_s, published=self._published(),
                  jitter_p50_ms=_percentile(late_ms, 50), jitter_p99_ms=_percentile(late_ms, 99),
                  jitter_max_ms=max(late_ms) if late_ms else None,
                  paced_ticks=len(late_ms), publish_start_mono_ns=self._wall0_ns,
@@ -346,7 +345,6 @@ class ReplayService(SampleSource):
                                     seq, line, raw_value, text)))
                 seq += 1
             self._raw_seq = seq
-            self.published["raw"] = self._raw_rows()
         qd = self._qdict
         if tick.qnames != self._qnames or tick.signals is not self._qsignals:
             qd = self._qdict = dict(zip(tick.signals, tick.qnames, strict=True))
@@ -355,7 +353,6 @@ class ReplayService(SampleSource):
             t_ns=t, seq=self._seq, values=dict(zip(tick.signals, tick.values, strict=True)),
             quality=qd)))  # type: ignore[arg-type]
         self._seq += 1
-        self.published["disturbance" if self.cfg.mode == "twin" else "sample"] = self._ticks()
         self.processed = self._ticks()
         self.last_t_ns = t
         self._last_t_ns = t
@@ -480,6 +477,15 @@ class ReplayService(SampleSource):
         self.end_stream(t, f"replay ended after {self._ticks()} ticks"
                         + (" (interrupted)" if interrupted else ""), data,
                         {"ticks": self._ticks(), "raw_rows": self._raw_rows()})
+
+    def _published(self) -> dict[str, int]:
+        """Messages published per stream (the summary's counts when nothing records)."""
+        out: dict[str, int] = {}
+        if self._raw_rows():
+            out["raw"] = self._raw_rows()
+        if self._ticks():
+            out["disturbance" if self.cfg.mode == "twin" else "sample"] = self._ticks()
+        return out
 
     def _ticks(self) -> int:
         """Samples this replay published (seq runs from first_seq)."""

@@ -51,8 +51,8 @@ class Pass:
         self._raw_end: list[int] = []
         self._raw_pos = 0
         self.signals: tuple[str, ...] = ()
-        # The current batch's raw rows, as Python tuples: (t_ns, signal, value or None where NaN, raw value or None,
-        # status, line, digital text or None), in file order.
+        # The current batch's raw rows, as Python tuples in file order: (t_ns, signal,
+        # value or None where NaN, raw value or None, status, line, digital text or None).
         self.raw_rows: list[tuple[int, str, float | None, float | None, str, int,
                                   str | None]] = []
         self.first_file_t_ns: int | None = None  # first tick of the file
