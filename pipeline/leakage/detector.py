@@ -566,11 +566,8 @@ def _water_unchanged(cfg: LeakConfig, st: DetectorState, ep: _Episode) -> bool:
         e = _window(st.e_buf, st, a, st.k + 1)
         both = np.isfinite(r) & np.isfinite(e)
         if np.count_nonzero(both) >= cfg.thermal_needed:
-            rs, es = r[both], e[both]
-            mu_w, var_w, n_w = _stats(rs - es)
-            d_w = mu_w + ep.ref_E
-            sys = cfg.balance_sys_kg_s + cfg.balance_sys_frac * abs(st.w_E)
-            se = max(math.sqrt(var_w / max(n_w, 1.0) + ep.ref_E_var + sys * sys), 1e-9)
+            rs = r[both]
+            d_w, se = _balance_water(cfg, st, ep, rs, e[both])
             return (d_w - 0.5 * float(np.mean(rs))) / se >= 0.0
     t = _window(st.rT_buf, st, a, st.k + 1)
     both = np.isfinite(r) & np.isfinite(t)
@@ -603,6 +600,24 @@ def _rezero(st: DetectorState, ep: _Episode) -> float:
     return st.zero
 
 
+def _balance_sys(cfg: LeakConfig, st: DetectorState) -> float:
+    """The energy balance's systematic error at the water it sees now [kg/s]."""
+    return cfg.balance_sys_kg_s + cfg.balance_sys_frac * abs(st.w_E)
+
+
+def _balance_water(cfg: LeakConfig, st: DetectorState, ep: _Episode, rs: NDArray[np.float64],
+                   es: NDArray[np.float64]) -> tuple[float, float]:
+    """The water the energy balance sees against the valve over a window, ``D_W = D_r -
+    D_E`` with ``D_E = mean(e) - ref_E`` (the meter cancels in ``r - e``), and its standard
+    error, the balance's systematic error included. ``rs``, ``es``: the flow and balance
+    residuals on the window's ticks that have both."""
+    ref = ep.ref_E if ep.ref_E is not None else 0.0
+    mu_w, var_w, n_w = _stats(rs - es)
+    sys = _balance_sys(cfg, st)
+    se = max(math.sqrt(var_w / max(n_w, 1.0) + ep.ref_E_var + sys * sys), 1e-9)
+    return mu_w + ref, se
+
+
 def _resolve_energy(cfg: LeakConfig, st: DetectorState, ep: _Episode,
                     r: NDArray[np.float64], a: int) -> tuple[Cause, float | None] | None:
     """The cause from the meter against the energy balance (module docstring): None when
@@ -619,16 +634,13 @@ def _resolve_energy(cfg: LeakConfig, st: DetectorState, ep: _Episode,
     if np.count_nonzero(both) < cfg.thermal_needed:
         return None if ep.cause not in ("leak", "meter_offset") else (ep.cause, None)
     rs, es = r[both], e[both]
-    ref = ep.ref_E if ep.ref_E is not None else 0.0
     d_r = float(np.mean(rs))
-    mu_w, var_w, n_w = _stats(rs - es)  # the water against the valve (the meter cancels)
-    d_w = mu_w + ref  # D_W = D_r - D_E, D_E = mean(e) - ref
-    sys = cfg.balance_sys_kg_s + cfg.balance_sys_frac * abs(st.w_E)
-    se = max(math.sqrt(var_w / max(n_w, 1.0) + ep.ref_E_var + sys * sys), 1e-9)
+    d_w, se = _balance_water(cfg, st, ep, rs, es)
     water = d_w >= cfg.thermal_z * se and d_w >= st.nu  # significant water beyond the valve
     if ep.cause in ("leak", "meter_offset"):
         d_e = d_r - d_w
         _, var_e, n_e = _stats(es)
+        sys = _balance_sys(cfg, st)
         se_e = math.sqrt(var_e / max(n_e, 1.0) + ep.ref_E_var + sys * sys)
         if ep.cause == "meter_offset" and ep.side > 0 and water:
             ep.offset_E = d_e  # the meter's offset the leak came on
