@@ -21,7 +21,7 @@ import hashlib
 import json
 import os
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -149,10 +149,12 @@ class _FastAdd:
         if buf.tell() > self._limit:
             self._finalize()
 
-    def add_many(self, entries: list[tuple[int, int, bytes, int]]) -> None:
-        """:meth:`add` for each ``(channel_id, log_time, data, sequence)`` in order
-        (``publish_time = log_time``), the same bytes: the running figures kept in locals
-        and the records joined into one buffer write per chunk."""
+    def add_items(self, items: list[tuple[str, bytes, int]], chans: dict[str, _Chan],
+                  new_channel: Callable[[str], _Chan]) -> None:
+        """:meth:`add` for each ``(topic, data, log_time)`` in order (``publish_time =
+        log_time``, the channel's message sequence from its running count in ``chans``;
+        ``new_channel`` registers a topic not seen before), the same bytes: the running
+        figures kept in locals and the records joined into one buffer write per chunk."""
         st = self._stats
         cb = self._cb
         counts = st.channel_message_counts
@@ -165,7 +167,24 @@ class _FastAdd:
         buf = cb.record_writer._buffer
         pos = buf.tell()
         parts: list[bytes] = []
-        for cid, t, data, seq in entries:
+        add = parts.append
+        for topic, data, t in items:
+            ch = chans.get(topic)
+            if ch is None:  # its Channel record goes after the messages before it (and
+                buf.write(b"".join(parts))  # the writer may close the chunk for it)
+                parts.clear()
+                st.message_count, st.message_start_time, st.message_end_time = (
+                    n_all, lo_all, hi_all)
+                cb.num_messages, cb.message_start_time, cb.message_end_time = n, lo, hi
+                ch = new_channel(topic)
+                n, lo, hi = cb.num_messages, cb.message_start_time, cb.message_end_time
+                buf = cb.record_writer._buffer
+                pos = buf.tell()
+            seq = ch.count
+            ch.count = seq + 1
+            if seq == 0:
+                ch.first = t
+            ch.last = t
             if n_all == 0 or t < lo_all:
                 lo_all = t
             if t > hi_all:
@@ -174,16 +193,17 @@ class _FastAdd:
                 lo = t
             if t > hi:
                 hi = t
-            counts[cid] += 1
             n_all += 1
             n += 1
+            cid = ch.cid
+            counts[cid] += 1
             idx = indices.get(cid)
             if idx is None:
                 idx = indices[cid] = _FastMessageIndex(channel_id=cid, records=[])
             idx.records.append((t, pos))
             size = len(data)
-            parts.append(head(op, 22 + size, cid, seq, t, t))
-            parts.append(data)
+            add(head(op, 22 + size, cid, seq, t, t))
+            add(data)
             pos += 31 + size
             if pos > limit:  # the chunk is full after this message, as in add()
                 buf.write(b"".join(parts))
@@ -288,25 +308,10 @@ class McapSink:
             return
         if not items:
             return
-        chans = self._chans
-        entries: list[tuple[int, int, bytes, int]] = []
-        add = entries.append
-        for topic, payload, t in items:
-            ch = chans.get(topic)
-            if ch is None:  # its Channel record goes after the messages before it
-                self._fast.add_many(entries)
-                entries.clear()
-                ch = self._channel(topic)
-            n = ch.count
-            add((ch.cid, t, payload, n))
-            if n == 0:
-                ch.first = t
-            ch.count = n + 1
-            ch.last = t
         if self.message_count == 0:
             self.first_t_ns = items[0][2]
         self.message_count += len(items)
-        self._fast.add_many(entries)
+        self._fast.add_items(items, self._chans, self._channel)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._w.add_metadata(name, data)
