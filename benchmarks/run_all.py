@@ -316,13 +316,24 @@ def core_loop(cfg: RunConfig, recording: Path) -> CoreLoop:
                     {k: v for k, v in seqs.items() if v})
 
 
-def record_only(csv: Path, out_dir: Path) -> tuple[RunSummary, str, list[str]]:
-    """The record-only replay of ``csv``: its summary, ``hrsg verify``'s line and the topics
-    of its MCAP read back with the mcap library (an independent reader)."""
+RECORD_ONLY_RUNS = 3  # the record-only row is the median run of these (5 s each)
+
+
+def record_only(csv: Path, out_dir: Path) -> tuple[RunSummary, list[float], str, list[str]]:
+    """The record-only replay of ``csv``, ``RECORD_ONLY_RUNS`` times: the median run's
+    summary, every run's real-time factor, ``hrsg verify``'s line on the median run's MCAP
+    and its topics read back with the mcap library (an independent reader). One run of
+    5 s moves by a third with the shared machine's load; the median of three less."""
     from mcap.reader import make_reader
 
-    out = out_dir / "record-only.mcap"
-    s = run_replay(runs.run_config(csv, DECLARED["record-only"], out=out), quiet=True)
+    done: list[tuple[RunSummary, Path]] = []
+    for i in range(RECORD_ONLY_RUNS):
+        out_i = out_dir / f"record-only-{i}.mcap"
+        done.append((run_replay(runs.run_config(csv, DECLARED["record-only"], out=out_i),
+                                quiet=True), out_i))
+    done.sort(key=lambda x: x[0].realtime_factor)
+    s, out = done[len(done) // 2]
+    rtfs = [x[0].realtime_factor for x in done]
     p = subprocess.run([sys.executable, "-m", "hrsg.cli", "verify", str(out)], cwd=REPO,
                        capture_output=True, text=True, check=False)
     verify = (p.stdout.strip().splitlines() or [p.stderr.strip()])[0]
@@ -331,7 +342,7 @@ def record_only(csv: Path, out_dir: Path) -> tuple[RunSummary, str, list[str]]:
     with out.open("rb") as f:
         summary = make_reader(f).get_summary()
         topics = sorted({c.topic for c in summary.channels.values()}) if summary else []
-    return s, verify, topics
+    return s, rtfs, verify, topics
 
 
 def _json_of(cmd: list[str]) -> dict[str, Any] | None:
@@ -418,13 +429,14 @@ def main() -> int:
                 headline=True))
         add(Row("  peak memory, --processes (all children)", f"{pr_mem / 1e6:,.0f} MB", "",
                 "", full_cmd + " --processes"))
-    ro, verify, topics = record_only(csv, out_dir)
+    ro, ro_all, verify, topics = record_only(csv, out_dir)
     ratio = ro.realtime_factor / th.realtime_factor
     data = [t.rsplit("/", 1)[-1] for t in topics]
     only = {"raw", "sample"} <= set(data) and not set(data) - {"raw", "sample", "event",
                                                                "replay"}
-    add(Row(f"record-only replay, {h} (replay, recorder)",
+    add(Row(f"record-only replay, {h} (replay, recorder; median of {len(ro_all)})",
             f"{ro.realtime_factor:,.0f}x real time",
+            f"runs {', '.join(f'{x:,.0f}x' for x in ro_all)}; "
             f"{ratio:.1f}x the full pipeline's speed; {ro.sim_s / 3600:.1f} h in "
             f"{ro.stream_wall_s:.1f} s; hrsg verify: {verify.split(': ', 1)[-1]}; topics "
             f"{', '.join(topics)}{'' if only else ' (NOT raw and sample only)'}",
