@@ -44,6 +44,7 @@ re-initialise the integral so the demand continues from the held output (bumples
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -57,6 +58,7 @@ from pipeline.control.baseline import (
     baseline_step,
 )
 from pipeline.control.law import (
+    Characterizer,
     LawLimits,
     LawOut,
     LawState,
@@ -134,6 +136,15 @@ class ControllerConfig:
     kp_max: float = 5.0  # proposed: received gains must lie in [0, *_max], else bad input
     ki_max: float = 0.5  # [(kg/s)/(degC s)]
     kff_max: float = 2.0  # [(kg/s)/degC]
+    valve_demand: tuple[float, ...] | None = None  # ff, proposed: the plant's installed
+    #                         valve curve (demand breakpoints [kg/s]) for the output
+    #                         characterizer (law.Characterizer); None = none (c(u) = u).
+    #                         The controller service sets it from the run's model
+    valve_flow: tuple[float, ...] | None = None  # the curve's flow at them [kg/s]
+    valve_slope_ref: float = 1.0  # the valve slope the gains were made for [-]: the PINN's
+    #                              training valve gives 9.5 kg/s at 10 kg/s of demand
+    #                              (mean slope 0.95), the fixed gains a linear valve
+    valve_max_gain: float = 10.0  # the characterizer's largest dc/du [-]
     baseline: BaselineConfig = field(default_factory=BaselineConfig)  # the DCS cascade PI
     #                                                     (pipeline.plant.dcs), for baseline
 
@@ -147,6 +158,24 @@ class ControllerConfig:
             raise ValueError("track_tau_s, pv_tau_s, ff_tau_s, leak_tau_s and shut_ff_tau_s "
                              "must be >= 0")
         self.limits  # noqa: B018 - validates the law's limits
+        for name in ("valve_demand", "valve_flow"):
+            x = getattr(self, name)
+            if x is not None and not isinstance(x, tuple):
+                object.__setattr__(self, name, tuple(float(v) for v in x))
+        if (self.valve_demand is None) != (self.valve_flow is None):
+            raise ValueError("valve_demand and valve_flow go together")
+        self.characterizer  # noqa: B018 - validates the valve curve
+
+    @functools.cached_property
+    def characterizer(self) -> Characterizer | None:
+        """The law's output characterizer from ``valve_demand``/``valve_flow``; None when
+        there is no curve or no part of it is steeper than ``valve_slope_ref``."""
+        if self.valve_demand is None or self.valve_flow is None \
+                or self.controller == "baseline":
+            return None
+        ch = Characterizer.of_curve(self.valve_demand, self.valve_flow, self.u_max_kg_s,
+                                    self.valve_slope_ref, self.valve_max_gain)
+        return None if ch.is_identity else ch
 
     @property
     def sampling_scale(self) -> float:
@@ -441,6 +470,7 @@ def step(
         leak = leak_f
 
     law = state.law
+    char = cfg.characterizer
     switched = state.mode == "shadow" and inp.mode != "shadow"
     if state.mode is not None and state.mode != inp.mode:
         events.append(ControlEvent("control.mode", "info", f"mode {state.mode} -> {inp.mode}",
@@ -453,15 +483,19 @@ def step(
         elif state.started:
             u0 = law.u_kg_s
         else:
-            u0 = clip(demand(gains, e, dgt, 0.0, leak, cfg.limits), 0.0, cfg.u_max_kg_s)
-        law = LawState(i_kg_s=bumpless_integral(gains, e, dgt, leak, u0, cfg.limits),
+            v0 = demand(gains, e, dgt, 0.0, leak, cfg.limits)
+            u0 = clip(v0 if char is None else char.demand_of(max(v0, 0.0)), 0.0,
+                      cfg.u_max_kg_s)
+        c0 = u0 if char is None else char.level_of(u0)
+        law = LawState(i_kg_s=bumpless_integral(gains, e, dgt, leak, c0, cfg.limits),
                        u_kg_s=u0)
 
     if inp.mode == "shadow" and u_dcs is not None and math.isfinite(cfg.track_tau_s):
         law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s, u_dcs, cfg.track_tau_s,
-                            ff_ref_kg_s=ff_ref)
+                            ff_ref_kg_s=ff_ref, char=char)
     else:
-        law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s, ff_ref_kg_s=ff_ref)
+        law, out = law_step(cfg.limits, gains, law, e, dgt, leak, dt_s, ff_ref_kg_s=ff_ref,
+                            char=char)
     new = ControllerState(law=law, t_ns=inp.t_ns, mode=inp.mode, started=True, last=out,
                           baseline=state.baseline, T_f=T_f, T_gt_f=T_gt_f, leak_f=leak_f,
                           T_gt_s=T_gt_s, osc_sign=osc[0], osc_iae=osc[1], osc_count=osc[2],

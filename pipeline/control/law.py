@@ -49,7 +49,10 @@ output when we only shadow it (see :mod:`pipeline.control.controller`).
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 
@@ -78,6 +81,67 @@ class LawLimits:
             raise ValueError("gap_c must be finite and >= 0")
         if not 0.0 <= self.gap_gain <= 1.0:
             raise ValueError("gap_gain must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class Characterizer:
+    """The output characterizer of the law: the demand the PI + FF terms are in (level
+    ``c``) -> the plant's valve demand ``u``, piecewise linear and strictly increasing.
+
+    The loop gain from the demand to the outlet is proportional to the installed valve's
+    slope ``s(u) = dflow/du``; the gains (the PINN's, the fixed ones) were made for a valve
+    of slope ``slope_ref``. Where the plant's identified curve is steeper, the law's terms
+    act on ``c(u)`` with ``dc/du = s(u) / slope_ref`` (the valve's flow in the units the
+    gains were made for), so a steep valve (a quick-opening one near its seat, an
+    equal-percentage one near full travel) does not multiply the loop gain; where it is as
+    steep or flatter, ``dc/du = 1`` (the demand as today: the loop is as fast or slower,
+    never amplified: a flat part of a curve identified from a narrow band is not trusted to
+    raise the demand's moves). ``dc/du`` is at most ``max_gain``. ``c(0) = 0``: a shut valve
+    is zero in both, so the shut hold and the cut-off are unchanged.
+    """
+
+    demand: tuple[float, ...]  # breakpoints u_k [kg/s of demand], from 0 to u_max, increasing
+    level: tuple[float, ...]  # c(u_k) [kg/s], c(0) = 0, strictly increasing
+
+    @classmethod
+    def of_curve(cls, demand: Sequence[float], flow: Sequence[float], u_max_kg_s: float,
+                 slope_ref: float = 1.0, max_gain: float = 10.0) -> Characterizer:
+        """From an installed valve curve (demand breakpoints, flow at them; linear beyond
+        them, as :class:`pipeline.plant.valve.ValveCurve`) over ``[0, u_max_kg_s]``."""
+        d = [float(x) for x in demand]
+        q = [float(x) for x in flow]
+        if len(d) < 2 or len(d) != len(q) or any(b <= a for a, b in itertools.pairwise(d)):
+            raise ValueError("valve curve needs two or more increasing demand breakpoints")
+        if not (slope_ref > 0 and max_gain >= 1 and u_max_kg_s > 0):
+            raise ValueError("slope_ref must be > 0, max_gain >= 1, u_max_kg_s > 0")
+
+        def flow_at(u: float) -> float:
+            j = min(max(bisect.bisect_right(d, u) - 1, 0), len(d) - 2)
+            return q[j] + (q[j + 1] - q[j]) / (d[j + 1] - d[j]) * (u - d[j])
+
+        pts = sorted({0.0, u_max_kg_s, *(x for x in d if 0.0 < x < u_max_kg_s)})
+        level = [0.0]
+        for a, b in itertools.pairwise(pts):
+            s = (flow_at(b) - flow_at(a)) / (b - a) / slope_ref
+            level.append(level[-1] + (b - a) * min(max(s, 1.0), max_gain))
+        return cls(tuple(pts), tuple(level))
+
+    def level_of(self, u: float) -> float:
+        """c(u) [kg/s]; linear beyond the breakpoints."""
+        d, c = self.demand, self.level
+        j = min(max(bisect.bisect_right(d, u) - 1, 0), len(d) - 2)
+        return c[j] + (c[j + 1] - c[j]) / (d[j + 1] - d[j]) * (u - d[j])
+
+    def demand_of(self, level: float) -> float:
+        """u with c(u) = ``level`` [kg/s] (the inverse of :meth:`level_of`)."""
+        d, c = self.demand, self.level
+        j = min(max(bisect.bisect_right(c, level) - 1, 0), len(c) - 2)
+        return d[j] + (d[j + 1] - d[j]) / (c[j + 1] - c[j]) * (level - c[j])
+
+    @property
+    def is_identity(self) -> bool:
+        """c(u) = u everywhere (no part of the curve steeper than ``slope_ref``)."""
+        return all(abs(c - u) <= 1e-12 for u, c in zip(self.demand, self.level, strict=True))
 
 
 @dataclass(frozen=True)
@@ -158,6 +222,7 @@ def law_step(
     u_ref_kg_s: float | None = None,
     track_tau_s: float | None = None,
     ff_ref_kg_s: float | None = None,
+    char: Characterizer | None = None,
 ) -> tuple[LawState, LawOut]:
     """One tick of the law (module docstring).
 
@@ -170,6 +235,8 @@ def law_step(
     0 = exact tracking (at the same error, the next demand is ``u_ref`` plus one integral
     increment Ki e dt).
     ff_ref_kg_s: the shut hold's feedforward reference [kg/s]; None = this tick's ff.
+    char: the output characterizer (:class:`Characterizer`): the terms, the limit and the
+    back-calculation act on its level c(u), the rate limit on the demand u; None = c(u) = u.
     """
     e_n = gap_error(e_c, lim)
     p = gains.kp * e_n
@@ -177,8 +244,11 @@ def law_step(
     i = state.i_kg_s
     v = p + i + ff - leak_kg_s
     gated = e_c <= -lim.cutoff_c
-    saturated = not gated and (v < 0.0 or v > lim.u_max_kg_s)
-    target = 0.0 if gated else clip(v, 0.0, lim.u_max_kg_s)
+    top = lim.u_max_kg_s if char is None else char.level_of(lim.u_max_kg_s)
+    saturated = not gated and (v < 0.0 or v > top)
+    target = 0.0 if gated else clip(v, 0.0, top)
+    if char is not None and target > 0.0:
+        target = min(char.demand_of(target), lim.u_max_kg_s)
     step_max = lim.rate_kg_s2 * dt_s
     u = clip(target, state.u_kg_s - step_max, state.u_kg_s + step_max)
     rate_limited = u != target
@@ -186,6 +256,8 @@ def law_step(
         ref, tau = u, lim.tt_s
     else:
         ref, tau = u_ref_kg_s, lim.tt_s if track_tau_s is None else track_tau_s
+    if char is not None:
+        ref = char.level_of(ref)
     a = 1.0 if tau <= dt_s else dt_s / tau
     i_next = i + gains.ki * e_n * dt_s + a * (ref - v)
     if lim.shut_hold and ref <= 0.0 and e_c < 0.0:

@@ -151,6 +151,18 @@ class ControllerCore:
         return out
 
 
+def with_valve(law: ControllerConfig, cfg: RunConfig) -> ControllerConfig:
+    """``law`` with the installed valve curve of the run's prepared model (the curve the
+    estimator and the detector use) for its output characterizer, unless the law table
+    sets one or the run has no prepared model (a live warm-up: none, c(u) = u)."""
+    if law.controller == "baseline" or law.valve_demand is not None or cfg.model is None:
+        return law
+    from services.stages.model import RunModel
+
+    curve = RunModel.from_prepared(cfg.model).valve_curve()
+    return replace(law, valve_demand=tuple(curve.demand), valve_flow=tuple(curve.flow))
+
+
 def run_mode(cfg: RunConfig, opts: ControllerServiceOptions) -> Mode:
     """``twin`` in twin runs, else the configured shadow or active."""
     if cfg.mode == "twin":
@@ -179,7 +191,8 @@ class ControllerService(JoinedService):
             raise ConfigError(f"leak_source {self.leak_source} is not in wait_for")
         self.max_pending = max(1, self.opts.max_pending_ticks)
         self.mode = run_mode(cfg, self.opts)
-        self.core = ControllerCore(self.opts.law(cfg.controller, run_period_s(cfg)), self.mode)
+        self.core = ControllerCore(with_valve(self.opts.law(cfg.controller, run_period_s(cfg)),
+                                              cfg), self.mode)
         self.frozen_ticks = 0
         self._seq = 0
         self._pub: Publisher | None = None
