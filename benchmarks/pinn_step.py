@@ -128,6 +128,20 @@ def main() -> int:
 
     cw, cc = best_us(ctrl_run, repeats=5)
     ctrl = (cw / 600, cc / 600)
+    # The same with the output characterizer of a steep installed valve (a random plant's
+    # quick-opening curve, 25 breakpoints: what the controller service takes from the model).
+    from pipeline.scenarios.randomized import valve_curve
+
+    qo = valve_curve("quick-opening", 12.0, 2.5, 0.5, 0.02)
+    ccfg_v = ControllerConfig(controller="proposed", valve_demand=qo.demand, valve_flow=qo.flow)
+
+    def ctrl_char_run() -> None:
+        s = cs
+        for x in cins[:600]:
+            s, _ = ctrl_step(ccfg_v, s, x)
+
+    vw, vc = best_us(ctrl_char_run, repeats=5)
+    ctrl_v = (vw / 600, vc / 600)
 
     N = cfg.adapt_every
     amort = tuple(tick[i] + (adapt[i] / N if N else 0.0) for i in (0, 1))
@@ -145,6 +159,8 @@ def main() -> int:
     line("PINN adaptation step", adapt, f"(/{N} per tick)")
     line("PINN amortised per tick", amort)  # type: ignore[arg-type]
     line("controller step", ctrl)
+    line("controller step, characterizer", ctrl_v,
+         f"(ratio {ctrl_v[0] / ctrl[0]:.2f} to the step without, wall)")
     line("total per tick", total,  # type: ignore[arg-type]
          f"goal <= 300 us: wall {'met' if total[0] <= 300 else 'NOT met'} "
          f"(ratio {total[0] / 300:.2f}), CPU {'met' if total[1] <= 300 else 'NOT met'} "

@@ -141,9 +141,14 @@ class ControllerConfig:
     #                         characterizer (law.Characterizer); None = none (c(u) = u).
     #                         The controller service sets it from the run's model
     valve_flow: tuple[float, ...] | None = None  # the curve's flow at them [kg/s]
-    valve_slope_ref: float = 1.0  # the valve slope the gains were made for [-]: the PINN's
-    #                              training valve gives 9.5 kg/s at 10 kg/s of demand
-    #                              (mean slope 0.95), the fixed gains a linear valve
+    valve_slope_ref: float = 1.5  # the valve slope the characterizer lets through [-]:
+    #                              the gains were made for a slope of about 1 (the PINN's
+    #                              training valve gives 9.5 kg/s at 10 kg/s of demand, the
+    #                              fixed gains a linear valve); steeper parts are brought
+    #                              back to this. 1.5 on tuning seeds: 1.0 fixed seed 95 but
+    #                              raised the 6 MW/min overshoot median of seeds 0-19
+    #                              1.22 -> 1.57 degC (valves 1-1.5x steep lost the ramp
+    #                              response they had); 2.0 left seed 95 cycling (RMSE* 3.7)
     valve_max_gain: float = 10.0  # the characterizer's largest dc/du [-]
     baseline: BaselineConfig = field(default_factory=BaselineConfig)  # the DCS cascade PI
     #                                                     (pipeline.plant.dcs), for baseline

@@ -41,6 +41,12 @@ feedforward at ``ff_ref`` (the caller's slow reference of it; None = this tick's
 valve opens when the outlet reaches the setpoint, or earlier by the feedforward's rise
 above its reference (a load ramp coming, which will heat the outlet).
 
+Output characterizer (``char``, :class:`Characterizer`): the loop gain is proportional to
+the installed valve's slope. With a characterizer the terms, the limit and the
+back-calculation act on the level ``c(u)`` (the valve's flow, over the slope the gains
+take, where the valve is steeper than that; the demand elsewhere), ``u* = c^-1(...)``, and
+the rate limit acts on the demand; without one, ``c(u) = u``.
+
 The integral is stored as a term in kg/s (``i = Ki int(e)``), not as ``int(e)``, so a change of
 Ki by the PINN moves only the future slope of the term, never its present value (no bump).
 ``u_ref`` is the output actually applied: our own ``u`` when we drive the valve, the DCS's

@@ -5,8 +5,8 @@ valve's slope dflow/du. The gains (the PINN's, the fixed ones) were made for a v
 slope about 1; a quick-opening valve near its seat is 3-4x as steep, and the same gains
 drive that loop into a limit cycle (tuning seed 95: a healthy 10 s export, the proposed
 twin at 529.7 degC, RMSE 4.2 against the baseline's 1.0 degC, 7x its valve travel). With
-the characterizer the law's terms act on the valve's flow where it is steeper than the
-gains' valve, so the loop gain is the one the gains were made for.
+the characterizer the law's terms act on the valve's flow (over ``valve_slope_ref``, 1.5)
+where the valve is steeper than that, so the loop gain stays within what the gains take.
 """
 
 from __future__ import annotations
@@ -57,12 +57,13 @@ def test_characterizer_follows_the_steep_parts_of_the_curve_only() -> None:
         ControllerConfig(controller="ff", valve_demand=d)
 
 
-def test_a_step_of_the_error_moves_the_flow_by_kp_on_a_steep_valve() -> None:
-    # Small-signal loop gain: a step of the error changes the law's demand by Kp de; through
-    # the characterizer the valve's flow changes by that much (slope_ref = 1), not by the
+@pytest.mark.parametrize("slope_ref", [1.0, 1.5])
+def test_a_step_of_the_error_moves_the_flow_by_kp_on_a_steep_valve(slope_ref: float) -> None:
+    # Small-signal loop gain: a step of the error changes the law's level by Kp de; through
+    # the characterizer the valve's flow changes by slope_ref times that, not by the
     # valve's slope times it.
     d, q = _quick_opening()
-    ch = Characterizer.of_curve(d, q, 10.0)
+    ch = Characterizer.of_curve(d, q, 10.0, slope_ref)
     lim = LawLimits(rate_kg_s2=math.inf, cutoff_c=math.inf)
     g = PiffGains(kp=0.5, ki=0.0, kff=0.0)
     u0 = 0.8  # near the seat: the curve is steep here
@@ -73,7 +74,7 @@ def test_a_step_of_the_error_moves_the_flow_by_kp_on_a_steep_valve() -> None:
     _, b = law_step(lim, g, st, 0.2, 0.0, 0.0, 1.0, char=ch)
     assert a.u_kg_s == pytest.approx(u0)
     flow = float(np.interp(b.u_kg_s, d, q) - np.interp(a.u_kg_s, d, q))
-    assert flow == pytest.approx(g.kp * 0.2, rel=0.02)
+    assert flow == pytest.approx(slope_ref * g.kp * 0.2, rel=0.02)
     _, raw = law_step(lim, g, LawState(i_kg_s=u0, u_kg_s=u0), 0.2, 0.0, 0.0, 1.0)
     assert float(np.interp(raw.u_kg_s, d, q) - np.interp(u0, d, q)) > 2.5 * g.kp * 0.2
 
