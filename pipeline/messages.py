@@ -143,6 +143,11 @@ class ControlCommand(_Msg):
     kp: float | None = None  # gains used on this tick: (kg/s)/degC
     ki: float | None = None  # (kg/s)/(degC s)
     kff: float | None = None  # (kg/s)/degC
+    # The output characterizer's level c(u_kg_s) where one maps the law's level to the
+    # valve demand (a valve steeper than the gains', docs/control-pinn.md): p, i, ff and
+    # leak_comp_kg_s are then in units of this level (kg/s of the gains' valve), not of
+    # demand. null: no characterizer, the terms are in demand units.
+    level_kg_s: float | None = None
 
 
 class Event(_Msg):

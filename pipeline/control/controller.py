@@ -300,6 +300,8 @@ class CommandOut:
     rate_limited: bool = False  # the rate limit changed the output
     gains: PiffGains | None = None  # gains of the law on this tick (None for the cascade)
     events: tuple[ControlEvent, ...] = ()
+    level_kg_s: float | None = None  # c(u) of the output characterizer; None: none (the
+    #                                  terms are in demand units)
 
     def message(self, seq: int) -> ControlCommand:
         """The bus message (``hrsg/<unit>/command``)."""
@@ -323,6 +325,7 @@ class CommandOut:
             kp=self.gains.kp if self.gains else None,
             ki=self.gains.ki if self.gains else None,
             kff=self.gains.kff if self.gains else None,
+            level_kg_s=self.level_kg_s,
         )
 
 
@@ -522,6 +525,7 @@ def step(
         rate_limited=out.rate_limited,
         gains=gains,
         events=tuple(events),
+        level_kg_s=None if char is None else char.level_of(out.u_kg_s),
     )
 
 
@@ -555,6 +559,8 @@ def _held(
         frozen=True,
         reason=reason,
         events=events,
+        level_kg_s=(None if cfg.characterizer is None or cfg.controller == "baseline"
+                    else cfg.characterizer.level_of(u)),
     )
 
 

@@ -91,6 +91,34 @@ def test_start_and_switch_are_bumpless_with_the_characterizer() -> None:
     assert out.u_kg_s == pytest.approx(1.3, abs=0.01)
 
 
+def test_the_command_says_when_its_terms_are_in_the_characterizers_level() -> None:
+    """``level_kg_s``: c(u) of the demand where a characterizer acts, so a reader of the
+    command can tell the terms' units: on a tick the limits left alone, p + i + ff minus
+    the leak compensation is that level, and the demand is its inverse; without one it is
+    null and the terms add up to the demand."""
+    d, q = _quick_opening()
+    for curve in (True, False):
+        cfg = ControllerConfig(controller="ff", valve_demand=d if curve else None,
+                               valve_flow=q if curve else None)
+        s = initial_state(cfg)
+        for k, T in enumerate((517.5, 518.0, 518.2, 518.1)):
+            s, out = step(cfg, s, ControllerInputs(t_ns=k * S, T_sh_out_c=T, T_sp_c=SP,
+                                                   T_gt_c=610.0, u_dcs_kg_s=1.3,
+                                                   mode="active"))
+        assert not (out.saturated or out.gated or out.rate_limited or out.frozen)
+        msg = out.message(0)
+        total = msg.p + msg.i + msg.ff - msg.leak_comp_kg_s
+        if curve:
+            ch = cfg.characterizer
+            assert ch is not None and msg.level_kg_s is not None
+            assert total == pytest.approx(msg.level_kg_s, abs=1e-9)
+            assert ch.demand_of(msg.level_kg_s) == pytest.approx(msg.u_kg_s, abs=1e-9)
+            assert abs(msg.level_kg_s - msg.u_kg_s) > 0.1  # the two units differ here
+        else:
+            assert msg.level_kg_s is None
+            assert total == pytest.approx(msg.u_kg_s, abs=1e-9)
+
+
 def _closed_loop(c: randomized.Case, kind: str, char: bool, period_s: float
                  ) -> tuple[float, float, float]:
     """The case's plant at its base load, +20 MW at 6 MW/min at 10 min, held 20 min, back;
