@@ -121,27 +121,24 @@ def main() -> int:
                              leak_kg_s=x.leak_kg_s, gains=PiffGains(0.45, 0.006, 0.12),
                              mode="active") for x in ins]
 
-    def ctrl_run() -> None:
-        s = cs
-        for x in cins[:600]:
-            s, _ = ctrl_step(ccfg, s, x)
+    def ctrl_us(c: ControllerConfig) -> tuple[float, float]:
+        """Wall and CPU us per controller step with ``c`` (best of 5 runs of 600 ticks)."""
+        def run() -> None:
+            s = cs
+            for x in cins[:600]:
+                s, _ = ctrl_step(c, s, x)
 
-    cw, cc = best_us(ctrl_run, repeats=5)
-    ctrl = (cw / 600, cc / 600)
+        w, cpu = best_us(run, repeats=5)
+        return w / 600, cpu / 600
+
+    ctrl = ctrl_us(ccfg)
     # The same with the output characterizer of a steep installed valve (a random plant's
     # quick-opening curve, 25 breakpoints: what the controller service takes from the model).
     from pipeline.scenarios.randomized import valve_curve
 
     qo = valve_curve("quick-opening", 12.0, 2.5, 0.5, 0.02)
-    ccfg_v = ControllerConfig(controller="proposed", valve_demand=qo.demand, valve_flow=qo.flow)
-
-    def ctrl_char_run() -> None:
-        s = cs
-        for x in cins[:600]:
-            s, _ = ctrl_step(ccfg_v, s, x)
-
-    vw, vc = best_us(ctrl_char_run, repeats=5)
-    ctrl_v = (vw / 600, vc / 600)
+    ctrl_v = ctrl_us(ControllerConfig(controller="proposed", valve_demand=qo.demand,
+                                      valve_flow=qo.flow))
 
     N = cfg.adapt_every
     amort = tuple(tick[i] + (adapt[i] / N if N else 0.0) for i in (0, 1))
