@@ -559,8 +559,7 @@ def _held(
         frozen=True,
         reason=reason,
         events=events,
-        level_kg_s=(None if cfg.characterizer is None or cfg.controller == "baseline"
-                    else cfg.characterizer.level_of(u)),
+        level_kg_s=None if cfg.characterizer is None else cfg.characterizer.level_of(u),
     )
 
 

@@ -41,7 +41,7 @@ from services.runtime.topology import topology_of
 from services.storage.mcap_store import Recording, RecordingHeader
 from services.storage.ring_store import RingSink
 from services.transport import keys
-from services.transport.bus import Bus, Received, Subscription
+from services.transport.bus import Bus, Subscription
 from services.transport.clock import Clock
 
 DRAIN_PER_POLL = 8192  # messages handled per poll() at most
@@ -191,45 +191,50 @@ class RecorderService(Service):
         self.liveness.update()
         r = sub.recv(min(timeout_s, 0.05))
         if r is not None:
-            # The hot loop: the batch already received in one call, one Python frame for
-            # all of it, locals only, and one write of the batch.
             batch = [(r.key, r.payload)]
             batch += sub.drain(DRAIN_PER_POLL - 1)
-            decode = _stamp.decode
-            kinds = self._kinds
-            last = self._last_log_ns
-            items: list[tuple[str, bytes, int]] = []
-            add = items.append
-            top = 0
-            for key, payload in batch:
-                kind = kinds.get(key)
-                if kind is None:
-                    kind = self._kind_of(key)
-                if kind == 1 and self._seen_before(payload):
-                    continue
-                try:
-                    t = decode(payload).t_ns
-                except (msgspec.DecodeError, msgspec.ValidationError):
-                    t = -1
-                    self.unparsed += 1
-                if t <= 0:
-                    t = self.clock.wall_ns() if (kind == 2 and t == 0) or last == 0 else last
-                add((key, payload, t))
-                last = t
-                if kind == 1:
-                    self._on_event(payload)
-                elif kind == 0 and t > top:
-                    top = t
-            self._recording.write_many(items)
-            self._last_log_ns = last
-            n = len(items)
-            self.processed += n
-            if top > self.last_t_ns:
-                self.last_t_ns = top
+            self._record(batch)
             if len(batch) < TRICKLE:
                 self.clock.sleep(BATCH_WAIT_S)
         self._maybe_flush()
         return not self._should_finish()
+
+    def _record(self, batch: list[tuple[str, bytes]]) -> None:
+        """Record a batch of received ``(key, payload)``: each message's log time is its
+        ``t_ns`` (else the last one, or the wall clock for a health message without one),
+        events once, and one write of the batch. The hot loop: one Python frame for all
+        of it, locals only."""
+        assert self._recording is not None
+        decode = _stamp.decode
+        kinds = self._kinds
+        last = self._last_log_ns
+        items: list[tuple[str, bytes, int]] = []
+        add = items.append
+        top = 0
+        for key, payload in batch:
+            kind = kinds.get(key)
+            if kind is None:
+                kind = self._kind_of(key)
+            if kind == 1 and self._seen_before(payload):
+                continue
+            try:
+                t = decode(payload).t_ns
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                t = -1
+                self.unparsed += 1
+            if t <= 0:
+                t = self.clock.wall_ns() if (kind == 2 and t == 0) or last == 0 else last
+            add((key, payload, t))
+            last = t
+            if kind == 1:
+                self._on_event(payload)
+            elif kind == 0 and t > top:
+                top = t
+        self._recording.write_many(items)
+        self._last_log_ns = last
+        self.processed += len(items)
+        if top > self.last_t_ns:
+            self.last_t_ns = top
 
     def _seen_before(self, payload: bytes) -> bool:
         """An event payload already recorded: a publisher sent it again (the supervisor
@@ -260,33 +265,6 @@ class RecorderService(Service):
         """Expected services whose token went without ``service.end`` and has not come
         back (restarted under ``hrsg up``)."""
         return set() if self.liveness is None else self.liveness.lost() & self.expected
-
-    def _write(self, r: Received) -> None:
-        """One message outside the hot loop (teardown drain)."""
-        key, payload = r.key, r.payload
-        kind = self._kinds.get(key)
-        if kind is None:
-            kind = self._kind_of(key)
-        if kind == 1 and self._seen_before(payload):
-            return
-        try:
-            t = _stamp.decode(payload).t_ns
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            t = -1
-            self.unparsed += 1
-        if t <= 0:
-            if (kind == 2 and t == 0) or self._last_log_ns == 0:
-                t = self.clock.wall_ns()
-            else:
-                t = self._last_log_ns
-        assert self._recording is not None
-        self._recording.write(key, payload, t)
-        self._last_log_ns = t
-        self.processed += 1
-        if kind == 1:
-            self._on_event(payload)
-        elif kind == 0 and t > self.last_t_ns:
-            self.last_t_ns = t
 
     def _maybe_flush(self) -> None:
         now = self.clock.monotonic_ns()
@@ -320,12 +298,7 @@ class RecorderService(Service):
         if self._sub is not None:
             sub = self._sub
             self._sub = None
-            r = sub.try_recv()
-            n = 0
-            while r is not None and n < 4 * DRAIN_PER_POLL:  # what already arrived is kept
-                self._write(r)
-                n += 1
-                r = sub.try_recv()
+            self._record(sub.drain(4 * DRAIN_PER_POLL))  # what already arrived is kept
             sub.close()
         if self.liveness is not None:
             self.liveness.close()
